@@ -1,0 +1,252 @@
+"""How members are steered (SPEC 4 and 5): each approach's observation and how
+its action becomes a new direction.
+
+An :class:`Approach` pairs ``observe(params, state) -> obs`` with
+``steer(params, state, action) -> [N, 3] directions``. Observation layouts are
+declared once, as :class:`Feature` lists, and :func:`layout_table` renders
+them for the docs, so code and documentation cannot drift apart.
+
+Per-drone approaches give an observation row per drone ([N, obs]); rows of the
+leader and of removed drones are zero and are masked by the learner. The
+centralised approach gives one row for the whole swarm ([1, obs]).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+from . import neighbours
+from .dynamics import EnvParams, SwarmState, heading
+from .perception import safe_norm, sense, unit_or
+from .principles import ALIGNMENT, AVOIDANCE, COHESION, LEADER, SEPARATION
+
+WEIGHT_LOW, WEIGHT_HIGH = 1e-4, 1.0
+N_NEIGHBOURS, N_OBSTACLES = 10, 5
+
+
+@dataclasses.dataclass(frozen=True)
+class Feature:
+    name: str
+    size: int
+    meaning: str
+    units: str
+
+
+@dataclasses.dataclass(frozen=True)
+class Approach:
+    """One way of steering the members.
+
+    Attributes:
+      name: CLI name.
+      features: observation layout, in order.
+      action_size: action width per drone (per swarm if not ``per_drone``).
+      action_low, action_high: the action box.
+      observe: ``(params, state) -> [N, obs]`` (or ``[1, obs]``).
+      steer: ``(params, state, action) -> [N, 3]`` unit directions.
+      per_drone: one observation/action per member, or one per swarm.
+    """
+
+    name: str
+    description: str
+    features: tuple[Feature, ...]
+    action_size: int
+    action_low: float
+    action_high: float
+    observe: Callable[[EnvParams, SwarmState], jax.Array]
+    steer: Callable[[EnvParams, SwarmState, jax.Array], jax.Array]
+    per_drone: bool = True
+
+    @property
+    def obs_size(self) -> int:
+        return sum(f.size for f in self.features)
+
+    def slices(self) -> dict[str, slice]:
+        out, at = {}, 0
+        for f in self.features:
+            out[f.name] = slice(at, at + f.size)
+            at += f.size
+        return out
+
+
+def layout_table(approach: Approach) -> str:
+    """Markdown table (name, slice, meaning, units) of an observation layout."""
+    rows = ["| name | slice | meaning | units |", "|---|---|---|---|"]
+    for f in approach.features:
+        s = approach.slices()[f.name]
+        rows.append(f"| `{f.name}` | `{s.start}:{s.stop}` | {f.meaning} | {f.units} |")
+    return "\n".join(rows)
+
+
+# ----------------------------------------------------------------- steering
+def weighted_directions(state: SwarmState, weights: jax.Array) -> jax.Array:
+    """Boids rule (SPEC 3.4): ``normalise(d + sum_k w_k * principle_k)``.
+
+    Args:
+      weights: [5] for every member, or [N, 5] per drone, in the order
+        alignment, cohesion, separation, leader-following, avoidance.
+    """
+    w = jnp.broadcast_to(jnp.asarray(weights, state.dir.dtype), state.pos.shape[:1] + (5,))
+    u = jnp.einsum("nk,nkd->nd", w, state.principles)
+    return unit_or(state.dir + u, state.dir)
+
+
+def _steer_weights(params, state, action):
+    return weighted_directions(state, jnp.clip(action, WEIGHT_LOW, WEIGHT_HIGH))
+
+
+def _steer_central(params, state, action):
+    w = jnp.clip(jnp.reshape(action, (-1, 5))[0], WEIGHT_LOW, WEIGHT_HIGH)
+    return weighted_directions(state, w)
+
+
+def _steer_vector(params, state, action):
+    a = jnp.clip(action, -1.0, 1.0).astype(state.dir.dtype)
+    return unit_or(a, state.dir)
+
+
+def angles_of(direction: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Yaw and pitch of unit directions [..., 3] (inverse of ``heading``)."""
+    yaw = jnp.arctan2(direction[..., 1], direction[..., 0])
+    pitch = jnp.arctan2(direction[..., 2], jnp.hypot(direction[..., 0], direction[..., 1]))
+    return yaw, pitch
+
+
+def _steer_yawpitch(params, state, action):
+    a = jnp.clip(action, -1.0, 1.0).astype(state.dir.dtype)
+    yaw, pitch = angles_of(state.dir)
+    return heading(yaw + a[:, 0] * params.turn_rate, pitch + a[:, 1] * params.turn_rate)
+
+
+# -------------------------------------------------------------- observations
+def _members(state: SwarmState) -> jax.Array:
+    return state.alive & (jnp.arange(state.pos.shape[0]) > 0)
+
+
+def _masked(state: SwarmState, obs: jax.Array) -> jax.Array:
+    return jnp.where(_members(state)[:, None], obs, 0.0)
+
+
+def _leader_offset(state: SwarmState):
+    off = state.pos[0][None, :] - state.pos
+    return off, safe_norm(off, keepdims=True)
+
+
+def _obs_weights(params, state):
+    _, dist = _leader_offset(state)
+    return _masked(state, jnp.concatenate([dist, state.principles.reshape(-1, 15)], axis=1))
+
+
+def _obs_vector2(params, state):
+    _, dist = _leader_offset(state)
+    p = state.principles
+    return _masked(state, jnp.concatenate([dist, p[:, COHESION], p[:, SEPARATION], p[:, LEADER], p[:, AVOIDANCE]], axis=1))
+
+
+def _obs_yawpitch(params, state):
+    return jnp.concatenate([_obs_vector2(params, state), _masked(state, state.dir)], axis=1)
+
+
+def nearest_features(params: EnvParams, state: SwarmState):
+    """(distance, unit direction) of the 10 nearest drones and 5 nearest
+    obstacle centres within R of each drone, nearest first, zero-padded.
+
+    Returns:
+      drones [N, 10, 4] and obstacles [N, 5, 4].
+    """
+    sur = sense(state.pos, params.grid, params.centres, params.radii)
+    r = params.perception_radius
+
+    def pack(d2, offsets, mask, k):
+        index, valid = neighbours.nearest(d2, mask, k)
+        d2_k = jnp.take_along_axis(d2, index, axis=1)
+        off = jnp.take_along_axis(offsets, index[..., None], axis=1)
+        dist = jnp.sqrt(jnp.where(valid, d2_k, 1.0))
+        unit = off / dist[..., None]
+        feat = jnp.concatenate([dist[..., None], unit], axis=-1)
+        return jnp.where(valid[..., None], feat, 0.0)
+
+    nb_mask = neighbours.within(sur.d2, neighbours.others_alive(state.alive), r)
+    drones = pack(sur.d2, sur.diff, nb_mask, N_NEIGHBOURS)
+    ob_mask = sur.obst_valid & (sur.obst_d2 < r * r) & (sur.obst_d2 > 0)
+    obstacles = pack(sur.obst_d2, -sur.obst_rel, ob_mask, N_OBSTACLES)
+    return drones, obstacles
+
+
+def _obs_vector1(params, state):
+    off, dist = _leader_offset(state)
+    unit = jnp.where(dist > 0, off / jnp.where(dist > 0, dist, 1.0), 0.0)
+    drones, obstacles = nearest_features(params, state)
+    n = state.pos.shape[0]
+    obs = jnp.concatenate([dist, unit, state.velocity(params), drones.reshape(n, -1), obstacles.reshape(n, -1)], axis=1)
+    return _masked(state, obs)
+
+
+def _obs_central(params, state):
+    member = _members(state)
+    mf = member.astype(state.pos.dtype)
+    n_m = jnp.maximum(jnp.sum(mf), 1.0)
+    _, dist = _leader_offset(state)
+    mean = lambda x: jnp.sum(x * mf.reshape((-1,) + (1,) * (x.ndim - 1)), axis=0) / n_m  # noqa: E731
+    near_obstacle = safe_norm(state.principles[:, AVOIDANCE]) > 0
+    row = jnp.concatenate([
+        jnp.sum(mf)[None] / (state.pos.shape[0] - 1),
+        mean(dist),
+        mean(state.principles).reshape(-1),
+        mean(near_obstacle.astype(state.pos.dtype)[:, None]),
+    ])
+    return row[None, :]
+
+
+def _vec(name: str, meaning: str, units: str) -> Feature:
+    return Feature(name, 3, meaning, units)
+
+
+_DIST_L = Feature("leader_distance", 1, "|p_L - p_i|", "units")
+_PRINCIPLES = (
+    _vec("alignment", "mean neighbour velocity minus own velocity", "units/step"),
+    _vec("cohesion", "mean neighbour position minus own position", "units"),
+    _vec("separation", "sum of (p_i - p_j) over neighbours", "units"),
+    _vec("leader_following", "p_L - p_i", "units"),
+    _vec("obstacle_avoidance", "unit avoidance vector (0 if no obstacle within R)", "1"),
+)
+
+APPROACHES: dict[str, Approach] = {
+    a.name: a
+    for a in (
+        Approach("boids", "fixed weights for all members (SPEC 4)", (), 5, 0.0, float("inf"),
+                 lambda params, state: jnp.zeros((state.pos.shape[0], 0), state.pos.dtype), _steer_weights),
+        Approach("weights", "decentralised: each member's policy picks its 5 weights",
+                 (_DIST_L,) + _PRINCIPLES, 5, WEIGHT_LOW, WEIGHT_HIGH, _obs_weights, _steer_weights),
+        Approach("central", "centralised: one policy picks 5 weights for the whole swarm", (
+            Feature("alive_fraction", 1, "members alive / (N - 1)", "1"),
+            Feature("mean_leader_distance", 1, "mean |p_L - p_i| over alive members", "units"),
+            Feature("mean_principles", 15, "mean of [ali, coh, sep, lead, avo] over alive members", "as above"),
+            Feature("near_obstacle_fraction", 1, "fraction of alive members with an obstacle centre within R", "1"),
+        ), 5, WEIGHT_LOW, WEIGHT_HIGH, _obs_central, _steer_central, per_drone=False),
+        Approach("vector1", "movement vector I: direction from raw neighbour and obstacle features", (
+            _DIST_L,
+            _vec("leader_unit", "unit(p_L - p_i)", "1"),
+            _vec("velocity", "own velocity v_i", "units/step"),
+            Feature("neighbours", 4 * N_NEIGHBOURS,
+                    "10 nearest drones within R, nearest first: (distance, unit(p_j - p_i)), zero-padded", "units, 1"),
+            Feature("obstacles", 4 * N_OBSTACLES,
+                    "5 nearest obstacle centres within R, nearest first: (distance, unit(c_k - p_i)), zero-padded",
+                    "units, 1"),
+        ), 3, -1.0, 1.0, _obs_vector1, _steer_vector),
+        Approach("vector2", "movement vector II: direction from the principle vectors",
+                 (_DIST_L,) + _PRINCIPLES[1:], 3, -1.0, 1.0, _obs_vector2, _steer_vector),
+        Approach("yawpitch", "yaw/pitch rates: each member turns like the leader (paper's future work)",
+                 (_DIST_L,) + _PRINCIPLES[1:] + (_vec("direction", "own unit direction d_i", "1"),),
+                 2, -1.0, 1.0, _obs_yawpitch, _steer_yawpitch),
+    )
+}
+
+
+def get(name: str) -> Approach:
+    if name not in APPROACHES:
+        raise ValueError(f"unknown approach {name!r}: use one of {', '.join(APPROACHES)}")
+    return APPROACHES[name]

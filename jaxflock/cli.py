@@ -1,0 +1,302 @@
+"""Command line: ``jaxflock simulate`` (and ``python -m jaxflock simulate``).
+
+Every bad input ends in one line ``jaxflock: error: ...`` naming the value,
+and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+PAPER_TABLE2 = {  # SPEC 6: boids options on the paper's machine (alive of 30, ms, leader distance)
+    1: (10, 0.14, 7.53),
+    2: (10, 0.13, 8.58),
+    3: (12, 0.13, 16.51),
+    4: (16, 0.19, 6.88),
+}
+
+
+class CliError(Exception):
+    """A user error: printed as one line, exit code 2."""
+
+
+# ----------------------------------------------------------- argument types
+def _int_at_least(minimum: int, what: str):
+    def parse(text: str) -> int:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{what} must be an integer, got {text!r}") from None
+        if not value.is_integer():
+            raise argparse.ArgumentTypeError(f"{what} must be an integer, got {text!r}")
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"{what} must be >= {minimum}, got {text!r}")
+        return int(value)
+
+    return parse
+
+
+def _weights(text: str) -> tuple[float, ...]:
+    from .policies import check_weights
+
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"weights must be 5 comma-separated numbers, got {text!r}") from None
+    try:
+        return tuple(check_weights(values))
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def _option(text: str) -> int:
+    if text not in {"1", "2", "3", "4"}:
+        raise argparse.ArgumentTypeError(f"unknown boids option {text!r}: use 1, 2, 3 or 4")
+    return int(text)
+
+
+def _add_scene_args(p: argparse.ArgumentParser):
+    g = p.add_argument_group("scene")
+    g.add_argument("--obstacles", type=_int_at_least(0, "--obstacles"), default=750,
+                   help="sphere obstacles in the field (default 750)")
+    g.add_argument("--drones", type=_int_at_least(2, "--drones"), default=30, help="swarm size N, leader included (default 30)")
+    g.add_argument("--path", default="test", help="leader path: train_1, train_2, train_3, test, or a .json file (default test)")
+    g.add_argument("--envs", type=_int_at_least(1, "--envs"), default=1,
+                   help="environments run at once; more than 1 uses random starts and fields (default 1)")
+    g.add_argument("--layout", choices=("reference", "random"), default=None,
+                   help="reference: the paper's layout; random: from --seed (default: reference for 1 env, random for more)")
+    g.add_argument("--seed", type=_int_at_least(0, "--seed"), default=0, help="seed of random layouts and policies")
+    g.add_argument("--steps", type=_int_at_least(1, "--steps"), default=None, help="stop after this many steps")
+
+
+def _add_policy_args(p: argparse.ArgumentParser):
+    g = p.add_argument_group("policy")
+    g.add_argument("--approach", default="boids", help="boids (default) or a trained approach with --policy")
+    g.add_argument("--option", type=_option, default=None, help="boids weight option 1-4 (SPEC 4; default 4)")
+    g.add_argument("--weights", type=_weights, default=None,
+                   help="custom boids weights ali,coh,sep,lead,avo (e.g. 0.4,0.8,0.2,0.5,0.6)")
+    g.add_argument("--policy", default=None, help="a trained policy: a run directory or checkpoint")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="jaxflock", description="Leader-based 3-D drone flocking in JAX.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sim = sub.add_parser("simulate", help="run whole episodes and report the paper's numbers",
+                         description="Run whole episodes; print drones alive at the end, mean per-drone update "
+                                     "time and mean leader distance; write summary.json, series.json and plots.")
+    _add_scene_args(sim)
+    _add_policy_args(sim)
+    sim.add_argument("--out", default="runs/simulate", help="output directory (default runs/simulate)")
+    sim.add_argument("--chunk", type=_int_at_least(1, "--chunk"), default=250, help="steps per timed jitted scan")
+    sim.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    sim.add_argument("--quiet", action="store_true", help="no progress line")
+    sim.set_defaults(func=cmd_simulate)
+
+    mk = sub.add_parser("make-paths", help="regenerate the shipped leader paths with the autopilot")
+    mk.add_argument("--out", default=None, help="directory (default: the package's data/paths)")
+    mk.set_defaults(func=cmd_make_paths)
+    return parser
+
+
+# ------------------------------------------------------------------- helpers
+def resolve_policy(args):
+    """The policy object and a label from --approach/--option/--weights/--policy."""
+    from . import approaches
+    from .policies import BoidsPolicy
+
+    approaches.get(args.approach)  # names an unknown approach
+    if args.policy is not None:
+        raise CliError("--policy needs trained policies (jaxflock train), which this version does not provide yet")
+    if args.approach != "boids":
+        raise CliError(f"approach {args.approach!r} needs a trained policy: pass --policy RUN_DIR")
+    if args.weights is not None and args.option is not None:
+        raise CliError("give --option or --weights, not both")
+    if args.weights is not None:
+        return BoidsPolicy.custom(args.weights), "boids custom " + ",".join(f"{w:g}" for w in args.weights)
+    option = 4 if args.option is None else args.option
+    return BoidsPolicy.option(option), f"boids option {option}"
+
+
+def build_scenes(args, path):
+    """E scenes: the reference layout, or random layouts cleared around the path."""
+    import jax
+
+    from .scene import Scene
+
+    layout = args.layout or ("reference" if args.envs == 1 else "random")
+    if layout == "reference":
+        return [Scene.reference(args.obstacles, n_drones=args.drones)] * args.envs, layout
+    keys = jax.random.split(jax.random.PRNGKey(args.seed), args.envs)
+    traj = path.trajectory()
+    return [Scene.random(k, args.obstacles, n_drones=args.drones, clear_path=traj) for k in keys], layout
+
+
+def _stats(values):
+    vals = [v for v in values if v is not None]
+    if not vals:
+        return None, None
+    return float(np.mean(vals)), float(np.std(vals))
+
+
+def summarise(per_env: list[dict], base: dict) -> dict:
+    out = dict(base)
+    for key in ("steps", "alive_end", "update_ms", "mean_leader_distance"):
+        mean, std = _stats([e[key] for e in per_env])
+        out[key] = mean if len(per_env) > 1 else per_env[0][key]
+        if len(per_env) > 1:
+            out[key + "_std"] = std
+    out["collisions"] = {k: float(np.mean([e["collisions"][k] for e in per_env])) if len(per_env) > 1
+                         else per_env[0]["collisions"][k] for k in per_env[0]["collisions"]}
+    if len(per_env) > 1:
+        out["per_env"] = per_env
+    return out
+
+
+def _fmt(value, std=None, digits=2) -> str:
+    if value is None:
+        return "-"
+    text = f"{value:.{digits}f}"
+    if std is not None:
+        text += f" +- {std:.{digits}f}"
+    return text
+
+
+def print_table(summary: dict, paper: tuple | None, stream=sys.stdout):
+    n = summary["n_drones"]
+    rows = [
+        ("drones alive at end", f"{_fmt(summary['alive_end'], summary.get('alive_end_std'), 1)} / {n}",
+         f"{paper[0]} / 30" if paper else ""),
+        ("update time per drone (ms)", _fmt(summary["update_ms"], summary.get("update_ms_std"), 5),
+         f"{paper[1]:.2f}" if paper else ""),
+        ("mean leader distance", _fmt(summary["mean_leader_distance"], summary.get("mean_leader_distance_std")),
+         f"{paper[2]:.2f}" if paper else ""),
+        ("steps", _fmt(summary["steps"], summary.get("steps_std"), 0), ""),
+        ("collisions floor/obstacle/drone",
+         "/".join(_fmt(summary["collisions"][k], None, 1 if summary["envs"] > 1 else 0)
+                  for k in ("floor", "obstacle", "drone")), ""),
+    ]
+    head = (f"{summary['policy']} | path {summary['path']} | {summary['obstacles']} obstacles | "
+            f"{n} drones | {summary['envs']} env(s), {summary['layout']} layout")
+    w0 = max(len(r[0]) for r in rows)
+    w1 = max(max(len(r[1]) for r in rows), len("jaxflock"))
+    print(head, file=stream)
+    print(f"{'':<{w0}}  {'jaxflock':>{w1}}  {'paper (Table 2)' if paper else ''}", file=stream)
+    for a, b, c in rows:
+        print(f"{a:<{w0}}  {b:>{w1}}  {c}", file=stream)
+
+
+def series_dict(run, chunk: int) -> dict:
+    m = {k: (v if run.batched else v[:, None, ...]) for k, v in run.metrics.items()}
+    steps = np.arange(1, m["alive"].shape[0] + 1)
+    collided = np.cumsum(m["removed"][..., 1:].sum(axis=-1) * m["active"], axis=0)
+    dist = np.where(m["members_alive"] > 0, m["leader_distance"], np.nan)
+    ms = run.update_ms_per_step()
+
+    def rows(a):  # [S, E] -> per env lists, NaN -> None
+        return [[None if not np.isfinite(v) else float(v) for v in a[:, e]] for e in range(a.shape[1])]
+
+    return {
+        "timing": (f"timed per chunk of {chunk} steps around one jitted lax.scan (compile excluded); "
+                   "update_ms at a step = chunk wall time / chunk steps / drones updated at that step, "
+                   "summed over environments"),
+        "step": steps.tolist(),
+        "alive": np.nanmean(m["alive"], axis=1).tolist(),
+        "collided": np.nanmean(collided, axis=1).tolist(),
+        "removed_by_kind": {k: m["removed"][..., i].sum(axis=1).tolist() for i, k in enumerate(
+            ("none", "floor", "obstacle", "drone")) if i},
+        "leader_distance": [None if not np.isfinite(v) else float(v)
+                            for v in (np.nanmean(dist, axis=1) if np.isfinite(dist).any() else dist[:, 0])],
+        "update_ms": [None if not np.isfinite(v) else float(v) for v in ms],
+        "per_env": {"alive": rows(m["alive"].astype(float)), "collided": rows(collided.astype(float)),
+                    "leader_distance": rows(dist)},
+    }
+
+
+# ------------------------------------------------------------------ commands
+def cmd_simulate(args) -> int:
+    import warnings
+
+    import jax
+
+    from . import env as env_mod
+    from .paths import LeaderPath
+    from .runtime import machine_info
+    from .viz import plot_series
+
+    path = LeaderPath.load(args.path)
+    policy, label = resolve_policy(args)
+    scenes, layout = build_scenes(args, path)
+    os.makedirs(args.out, exist_ok=True)
+    env = env_mod.FlockEnv(scenes if args.envs > 1 else scenes[0], path)
+    progress = None if args.quiet else env_mod.progress_printer()
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # empty means on steps without members are expected
+        run = env.rollout(policy, steps=args.steps, key=jax.random.PRNGKey(args.seed), chunk=args.chunk,
+                          progress=progress)
+        per_env = run.per_env()
+        series = series_dict(run, run.chunk)
+    base = {
+        "approach": args.approach,
+        "policy": label,
+        "weights": [float(w) for w in np.asarray(policy.weights)] if args.approach == "boids" else None,
+        "n_drones": env.n_drones,
+        "obstacles": args.obstacles,
+        "obstacles_kept": [s.n_obstacles for s in scenes],
+        "path": path.name,
+        "path_steps": len(path),
+        "envs": args.envs,
+        "layout": layout,
+        "seed": args.seed,
+        "wall_seconds": time.perf_counter() - t0,
+        "machine": machine_info(),
+    }
+    summary = summarise(per_env, base)
+    with open(os.path.join(args.out, "summary.json"), "w") as fh:
+        json.dump(summary, fh, indent=1)
+    with open(os.path.join(args.out, "series.json"), "w") as fh:
+        json.dump(series, fh)
+    if not args.no_plots:
+        plot_series(series, args.out, env.n_drones, label)
+    option = args.option if args.option is not None else (4 if args.weights is None else None)
+    paper = PAPER_TABLE2.get(option) if args.approach == "boids" and args.drones == 30 else None
+    print_table(summary, paper)
+    print(f"wrote {args.out}/summary.json, series.json" + ("" if args.no_plots else " and 3 plots"))
+    return 0
+
+
+def cmd_make_paths(args) -> int:
+    from .paths import make_shipped_paths
+
+    for file in make_shipped_paths(args.out):
+        print(f"wrote {file}")
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    from .runtime import enable_compilation_cache
+
+    enable_compilation_cache()
+    try:
+        return int(args.func(args) or 0)
+    except (CliError, ValueError) as err:
+        print(f"jaxflock: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("jaxflock: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

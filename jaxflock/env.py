@@ -1,0 +1,388 @@
+"""The JAX flocking environment: scenes and paths in, jitted rollouts out.
+
+``FlockEnv(scene, path)`` holds one swarm; ``FlockEnv(scenes, path)`` with a
+list of scenes holds E swarms, one per scene, stepped together by one
+``jax.vmap`` of :func:`jaxflock.dynamics.step` (the only place batching
+happens). Rollouts run as ``lax.scan`` over fixed-size chunks of steps, with
+no Python in the loop; a chunk is timed around the whole scan (so
+``update_ms`` per step is chunk time / steps / drones updated).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from . import broadphase, dynamics
+from .dynamics import EnvParams, SwarmState
+from .paths import LeaderPath
+from .scene import Scene
+
+#: Default broadphase cell edge (world units); see benchmarks/NOTES.md.
+DEFAULT_CELL_SIZE = 10.0
+
+
+def float_dtype():
+    """float64 when ``jax_enable_x64`` is on, else float32."""
+    return jnp.zeros(()).dtype if jax.config.jax_enable_x64 else jnp.float32
+
+
+# ===================================================================== params
+def _grid_spec(scenes: Sequence[Scene], cell_size: float) -> broadphase.GridSpec:
+    reach = max(max(s.world.perception_radius,
+                    (float(s.radii.max()) if s.n_obstacles else 0.0) + s.world.drone_radius)
+                for s in scenes)
+    lo = np.min([[b[0] for b in s.world.field_box] for s in scenes], axis=0)
+    hi = np.max([[b[1] for b in s.world.field_box] for s in scenes], axis=0)
+    for s in scenes:
+        if s.n_obstacles:
+            lo = np.minimum(lo, s.centres.min(axis=0))
+            hi = np.maximum(hi, s.centres.max(axis=0))
+    return broadphase.GridSpec.covering(lo, hi, reach, cell_size)
+
+
+def build_params(
+    scenes: Scene | Sequence[Scene],
+    paths: LeaderPath | Sequence[LeaderPath],
+    cell_size: float = DEFAULT_CELL_SIZE,
+    capacity: int | None = None,
+) -> EnvParams:
+    """Device parameters for one scene, or stacked [E, ...] for a list.
+
+    Scenes of a batch share one grid geometry and are padded to a common
+    obstacle count, grid capacity and path length (padding never enters a
+    computation: padded obstacles are listed in no cell, padded codes lie
+    past ``path_len``).
+    """
+    single = isinstance(scenes, Scene)
+    scene_list = [scenes] if single else list(scenes)
+    if not scene_list:
+        raise ValueError("no scenes given")
+    path_list = [paths] if isinstance(paths, LeaderPath) else list(paths)
+    if len(path_list) == 1:
+        path_list = path_list * len(scene_list)
+    if len(path_list) != len(scene_list):
+        raise ValueError(f"{len(path_list)} paths for {len(scene_list)} scenes")
+    n_set = {s.n_drones for s in scene_list}
+    if len(n_set) != 1:
+        raise ValueError(f"all scenes of a batch need the same drone count, got {sorted(n_set)}")
+    for p in path_list:
+        if len(p) == 0:
+            raise ValueError(f"path {p.name!r} has no steps")
+    spec = _grid_spec(scene_list, cell_size)
+    lists = [broadphase.cell_lists(spec, s.centres)[0] for s in scene_list]
+    k = max(l.shape[1] for l in lists)
+    if capacity is not None:
+        k = max(k, int(capacity))
+    m_max = max(s.n_obstacles for s in scene_list)
+    t_max = max(len(p) for p in path_list)
+    dtype = float_dtype()
+    items = [_one_params(s, p, spec, l, k, m_max, t_max, dtype) for s, p, l in zip(scene_list, path_list, lists)]
+    if single:
+        return items[0]
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *items)
+
+
+def _one_params(scene, path, spec, lists, k, m_max, t_max, dtype) -> EnvParams:
+    m = scene.n_obstacles
+    # re-point empty slots at the common padding row, then widen to capacity k
+    cells = np.where(lists == m, m_max, lists)
+    cells = np.pad(cells, ((0, 0), (0, k - cells.shape[1])), constant_values=m_max)
+    centres = np.full((m_max + 1, 3), broadphase.SENTINEL_POSITION)
+    centres[:m] = scene.centres
+    radii = np.zeros(m_max + 1)
+    radii[:m] = scene.radii
+    world = scene.world
+    yaw, pitch = path.angles(world)
+    pos = path.trajectory(world)
+    pad_t = t_max - len(path)
+    f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+    return EnvParams(
+        starts=f(scene.starts + (path.start - scene.starts[0])),
+        centres=f(centres),
+        radii=f(radii),
+        grid=broadphase.to_device(spec, cells, dtype),
+        codes=jnp.asarray(np.pad(path.codes.astype(np.int32), (0, pad_t)), jnp.int32),
+        path_len=jnp.asarray(len(path), jnp.int32),
+        path_pos=f(np.pad(pos, ((0, pad_t), (0, 0)), mode="edge")),
+        path_yaw=f(np.pad(yaw, (0, pad_t), mode="edge")),
+        path_pitch=f(np.pad(pitch, (0, pad_t), mode="edge")),
+        speed=f(world.speed),
+        turn_rate=f(world.turn_rate),
+        perception_radius=f(world.perception_radius),
+        drone_radius=f(world.drone_radius),
+        n_obstacles=jnp.asarray(m, jnp.int32),
+    )
+
+
+# ==================================================================== metrics
+@struct.dataclass
+class StepMetrics:
+    """Per-step metrics of one swarm (scalars; stacked over steps by a scan).
+
+    Attributes:
+      active: the step happened (the episode had not ended before it).
+      updated: drones alive before the step (the ones updated).
+      alive: drones alive after the step, of N, leader included.
+      members_alive: members alive after the step.
+      removed: [4] drones removed in this step, by kind (index 0 unused).
+      leader_distance: mean |p_L - p_i| over alive members after the step
+        (0 when no member is alive; see ``members_alive``).
+      done: the episode has ended after this step.
+    """
+
+    active: jax.Array
+    updated: jax.Array
+    alive: jax.Array
+    members_alive: jax.Array
+    removed: jax.Array
+    leader_distance: jax.Array
+    done: jax.Array
+
+
+def step_metrics(before: SwarmState, after: SwarmState, kinds: jax.Array) -> StepMetrics:
+    dist, member = dynamics.leader_distance(after)
+    n_m = jnp.sum(member)
+    mean = jnp.sum(jnp.where(member, dist, 0.0)) / jnp.maximum(n_m, 1)
+    return StepMetrics(
+        active=~before.done,
+        updated=jnp.sum(before.alive).astype(jnp.int32),
+        alive=jnp.sum(after.alive).astype(jnp.int32),
+        members_alive=n_m.astype(jnp.int32),
+        removed=jnp.stack([jnp.sum(kinds == k) for k in range(4)]).astype(jnp.int32),
+        leader_distance=jnp.where(n_m > 0, mean, 0.0),
+        done=after.done,
+    )
+
+
+@dataclasses.dataclass
+class Rollout:
+    """What a rollout recorded (numpy, host-side).
+
+    Per-step arrays have shape [S] for one swarm or [S, E] for a batch
+    (``removed``: [S, 4] or [S, E, 4]). ``chunk_seconds`` is the wall time
+    of each timed chunk of ``chunk`` steps, compile time excluded.
+    """
+
+    metrics: dict[str, np.ndarray]
+    final_state: SwarmState
+    chunk: int
+    chunk_seconds: np.ndarray
+    n_drones: int
+
+    @property
+    def batched(self) -> bool:
+        return self.metrics["alive"].ndim == 2
+
+    def update_ms_per_step(self) -> np.ndarray:
+        """[S] ms per drone update at each step (chunk time / steps / drones
+        updated in all environments); NaN on steps where nothing ran."""
+        updated = self.metrics["updated"] * self.metrics["active"]
+        if self.batched:
+            updated = updated.sum(axis=1)
+        per_step = np.repeat(self.chunk_seconds / self.chunk, self.chunk)[: updated.shape[0]]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(updated > 0, 1e3 * per_step / updated, np.nan)
+
+    def per_env(self) -> list[dict]:
+        """The paper's numbers for each environment (SPEC 6)."""
+        m = {k: (v if self.batched else v[:, None, ...]) for k, v in self.metrics.items()}
+        ms = self.update_ms_per_step()
+        out = []
+        for e in range(m["alive"].shape[1]):
+            active = m["active"][:, e].astype(bool)
+            steps = int(active.sum())
+            with_members = active & (m["members_alive"][:, e] > 0)
+            dist = m["leader_distance"][:, e][with_members]
+            removed = m["removed"][:, e][active].sum(axis=0)
+            alive_end = int(m["alive"][:, e][active][-1]) if steps else self.n_drones
+            out.append({
+                "steps": steps,
+                "alive_end": alive_end,
+                "update_ms": float(np.nanmean(ms[active])) if steps else None,
+                "mean_leader_distance": float(dist.mean()) if dist.size else None,
+                "collisions": {name: int(removed[k]) for k, name in enumerate(dynamics.KIND_NAMES) if k},
+            })
+        return out
+
+
+# ======================================================================== env
+class FlockEnv:
+    """The leader-based flocking environment of SPEC 3, in JAX.
+
+    Args:
+      scene: a :class:`Scene`, or a list of scenes for a batch of E swarms.
+      path: a shipped path name, a path file, or a :class:`LeaderPath`
+        (one for all scenes, or a list, one per scene).
+      cell_size: broadphase cell edge (world units).
+
+    Example::
+
+        scene = jaxflock.Scene.reference(obstacles=750)
+        env = jaxflock.FlockEnv(scene, path="test")
+        state = env.reset()
+        state, kinds = env.step(state, jaxflock.BoidsPolicy.option(4))
+        run = env.rollout(jaxflock.BoidsPolicy.option(4))
+        run.per_env()[0]["alive_end"]
+    """
+
+    def __init__(self, scene, path="test", cell_size: float = DEFAULT_CELL_SIZE):
+        if isinstance(scene, Scene):
+            self.scenes = [scene]
+            batched = False
+        else:
+            self.scenes = list(scene)
+            batched = True
+        if isinstance(path, (list, tuple)):
+            self.paths = [LeaderPath.load(p) for p in path]
+        else:
+            self.paths = [LeaderPath.load(path)]
+        self.params = build_params(scene if not batched else self.scenes,
+                                   self.paths[0] if len(self.paths) == 1 else self.paths, cell_size)
+        self.num_envs = len(self.scenes) if batched else None
+        self.n_drones = self.scenes[0].n_drones
+        self._compiled: dict = {}
+
+    # ------------------------------------------------------------- basic API
+    @property
+    def batched(self) -> bool:
+        return self.num_envs is not None
+
+    def _vmap(self, fn: Callable, n_args: int) -> Callable:
+        """fn(params, *args) for one swarm -> over the batch axis (the one place)."""
+        if not self.batched:
+            return fn
+        return jax.vmap(fn, in_axes=(0,) + (0,) * n_args)
+
+    def reset(self, start_step=0) -> SwarmState:
+        """Start state(s); ``start_step`` > 0 starts part-way along the path."""
+        fn = self._cached("reset", lambda: jax.jit(self._vmap(dynamics.reset, 1)))
+        steps = jnp.broadcast_to(jnp.asarray(start_step, jnp.int32), (self.num_envs,) if self.batched else ())
+        return fn(self.params, steps)
+
+    def step(self, state: SwarmState, policy, key: jax.Array | None = None) -> tuple[SwarmState, jax.Array]:
+        """One step with a policy; returns the new state and the removal kinds."""
+        key = jax.random.PRNGKey(0) if key is None else key
+        fn = self._cached(("step", type(policy)), lambda: jax.jit(self._policy_step_fn()))
+        return fn(self.params, state, policy, self._keys(key))
+
+    def step_directions(self, state: SwarmState, member_dirs: jax.Array) -> tuple[SwarmState, jax.Array]:
+        """One step with given member directions [N, 3] (or [E, N, 3])."""
+        fn = self._cached("step_dirs", lambda: jax.jit(self._vmap(dynamics.step, 2)))
+        return fn(self.params, state, member_dirs)
+
+    def _keys(self, key):
+        return jax.random.split(key, self.num_envs) if self.batched else key
+
+    def _cached(self, name, make):
+        if name not in self._compiled:
+            self._compiled[name] = make()
+        return self._compiled[name]
+
+    def _policy_step_fn(self):
+        def one(params, state, policy, key):
+            dirs = policy.directions(params, state, key)
+            return dynamics.step(params, state, dirs)
+
+        if not self.batched:
+            return one
+        return jax.vmap(one, in_axes=(0, 0, None, 0))
+
+    # ---------------------------------------------------------------- rollout
+    def _chunk_fn(self, length: int):
+        one_step = self._policy_step_fn()
+
+        def chunk(params, state, policy, key):
+            def body(carry, _):
+                s, k = carry
+                k, sub = jax.random.split(k)
+                new, kinds = one_step(params, s, policy, self._keys(sub))
+                metrics = (jax.vmap(step_metrics) if self.batched else step_metrics)(s, new, kinds)
+                return (new, k), metrics
+
+            (state, key), metrics = jax.lax.scan(body, (state, key), None, length=length)
+            return state, key, metrics
+
+        return jax.jit(chunk)
+
+    def rollout(
+        self,
+        policy,
+        steps: int | None = None,
+        key: jax.Array | None = None,
+        state: SwarmState | None = None,
+        chunk: int = 250,
+        progress: Callable[[int, int, float], None] | None = None,
+    ) -> Rollout:
+        """Run until every episode has ended (or ``steps`` steps).
+
+        Args:
+          policy: e.g. ``BoidsPolicy.option(4)``.
+          steps: stop after this many steps (default: the longest path).
+          key: PRNG key for stochastic policies (default: key 0).
+          state: start state (default: ``reset()``).
+          chunk: steps per jitted scan; each chunk is timed, compile excluded.
+          progress: called after each chunk as ``progress(done, total, seconds)``.
+        """
+        if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
+            raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
+        state = self.reset() if state is None else state
+        key = jax.random.PRNGKey(0) if key is None else key
+        total = int(max(len(p) for p in self.paths)) - int(np.min(np.asarray(state.t)))
+        if steps is not None:
+            if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
+                raise ValueError(f"steps must be a positive integer, got {steps!r}")
+            total = min(total, int(steps))
+        total = max(total, 1)
+        chunk = min(chunk, total)
+        fn = self._cached(("chunk", chunk, type(policy)), lambda: self._chunk_fn(chunk))
+        compiled = self._cached(("compiled", chunk, type(policy), jax.tree_util.tree_structure(policy)),
+                                lambda: fn.lower(self.params, state, policy, key).compile())
+        records, seconds = [], []
+        done_steps, elapsed = 0, 0.0
+        while done_steps < total:
+            t0 = time.perf_counter()
+            state, key, metrics = compiled(self.params, state, policy, key)
+            jax.block_until_ready((state, metrics))
+            dt = time.perf_counter() - t0
+            seconds.append(dt)
+            elapsed += dt
+            records.append(jax.device_get(metrics))
+            done_steps += chunk
+            if progress is not None:
+                progress(min(done_steps, total), total, elapsed)
+            if bool(np.all(np.asarray(state.done))):
+                break
+        stacked = {f.name: np.concatenate([getattr(r, f.name) for r in records])[:total]
+                   for f in dataclasses.fields(StepMetrics)}
+        return Rollout(stacked, state, chunk, np.asarray(seconds), self.n_drones)
+
+
+def progress_printer(label: str = "", stream=None, min_interval: float = 1.0):
+    """A ``progress`` callback printing one updating line (a line per update
+    when the stream is not a terminal)."""
+    stream = stream or sys.stderr
+    tty = hasattr(stream, "isatty") and stream.isatty()
+    last = [0.0]
+
+    def show(done: int, total: int, seconds: float):
+        if done < total and seconds - last[0] < min_interval:
+            return
+        last[0] = seconds
+        rate = done / seconds if seconds > 0 else math.inf
+        eta = (total - done) / rate if rate > 0 else math.inf
+        line = f"{label}step {done}/{total} ({100 * done / total:3.0f}%)  {rate:,.0f} steps/s  eta {eta:4.1f}s"
+        stream.write(("\r" + line) if tty else (line + "\n"))
+        if tty and done >= total:
+            stream.write("\n")
+        stream.flush()
+
+    return show

@@ -1,0 +1,51 @@
+"""Process-level set-up shared by the CLI, tests, benchmarks and notebooks:
+JAX's persistent compilation cache and a description of the machine."""
+
+from __future__ import annotations
+
+import os
+import platform
+
+
+def enable_compilation_cache(path: str | None = None) -> str:
+    """Turn on JAX's persistent compilation cache (idempotent).
+
+    The directory is ``path``, else ``$JAXFLOCK_CACHE_DIR``, else
+    ``~/.cache/jaxflock/xla``.
+    """
+    import jax
+
+    path = path or os.environ.get("JAXFLOCK_CACHE_DIR") or os.path.join(
+        os.path.expanduser("~"), ".cache", "jaxflock", "xla")
+    os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    # cache everything that took noticeable time to compile, however small
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return path
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def machine_info() -> dict:
+    """Cores, CPU model and the JAX backend, for results files."""
+    import jax
+
+    return {
+        "cpu": cpu_model(),
+        "cores": os.cpu_count(),
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        "devices": [str(d) for d in jax.devices()],
+    }

@@ -1,0 +1,90 @@
+"""Plots of SPEC 6: alive / collided per step, update time per step and leader
+distance per step (Gaussian filter, sigma = 20 steps, as in the paper)."""
+
+from __future__ import annotations
+
+import os
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only: works on machines without a display
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from scipy.ndimage import gaussian_filter1d  # noqa: E402
+
+SIGMA = 20.0
+
+
+def smooth(y: np.ndarray, sigma: float = SIGMA) -> np.ndarray:
+    """Gaussian filter that ignores NaN gaps (they stay NaN)."""
+    y = np.asarray(y, dtype=np.float64)
+    ok = np.isfinite(y)
+    if not ok.any():
+        return y
+    num = gaussian_filter1d(np.where(ok, y, 0.0), sigma, mode="nearest")
+    den = gaussian_filter1d(ok.astype(np.float64), sigma, mode="nearest")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = num / den
+    return np.where(ok, out, np.nan)
+
+
+def _band(ax, x, per_env: np.ndarray, color: str, label: str):
+    """Mean line with a +-1 std band over environments ([S, E] input)."""
+    mean = np.nanmean(per_env, axis=1)
+    ax.plot(x, mean, color=color, label=label)
+    if per_env.shape[1] > 1:
+        std = np.nanstd(per_env, axis=1)
+        ax.fill_between(x, mean - std, mean + std, color=color, alpha=0.2, linewidth=0)
+
+
+def _finish(fig, ax, title: str, ylabel: str, path: str):
+    ax.set_title(title)
+    ax.set_xlabel("step")
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_alive(steps, alive, collided, n_drones: int, path: str, title: str = ""):
+    """Alive (blue) and collided so far (red); ``alive``/``collided`` [S, E]."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    _band(ax, steps, alive, "tab:blue", "alive")
+    _band(ax, steps, collided, "tab:red", "collided")
+    ax.set_ylim(0, n_drones + 1)
+    _finish(fig, ax, title or "Drones alive / collided", f"drones (of {n_drones})", path)
+
+
+def plot_update_time(steps, update_ms, path: str, title: str = ""):
+    """Per-drone update time per step [S] in ms, raw and smoothed."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot(steps, update_ms, color="tab:gray", alpha=0.35, linewidth=0.8, label="per step")
+    ax.plot(steps, smooth(update_ms), color="tab:green", label=f"Gaussian filter (sigma={SIGMA:g})")
+    _finish(fig, ax, title or "Update time per drone", "ms per drone update", path)
+
+
+def plot_leader_distance(steps, distance, path: str, title: str = ""):
+    """Mean leader distance of alive members per step ([S, E], NaN where none)."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    smoothed = np.stack([smooth(distance[:, e]) for e in range(distance.shape[1])], axis=1)
+    _band(ax, steps, smoothed, "tab:purple", f"Gaussian filter (sigma={SIGMA:g})")
+    _finish(fig, ax, title or "Mean distance to the leader", "units", path)
+
+
+def plot_series(series: dict, out_dir: str, n_drones: int, label: str = "") -> list[str]:
+    """The three SPEC 6 plots from a series dict (see ``cli.simulate``)."""
+    steps = np.asarray(series["step"])
+    per_env = series["per_env"]
+    alive = np.asarray(per_env["alive"], dtype=np.float64).T
+    collided = np.asarray(per_env["collided"], dtype=np.float64).T
+    dist = np.asarray(per_env["leader_distance"], dtype=np.float64).T
+    ms = np.asarray(series["update_ms"], dtype=np.float64)
+    files = [os.path.join(out_dir, f) for f in ("alive.png", "update_time.png", "leader_distance.png")]
+    prefix = f"{label}: " if label else ""
+    plot_alive(steps, alive, collided, n_drones, files[0], prefix + "drones alive / collided")
+    plot_update_time(steps, ms, files[1], prefix + "update time per drone")
+    plot_leader_distance(steps, dist, files[2], prefix + "mean distance to the leader")
+    return files
