@@ -9,11 +9,15 @@ Quick start::
     print(run.per_env()[0])
 """
 
-from .dynamics import EnvParams, SwarmState
-from .env import FlockEnv, Rollout, build_params
-from .paths import LeaderPath, load_path
-from .policies import BOIDS_OPTIONS, BoidsPolicy
-from .scene import Scene, WorldConfig
+from .runtime import quiet_cache_warnings
+
+quiet_cache_warnings()  # before jax is first imported; see its docstring
+
+from .dynamics import EnvParams, SwarmState  # noqa: E402
+from .env import FlockEnv, Rollout, build_params  # noqa: E402
+from .paths import LeaderPath, load_path  # noqa: E402
+from .policies import BOIDS_OPTIONS, BoidsPolicy  # noqa: E402
+from .scene import Scene, WorldConfig  # noqa: E402
 
 __version__ = "0.1.0"
 

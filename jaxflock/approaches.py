@@ -90,7 +90,7 @@ def weighted_directions(state: SwarmState, weights: jax.Array) -> jax.Array:
         alignment, cohesion, separation, leader-following, avoidance.
     """
     w = jnp.broadcast_to(jnp.asarray(weights, state.dir.dtype), state.pos.shape[:1] + (5,))
-    u = jnp.einsum("nk,nkd->nd", w, state.principles)
+    u = jnp.sum(w[:, :, None] * state.principles, axis=1)
     return unit_or(state.dir + u, state.dir)
 
 

@@ -26,6 +26,13 @@ class CliError(Exception):
     """A user error: printed as one line, exit code 2."""
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports a bad argument in one line (no usage dump)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
 # ----------------------------------------------------------- argument types
 def _int_at_least(minimum: int, what: str):
     def parse(text: str) -> int:
@@ -38,6 +45,18 @@ def _int_at_least(minimum: int, what: str):
         if value < minimum:
             raise argparse.ArgumentTypeError(f"{what} must be >= {minimum}, got {text!r}")
         return int(value)
+
+    return parse
+
+
+def _positive(what: str):
+    def parse(text: str) -> float:
+        from .scene import check_positive
+
+        try:
+            return check_positive(what, text)
+        except ValueError as err:
+            raise argparse.ArgumentTypeError(f"{err}") from None
 
     return parse
 
@@ -73,6 +92,8 @@ def _add_scene_args(p: argparse.ArgumentParser):
                    help="reference: the paper's layout; random: from --seed (default: reference for 1 env, random for more)")
     g.add_argument("--seed", type=_int_at_least(0, "--seed"), default=0, help="seed of random layouts and policies")
     g.add_argument("--steps", type=_int_at_least(1, "--steps"), default=None, help="stop after this many steps")
+    g.add_argument("--speed", type=_positive("--speed"), default=None, help="units per step (default 0.1)")
+    g.add_argument("--radius", type=_positive("--radius"), default=None, help="perception radius R (default 5.0)")
 
 
 def _add_policy_args(p: argparse.ArgumentParser):
@@ -85,7 +106,7 @@ def _add_policy_args(p: argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="jaxflock", description="Leader-based 3-D drone flocking in JAX.")
+    parser = _Parser(prog="jaxflock", description="Leader-based 3-D drone flocking in JAX.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sim = sub.add_parser("simulate", help="run whole episodes and report the paper's numbers",
                          description="Run whole episodes; print drones alive at the end, mean per-drone update "
@@ -129,12 +150,20 @@ def build_scenes(args, path):
 
     from .scene import Scene
 
+    world = world_config(args)
     layout = args.layout or ("reference" if args.envs == 1 else "random")
     if layout == "reference":
-        return [Scene.reference(args.obstacles, n_drones=args.drones)] * args.envs, layout
+        return [Scene.reference(args.obstacles, n_drones=args.drones, world=world)] * args.envs, layout
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.envs)
-    traj = path.trajectory()
-    return [Scene.random(k, args.obstacles, n_drones=args.drones, clear_path=traj) for k in keys], layout
+    traj = path.trajectory(world)
+    return [Scene.random(k, args.obstacles, n_drones=args.drones, world=world, clear_path=traj) for k in keys], layout
+
+
+def world_config(args):
+    from .scene import WorldConfig
+
+    changes = {k: v for k, v in (("speed", args.speed), ("perception_radius", args.radius)) if v is not None}
+    return WorldConfig(**changes)
 
 
 def _stats(values):
@@ -167,10 +196,12 @@ def _fmt(value, std=None, digits=2) -> str:
     return text
 
 
-def print_table(summary: dict, paper: tuple | None, stream=sys.stdout):
+def print_table(summary: dict, paper: tuple | None, stream=None):
+    stream = stream or sys.stdout
     n = summary["n_drones"]
+    whole = 0 if summary["envs"] == 1 else 1
     rows = [
-        ("drones alive at end", f"{_fmt(summary['alive_end'], summary.get('alive_end_std'), 1)} / {n}",
+        ("drones alive at end", f"{_fmt(summary['alive_end'], summary.get('alive_end_std'), whole)} / {n}",
          f"{paper[0]} / 30" if paper else ""),
         ("update time per drone (ms)", _fmt(summary["update_ms"], summary.get("update_ms_std"), 5),
          f"{paper[1]:.2f}" if paper else ""),
@@ -178,7 +209,7 @@ def print_table(summary: dict, paper: tuple | None, stream=sys.stdout):
          f"{paper[2]:.2f}" if paper else ""),
         ("steps", _fmt(summary["steps"], summary.get("steps_std"), 0), ""),
         ("collisions floor/obstacle/drone",
-         "/".join(_fmt(summary["collisions"][k], None, 1 if summary["envs"] > 1 else 0)
+         "/".join(_fmt(summary["collisions"][k], None, whole)
                   for k in ("floor", "obstacle", "drone")), ""),
     ]
     head = (f"{summary['policy']} | path {summary['path']} | {summary['obstacles']} obstacles | "
@@ -245,7 +276,7 @@ def cmd_simulate(args) -> int:
     base = {
         "approach": args.approach,
         "policy": label,
-        "weights": [float(w) for w in np.asarray(policy.weights)] if args.approach == "boids" else None,
+        "weights": [round(float(w), 6) for w in np.asarray(policy.weights)] if args.approach == "boids" else None,
         "n_drones": env.n_drones,
         "obstacles": args.obstacles,
         "obstacles_kept": [s.n_obstacles for s in scenes],
@@ -280,8 +311,14 @@ def cmd_make_paths(args) -> int:
 
 
 def main(argv=None) -> int:
+    from .runtime import quiet_cache_warnings
+
+    quiet_cache_warnings()
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as stop:  # --help or a bad argument: argparse has printed its line
+        return int(stop.code or 0)
     if args.command is None:
         parser.print_help()
         return 2

@@ -223,6 +223,8 @@ class FlockEnv:
       path: a shipped path name, a path file, or a :class:`LeaderPath`
         (one for all scenes, or a list, one per scene).
       cell_size: broadphase cell edge (world units).
+      num_envs: with one scene, run this many copies of it that share its
+        parameters (no per-environment copy of the obstacle grid).
 
     Example::
 
@@ -234,20 +236,26 @@ class FlockEnv:
         run.per_env()[0]["alive_end"]
     """
 
-    def __init__(self, scene, path="test", cell_size: float = DEFAULT_CELL_SIZE):
+    def __init__(self, scene, path="test", cell_size: float = DEFAULT_CELL_SIZE, num_envs: int | None = None):
         if isinstance(scene, Scene):
             self.scenes = [scene]
-            batched = False
+            per_env_params = False
         else:
             self.scenes = list(scene)
-            batched = True
+            per_env_params = True
+            if num_envs is not None and num_envs != len(self.scenes):
+                raise ValueError(f"num_envs={num_envs} but {len(self.scenes)} scenes were given")
+        if num_envs is not None and (isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1):
+            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
         if isinstance(path, (list, tuple)):
             self.paths = [LeaderPath.load(p) for p in path]
         else:
             self.paths = [LeaderPath.load(path)]
-        self.params = build_params(scene if not batched else self.scenes,
+        self.params = build_params(self.scenes if per_env_params else scene,
                                    self.paths[0] if len(self.paths) == 1 else self.paths, cell_size)
-        self.num_envs = len(self.scenes) if batched else None
+        self.num_envs = len(self.scenes) if per_env_params else num_envs
+        #: 0 when every environment has its own params, None when they share one scene
+        self.params_axis = 0 if per_env_params else None
         self.n_drones = self.scenes[0].n_drones
         self._compiled: dict = {}
 
@@ -260,7 +268,7 @@ class FlockEnv:
         """fn(params, *args) for one swarm -> over the batch axis (the one place)."""
         if not self.batched:
             return fn
-        return jax.vmap(fn, in_axes=(0,) + (0,) * n_args)
+        return jax.vmap(fn, in_axes=(self.params_axis,) + (0,) * n_args)
 
     def reset(self, start_step=0) -> SwarmState:
         """Start state(s); ``start_step`` > 0 starts part-way along the path."""
@@ -294,24 +302,41 @@ class FlockEnv:
 
         if not self.batched:
             return one
-        return jax.vmap(one, in_axes=(0, 0, None, 0))
+        return jax.vmap(one, in_axes=(self.params_axis, 0, None, 0))
 
     # ---------------------------------------------------------------- rollout
     def _chunk_fn(self, length: int):
         one_step = self._policy_step_fn()
+        metrics_fn = jax.vmap(step_metrics) if self.batched else step_metrics
 
-        def chunk(params, state, policy, key):
-            def body(carry, _):
+        def chunk(params, state, policy, key, n_valid):
+            """``length`` steps, of which the first ``n_valid`` run (the rest keep the state)."""
+
+            def body(carry, i):
                 s, k = carry
                 k, sub = jax.random.split(k)
                 new, kinds = one_step(params, s, policy, self._keys(sub))
-                metrics = (jax.vmap(step_metrics) if self.batched else step_metrics)(s, new, kinds)
+                run = i < n_valid
+                new = jax.tree_util.tree_map(lambda a, b: jnp.where(run, a, b), new, s)
+                metrics = metrics_fn(s, new, kinds)
+                metrics = metrics.replace(active=metrics.active & run)
                 return (new, k), metrics
 
-            (state, key), metrics = jax.lax.scan(body, (state, key), None, length=length)
+            (state, key), metrics = jax.lax.scan(body, (state, key), jnp.arange(length))
             return state, key, metrics
 
         return jax.jit(chunk)
+
+    def compile_chunk(self, policy, length: int, state: SwarmState, key: jax.Array):
+        """A compiled ``run(state, key, n_valid) -> (state, key, StepMetrics)``
+        doing ``length`` steps under one ``lax.scan`` (the first ``n_valid``
+        of them run; the rest leave the state as it is). Compiling happens
+        here, ahead of any timing."""
+        fn = self._cached(("chunk", length, type(policy)), lambda: self._chunk_fn(length))
+        compiled = self._cached(
+            ("compiled", length, type(policy), jax.tree_util.tree_structure(policy), state.pos.shape),
+            lambda: fn.lower(self.params, state, policy, key, 0).compile())
+        return lambda s, k, n_valid=length: compiled(self.params, s, policy, k, n_valid)
 
     def rollout(
         self,
@@ -343,14 +368,12 @@ class FlockEnv:
             total = min(total, int(steps))
         total = max(total, 1)
         chunk = min(chunk, total)
-        fn = self._cached(("chunk", chunk, type(policy)), lambda: self._chunk_fn(chunk))
-        compiled = self._cached(("compiled", chunk, type(policy), jax.tree_util.tree_structure(policy)),
-                                lambda: fn.lower(self.params, state, policy, key).compile())
+        run_chunk = self.compile_chunk(policy, chunk, state, key)
         records, seconds = [], []
         done_steps, elapsed = 0, 0.0
         while done_steps < total:
             t0 = time.perf_counter()
-            state, key, metrics = compiled(self.params, state, policy, key)
+            state, key, metrics = run_chunk(state, key, min(chunk, total - done_steps))
             jax.block_until_ready((state, metrics))
             dt = time.perf_counter() - t0
             seconds.append(dt)

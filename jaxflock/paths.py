@@ -58,13 +58,13 @@ def parse_codes(codes, where: str = "codes") -> np.ndarray:
         arr = np.frombuffer(codes.encode("ascii", "replace"), dtype=np.uint8).astype(np.int64) - ord("0")
     else:
         try:
-            arr = np.asarray(list(codes))
+            items = list(codes.tolist() if isinstance(codes, np.ndarray) else codes)
         except TypeError:
             raise PathError(f"{where} must be a digit string or a list of ints, got {type(codes).__name__}") from None
-        if arr.size and not np.issubdtype(arr.dtype, np.integer):
-            bad = next((c for c in arr.tolist() if not (isinstance(c, int) and not isinstance(c, bool))), arr[0])
-            raise PathError(f"{where} must hold integers 0-4, got {bad!r}")
-        arr = arr.astype(np.int64)
+        for i, c in enumerate(items):
+            if isinstance(c, bool) or not isinstance(c, (int, np.integer)):
+                raise PathError(f"{where}: action code {c!r} at step {i} is not an integer 0-4")
+        arr = np.asarray(items, dtype=np.int64)
     bad = np.flatnonzero((arr < 0) | (arr > 4))
     if bad.size:
         i = int(bad[0])

@@ -24,8 +24,10 @@ def neighbour_sums(sur: Surroundings, vel: jax.Array, alive: jax.Array, radius):
     mask = neighbours.within(sur.d2, neighbours.others_alive(alive), radius)
     maskf = mask.astype(vel.dtype)
     count = jnp.sum(maskf, axis=1)
-    sum_diff = jnp.einsum("ij,ijk->ik", maskf, sur.diff)
-    return count, sum_diff, maskf @ vel
+    # elementwise products and sums, not dots: XLA then fuses them and sums in
+    # the same order batched or not, so a vmapped step equals a single one bit for bit
+    sum_diff = jnp.sum(maskf[:, :, None] * sur.diff, axis=1)
+    return count, sum_diff, jnp.sum(maskf[:, :, None] * vel[None, :, :], axis=1)
 
 
 def avoidance(sur: Surroundings, radius) -> jax.Array:
@@ -38,7 +40,7 @@ def avoidance(sur: Surroundings, radius) -> jax.Array:
     dist = safe_norm(sur.obst_rel)
     near = sur.obst_valid & (dist < radius) & (dist > 0)
     weight = jnp.where(near, (radius - dist) / (radius * jnp.where(near, dist, 1.0)), 0.0)
-    a = jnp.einsum("nk,nkd->nd", weight, sur.obst_rel)
+    a = jnp.sum(weight[:, :, None] * sur.obst_rel, axis=1)
     return unit_or(a, jnp.zeros_like(a))
 
 

@@ -7,6 +7,18 @@ import os
 import platform
 
 
+def quiet_cache_warnings() -> None:
+    """Hide XLA's C++ log lines unless the user chose a level.
+
+    jaxlib 0.9 logs two ERROR lines ("Target machine feature +prefer-no-gather
+    is not supported") every time it loads a CPU executable from the
+    persistent cache: the flags are LLVM tuning hints, not CPU features, and
+    the loaded program is the one that was compiled. Call this before jax is
+    imported; Python-level errors are unaffected.
+    """
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+
+
 def enable_compilation_cache(path: str | None = None) -> str:
     """Turn on JAX's persistent compilation cache (idempotent).
 

@@ -25,7 +25,9 @@ PAPER_OBSTACLE_COUNTS = (0, 250, 500, 750, 1000, 1250, 1500)
 
 def check_count(name: str, value, minimum: int = 0) -> int:
     """Return ``value`` as an int, or raise a ValueError that names it."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+    if isinstance(value, bool):
+        raise ValueError(f"{name} must be an integer, got {value!r}")
+    if not isinstance(value, numbers.Integral):
         if isinstance(value, numbers.Real) and float(value).is_integer():
             value = int(value)
         else:

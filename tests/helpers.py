@@ -1,0 +1,53 @@
+"""Brute-force reference computations (plain numpy float64 loops) used as
+independent oracles by the tests."""
+
+import numpy as np
+
+
+def brute_principles(pos, dirs, alive, speed, radius, centres):
+    """SPEC 3.3 by explicit loops: returns [N, 5, 3]."""
+    n = len(pos)
+    out = np.zeros((n, 5, 3))
+    vel = speed * np.asarray(dirs, float)
+    for i in range(1, n):
+        if not alive[i]:
+            continue
+        nb = [j for j in range(n) if j != i and alive[j] and np.linalg.norm(pos[j] - pos[i]) < radius]
+        if nb:
+            out[i, 0] = np.mean([vel[j] for j in nb], axis=0) - vel[i]
+            out[i, 1] = np.mean([pos[j] for j in nb], axis=0) - pos[i]
+            out[i, 2] = np.sum([pos[i] - pos[j] for j in nb], axis=0)
+        out[i, 3] = pos[0] - pos[i]
+        a = np.zeros(3)
+        for c in centres:
+            d = np.linalg.norm(pos[i] - c)
+            if 0 < d < radius:
+                a += (pos[i] - c) / d * (radius - d) / radius
+        na = np.linalg.norm(a)
+        out[i, 4] = a / na if na > 1e-12 else 0.0
+    return out
+
+
+def brute_obstacle_hits(points, centres, radii, drone_radius):
+    """[P] bool: the point's drone sphere overlaps some obstacle."""
+    if len(centres) == 0:
+        return np.zeros(len(points), bool)
+    d = np.linalg.norm(points[:, None, :] - centres[None, :, :], axis=-1)
+    return np.any(d < radii[None, :] + drone_radius, axis=1)
+
+
+def brute_nearest_obstacles(point, centres, radius, k=5):
+    """(distance, unit(c - p)) of the k nearest centres within R, zero-padded, [k, 4]."""
+    out = np.zeros((k, 4))
+    if len(centres) == 0:
+        return out
+    d = np.linalg.norm(centres - point, axis=1)
+    order = [j for j in np.argsort(d, kind="stable") if 0 < d[j] < radius][:k]
+    for slot, j in enumerate(order):
+        out[slot, 0] = d[j]
+        out[slot, 1:] = (centres[j] - point) / d[j]
+    return out
+
+
+def near_threshold(values, threshold, tol=1e-4):
+    return np.abs(np.asarray(values) - threshold) < tol

@@ -1,0 +1,107 @@
+"""The command line as a user runs it."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from jaxflock import cli
+
+SMALL = ["--obstacles", "250", "--drones", "8", "--steps", "300", "--quiet"]
+
+
+def run(capsys, *argv):
+    code = cli.main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_simulate_writes_summary_series_and_plots(tmp_path, capsys):
+    code, out, err = run(capsys, "simulate", *SMALL, "--option", "3", "--out", str(tmp_path))
+    assert code == 0, err
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    for key in ("approach", "n_drones", "obstacles", "path", "steps", "alive_end", "update_ms",
+                "mean_leader_distance", "collisions"):
+        assert key in summary, key
+    assert summary["n_drones"] == 8 and summary["obstacles"] == 250 and summary["steps"] <= 300
+    assert set(summary["collisions"]) == {"floor", "obstacle", "drone"}
+    series = json.loads((tmp_path / "series.json").read_text())
+    assert len(series["alive"]) == len(series["update_ms"]) == len(series["leader_distance"]) == 300
+    assert "chunk" in series["timing"]
+    for png in ("alive.png", "update_time.png", "leader_distance.png"):
+        assert (tmp_path / png).stat().st_size > 1000
+    assert "drones alive at end" in out and "mean leader distance" in out
+
+
+def test_simulate_many_envs_reports_mean_and_std(tmp_path, capsys):
+    code, out, err = run(capsys, "simulate", *SMALL, "--envs", "3", "--out", str(tmp_path), "--no-plots")
+    assert code == 0, err
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["envs"] == 3 and summary["layout"] == "random"
+    assert "alive_end_std" in summary and len(summary["per_env"]) == 3
+    assert summary["alive_end"] == pytest.approx(sum(e["alive_end"] for e in summary["per_env"]) / 3)
+    assert "+-" in out
+
+
+def test_custom_weights_and_path_file(tmp_path, capsys):
+    from jaxflock.paths import LeaderPath
+
+    f = tmp_path / "p.json"
+    LeaderPath([4] * 50 + [0] * 50, [0, 0, 8], name="mine").save(f)
+    code, out, err = run(capsys, "simulate", "--obstacles", "0", "--drones", "4", "--path", str(f), "--quiet",
+                         "--weights", "0.4,0.8,0.2,0.5,0.6", "--out", str(tmp_path / "o"), "--no-plots")
+    assert code == 0, err
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summary["path"] == "mine" and summary["steps"] == 100 and summary["weights"] == [0.4, 0.8, 0.2, 0.5, 0.6]
+
+
+def _bad_path_files(tmp_path):
+    code7 = tmp_path / "code7.json"
+    code7.write_text(json.dumps({"start": {"position": [0, 0, 5]}, "codes": "0070"}))
+    nostart = tmp_path / "nostart.json"
+    nostart.write_text(json.dumps({"codes": "000"}))
+    return str(code7), str(nostart)
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--obstacles", "-5"], "'-5'"),
+    (["--obstacles", "2.5"], "'2.5'"),
+    (["--option", "7"], "'7'"),
+    (["--approach", "foo"], "'foo'"),
+    (["--path", "nope"], "'nope'"),
+    (["--drones", "1"], "'1'"),
+    (["--weights", "nan,1,1,1,1"], "nan"),
+    (["--weights", "0.4,-0.8,0.2,0.5,0.6"], "-0.8"),
+    (["--speed", "0"], "speed"),
+    (["--radius", "-2"], "radius"),
+    (["--envs", "0"], "'0'"),
+])
+def test_bad_input_is_one_line_naming_the_value(tmp_path, capsys, args, needle):
+    code, out, err = run(capsys, "simulate", *args, "--out", str(tmp_path), "--quiet")
+    assert code == 2
+    lines = [l for l in err.strip().splitlines() if l.strip()]
+    assert "Traceback" not in err
+    assert needle in lines[-1], err
+    assert len([l for l in lines if "error" in l]) == 1
+
+
+def test_bad_path_files_are_named(tmp_path, capsys):
+    code7, nostart = _bad_path_files(tmp_path)
+    code, _, err = run(capsys, "simulate", "--path", code7, "--out", str(tmp_path), "--quiet")
+    assert code == 2 and "'7' at step 2" in err and "Traceback" not in err
+    code, _, err = run(capsys, "simulate", "--path", nostart, "--out", str(tmp_path), "--quiet")
+    assert code == 2 and "no start pose" in err
+
+
+def test_python_dash_m_entry_point(tmp_path):
+    env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3")
+    proc = subprocess.run([sys.executable, "-m", "jaxflock", "simulate", "--obstacles", "0", "--drones", "3",
+                           "--steps", "50", "--no-plots", "--quiet", "--out", str(tmp_path)],
+                          capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / "summary.json").exists()
+    bad = subprocess.run([sys.executable, "-m", "jaxflock", "simulate", "--option", "9"],
+                         capture_output=True, text=True, env=env, timeout=300)
+    assert bad.returncode == 2 and "'9'" in bad.stderr
