@@ -94,6 +94,10 @@ def weighted_directions(state: SwarmState, weights: jax.Array) -> jax.Array:
     return unit_or(state.dir + u, state.dir)
 
 
+def _steer_boids(params, state, action):
+    return weighted_directions(state, action)
+
+
 def _steer_weights(params, state, action):
     return weighted_directions(state, jnp.clip(action, WEIGHT_LOW, WEIGHT_HIGH))
 
@@ -218,7 +222,7 @@ APPROACHES: dict[str, Approach] = {
     a.name: a
     for a in (
         Approach("boids", "fixed weights for all members (SPEC 4)", (), 5, 0.0, float("inf"),
-                 lambda params, state: jnp.zeros((state.pos.shape[0], 0), state.pos.dtype), _steer_weights),
+                 lambda params, state: jnp.zeros((state.pos.shape[0], 0), state.pos.dtype), _steer_boids),
         Approach("weights", "decentralised: each member's policy picks its 5 weights",
                  (_DIST_L,) + _PRINCIPLES, 5, WEIGHT_LOW, WEIGHT_HIGH, _obs_weights, _steer_weights),
         Approach("central", "centralised: one policy picks 5 weights for the whole swarm", (

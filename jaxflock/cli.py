@@ -119,6 +119,37 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--quiet", action="store_true", help="no progress line")
     sim.set_defaults(func=cmd_simulate)
 
+    rep = sub.add_parser("replay", help="replay a policy in the PyBullet reference environment and compare",
+                         description="Run the same scene, path and policy in JAX and in the PyBullet reference "
+                                     "environment from the same start; print both engines' numbers side by side; "
+                                     "write parity_report.json and position_error.png. Exit code 1 when the engines "
+                                     "disagree beyond --tolerance.")
+    rep.add_argument("--engine", choices=("pybullet",), default="pybullet", help="the reference engine (pybullet)")
+    _add_scene_args(rep)
+    _add_policy_args(rep)
+    rep.add_argument("--precision", choices=("float64", "float32"), default="float64",
+                     help="JAX precision (default float64: compares the dynamics, not float32 rounding)")
+    rep.add_argument("--tolerance", type=_positive("--tolerance"), default=1e-3,
+                     help="largest position difference that still agrees (default 1e-3)")
+    rep.add_argument("--out", default="runs/replay", help="output directory (default runs/replay)")
+    rep.add_argument("--gui", action="store_true", help="show the PyBullet window with a chase camera (needs a display)")
+    rep.add_argument("--video", default=None, help="render frames headless to this .gif (or .mp4 with ffmpeg)")
+    rep.add_argument("--video-every", type=_int_at_least(1, "--video-every"), default=20, help="steps between frames")
+    rep.add_argument("--video-size", default="320x240", help="frame size WxH (default 320x240)")
+    rep.add_argument("--quiet", action="store_true", help="no progress line")
+    rep.set_defaults(func=cmd_replay)
+
+    rec = sub.add_parser("record", help="fly the leader with the arrow keys and save the path",
+                         description="Open the PyBullet window (needs a display); the arrow keys steer the leader "
+                                     "(left/right: yaw, up/down: pitch), q or Esc stops. The flight is saved in the "
+                                     "leader-path format, usable as simulate --path FILE.")
+    rec.add_argument("--out", required=True, help="path file to write (.json)")
+    rec.add_argument("--obstacles", type=_int_at_least(0, "--obstacles"), default=750)
+    rec.add_argument("--drones", type=_int_at_least(2, "--drones"), default=30)
+    rec.add_argument("--max-steps", type=_int_at_least(1, "--max-steps"), default=20000)
+    rec.add_argument("--fps", type=_int_at_least(1, "--fps"), default=60, help="steps per second in the window")
+    rec.set_defaults(func=cmd_record)
+
     mk = sub.add_parser("make-paths", help="regenerate the shipped leader paths with the autopilot")
     mk.add_argument("--out", default=None, help="directory (default: the package's data/paths)")
     mk.set_defaults(func=cmd_make_paths)
@@ -299,6 +330,133 @@ def cmd_simulate(args) -> int:
     paper = PAPER_TABLE2.get(option) if args.approach == "boids" and args.drones == 30 else None
     print_table(summary, paper)
     print(f"wrote {args.out}/summary.json, series.json" + ("" if args.no_plots else " and 3 plots"))
+    return 0
+
+
+def _video_size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise CliError(f"--video-size must look like 320x240, got {text!r}") from None
+    if not (16 <= w <= 4096 and 16 <= h <= 4096):
+        raise CliError(f"--video-size must be between 16 and 4096 pixels a side, got {text!r}")
+    return w, h
+
+
+def print_side_by_side(rows: list[tuple[str, str, str]], head: str, stream=None):
+    stream = stream or sys.stdout
+    w0 = max(len(r[0]) for r in rows)
+    w1 = max(max(len(r[1]) for r in rows), len("jax"))
+    print(head, file=stream)
+    print(f"{'':<{w0}}  {'jax':>{w1}}  pybullet", file=stream)
+    for a, b, c in rows:
+        print(f"{a:<{w0}}  {b:>{w1}}  {c}", file=stream)
+
+
+def cmd_replay(args) -> int:
+    import jax
+
+    # every array of this run takes this precision; the caller's setting is restored after
+    with jax.enable_x64(args.precision == "float64"):
+        return _replay(args)
+
+
+def _replay(args) -> int:
+    import jax
+
+    from .env import progress_printer
+    from .parity.bullet_env import BulletFlockEnv
+    from .parity.compare import replay
+    from .parity.viewer import VideoWriter, has_display
+    from .paths import LeaderPath
+    from .runtime import machine_info
+    from .viz import plot_position_error
+
+    if args.envs != 1:
+        raise CliError(f"replay runs one environment, got --envs {args.envs}")
+    if args.gui and not has_display():
+        raise CliError("--gui needs a display (DISPLAY is not set); use --video FILE.gif to render headless")
+    size = _video_size(args.video_size) if args.video else None
+    writer = VideoWriter(args.video) if args.video else None
+    path = LeaderPath.load(args.path)
+    policy, label = resolve_policy(args)
+    scenes, layout = build_scenes(args, path)
+    scene = scenes[0]
+    os.makedirs(args.out, exist_ok=True)
+    bullet = BulletFlockEnv(scene, path, gui=args.gui, visuals=bool(args.gui or args.video))
+
+    def on_step(t: int):
+        if args.gui:
+            bullet.chase_camera()
+        if writer is not None and t % args.video_every == 0:
+            writer.add(bullet.render(*size))
+
+    progress = None if args.quiet else progress_printer("pybullet ")
+    try:
+        report = replay(scene, path, policy, steps=args.steps, key=jax.random.PRNGKey(args.seed),
+                        tolerance=args.tolerance, bullet=bullet, progress=progress, on_step=on_step)
+    finally:
+        bullet.close()
+    result = report.to_json()
+    result.update({"policy": label, "approach": args.approach, "path": path.name, "obstacles": args.obstacles,
+                   "n_drones": scene.n_drones, "layout": layout, "machine": machine_info()})
+    with open(os.path.join(args.out, "parity_report.json"), "w") as fh:
+        json.dump(result, fh, indent=1)
+    plot_position_error(report.position_error(), args.tolerance, os.path.join(args.out, "position_error.png"),
+                        f"{label}, path {path.name}, {args.precision}")
+    if writer is not None:
+        print(f"wrote {writer.close()}")
+    j, b = result["jax"], result["pybullet"]
+    rows = [
+        ("drones alive at end", f"{j['alive_end']} / {scene.n_drones}", f"{b['alive_end']} / {scene.n_drones}"),
+        ("update time per drone (ms)", _fmt(j["update_ms"], None, 5), _fmt(b["update_ms"], None, 5)),
+        ("mean leader distance", _fmt(j["mean_leader_distance"]), _fmt(b["mean_leader_distance"])),
+        ("steps", str(j["steps"]), str(b["steps"])),
+        ("collisions floor/obstacle/drone", "/".join(str(j["collisions"][k]) for k in ("floor", "obstacle", "drone")),
+         "/".join(str(b["collisions"][k]) for k in ("floor", "obstacle", "drone"))),
+    ]
+    print_side_by_side(rows, f"{label} | path {path.name} | {args.obstacles} obstacles | {scene.n_drones} drones | "
+                             f"JAX {args.precision} vs PyBullet")
+    verdict = "agree" if report.agree else "DISAGREE"
+    print(f"engines {verdict}: {len(report.jax.events())} removal events "
+          f"{'identical' if report.events_agree else 'differ'}, max position error "
+          f"{report.max_position_error:.3g} (tolerance {args.tolerance:g})")
+    if not report.events_agree and report.first_disagreement():
+        print(f"first difference: {report.first_disagreement()}")
+    print(f"wrote {args.out}/parity_report.json and position_error.png")
+    return 0 if report.agree else 1
+
+
+def cmd_record(args) -> int:
+    from .parity.bullet_env import BulletFlockEnv
+    from .parity.viewer import gui_key_events, has_display, record_flight
+    from .paths import LeaderPath
+    from .policies import BoidsPolicy
+    from .scene import Scene
+
+    if not args.out.endswith(".json"):
+        raise CliError(f"--out must be a .json file, got {args.out!r}")
+    if not has_display():
+        raise CliError("record needs a display for the PyBullet window (DISPLAY is not set)")
+    scene = Scene.reference(args.obstacles, n_drones=args.drones)
+    start = scene.starts[0]
+    placeholder = LeaderPath(np.zeros(args.max_steps, np.int8), start)
+    bullet = BulletFlockEnv(scene, placeholder, gui=True)
+    policy = BoidsPolicy.option(4)
+
+    def fly(code: int) -> bool:
+        bullet.step(policy, leader_code=code)
+        bullet.chase_camera()
+        return not bullet.done
+
+    print("arrow keys steer the leader (left/right: yaw, up/down: pitch); q or Esc stops", file=sys.stderr)
+    try:
+        path = record_flight(gui_key_events(bullet, 1.0 / args.fps), start, args.max_steps, on_code=fly,
+                             name=os.path.splitext(os.path.basename(args.out))[0])
+    finally:
+        bullet.close()
+    path.save(args.out)
+    print(f"wrote {args.out} ({len(path)} steps); fly it with: jaxflock simulate --path {args.out}")
     return 0
 
 

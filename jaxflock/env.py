@@ -24,6 +24,7 @@ from flax import struct
 from . import broadphase, dynamics
 from .dynamics import EnvParams, SwarmState
 from .paths import LeaderPath
+from .policies import member_directions
 from .scene import Scene
 
 #: Default broadphase cell edge (world units); see benchmarks/NOTES.md.
@@ -297,15 +298,14 @@ class FlockEnv:
 
     def _policy_step_fn(self):
         def one(params, state, policy, key):
-            dirs = policy.directions(params, state, key)
-            return dynamics.step(params, state, dirs)
+            return dynamics.step(params, state, member_directions(policy, params, state, key))
 
         if not self.batched:
             return one
         return jax.vmap(one, in_axes=(self.params_axis, 0, None, 0))
 
     # ---------------------------------------------------------------- rollout
-    def _chunk_fn(self, length: int):
+    def _chunk_fn(self, length: int, record: bool = False):
         one_step = self._policy_step_fn()
         metrics_fn = jax.vmap(step_metrics) if self.batched else step_metrics
 
@@ -320,6 +320,8 @@ class FlockEnv:
                 new = jax.tree_util.tree_map(lambda a, b: jnp.where(run, a, b), new, s)
                 metrics = metrics_fn(s, new, kinds)
                 metrics = metrics.replace(active=metrics.active & run)
+                if record:
+                    metrics = (metrics, (new.pos, new.alive))
                 return (new, k), metrics
 
             (state, key), metrics = jax.lax.scan(body, (state, key), jnp.arange(length))
@@ -327,14 +329,15 @@ class FlockEnv:
 
         return jax.jit(chunk)
 
-    def compile_chunk(self, policy, length: int, state: SwarmState, key: jax.Array):
+    def compile_chunk(self, policy, length: int, state: SwarmState, key: jax.Array, record: bool = False):
         """A compiled ``run(state, key, n_valid) -> (state, key, StepMetrics)``
         doing ``length`` steps under one ``lax.scan`` (the first ``n_valid``
         of them run; the rest leave the state as it is). Compiling happens
-        here, ahead of any timing."""
-        fn = self._cached(("chunk", length, type(policy)), lambda: self._chunk_fn(length))
+        here, ahead of any timing. With ``record`` the metrics come paired
+        with the per-step positions and alive masks."""
+        fn = self._cached(("chunk", length, type(policy), record), lambda: self._chunk_fn(length, record))
         compiled = self._cached(
-            ("compiled", length, type(policy), jax.tree_util.tree_structure(policy), state.pos.shape),
+            ("compiled", length, type(policy), jax.tree_util.tree_structure(policy), state.pos.shape, record),
             lambda: fn.lower(self.params, state, policy, key, 0).compile())
         return lambda s, k, n_valid=length: compiled(self.params, s, policy, k, n_valid)
 
@@ -346,6 +349,7 @@ class FlockEnv:
         state: SwarmState | None = None,
         chunk: int = 250,
         progress: Callable[[int, int, float], None] | None = None,
+        record_positions: bool = False,
     ) -> Rollout:
         """Run until every episode has ended (or ``steps`` steps).
 
@@ -356,6 +360,8 @@ class FlockEnv:
           state: start state (default: ``reset()``).
           chunk: steps per jitted scan; each chunk is timed, compile excluded.
           progress: called after each chunk as ``progress(done, total, seconds)``.
+          record_positions: also keep every step's positions and alive masks
+            (``metrics["pos"]`` [S, (E,) N, 3], ``metrics["alive_mask"]``).
         """
         if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
             raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
@@ -368,14 +374,17 @@ class FlockEnv:
             total = min(total, int(steps))
         total = max(total, 1)
         chunk = min(chunk, total)
-        run_chunk = self.compile_chunk(policy, chunk, state, key)
-        records, seconds = [], []
+        run_chunk = self.compile_chunk(policy, chunk, state, key, record_positions)
+        records, seconds, tracks = [], [], []
         done_steps, elapsed = 0, 0.0
         while done_steps < total:
             t0 = time.perf_counter()
             state, key, metrics = run_chunk(state, key, min(chunk, total - done_steps))
             jax.block_until_ready((state, metrics))
             dt = time.perf_counter() - t0
+            if record_positions:
+                metrics, (pos, alive_mask) = metrics
+                tracks.append((np.asarray(pos), np.asarray(alive_mask)))
             seconds.append(dt)
             elapsed += dt
             records.append(jax.device_get(metrics))
@@ -386,6 +395,9 @@ class FlockEnv:
                 break
         stacked = {f.name: np.concatenate([getattr(r, f.name) for r in records])[:total]
                    for f in dataclasses.fields(StepMetrics)}
+        if record_positions:
+            stacked["pos"] = np.concatenate([t[0] for t in tracks])[:total]
+            stacked["alive_mask"] = np.concatenate([t[1] for t in tracks])[:total]
         return Rollout(stacked, state, chunk, np.asarray(seconds), self.n_drones)
 
 

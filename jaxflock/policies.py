@@ -1,10 +1,12 @@
 """Policies: what picks each member's action at a step.
 
-A policy is a pytree with a static ``approach`` name and a method
-``directions(params, state, key) -> [N, 3]`` giving every member's new unit
-direction. Both simulators take the same policy objects: the JAX
-environment passes its own state, the PyBullet harness a state built from
-PyBullet's bodies.
+A policy is a pytree with a static ``approach`` name (a key of
+:data:`jaxflock.approaches.APPROACHES`) and a method ``act(obs, key) ->
+action``: observations in the approach's layout ([N, obs], or [1, obs] for a
+centralised approach), actions in its box. Each simulator builds the
+observations from its own state and turns actions into directions itself
+(SPEC 3.4), so both take the same policy objects: the JAX environment through
+:func:`jaxflock.approaches.get`, the PyBullet harness from PyBullet's bodies.
 """
 
 from __future__ import annotations
@@ -33,7 +35,13 @@ BOIDS_OPTIONS = {
 class Policy(Protocol):
     approach: str
 
-    def directions(self, params: EnvParams, state: SwarmState, key: jax.Array) -> jax.Array: ...
+    def act(self, obs: jax.Array, key: jax.Array) -> jax.Array: ...
+
+
+def member_directions(policy, params: EnvParams, state: SwarmState, key: jax.Array) -> jax.Array:
+    """New unit directions [N, 3] of one swarm's members under ``policy`` (JAX)."""
+    approach = approaches.get(policy.approach)
+    return approach.steer(params, state, policy.act(approach.observe(params, state), key))
 
 
 def check_weights(weights) -> np.ndarray:
@@ -73,5 +81,6 @@ class BoidsPolicy:
     def custom(cls, weights) -> "BoidsPolicy":
         return cls(jnp.asarray(check_weights(weights)), label="custom")
 
-    def directions(self, params: EnvParams, state: SwarmState, key: jax.Array) -> jax.Array:
-        return approaches.weighted_directions(state, self.weights)
+    def act(self, obs: jax.Array, key: jax.Array) -> jax.Array:
+        """The same five weights for every row of ``obs`` ([N, 0] for boids)."""
+        return jnp.broadcast_to(self.weights, obs.shape[:1] + (5,))

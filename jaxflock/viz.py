@@ -88,3 +88,12 @@ def plot_series(series: dict, out_dir: str, n_drones: int, label: str = "") -> l
     plot_update_time(steps, ms, files[1], prefix + "update time per drone")
     plot_leader_distance(steps, dist, files[2], prefix + "mean distance to the leader")
     return files
+
+
+def plot_position_error(error: np.ndarray, tolerance: float, path: str, title: str = ""):
+    """Largest JAX-PyBullet position difference per step (log scale)."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    steps = np.arange(1, len(error) + 1)
+    ax.semilogy(steps, np.maximum(error, 1e-17), color="tab:blue", label="max |p_jax - p_pybullet|")
+    ax.axhline(tolerance, color="tab:red", linestyle="--", label=f"tolerance {tolerance:g}")
+    _finish(fig, ax, title or "JAX vs PyBullet position error", "units", path)

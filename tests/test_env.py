@@ -8,6 +8,7 @@ import pytest
 import jaxflock
 from jaxflock import dynamics
 from jaxflock.paths import LeaderPath
+from jaxflock.policies import member_directions
 from jaxflock.scene import Scene
 
 SHORT = 400
@@ -42,7 +43,7 @@ def test_vmapped_steps_equal_a_loop_over_single_envs_bit_for_bit():
     scenes = _three_random_scenes(path)
     policy = jaxflock.BoidsPolicy.option(1)
     batch = jaxflock.FlockEnv(scenes, path)
-    one = jax.jit(lambda p, s: dynamics.step(p, s, policy.directions(p, s, None)))
+    one = jax.jit(lambda p, s: dynamics.step(p, s, member_directions(policy, p, s, None)))
     params = [jax.tree_util.tree_map(lambda x: x[e], batch.params) for e in range(3)]
     state = batch.reset()
     singles = [jax.jit(dynamics.reset)(p) for p in params]

@@ -1,0 +1,415 @@
+"""The PyBullet reference environment: SPEC 3 on real PyBullet bodies.
+
+Built from the same :class:`~jaxflock.scene.Scene` and
+:class:`~jaxflock.paths.LeaderPath` as the JAX environment, but independent of
+its maths: it never calls the JAX step, geometry or observation functions.
+
+- The floor is a plane body; each obstacle a static body with a sphere
+  collision shape of its radius (green sphere visual); each drone a body with
+  a sphere collision shape of radius r_d and the paper's cone as its visual
+  (tip 0.5 ahead along its direction, base radius 0.1; leader red, members
+  blue).
+- Poses live in PyBullet: every step reads positions and directions back
+  from the bodies (``getBasePositionAndOrientation``; the direction is the
+  body's local +x axis) and writes the new ones with
+  ``resetBasePositionAndOrientation`` (kinematic moves, no physics step).
+- Neighbour and obstacle candidates come from PyBullet's broadphase
+  (``getOverlappingObjects`` over the AABB of radius R), then exact distances.
+- Collisions come from the narrowphase: ``getClosestPoints`` between the
+  drone's sphere and each broadphase candidate (obstacles, the floor, other
+  drones) with a negative contact distance. Removed drones are taken out of
+  the world (``removeBody``).
+
+Everything here is float64 numpy (PyBullet is built in double precision).
+Policies are the JAX policy objects: this module builds their observations
+from PyBullet state (layouts from :mod:`jaxflock.approaches`) and turns their
+actions into directions by SPEC 3.4, in its own code.
+"""
+
+from __future__ import annotations
+
+import math
+import weakref
+
+import numpy as np
+import pybullet
+from pybullet_utils import bullet_client
+
+from .. import approaches as approach_defs
+from ..paths import LeaderPath
+from ..scene import Scene
+
+NONE, FLOOR, OBSTACLE, DRONE = 0, 1, 2, 3
+CODE_TURNS = {0: (0, 0), 1: (0, 1), 2: (-1, 0), 3: (0, -1), 4: (1, 0)}
+LEADER_RGBA = (0.85, 0.15, 0.15, 1.0)
+MEMBER_RGBA = (0.15, 0.35, 0.9, 1.0)
+OBSTACLE_RGBA = (0.2, 0.7, 0.25, 1.0)
+TWO_PI = 2.0 * math.pi
+EPS = 1e-12
+
+
+def cone_mesh(length: float = 0.5, radius: float = 0.1, segments: int = 16):
+    """Vertices and triangle indices of a cone along +x: base at x=0, tip at x=length."""
+    angles = np.linspace(0.0, TWO_PI, segments, endpoint=False)
+    ring = [[0.0, radius * math.cos(a), radius * math.sin(a)] for a in angles]
+    vertices = ring + [[length, 0.0, 0.0], [0.0, 0.0, 0.0]]
+    tip, centre = segments, segments + 1
+    indices = []
+    for k in range(segments):
+        nxt = (k + 1) % segments
+        indices += [k, nxt, tip, nxt, k, centre]
+    return vertices, indices
+
+
+def quaternion_for(direction: np.ndarray) -> list[float]:
+    """Orientation whose local +x axis points along ``direction``."""
+    d = np.asarray(direction, dtype=np.float64)
+    yaw = math.atan2(d[1], d[0])
+    pitch = math.atan2(d[2], math.hypot(d[0], d[1]))
+    return list(pybullet.getQuaternionFromEuler([0.0, -pitch, yaw]))
+
+
+def direction_of(quaternion) -> np.ndarray:
+    """The local +x axis of an orientation (first column of its matrix)."""
+    m = pybullet.getMatrixFromQuaternion(quaternion)
+    d = np.array([m[0], m[3], m[6]], dtype=np.float64)
+    return d / np.linalg.norm(d)
+
+
+def _disconnect(client) -> None:
+    try:
+        client.disconnect()
+    except pybullet.error:
+        pass
+
+
+def _unit_or(v: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    n = math.sqrt(float(v @ v))
+    return v / n if n >= EPS else fallback
+
+
+class BulletFlockEnv:
+    """SPEC 3 in PyBullet.
+
+    Args:
+      scene: the scene (the same object the JAX environment is built from).
+      path: a path name, file or :class:`LeaderPath`.
+      gui: open PyBullet's window (needs a display) instead of DIRECT mode.
+      visuals: give bodies their visual shapes (needed for GUI and video).
+    """
+
+    def __init__(self, scene: Scene, path="test", gui: bool = False, visuals: bool = True):
+        self.scene = scene
+        self.world = scene.world
+        self.path = LeaderPath.load(path)
+        self.gui = gui
+        self.pb = bullet_client.BulletClient(connection_mode=pybullet.GUI if gui else pybullet.DIRECT)
+        # disconnect when collected or at exit, while the interpreter still works
+        self._finalizer = weakref.finalize(self, _disconnect, self.pb)
+        if gui:
+            self.pb.configureDebugVisualizer(pybullet.COV_ENABLE_GUI, 0)
+        self.n = scene.n_drones
+        self._build(visuals)
+        self.reset()
+
+    # ---------------------------------------------------------------- world
+    def _build(self, visuals: bool):
+        pb = self.pb
+        self.plane = pb.createMultiBody(0, pb.createCollisionShape(pybullet.GEOM_PLANE))
+        self.obstacle_ids: list[int] = []
+        self.obstacle_centre: dict[int, np.ndarray] = {}
+        self.obstacle_radius: dict[int, float] = {}
+        render = self.gui or visuals
+        for c, r in zip(self.scene.centres, self.scene.radii):
+            col = pb.createCollisionShape(pybullet.GEOM_SPHERE, radius=float(r))
+            vis = pb.createVisualShape(pybullet.GEOM_SPHERE, radius=float(r), rgbaColor=OBSTACLE_RGBA) if render else -1
+            body = pb.createMultiBody(0, col, vis, basePosition=[float(v) for v in c])
+            self.obstacle_ids.append(body)
+        for body, r in zip(self.obstacle_ids, self.scene.radii):
+            # obstacles never move: read their poses from PyBullet once
+            self.obstacle_centre[body] = np.array(pb.getBasePositionAndOrientation(body)[0], dtype=np.float64)
+            self.obstacle_radius[body] = float(r)
+        self._drone_shape = pb.createCollisionShape(pybullet.GEOM_SPHERE, radius=self.world.drone_radius)
+        if render:
+            vertices, indices = cone_mesh()
+            self._visual = {
+                True: pb.createVisualShape(pybullet.GEOM_MESH, vertices=vertices, indices=indices, rgbaColor=LEADER_RGBA),
+                False: pb.createVisualShape(pybullet.GEOM_MESH, vertices=vertices, indices=indices, rgbaColor=MEMBER_RGBA),
+            }
+        else:
+            self._visual = {True: -1, False: -1}
+        self.drone_ids: list[int | None] = [None] * self.n
+
+    def _place_drones(self, pos: np.ndarray, dirs: np.ndarray, alive: np.ndarray):
+        pb = self.pb
+        for i in range(self.n):
+            if self.drone_ids[i] is not None:
+                pb.removeBody(self.drone_ids[i])
+                self.drone_ids[i] = None
+            if alive[i]:
+                self.drone_ids[i] = pb.createMultiBody(0, self._drone_shape, self._visual[i == 0],
+                                                       basePosition=[float(v) for v in pos[i]],
+                                                       baseOrientation=quaternion_for(dirs[i]))
+        self._drone_index = {b: i for i, b in enumerate(self.drone_ids) if b is not None}
+        self._dead_pos = np.asarray(pos, dtype=np.float64).copy()
+        self._dead_dir = np.asarray(dirs, dtype=np.float64).copy()
+
+    def close(self):
+        self._finalizer()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # ---------------------------------------------------------------- state
+    def reset(self, start_step: int = 0):
+        """Start state: the swarm around the leader's pose at ``start_step``."""
+        traj = self.path.trajectory(self.world)
+        yaw, pitch = self.path.angles(self.world)
+        k = int(start_step)
+        offsets = self.scene.starts - self.scene.starts[0]
+        pos = traj[k] + offsets if k else self.scene.starts + (self.path.start - self.scene.starts[0])
+        heading = np.array([math.cos(pitch[k]) * math.cos(yaw[k]), math.cos(pitch[k]) * math.sin(yaw[k]),
+                            math.sin(pitch[k])])
+        self.set_state(pos, np.tile(heading, (self.n, 1)), np.ones(self.n, bool), yaw[k], pitch[k], k)
+
+    def set_state(self, pos, dirs, alive, yaw: float, pitch: float, t: int):
+        """Put the world into an arbitrary state (drones re-created as bodies)."""
+        pos = np.asarray(pos, dtype=np.float64).reshape(self.n, 3)
+        dirs = np.asarray(dirs, dtype=np.float64).reshape(self.n, 3)
+        alive = np.asarray(alive, dtype=bool).reshape(self.n)
+        self._place_drones(pos, dirs, alive)
+        self.yaw, self.pitch, self.t = float(yaw), float(pitch), int(t)
+        self.removed_at = np.where(alive, -1, 0)
+        self.removal_kind = np.zeros(self.n, np.int8)
+        self.done = (not alive[0]) or self.t >= len(self.path)
+
+    @property
+    def alive(self) -> np.ndarray:
+        return np.array([b is not None for b in self.drone_ids])
+
+    def poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """Positions and unit directions [N, 3] read from the bodies (dead drones:
+        where they were removed)."""
+        pos = self._dead_pos.copy()
+        dirs = self._dead_dir.copy()
+        for i, body in enumerate(self.drone_ids):
+            if body is not None:
+                p, q = self.pb.getBasePositionAndOrientation(body)
+                pos[i] = p
+                dirs[i] = direction_of(q)
+        return pos, dirs
+
+    # ------------------------------------------------------------ perception
+    def _candidates(self, point: np.ndarray, half: float) -> list[int]:
+        lo = [float(v - half) for v in point]
+        hi = [float(v + half) for v in point]
+        return [body for body, _link in (self.pb.getOverlappingObjects(lo, hi) or ())]
+
+    def perceive(self) -> dict:
+        """Everything the principles and observations need, from PyBullet state.
+
+        Returns a dict of [N, ...] float64 arrays: ``principles`` [N, 5, 3],
+        ``neighbours`` [N, 10, 4], ``obstacles`` [N, 5, 4], ``pos``, ``dir``,
+        ``alive``.
+        """
+        pos, dirs = self.poses()
+        alive = self.alive
+        R = self.world.perception_radius
+        vel = self.world.speed * dirs
+        principles = np.zeros((self.n, 5, 3))
+        neighbours = np.zeros((self.n, approach_defs.N_NEIGHBOURS, 4))
+        obstacles = np.zeros((self.n, approach_defs.N_OBSTACLES, 4))
+        for i in range(1, self.n):
+            if not alive[i]:
+                continue
+            me = pos[i]
+            drones, obst = [], []
+            for body in self._candidates(me, R):
+                j = self._drone_index.get(body)
+                if j is not None:
+                    if j != i:
+                        d = float(np.linalg.norm(pos[j] - me))
+                        if d < R:
+                            drones.append((d, j))
+                elif body in self.obstacle_centre:
+                    c = self.obstacle_centre[body]
+                    d = float(np.linalg.norm(me - c))
+                    if d < R:
+                        obst.append((d, body))
+            if drones:
+                idx = [j for _, j in drones]
+                principles[i, 0] = np.mean(vel[idx], axis=0) - vel[i]
+                principles[i, 1] = np.mean(pos[idx] - me, axis=0)
+                principles[i, 2] = np.sum(me - pos[idx], axis=0)
+            principles[i, 3] = pos[0] - me
+            a = np.zeros(3)
+            for d, body in obst:
+                if d > 0:
+                    a += (me - self.obstacle_centre[body]) / d * (R - d) / R
+            principles[i, 4] = _unit_or(a, np.zeros(3))
+            for slot, (d, j) in enumerate(sorted(drones)[: approach_defs.N_NEIGHBOURS]):
+                neighbours[i, slot] = [d, *((pos[j] - me) / d)] if d > 0 else 0.0
+            near = sorted((d, b) for d, b in obst if d > 0)[: approach_defs.N_OBSTACLES]
+            for slot, (d, body) in enumerate(near):
+                obstacles[i, slot] = [d, *((self.obstacle_centre[body] - me) / d)]
+        return {"pos": pos, "dir": dirs, "alive": alive, "principles": principles,
+                "neighbours": neighbours, "obstacles": obstacles}
+
+    def observation(self, approach: str, per: dict | None = None) -> np.ndarray:
+        """Observation of ``approach`` in the layout of :mod:`jaxflock.approaches`."""
+        per = per or self.perceive()
+        spec = approach_defs.get(approach)
+        pos, alive, p = per["pos"], per["alive"], per["principles"]
+        member = alive & (np.arange(self.n) > 0)
+        off = pos[0] - pos
+        dist = np.linalg.norm(off, axis=1, keepdims=True)
+        if approach == "central":
+            n_m = max(int(member.sum()), 1)
+            near = np.linalg.norm(p[:, 4], axis=1) > 0
+            features = {
+                "alive_fraction": [member.sum() / (self.n - 1)],
+                "mean_leader_distance": [dist[member].sum() / n_m],
+                "mean_principles": (p[member].sum(axis=0) / n_m).reshape(-1),
+                "near_obstacle_fraction": [near[member].sum() / n_m],
+            }
+            return np.concatenate([np.asarray(features[f.name], float) for f in spec.features])[None, :]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            unit = np.where(dist > 0, off / np.where(dist > 0, dist, 1.0), 0.0)
+        features = {
+            "leader_distance": dist,
+            "alignment": p[:, 0], "cohesion": p[:, 1], "separation": p[:, 2],
+            "leader_following": p[:, 3], "obstacle_avoidance": p[:, 4],
+            "leader_unit": unit, "velocity": self.world.speed * per["dir"], "direction": per["dir"],
+            "neighbours": per["neighbours"].reshape(self.n, -1), "obstacles": per["obstacles"].reshape(self.n, -1),
+        }
+        obs = np.concatenate([np.asarray(features[f.name], float).reshape(self.n, f.size) for f in spec.features],
+                             axis=1) if spec.features else np.zeros((self.n, 0))
+        return np.where(member[:, None], obs, 0.0)
+
+    # --------------------------------------------------------------- steering
+    def _member_directions(self, approach: str, action: np.ndarray, per: dict) -> np.ndarray:
+        """SPEC 3.4 for every alive member (rows of others untouched)."""
+        dirs = per["dir"].copy()
+        action = np.asarray(action, dtype=np.float64)
+        lo, hi = approach_defs.WEIGHT_LOW, approach_defs.WEIGHT_HIGH
+        for i in range(1, self.n):
+            if not per["alive"][i]:
+                continue
+            d = per["dir"][i]
+            if approach in ("boids", "weights", "central"):
+                w = action[0] if approach == "central" else action[i]
+                if approach != "boids":
+                    w = np.clip(w, lo, hi)
+                u = sum(w[k] * per["principles"][i, k] for k in range(5))
+                dirs[i] = _unit_or(d + u, d)
+            elif approach in ("vector1", "vector2"):
+                dirs[i] = _unit_or(np.clip(action[i], -1.0, 1.0), d)
+            elif approach == "yawpitch":
+                a = np.clip(action[i], -1.0, 1.0)
+                yaw = math.atan2(d[1], d[0]) + a[0] * self.world.turn_rate
+                pitch = math.atan2(d[2], math.hypot(d[0], d[1])) + a[1] * self.world.turn_rate
+                dirs[i] = [math.cos(pitch) * math.cos(yaw), math.cos(pitch) * math.sin(yaw), math.sin(pitch)]
+            else:
+                raise ValueError(f"unknown approach {approach!r}")
+        return dirs
+
+    def _leader_direction(self, code: int | None = None) -> np.ndarray:
+        code = int(self.path.codes[self.t]) if code is None else int(code)
+        dyaw, dpitch = CODE_TURNS[code]
+        if dyaw:
+            self.yaw = (self.yaw + dyaw * self.world.turn_rate) % TWO_PI
+        if dpitch:
+            self.pitch = (self.pitch + dpitch * self.world.turn_rate) % TWO_PI
+        cp = math.cos(self.pitch)
+        return np.array([cp * math.cos(self.yaw), cp * math.sin(self.yaw), math.sin(self.pitch)])
+
+    # ------------------------------------------------------------------ step
+    def _collision_kinds(self, alive: np.ndarray) -> np.ndarray:
+        """Removal kind per drone from the narrowphase, at the current poses."""
+        rd = self.world.drone_radius
+        kinds = np.zeros(self.n, np.int8)
+        for i, body in enumerate(self.drone_ids):
+            if body is None or not alive[i]:
+                continue
+            p, _ = self.pb.getBasePositionAndOrientation(body)
+            floor = obstacle = drone = False
+            for other in self._candidates(np.asarray(p), rd):
+                if other == body:
+                    continue
+                # contact distance = centre distance - both radii: negative means overlap
+                if any(pt[8] < 0 for pt in self.pb.getClosestPoints(body, other, 0.0)):
+                    if other == self.plane:
+                        floor = True
+                    elif other in self.obstacle_centre:
+                        obstacle = True
+                    elif other in self._drone_index:
+                        drone = True
+            kinds[i] = DRONE if drone else OBSTACLE if obstacle else FLOOR if floor else NONE
+        return kinds
+
+    def step(self, policy, key=None, leader_code: int | None = None) -> np.ndarray:
+        """One synchronous step with a policy object; returns removal kinds [N].
+
+        ``leader_code`` overrides the path's code for this step (live steering).
+        """
+        if self.done:
+            return np.zeros(self.n, np.int8)
+        import jax
+        import jax.numpy as jnp
+
+        from ..env import float_dtype
+
+        per = self.perceive()
+        obs = jnp.asarray(self.observation(policy.approach, per), dtype=float_dtype())
+        key = jax.random.PRNGKey(0) if key is None else key
+        action = np.asarray(policy.act(obs, key), dtype=np.float64)
+        return self.step_directions(self._member_directions(policy.approach, action, per), per, leader_code)
+
+    def step_directions(self, member_dirs: np.ndarray, per: dict | None = None,
+                        leader_code: int | None = None) -> np.ndarray:
+        """One step with given member directions [N, 3] (row 0 ignored)."""
+        if self.done:
+            return np.zeros(self.n, np.int8)
+        per = per or self.perceive()
+        alive = per["alive"]
+        new_dirs = np.asarray(member_dirs, dtype=np.float64).copy()
+        new_dirs[0] = self._leader_direction(leader_code)
+        speed = self.world.speed
+        for i, body in enumerate(self.drone_ids):
+            if body is not None:
+                new_pos = per["pos"][i] + speed * new_dirs[i]
+                self.pb.resetBasePositionAndOrientation(body, new_pos.tolist(), quaternion_for(new_dirs[i]))
+        kinds = self._collision_kinds(alive)
+        pos, dirs = self.poses()
+        for i in np.flatnonzero(kinds):
+            self._dead_pos[i], self._dead_dir[i] = pos[i], dirs[i]
+            self.pb.removeBody(self.drone_ids[i])
+            self.drone_ids[i] = None
+            self.removed_at[i] = self.t
+            self.removal_kind[i] = kinds[i]
+        self._drone_index = {b: i for i, b in enumerate(self.drone_ids) if b is not None}
+        self.t += 1
+        self.done = kinds[0] != NONE or self.t >= len(self.path)
+        return kinds
+
+    # ---------------------------------------------------------------- viewing
+    def chase_camera(self, distance: float = 6.0):
+        """Point the GUI camera from behind the leader."""
+        pos, dirs = self.poses()
+        yaw = math.degrees(math.atan2(dirs[0, 1], dirs[0, 0])) - 90.0
+        self.pb.resetDebugVisualizerCamera(distance, yaw, -15.0, pos[0].tolist())
+
+    def render(self, width: int = 320, height: int = 240, distance: float = 6.0) -> np.ndarray:
+        """An RGB frame [H, W, 3] from behind the leader with the software renderer."""
+        pos, dirs = self.poses()
+        target = pos[0]
+        back = np.array([dirs[0, 0], dirs[0, 1], 0.0])
+        back = back / (np.linalg.norm(back) or 1.0)
+        eye = target - distance * back + np.array([0.0, 0.0, 0.3 * distance])
+        view = self.pb.computeViewMatrix(eye.tolist(), target.tolist(), [0, 0, 1])
+        proj = self.pb.computeProjectionMatrixFOV(60, width / height, 0.1, 200.0)
+        _, _, rgba, _, _ = self.pb.getCameraImage(width, height, view, proj, renderer=pybullet.ER_TINY_RENDERER)
+        return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[..., :3]

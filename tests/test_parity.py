@@ -1,0 +1,198 @@
+"""Parity of the JAX environment with the PyBullet reference environment.
+
+The reference uses PyBullet bodies and queries (broadphase overlaps,
+narrowphase closest points, base poses) and its own float64 numpy maths.
+"""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import struct
+
+import jaxflock
+from jaxflock import approaches, dynamics
+from jaxflock.parity import BulletFlockEnv
+from jaxflock.parity.compare import replay
+from jaxflock.policies import member_directions
+from jaxflock.scene import Scene
+
+pytestmark = pytest.mark.parity
+
+TOL = 1e-5
+AMBIGUOUS = 1e-4
+
+
+@struct.dataclass
+class LinearPolicy:
+    """A deterministic policy whose action depends on every observation entry."""
+
+    w: jax.Array
+    approach: str = struct.field(pytree_node=False)
+
+    def act(self, obs, key):
+        spec = approaches.get(self.approach)
+        u = jnp.tanh(obs @ self.w.astype(obs.dtype))
+        lo, hi = spec.action_low, spec.action_high
+        return lo + (u + 1) * 0.5 * (hi - lo)
+
+
+def linear_policy(name, seed=0):
+    spec = approaches.get(name)
+    w = jax.random.normal(jax.random.PRNGKey(seed), (spec.obs_size, spec.action_size)) * 0.3
+    return LinearPolicy(w, name)
+
+
+@pytest.fixture(scope="module")
+def world():
+    scene = Scene.reference(750)
+    bullet = BulletFlockEnv(scene, "test", visuals=False)
+    env = jaxflock.FlockEnv(scene, "test")
+    yield scene, env, bullet
+    bullet.close()
+
+
+def random_state(rng, scene, n):
+    """A crowded, near-collision swarm inside the obstacle field (|p| < 128)."""
+    centre = np.array([rng.uniform(35, 110), rng.uniform(-30, 30), rng.uniform(3, 30)])
+    spread = rng.choice([0.6, 1.5, 4.0])
+    pos = centre + rng.normal(scale=spread, size=(n, 3))
+    dirs = rng.normal(size=(n, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    # a few head-on pairs about to touch, drones at obstacle surfaces and at the floor
+    for k in range(1, n - 1, 7):
+        pos[k + 1] = pos[k] + dirs[k] * rng.uniform(0.2, 0.45)
+        dirs[k + 1] = -dirs[k]
+    near = np.argsort(np.linalg.norm(scene.centres - centre, axis=1))[:3]
+    for slot, k in enumerate(range(3, n, 9)):
+        c, r = scene.centres[near[slot % 3]], scene.radii[near[slot % 3]]
+        u = rng.normal(size=3)
+        u /= np.linalg.norm(u)
+        pos[k] = c + u * (r + rng.uniform(0.1, 0.35))
+        dirs[k] = -u
+    for k in range(5, n, 11):
+        pos[k, 2] = rng.uniform(0.1, 0.2)
+        dirs[k] = [0.0, 0.0, -1.0]
+    alive = rng.random(n) < 0.9
+    alive[0] = True
+    pos32 = np.asarray(jnp.asarray(pos, jnp.float32), np.float64)
+    dirs32 = np.asarray(jnp.asarray(dirs, jnp.float32), np.float64)
+    return pos32, dirs32, alive, rng.uniform(0, 2 * math.pi), rng.uniform(-0.4, 0.4), int(rng.integers(0, 6000))
+
+
+def ambiguous_drones(scene, pos, new_pos, alive, R=5.0, rd=0.1):
+    """Drones whose outcome hinges on a distance within 1e-4 of a threshold."""
+    n = len(pos)
+    amb = np.zeros(n, bool)
+    dd = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+    nd = np.linalg.norm(new_pos[:, None] - new_pos[None], axis=-1)
+    both = alive[:, None] & alive[None, :] & ~np.eye(n, dtype=bool)
+    amb |= np.any(both & (np.abs(dd - R) < AMBIGUOUS), axis=1)
+    amb |= np.any(both & (np.abs(nd - 2 * rd) < AMBIGUOUS), axis=1)
+    oc = np.linalg.norm(pos[:, None] - scene.centres[None], axis=-1)
+    on = np.linalg.norm(new_pos[:, None] - scene.centres[None], axis=-1)
+    amb |= np.any(np.abs(oc - R) < AMBIGUOUS, axis=1)
+    amb |= np.any(np.abs(on - scene.radii[None] - rd) < AMBIGUOUS, axis=1)
+    amb |= np.abs(new_pos[:, 2] - rd) < AMBIGUOUS
+    return amb & alive
+
+
+POLICIES = [jaxflock.BoidsPolicy.option(k) for k in (1, 2, 3, 4)] + [
+    linear_policy(name, seed) for seed, name in enumerate(("weights", "central", "vector1", "vector2", "yawpitch"))]
+
+
+def test_one_step_from_many_random_states(world, record_property):
+    scene, env, bullet = world
+    params = env.params
+    rng = np.random.default_rng(2024)
+    step = jax.jit(lambda p, s, pol: dynamics.step(p, s, member_directions(pol, p, s, None)))
+    checked = ambiguous = removals = 0
+    n_states = 120
+    for k in range(n_states):
+        policy = POLICIES[k % len(POLICIES)]
+        pos, dirs, alive, yaw, pitch, t = random_state(rng, scene, 30)
+        state = dynamics.make_state(params, pos, dirs, alive, yaw, pitch, t)
+        bullet.set_state(pos, dirs, alive, float(np.float32(yaw)), float(np.float32(pitch)), t)
+        per = bullet.perceive()
+        np.testing.assert_allclose(per["principles"], np.asarray(state.principles), atol=TOL, rtol=0)
+        spec = approaches.get(policy.approach)
+        np.testing.assert_allclose(bullet.observation(policy.approach, per),
+                                   np.asarray(spec.observe(params, state)), atol=TOL, rtol=0)
+        new, kinds = step(params, state, policy)
+        bullet_kinds = bullet.step(policy)
+        b_pos, b_dir = bullet.poses()
+        amb = ambiguous_drones(scene, pos, np.asarray(new.pos, np.float64), alive)
+        clear = ~amb
+        np.testing.assert_array_equal(np.asarray(kinds)[clear], bullet_kinds[clear])
+        np.testing.assert_array_equal(np.asarray(new.alive)[clear], bullet.alive[clear])
+        moved = clear & alive
+        np.testing.assert_allclose(b_pos[moved], np.asarray(new.pos)[moved], atol=TOL, rtol=0)
+        np.testing.assert_allclose(b_dir[moved], np.asarray(new.dir)[moved], atol=TOL, rtol=0)
+        assert float(new.yaw) == pytest.approx(bullet.yaw, abs=TOL) and int(new.t) == bullet.t
+        checked += int(alive.sum())
+        ambiguous += int(amb.sum())
+        removals += int(np.sum(bullet_kinds > 0))
+    record_property("ambiguous_drone_steps", ambiguous)
+    print(f"\n{n_states} states, {checked} drone updates, {removals} removals, "
+          f"{ambiguous} within {AMBIGUOUS} of a threshold (excluded)")
+    assert removals > n_states  # the states really were crowded and near collisions
+    assert ambiguous <= 0.01 * checked
+
+
+def test_boids_option4_test_scene_float32(world):
+    """Float32 tracks the float64 reference until rounding, amplified by the
+    swarm's own sensitivity, reaches 1e-3 (about step 200 here)."""
+    scene, _, bullet = world
+    policy = jaxflock.BoidsPolicy.option(4)  # float32 weights, used by all three runs
+    report = replay(scene, "test", policy, steps=1000, bullet=bullet)
+    err = report.position_error()
+    horizon = 150
+    assert err[:horizon].max() < 1e-3
+    early = lambda evs: [e for e in evs if e[0] < horizon]  # noqa: E731
+    assert early(report.jax.events()) == early(report.pybullet.events())
+    # after that, float32 departs from PyBullet exactly as far as it departs from
+    # the same JAX code in float64: the gap is rounding, not a dynamics mismatch
+    start32 = jaxflock.FlockEnv(scene, "test").reset()
+    with jax.enable_x64(True):
+        env64 = jaxflock.FlockEnv(scene, "test")
+        # the same start as the float32 run (and as PyBullet): float32-rounded positions
+        start = dynamics.make_state(env64.params, np.asarray(start32.pos, np.float64), np.asarray(start32.dir),
+                                    np.asarray(start32.alive), 0.0, 0.0, 0)
+        run64 = env64.rollout(policy, steps=1000, state=start, record_positions=True)
+        pos64 = np.asarray(run64.metrics["pos"], np.float64)
+        alive64 = np.asarray(run64.metrics["alive_mask"])
+    s = min(len(pos64), report.steps)
+    both = report.jax.alive[:s] & alive64[:s]  # as position_error(): drones alive in both runs
+    gap_to_64 = np.where(both, np.linalg.norm(report.jax.pos[:s] - pos64[:s], axis=-1), 0.0).max(axis=1)
+    np.testing.assert_allclose(err[:s][horizon:], gap_to_64[horizon:], rtol=1e-3, atol=1e-6)
+
+
+def test_boids_option4_test_scene_float64_whole_episode_event_for_event(world):
+    scene, _, bullet = world
+    with jax.enable_x64(True):
+        report = replay(scene, "test", jaxflock.BoidsPolicy.option(4), bullet=bullet)
+    assert report.precision == "float64"
+    assert report.jax.events() == report.pybullet.events() and len(report.jax.events()) > 3
+    assert report.jax.steps == report.pybullet.steps
+    assert report.max_position_error < 1e-9
+    assert report.agree
+
+
+def test_boids_option2_float64_600_steps_event_for_event(world):
+    # a longer, collision-rich stretch; past ~700 steps the swarm's sensitivity
+    # lifts float64 rounding (1e-16) to visible differences
+    scene, _, bullet = world
+    with jax.enable_x64(True):
+        report = replay(scene, "test", jaxflock.BoidsPolicy.option(2), steps=600, bullet=bullet)
+    assert report.jax.events() == report.pybullet.events() and len(report.jax.events()) >= 10
+    assert report.max_position_error < 1e-4
+
+
+def test_learned_style_policies_replay_alike_float64(world):
+    scene, _, bullet = world
+    with jax.enable_x64(True):
+        for name in ("vector2", "weights", "yawpitch"):
+            report = replay(scene, "test", linear_policy(name, 3), steps=120, bullet=bullet)
+            assert report.events_agree and report.max_position_error < 1e-9, name
