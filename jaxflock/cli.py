@@ -74,6 +74,26 @@ def _weights(text: str) -> tuple[float, ...]:
         raise argparse.ArgumentTypeError(str(err)) from None
 
 
+def _steps(text: str) -> int:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--steps must be a number of drone-steps like 2e6, got {text!r}") from None
+    if not (value >= 1 and value.is_integer()):
+        raise argparse.ArgumentTypeError(f"--steps must be a positive whole number, got {text!r}")
+    return int(value)
+
+
+def _layers(text: str) -> tuple[int, ...]:
+    try:
+        sizes = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--hidden must be comma-separated sizes like 64,64, got {text!r}") from None
+    if not sizes or min(sizes) < 1:
+        raise argparse.ArgumentTypeError(f"--hidden sizes must be positive, got {text!r}")
+    return sizes
+
+
 def _option(text: str) -> int:
     if text not in {"1", "2", "3", "4"}:
         raise argparse.ArgumentTypeError(f"unknown boids option {text!r}: use 1, 2, 3 or 4")
@@ -98,7 +118,8 @@ def _add_scene_args(p: argparse.ArgumentParser):
 
 def _add_policy_args(p: argparse.ArgumentParser):
     g = p.add_argument_group("policy")
-    g.add_argument("--approach", default="boids", help="boids (default) or a trained approach with --policy")
+    g.add_argument("--approach", default=None,
+                   help="boids (default), or with --policy the trained approach (checked against the checkpoint)")
     g.add_argument("--option", type=_option, default=None, help="boids weight option 1-4 (SPEC 4; default 4)")
     g.add_argument("--weights", type=_weights, default=None,
                    help="custom boids weights ali,coh,sep,lead,avo (e.g. 0.4,0.8,0.2,0.5,0.6)")
@@ -150,6 +171,33 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--fps", type=_int_at_least(1, "--fps"), default=60, help="steps per second in the window")
     rec.set_defaults(func=cmd_record)
 
+    tr = sub.add_parser("train", help="train a learning approach with PPO",
+                        description="Train one of the paper's learning approaches with PPO on a training set "
+                                    "(SPEC 6); writes metrics.csv, learning_curve.png and orbax checkpoints to --out.")
+    tr.add_argument("--approach", required=True, choices=("weights", "central", "vector1", "vector2", "yawpitch"),
+                    help="weights: decentralised weights; central: centralised weights (brax ppo.train); "
+                         "vector1 / vector2: movement vector I / II; yawpitch: yaw/pitch rates")
+    tr.add_argument("--set", dest="training_set", default="small", help="training set: small, big or combi")
+    tr.add_argument("--steps", type=_steps, default=2_000_000, help="member drone-steps to train (e.g. 5e6)")
+    tr.add_argument("--out", required=True, help="run directory")
+    tr.add_argument("--envs", type=_int_at_least(1, "--envs"), default=64, help="parallel environments (num_envs)")
+    tr.add_argument("--seed", type=_int_at_least(0, "--seed"), default=0)
+    tr.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
+    tr.add_argument("--random-fields", action="store_true", help="random obstacle fields cleared around the paths")
+    tr.add_argument("--no-random-starts", action="store_true", help="always start at the path start")
+    tr.add_argument("--hidden", type=_layers, default=(64, 64), help="hidden layer sizes of both networks (64,64)")
+    for flag, field, kind in (("--learning-rate", "learning_rate", float), ("--entropy-cost", "entropy_cost", float),
+                              ("--discounting", "discounting", float), ("--reward-scaling", "reward_scaling", float),
+                              ("--unroll-length", "unroll_length", int), ("--batch-size", "batch_size", int),
+                              ("--num-minibatches", "num_minibatches", int),
+                              ("--num-updates-per-batch", "num_updates_per_batch", int),
+                              ("--episode-length", "episode_length", int)):
+        tr.add_argument(flag, dest=field, type=kind, default=None, help=f"PPO {field} (brax name)")
+    tr.add_argument("--checkpoint-every", type=_int_at_least(1, "--checkpoint-every"), default=10,
+                    help="iterations between checkpoints")
+    tr.add_argument("--quiet", action="store_true")
+    tr.set_defaults(func=cmd_train)
+
     mk = sub.add_parser("make-paths", help="regenerate the shipped leader paths with the autopilot")
     mk.add_argument("--out", default=None, help="directory (default: the package's data/paths)")
     mk.set_defaults(func=cmd_make_paths)
@@ -162,9 +210,17 @@ def resolve_policy(args):
     from . import approaches
     from .policies import BoidsPolicy
 
-    approaches.get(args.approach)  # names an unknown approach
+    if args.approach is not None:
+        approaches.get(args.approach)  # names an unknown approach
     if args.policy is not None:
-        raise CliError("--policy needs trained policies (jaxflock train), which this version does not provide yet")
+        if args.option is not None or args.weights is not None:
+            raise CliError("--policy runs a trained network: drop --option/--weights")
+        from .learning.checkpoint import load_policy
+
+        policy = load_policy(args.policy, approach=args.approach)
+        args.approach = policy.approach
+        return policy, f"{policy.approach} policy {os.path.basename(os.path.normpath(args.policy))}"
+    args.approach = args.approach or "boids"
     if args.approach != "boids":
         raise CliError(f"approach {args.approach!r} needs a trained policy: pass --policy RUN_DIR")
     if args.weights is not None and args.option is not None:
@@ -308,6 +364,7 @@ def cmd_simulate(args) -> int:
         "approach": args.approach,
         "policy": label,
         "weights": [round(float(w), 6) for w in np.asarray(policy.weights)] if args.approach == "boids" else None,
+        "policy_dir": args.policy,
         "n_drones": env.n_drones,
         "obstacles": args.obstacles,
         "obstacles_kept": [s.n_obstacles for s in scenes],
@@ -457,6 +514,26 @@ def cmd_record(args) -> int:
         bullet.close()
     path.save(args.out)
     print(f"wrote {args.out} ({len(path)} steps); fly it with: jaxflock simulate --path {args.out}")
+    return 0
+
+
+def cmd_train(args) -> int:
+    from .learning.ppo import PPOConfig
+    from .learning.run import train
+
+    changes = {k: getattr(args, k) for k in ("learning_rate", "entropy_cost", "discounting", "reward_scaling",
+                                             "unroll_length", "batch_size", "num_minibatches",
+                                             "num_updates_per_batch", "episode_length") if getattr(args, k) is not None}
+    cfg = PPOConfig(approach=args.approach, training_set=args.training_set, num_timesteps=args.steps,
+                    num_envs=args.envs, seed=args.seed, random_fields=args.random_fields,
+                    random_starts=not args.no_random_starts, policy_hidden_layer_sizes=args.hidden,
+                    value_hidden_layer_sizes=args.hidden, **changes)
+    if args.resume and not os.path.isdir(args.out):
+        raise CliError(f"--resume: {args.out!r} does not exist")
+    result = train(cfg, args.out, resume=args.resume, checkpoint_every=args.checkpoint_every, quiet=args.quiet)
+    print(f"trained {cfg.approach} on set {cfg.training_set}: {result['drone_steps']:,} drone-steps in "
+          f"{result['seconds']:.0f}s; wrote {args.out}/metrics.csv, learning_curve.png and checkpoints/")
+    print(f"run it with: jaxflock simulate --policy {args.out}")
     return 0
 
 

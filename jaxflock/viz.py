@@ -97,3 +97,27 @@ def plot_position_error(error: np.ndarray, tolerance: float, path: str, title: s
     ax.semilogy(steps, np.maximum(error, 1e-17), color="tab:blue", label="max |p_jax - p_pybullet|")
     ax.axhline(tolerance, color="tab:red", linestyle="--", label=f"tolerance {tolerance:g}")
     _finish(fig, ax, title or "JAX vs PyBullet position error", "units", path)
+
+
+def plot_learning_curve(drone_steps, mean_reward, alive_fraction, path: str, title: str = ""):
+    """Mean reward per member step, and the alive fraction, against drone-steps."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot(drone_steps, mean_reward, color="tab:blue", alpha=0.35, linewidth=0.8)
+    if len(mean_reward) > 5:
+        ax.plot(drone_steps, smooth(mean_reward, max(2.0, len(mean_reward) / 20)), color="tab:blue",
+                label="mean reward per member step")
+    else:
+        ax.lines[-1].set_label("mean reward per member step")
+    twin = ax.twinx()
+    twin.plot(drone_steps, alive_fraction, color="tab:red", alpha=0.7, label="alive fraction")
+    twin.set_ylim(0, 1.05)
+    twin.set_ylabel("alive fraction of members", color="tab:red")
+    ax.set_xlabel("drone-steps")
+    handles = ax.get_legend_handles_labels()[0] + twin.get_legend_handles_labels()[0]
+    ax.legend(handles=handles, loc="lower right")
+    ax.set_title(title or "Learning curve")
+    ax.set_ylabel("mean reward")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

@@ -1,0 +1,123 @@
+"""Training throughput in member drone-steps per second, SGD updates included.
+
+For each approach and environment count, one training iteration (rollouts
+and all SGD epochs, one jitted call) is compiled ahead of timing, then run
+``--iterations`` times; the median iteration time gives drone-steps/s. The
+centralised approach trains through brax's own ``ppo.train``: its throughput
+is brax's reported ``training/sps`` (environment steps per second of the
+training loop) times the N - 1 members each step moves.
+
+    python benchmarks/train_throughput.py            # quick
+    python benchmarks/train_throughput.py --full     # more envs and iterations
+
+Writes benchmarks/results/train_throughput.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def time_trainer(approach: str, envs: int, iterations: int, hidden=(64, 64), **overrides) -> dict:
+    import jax
+
+    from jaxflock.learning.ppo import PPOConfig, Trainer
+
+    cfg = PPOConfig(approach=approach, num_envs=envs, batch_size=envs, num_minibatches=4,
+                    policy_hidden_layer_sizes=hidden, value_hidden_layer_sizes=hidden, **overrides)
+    trainer = Trainer(cfg)
+    state = trainer.init()
+    t0 = time.perf_counter()
+    run = trainer.compile(state)
+    compile_s = time.perf_counter() - t0
+    state, _ = run(state)  # warm-up, not timed
+    jax.block_until_ready(state)
+    times = []
+    for _ in range(iterations):
+        t0 = time.perf_counter()
+        state, metrics = run(state)
+        jax.block_until_ready((state, metrics))
+        times.append(time.perf_counter() - t0)
+    med = statistics.median(times)
+    return {
+        "approach": approach, "trainer": "jaxflock", "envs": envs, "hidden": list(hidden),
+        "unroll_length": cfg.unroll_length, "batch_size": cfg.batch_size, "num_minibatches": cfg.num_minibatches,
+        "num_updates_per_batch": cfg.num_updates_per_batch, "drone_steps_per_iteration": cfg.drone_steps_per_iteration,
+        "iterations": iterations, "compile_s": compile_s, "median_iteration_s": med,
+        "drone_steps_per_s": cfg.drone_steps_per_iteration / med,
+        "min_drone_steps_per_s": cfg.drone_steps_per_iteration / max(times),
+        "max_drone_steps_per_s": cfg.drone_steps_per_iteration / min(times),
+    }
+
+
+def time_brax_central(envs: int, env_steps: int, hidden=(64, 64)) -> dict:
+    import functools
+
+    import jaxflock.learning  # noqa: F401  (quiet brax import)
+    from brax.training.agents.ppo import networks as ppo_networks
+    from brax.training.agents.ppo import train as brax_ppo
+
+    from jaxflock.learning.brax_env import CentralFlockEnv
+    from jaxflock.learning.training_sets import build_slot_params, plan_slots
+
+    env = CentralFlockEnv(build_slot_params(plan_slots("small", 9, 0)))
+    sps = []
+
+    def progress(step, metrics):
+        if "training/sps" in metrics:
+            sps.append(float(metrics["training/sps"]))
+
+    brax_ppo.train(env, num_timesteps=env_steps, episode_length=1000, num_envs=envs, batch_size=envs,
+                   num_minibatches=4, unroll_length=20, num_updates_per_batch=2, normalize_observations=True,
+                   num_evals=4, num_eval_envs=4, progress_fn=progress, seed=0,
+                   network_factory=functools.partial(ppo_networks.make_ppo_networks, policy_hidden_layer_sizes=hidden,
+                                                     value_hidden_layer_sizes=hidden))
+    members = 29
+    best = statistics.median(sps) if sps else float("nan")
+    return {"approach": "central", "trainer": "brax.training.agents.ppo.train", "envs": envs, "hidden": list(hidden),
+            "env_steps_per_s": best, "drone_steps_per_s": best * members,
+            "note": "brax's training/sps (env steps/s of its training epochs) x 29 members"}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--full", action="store_true")
+    parser.add_argument("--out", default=os.path.join(HERE, "results", "train_throughput.json"))
+    args = parser.parse_args(argv)
+
+    from jaxflock.runtime import enable_compilation_cache, machine_info, quiet_cache_warnings
+
+    quiet_cache_warnings()
+    enable_compilation_cache()
+    iterations = 7 if args.full else 3
+    rows = []
+    envs_list = (64, 256) if args.full else (64,)
+    for approach in ("vector2", "weights", "vector1", "yawpitch"):
+        for envs in envs_list:
+            row = time_trainer(approach, envs, iterations)
+            rows.append(row)
+            print(f"{approach:9s} envs {envs:4d}  {row['drone_steps_per_s']:12,.0f} drone-steps/s "
+                  f"(compile {row['compile_s']:.0f}s)", file=sys.stderr)
+    row = time_brax_central(64, 300_000 if args.full else 120_000)
+    rows.append(row)
+    print(f"central   envs   64  {row['drone_steps_per_s']:12,.0f} drone-steps/s (brax ppo.train)", file=sys.stderr)
+    result = {"benchmark": "train_throughput", "mode": "full" if args.full else "quick", "machine": machine_info(),
+              "method": ("median wall time of one compiled training iteration (rollouts + all SGD epochs), "
+                         "block_until_ready, compile excluded; drone-steps are member transitions"),
+              "rows": rows}
+    os.makedirs(os.path.dirname(args.out), exist_ok=True)
+    with open(args.out, "w") as fh:
+        json.dump(result, fh, indent=1)
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

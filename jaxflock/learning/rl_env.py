@@ -1,0 +1,186 @@
+"""The learning environment of SPEC 5: observations, rewards and episode ends
+for one swarm, with resets that start part-way along the path.
+
+Functional, like :mod:`jaxflock.dynamics`: ``reset(params, key, cfg)`` and
+``step(params, state, action, cfg)`` for one swarm; the trainer vmaps them
+over environments. ``step`` replaces an ended episode by a prepared start
+state (auto-reset), so the batch never stops. Preparing a start costs about
+as much as a step, so it is not done every step: the state carries one
+prepared start, and ``refresh_start`` draws a new one (the trainer calls it
+once per iteration, so episodes restart from fresh random starts).
+
+Per-drone signals (shape [N]; the leader's row is never valid):
+
+- ``valid``: the member was alive before the step, so the transition is real.
+- ``reward``: -500 hit an obstacle or the floor, -1000 hit a drone, else
+  ``20 - |p_L - p_i|``; 0 where not valid. Multiplied by ``reward_scaling``.
+- ``member_done``: the member's own trajectory ended (it was removed, or the
+  episode terminated).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from .. import approaches, dynamics
+from ..dynamics import EnvParams, SwarmState
+
+
+@dataclasses.dataclass(frozen=True)
+class RLConfig:
+    """Episode rules of the learning environment.
+
+    Attributes:
+      approach: a key of :data:`jaxflock.approaches.APPROACHES` (not boids).
+      random_starts: start each episode at a random step of the path, with
+        the members at random offsets around the leader (SPEC 6's "random
+        start points along the path"); else at the path start in the
+        scene's layout.
+      min_remaining: a random start leaves at least this many path steps.
+      episode_length: truncate episodes after this many steps (0: no limit).
+      start_box: member offsets from the leader for random starts, per axis.
+      reward_scaling: factor on every reward (brax's name).
+    """
+
+    approach: str = "vector2"
+    random_starts: bool = True
+    min_remaining: int = 500
+    episode_length: int = 1000
+    start_box: tuple[float, float, float] = (10.0, 10.0, 2.5)
+    reward_scaling: float = 1.0
+
+    def __post_init__(self):
+        spec = approaches.get(self.approach)
+        if spec.name == "boids":
+            raise ValueError("boids has fixed weights and nothing to learn: pick weights, central, vector1, "
+                             "vector2 or yawpitch")
+
+
+@struct.dataclass
+class RLState:
+    """One swarm's learning state.
+
+    Attributes:
+      swarm: the dynamics state.
+      obs: [N, obs] (or [1, obs] for the centralised approach).
+      steps: steps since the episode started.
+      key: PRNG key for the next reset.
+      reward, valid, member_done: [N] signals of the last step (see module doc).
+      done: the episode ended at the last step (then ``swarm`` is a new episode).
+      truncated: it ended by truncation (not termination).
+      start, start_obs: the prepared start state of the next episode.
+    """
+
+    swarm: SwarmState
+    obs: jax.Array
+    steps: jax.Array
+    key: jax.Array
+    reward: jax.Array
+    valid: jax.Array
+    member_done: jax.Array
+    done: jax.Array
+    truncated: jax.Array
+    start: SwarmState
+    start_obs: jax.Array
+
+
+def members(swarm: SwarmState) -> jax.Array:
+    return swarm.alive & (jnp.arange(swarm.pos.shape[0]) > 0)
+
+
+def _start(params: EnvParams, key: jax.Array, cfg: RLConfig) -> SwarmState:
+    if not cfg.random_starts:
+        return dynamics.reset(params)
+    k_step, k_off = jax.random.split(key)
+    last = jnp.maximum(params.path_len - cfg.min_remaining, 0)
+    start_step = jax.random.randint(k_step, (), 0, last + 1)
+    n = params.starts.shape[0]
+    half = jnp.asarray(cfg.start_box, params.starts.dtype)
+    offsets = jax.random.uniform(k_off, (n, 3), params.starts.dtype, -half, half)
+    return dynamics.reset(params, start_step, offsets)
+
+
+def reset(params: EnvParams, key: jax.Array, cfg: RLConfig) -> RLState:
+    key, k_now, k_next = jax.random.split(key, 3)
+    spec = approaches.get(cfg.approach)
+    swarm = _start(params, k_now, cfg)
+    start = _start(params, k_next, cfg)
+    n = swarm.pos.shape[0]
+    zeros = jnp.zeros(n, swarm.pos.dtype)
+    return RLState(
+        swarm=swarm,
+        obs=spec.observe(params, swarm),
+        steps=jnp.zeros((), jnp.int32),
+        key=key,
+        reward=zeros,
+        valid=jnp.zeros(n, bool),
+        member_done=jnp.zeros(n, bool),
+        done=jnp.zeros((), bool),
+        truncated=jnp.zeros((), bool),
+        start=start,
+        start_obs=spec.observe(params, start),
+    )
+
+
+def refresh_start(params: EnvParams, state: RLState, cfg: RLConfig) -> RLState:
+    """Draw a new prepared start for the next episode."""
+    key, k_next = jax.random.split(state.key)
+    start = _start(params, k_next, cfg)
+    return state.replace(key=key, start=start, start_obs=approaches.get(cfg.approach).observe(params, start))
+
+
+def member_rewards(before: SwarmState, after: SwarmState, kinds: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """SPEC 5 rewards [N] and the valid mask [N] of one step."""
+    valid = members(before)
+    dist = jnp.sqrt(jnp.sum((after.pos - after.pos[0]) ** 2, axis=-1))
+    r = jnp.where(kinds == dynamics.DRONE, -1000.0,
+                  jnp.where((kinds == dynamics.OBSTACLE) | (kinds == dynamics.FLOOR), -500.0, 20.0 - dist))
+    return jnp.where(valid, r, 0.0).astype(before.pos.dtype), valid
+
+
+def truncation(swarm: SwarmState, steps: jax.Array, cfg: RLConfig) -> jax.Array:
+    """SPEC 5: fewer than half the drones alive; for movement vector II also a
+    mean leader distance of the alive members above 50; and the time limit."""
+    n = swarm.pos.shape[0]
+    out = jnp.sum(swarm.alive) < n / 2
+    if cfg.approach == "vector2":
+        dist, member = dynamics.leader_distance(swarm)
+        mean = jnp.sum(jnp.where(member, dist, 0.0)) / jnp.maximum(jnp.sum(member), 1)
+        out = out | (mean > 50.0)
+    if cfg.episode_length:
+        out = out | (steps >= cfg.episode_length)
+    return out
+
+
+def step(params: EnvParams, state: RLState, action: jax.Array, cfg: RLConfig) -> RLState:
+    """One step; an episode that ends is replaced by a fresh one (auto-reset).
+
+    Args:
+      action: [N, A] per-drone actions in the approach's box ([1, A] central).
+    """
+    spec = approaches.get(cfg.approach)
+    before = state.swarm
+    after, kinds = dynamics.step(params, before, spec.steer(params, before, action))
+    reward, valid = member_rewards(before, after, kinds)
+    reward = reward * cfg.reward_scaling
+    steps = state.steps + 1
+    terminated = after.done
+    truncated = truncation(after, steps, cfg) & ~terminated
+    done = terminated | truncated
+    member_done = valid & ((kinds != dynamics.NONE) | terminated)
+    swarm = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), state.start, after)
+    obs = jnp.where(done, state.start_obs, spec.observe(params, after))
+    return state.replace(
+        swarm=swarm,
+        obs=obs,
+        steps=jnp.where(done, 0, steps),
+        reward=reward,
+        valid=valid,
+        member_done=member_done,
+        done=done,
+        truncated=truncated,
+    )

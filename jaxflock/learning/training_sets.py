@@ -1,0 +1,71 @@
+"""Training sets of SPEC 6: which scenes and paths the environments of a
+training batch fly.
+
+``small`` = {0, 250, 500} obstacles, ``big`` = {1000, 1250, 1500}, ``combi`` =
+{0, 250, ..., 1500}, each with the three training paths. Every environment
+slot of a batch draws its obstacle count and path from the set (seeded), and
+keeps them for the whole run; resets then vary the start along the path.
+Fields are the reference layouts by default (as in the paper), or random
+fields cleared around the slot's path.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+
+from ..dynamics import EnvParams
+from ..env import build_params
+from ..paths import TRAIN_PATHS, LeaderPath
+from ..scene import Scene
+
+TRAINING_SETS = {
+    "small": (0, 250, 500),
+    "big": (1000, 1250, 1500),
+    "combi": (0, 250, 500, 750, 1000, 1250, 1500),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class SlotPlan:
+    """What each environment slot flies: obstacle counts and path names, [E]."""
+
+    obstacles: tuple[int, ...]
+    paths: tuple[str, ...]
+    random_fields: bool
+    seed: int
+
+
+def plan_slots(set_name: str, num_envs: int, seed: int, random_fields: bool = False,
+               paths: tuple[str, ...] = TRAIN_PATHS) -> SlotPlan:
+    """Draw every slot's obstacle count and path from the set.
+
+    The draw is stratified: the (count, path) pairs are repeated to fill the
+    batch and then shuffled, so a batch covers the set evenly.
+    """
+    if set_name not in TRAINING_SETS:
+        raise ValueError(f"unknown training set {set_name!r}: use one of {', '.join(TRAINING_SETS)}")
+    pairs = [(m, p) for m in TRAINING_SETS[set_name] for p in paths]
+    rng = np.random.default_rng(seed)
+    order = np.concatenate([rng.permutation(len(pairs)) for _ in range(-(-num_envs // len(pairs)))])[:num_envs]
+    return SlotPlan(tuple(pairs[k][0] for k in order), tuple(pairs[k][1] for k in order), random_fields, seed)
+
+
+def build_slot_params(plan: SlotPlan, n_drones: int = 30, cell_size: float | None = None) -> EnvParams:
+    """Stacked [E, ...] parameters for the slots of a plan."""
+    loaded = {name: LeaderPath.load(name) for name in set(plan.paths)}
+    scenes = []
+    if plan.random_fields:
+        keys = jax.random.split(jax.random.PRNGKey(plan.seed), len(plan.obstacles))
+        for key, m, p in zip(keys, plan.obstacles, plan.paths):
+            scenes.append(Scene.random(key, m, n_drones=n_drones, clear_path=loaded[p].trajectory()))
+    else:
+        cache: dict[int, Scene] = {}
+        for m in plan.obstacles:
+            if m not in cache:
+                cache[m] = Scene.reference(m, n_drones=n_drones)
+            scenes.append(cache[m])
+    kwargs = {} if cell_size is None else {"cell_size": cell_size}
+    return build_params(scenes, [loaded[p] for p in plan.paths], **kwargs)
