@@ -21,6 +21,16 @@ from .scene import Scene, WorldConfig  # noqa: E402
 
 __version__ = "0.1.0"
 
+
+def load_policy(run_dir: str, approach: str | None = None, deterministic: bool = True):
+    """The trained policy of a ``jaxflock train`` run directory (see
+    :func:`jaxflock.learning.checkpoint.load_policy`); works in ``FlockEnv``
+    and in the PyBullet harness."""
+    from .learning.checkpoint import load_policy as load
+
+    return load(run_dir, approach=approach, deterministic=deterministic)
+
+
 __all__ = [
     "BOIDS_OPTIONS",
     "BoidsPolicy",
@@ -33,4 +43,5 @@ __all__ = [
     "WorldConfig",
     "build_params",
     "load_path",
+    "load_policy",
 ]

@@ -77,8 +77,22 @@ def layout_table(approach: Approach) -> str:
     rows = ["| name | slice | meaning | units |", "|---|---|---|---|"]
     for f in approach.features:
         s = approach.slices()[f.name]
-        rows.append(f"| `{f.name}` | `{s.start}:{s.stop}` | {f.meaning} | {f.units} |")
+        meaning = f.meaning.replace("|", "\\|")  # a literal pipe would split the markdown cell
+        rows.append(f"| `{f.name}` | `{s.start}:{s.stop}` | {meaning} | {f.units} |")
     return "\n".join(rows)
+
+
+def observation_tables() -> str:
+    """All observation layouts as markdown (what docs/observations.md holds)."""
+    parts = []
+    for spec in APPROACHES.values():
+        if not spec.features:
+            continue
+        per = "per member" if spec.per_drone else "one per swarm"
+        parts.append(f"### `{spec.name}`: {spec.description}\n\nobservation {spec.obs_size} values ({per}); "
+                     f"action {spec.action_size} values in [{spec.action_low:g}, {spec.action_high:g}]\n\n"
+                     + layout_table(spec))
+    return "\n\n".join(parts) + "\n"
 
 
 # ----------------------------------------------------------------- steering

@@ -180,7 +180,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--set", dest="training_set", default="small", help="training set: small, big or combi")
     tr.add_argument("--steps", type=_steps, default=2_000_000, help="member drone-steps to train (e.g. 5e6)")
     tr.add_argument("--out", required=True, help="run directory")
-    tr.add_argument("--envs", type=_int_at_least(1, "--envs"), default=64, help="parallel environments (num_envs)")
+    tr.add_argument("--envs", type=_int_at_least(1, "--envs"), default=32, help="parallel environments (num_envs)")
     tr.add_argument("--seed", type=_int_at_least(0, "--seed"), default=0)
     tr.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
     tr.add_argument("--random-fields", action="store_true", help="random obstacle fields cleared around the paths")
@@ -197,6 +197,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="iterations between checkpoints")
     tr.add_argument("--quiet", action="store_true")
     tr.set_defaults(func=cmd_train)
+
+    lay = sub.add_parser("layouts", help="print the observation layouts of the learning approaches (markdown)")
+    lay.add_argument("--write", default=None, help="write them into this markdown file instead")
+    lay.set_defaults(func=cmd_layouts)
 
     mk = sub.add_parser("make-paths", help="regenerate the shipped leader paths with the autopilot")
     mk.add_argument("--out", default=None, help="directory (default: the package's data/paths)")
@@ -534,6 +538,28 @@ def cmd_train(args) -> int:
     print(f"trained {cfg.approach} on set {cfg.training_set}: {result['drone_steps']:,} drone-steps in "
           f"{result['seconds']:.0f}s; wrote {args.out}/metrics.csv, learning_curve.png and checkpoints/")
     print(f"run it with: jaxflock simulate --policy {args.out}")
+    return 0
+
+
+LAYOUTS_HEADER = """# Observation layouts
+
+Generated from `jaxflock/approaches.py` by `jaxflock layouts --write docs/observations.md`
+(a test checks that this file matches the code). Rows of the leader and of removed drones
+are zero; the learner masks them out. Units: world units, steps, radians.
+
+"""
+
+
+def cmd_layouts(args) -> int:
+    from .approaches import observation_tables
+
+    text = LAYOUTS_HEADER + observation_tables()
+    if args.write:
+        with open(args.write, "w") as fh:
+            fh.write(text)
+        print(f"wrote {args.write}")
+    else:
+        print(text, end="")
     return 0
 
 

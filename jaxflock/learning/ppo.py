@@ -62,12 +62,12 @@ class PPOConfig:
     approach: str = "vector2"
     training_set: str = "small"
     num_timesteps: int = 2_000_000
-    num_envs: int = 64
+    num_envs: int = 32
     unroll_length: int = 20
-    batch_size: int = 64
+    batch_size: int = 32
     num_minibatches: int = 4
     num_updates_per_batch: int = 2
-    learning_rate: float = 3e-4
+    learning_rate: float = 1e-3
     entropy_cost: float = 1e-3
     discounting: float = 0.97
     gae_lambda: float = 0.95

@@ -171,7 +171,7 @@ def train_central(cfg: PPOConfig, out: str, quiet: bool = False, stream=None) ->
         num_updates_per_batch=cfg.num_updates_per_batch, learning_rate=cfg.learning_rate,
         entropy_cost=cfg.entropy_cost, discounting=cfg.discounting, gae_lambda=cfg.gae_lambda,
         clipping_epsilon=cfg.clipping_epsilon, normalize_observations=cfg.normalize_observations,
-        reward_scaling=1.0, max_grad_norm=cfg.max_grad_norm, num_evals=6, num_eval_envs=8,
+        reward_scaling=1.0, max_grad_norm=cfg.max_grad_norm, num_evals=16, num_eval_envs=8,
         network_factory=network_factory, progress_fn=progress, seed=cfg.seed)
     normalizer, policy_params = params[0], params[1]
     config = config_json(cfg, trainer="brax")

@@ -1,0 +1,321 @@
+"""Learning: interfaces, rewards, masking, PPO, checkpoints, resume, brax adapter."""
+
+import dataclasses
+import functools
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxflock
+from jaxflock import approaches, cli, dynamics
+from jaxflock.learning import checkpoint, rl_env
+from jaxflock.learning.ppo import Batch, PPOConfig, Trainer, policy_from_state
+from jaxflock.learning.run import train
+from jaxflock.learning.training_sets import TRAINING_SETS, build_slot_params, plan_slots
+from jaxflock.paths import TRAIN_PATHS
+from jaxflock.scene import Scene
+
+pytestmark = pytest.mark.slow
+
+TINY = dict(num_envs=8, batch_size=8, num_minibatches=2, unroll_length=10, episode_length=200,
+            policy_hidden_layer_sizes=(16, 16), value_hidden_layer_sizes=(16, 16))
+
+
+def tiny(approach="vector2", iterations=2, **kw):
+    cfg = PPOConfig(approach=approach, **dict(TINY, **kw))
+    return dataclasses.replace(cfg, num_timesteps=cfg.drone_steps_per_iteration * iterations)
+
+
+def leaves_equal(a, b):
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    assert len(la) == len(lb)
+    for x, y in zip(la, lb):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+# ------------------------------------------------------------------ interfaces
+def test_observation_sizes_follow_spec_table():
+    sizes = {name: approaches.get(name).obs_size for name in ("weights", "vector1", "vector2")}
+    # SPEC 5: 16 and 13; movement vector I lists 1+3+3 + 10*4 + 5*4 = 67 values (SPEC says 64, see README)
+    assert sizes == {"weights": 16, "vector1": 67, "vector2": 13}
+    assert approaches.get("weights").action_size == 5 and approaches.get("vector2").action_size == 3
+    assert approaches.get("yawpitch").action_size == 2
+
+
+def test_documented_layout_table_is_generated_from_the_code():
+    doc = open(os.path.join(os.path.dirname(__file__), "..", "docs", "observations.md")).read()
+    assert approaches.observation_tables() in doc
+
+
+def test_training_sets_cover_counts_and_paths_evenly():
+    plan = plan_slots("small", 18, seed=3)
+    pairs = list(zip(plan.obstacles, plan.paths))
+    assert sorted(set(pairs)) == sorted((m, p) for m in TRAINING_SETS["small"] for p in TRAIN_PATHS)
+    assert all(pairs.count(p) == 2 for p in set(pairs))
+    assert plan_slots("small", 18, seed=3) == plan
+    with pytest.raises(ValueError, match="unknown training set 'huge'"):
+        plan_slots("huge", 4, 0)
+
+
+def test_random_fields_are_cleared_around_each_slots_path():
+    plan = plan_slots("big", 3, seed=1, random_fields=True)
+    params = build_slot_params(plan)
+    for e, name in enumerate(plan.paths):
+        traj = jaxflock.load_path(name).trajectory()
+        m = int(params.n_obstacles[e])
+        c = np.asarray(params.centres[e, :m], float)
+        r = np.asarray(params.radii[e, :m], float)
+        from scipy.spatial import cKDTree
+
+        d, _ = cKDTree(traj).query(c)
+        assert (d - r).min() >= 2.0 and m > 0.8 * plan.obstacles[e]
+
+
+# ----------------------------------------------------------- rewards and ends
+def _params(n=4, obstacles=0, codes=(0,) * 50):
+    scene = Scene.reference(obstacles, n_drones=n)
+    return jaxflock.build_params(scene, jaxflock.LeaderPath(list(codes), scene.starts[0]))
+
+
+def test_rewards_by_hand():
+    params = _params()
+    pos = np.array([[0, 0, 10], [3, 4, 10], [50, 0, 0.15], [80, 0, 10.0]])
+    dirs = np.array([[1, 0, 0], [1, 0, 0], [0, 0, -1], [1, 0, 0.0]])
+    before = dynamics.make_state(params, pos, dirs, np.array([True, True, True, False]), 0.0, 0.0, 0)
+    after, kinds = dynamics.step(params, before, before.dir)
+    reward, valid = rl_env.member_rewards(before, after, kinds)
+    np.testing.assert_array_equal(np.asarray(valid), [False, True, True, False])
+    assert float(reward[1]) == pytest.approx(20 - 5.0, abs=1e-5)  # 5 units behind, both moved +0.1 x
+    assert float(reward[2]) == -500.0  # the floor
+    assert float(reward[0]) == 0.0 and float(reward[3]) == 0.0  # leader, and a drone already removed
+
+
+def test_truncation_rules():
+    params = _params(n=6)
+    cfg = rl_env.RLConfig(approach="vector2", episode_length=100)
+    pos = np.zeros((6, 3)) + [0, 0, 10]
+    pos[1:, 0] = -60.0  # members 60 behind the leader
+    s = dynamics.make_state(params, pos, np.tile([1.0, 0, 0], (6, 1)), np.ones(6, bool), 0.0, 0.0, 0)
+    assert bool(rl_env.truncation(s, jnp.int32(1), cfg))  # vector II: mean leader distance > 50
+    assert not bool(rl_env.truncation(s, jnp.int32(1), dataclasses.replace(cfg, approach="vector1")))
+    assert bool(rl_env.truncation(s, jnp.int32(100), dataclasses.replace(cfg, approach="vector1")))
+    few = s.replace(alive=jnp.array([True, True, False, False, False, False]))
+    assert bool(rl_env.truncation(few, jnp.int32(1), dataclasses.replace(cfg, approach="vector1")))  # 2 alive < 6/2
+
+
+def test_auto_reset_and_random_starts():
+    params = _params(obstacles=250, codes=(0,) * 3000)
+    cfg = rl_env.RLConfig(approach="vector2", episode_length=5, min_remaining=100)
+    state = rl_env.reset(params, jax.random.PRNGKey(0), cfg)
+    assert 0 <= int(state.swarm.t) <= 2900
+    start_t = int(state.start.t)
+    for _ in range(5):
+        state = rl_env.step(params, state, jnp.tile(jnp.array([1.0, 0, 0]), (4, 1)), cfg)
+    assert bool(state.done) and bool(state.truncated) and int(state.steps) == 0
+    assert int(state.swarm.t) == start_t  # the prepared start took over
+    np.testing.assert_array_equal(np.asarray(state.obs), np.asarray(state.start_obs))
+
+
+# -------------------------------------------------------------------- masking
+@pytest.fixture(scope="module")
+def rollout_batch():
+    cfg = tiny("vector2", iterations=1)
+    trainer = Trainer(cfg)
+    state = trainer.init()
+    env_state, data = jax.jit(trainer._unroll)(state.params, state.normalizer, state.env_state, jax.random.PRNGKey(1))
+    obs, raw, log_prob, reward, valid, term, trunc, done = data
+    sw = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  [T, E, ...] -> [E, T, ...]
+    batch = Batch(obs=sw(obs), raw_action=sw(raw), log_prob=sw(log_prob), reward=sw(reward), valid=sw(valid),
+                  termination=sw(term), truncation=sw(trunc), next_obs=env_state.obs)
+    return trainer, state, batch
+
+
+def test_transitions_after_removal_change_no_gradient(rollout_batch):
+    trainer, state, batch = rollout_batch
+    valid = np.asarray(batch.valid)
+    assert (~valid[:, :, 1:]).any() and valid.any()  # some members were removed or invalid
+    grad = jax.jit(jax.grad(lambda p, b: trainer._loss(p, state.normalizer, b, jax.random.PRNGKey(2))[0]))
+    g0 = grad(state.params, batch)
+    rng = np.random.default_rng(0)
+    inval = ~valid
+
+    def scramble(x, scale):
+        x = np.asarray(x).copy()
+        noise = rng.normal(scale=scale, size=x.shape).astype(x.dtype)
+        mask = inval.reshape(inval.shape + (1,) * (x.ndim - inval.ndim))
+        return jnp.asarray(np.where(mask, noise, x))
+
+    garbage = batch.replace(obs=scramble(batch.obs, 100.0), raw_action=scramble(batch.raw_action, 5.0),
+                            log_prob=scramble(batch.log_prob, 50.0), reward=scramble(batch.reward, 1e3))
+    g1 = grad(state.params, garbage)
+    for a, b in zip(jax.tree_util.tree_leaves(g0), jax.tree_util.tree_leaves(g1)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+    # and the observation statistics ignore them too
+    from brax.training.acme import running_statistics
+
+    n0 = running_statistics.update(state.normalizer, batch.obs, weights=batch.valid.astype(jnp.float32))
+    n1 = running_statistics.update(state.normalizer, garbage.obs, weights=batch.valid.astype(jnp.float32))
+    np.testing.assert_allclose(np.asarray(n0.mean), np.asarray(n1.mean), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(n0.std), np.asarray(n1.std), rtol=1e-6, atol=1e-6)
+
+
+def test_masked_gradient_differs_when_valid_data_changes(rollout_batch):
+    # the same check can fail: changing valid rows does change the gradient
+    trainer, state, batch = rollout_batch
+    grad = jax.jit(jax.grad(lambda p, b: trainer._loss(p, state.normalizer, b, jax.random.PRNGKey(2))[0]))
+    g0 = grad(state.params, batch)
+    g1 = grad(state.params, batch.replace(reward=batch.reward + 1.0 * batch.valid))
+    diff = max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree_util.tree_leaves(g0), jax.tree_util.tree_leaves(g1)))
+    assert diff > 1e-4
+
+
+# ----------------------------------------------------------------------- PPO
+def test_bad_configs_are_named():
+    with pytest.raises(ValueError, match=r"batch_size \* num_minibatches \(6 \* 1 = 6\) must be divisible by num_envs"):
+        PPOConfig(num_envs=4, batch_size=6, num_minibatches=1)
+    with pytest.raises(ValueError, match="unknown approach 'boids'"):
+        PPOConfig(approach="boids")
+    with pytest.raises(ValueError, match="unknown training set 'medium'"):
+        PPOConfig(training_set="medium")
+    with pytest.raises(ValueError, match="learning_rate"):
+        PPOConfig(learning_rate=-1.0)
+    with pytest.raises(ValueError, match="brax"):
+        Trainer(tiny("central"))
+
+
+def test_same_seed_same_parameters_and_other_seed_differs():
+    runs = []
+    for seed in (0, 0, 1):
+        trainer = Trainer(tiny("weights", seed=seed))
+        runs.append(trainer.train())
+    leaves_equal(runs[0].params, runs[1].params)
+    assert not np.array_equal(np.asarray(jax.tree_util.tree_leaves(runs[0].params)[0]),
+                              np.asarray(jax.tree_util.tree_leaves(runs[2].params)[0]))
+
+
+def test_mean_reward_rises_on_a_tiny_configuration():
+    # 16 envs, 60 iterations of ~37k member drone-steps: the decentralised weights
+    # policy learns to follow the leader more closely; measured +2.1 to +3.0 over seeds 0-3
+    cfg = PPOConfig(approach="weights", num_envs=16, batch_size=16, num_minibatches=4, unroll_length=20,
+                    episode_length=300, learning_rate=1e-3, policy_hidden_layer_sizes=(32, 32),
+                    value_hidden_layer_sizes=(32, 32), num_timesteps=37120 * 60, seed=0)
+    rewards = []
+    Trainer(cfg).train(progress=lambda row: rewards.append(row["mean_reward"]))
+    assert len(rewards) == 60
+    first, last = np.mean(rewards[:10]), np.mean(rewards[-10:])
+    assert last - first >= 1.0, (first, last)
+
+
+# --------------------------------------------------------------- checkpoints
+def test_checkpoint_round_trip_is_exact(tmp_path):
+    cfg = tiny("vector1")
+    trainer = Trainer(cfg)
+    state = trainer.train()
+    from jaxflock.learning.run import config_json
+
+    pol = policy_from_state(cfg, state)
+    checkpoint.save(str(tmp_path), 2, config_json(cfg), pol.normalizer, pol.policy_params,
+                    train_state=jax.device_get(state))
+    restored = checkpoint.restore_train_state(str(tmp_path), trainer.init())
+    leaves_equal(jax.device_get(state), restored)
+    loaded = checkpoint.load_policy(str(tmp_path))
+    obs = jax.random.normal(jax.random.PRNGKey(0), (30, approaches.get("vector1").obs_size))
+    np.testing.assert_array_equal(np.asarray(loaded.act(obs, None)), np.asarray(pol.act(obs, None)))
+
+
+def test_resume_equals_uninterrupted_training(tmp_path):
+    whole = tiny("vector2", iterations=4)
+    half = dataclasses.replace(whole, num_timesteps=whole.drone_steps_per_iteration * 2)
+    straight = Trainer(whole).train()
+    train(half, str(tmp_path), checkpoint_every=1, quiet=True)
+    train(whole, str(tmp_path), resume=True, checkpoint_every=1, quiet=True)
+    resumed = checkpoint.restore_train_state(str(tmp_path), Trainer(whole).init())
+    assert int(resumed.iteration) == 4
+    leaves_equal(jax.device_get(straight.params), resumed.params)
+    leaves_equal(jax.device_get(straight.env_state), resumed.env_state)
+    rows = open(tmp_path / "metrics.csv").read().strip().splitlines()
+    assert len(rows) == 1 + 4  # header + one row per iteration, across both runs
+    with pytest.raises(ValueError, match="different configuration"):
+        train(dataclasses.replace(whole, learning_rate=1e-2), str(tmp_path), resume=True, quiet=True)
+
+
+def test_trained_policy_runs_in_both_engines(tmp_path):
+    from jaxflock.parity.compare import replay
+
+    cfg = tiny("weights")
+    train(cfg, str(tmp_path), quiet=True)
+    policy = jaxflock.load_policy(str(tmp_path))
+    scene = Scene.reference(250, n_drones=30)
+    run = jaxflock.FlockEnv(scene, "test").rollout(policy, steps=100)
+    assert run.per_env()[0]["steps"] == 100
+    with jax.enable_x64(True):
+        report = replay(scene, "test", jaxflock.load_policy(str(tmp_path)), steps=60)
+    assert report.events_agree and report.max_position_error < 1e-9
+
+
+def test_wrong_checkpoint_errors(tmp_path):
+    cfg = tiny("vector2")
+    train(cfg, str(tmp_path), quiet=True)
+    with pytest.raises(ValueError, match="holds a 'vector2' policy, not 'vector1'"):
+        checkpoint.load_policy(str(tmp_path), approach="vector1")
+    cfg_dir = tmp_path / "checkpoints"
+    step = max(int(d) for d in os.listdir(cfg_dir) if d.isdigit())
+    target = cfg_dir / str(step) / "config" / "metadata"  # orbax's JsonSave file
+    data = json.loads(target.read_text())
+    data["obs_size"] = 12
+    target.write_text(json.dumps(data))
+    with pytest.raises(ValueError, match="observation size 12"):
+        checkpoint.load_policy(str(tmp_path))
+    with pytest.raises(ValueError, match="no checkpoints"):
+        checkpoint.load_policy(str(tmp_path / "nothing"))
+
+
+def test_train_and_simulate_cli(tmp_path, capsys):
+    out = tmp_path / "run"
+    code = cli.main(["train", "--approach", "yawpitch", "--set", "small", "--steps", "1e4", "--envs", "8",
+                     "--batch-size", "8", "--num-minibatches", "2", "--unroll-length", "10", "--episode-length",
+                     "200", "--hidden", "16,16", "--out", str(out), "--quiet"])
+    assert code == 0, capsys.readouterr().err
+    assert (out / "metrics.csv").exists() and (out / "learning_curve.png").exists()
+    assert (out / "checkpoints").is_dir()
+    code = cli.main(["simulate", "--policy", str(out), "--obstacles", "0", "--steps", "50", "--quiet",
+                     "--no-plots", "--out", str(tmp_path / "sim")])
+    assert code == 0
+    summary = json.loads((tmp_path / "sim" / "summary.json").read_text())
+    assert summary["approach"] == "yawpitch" and summary["steps"] == 50
+    assert cli.main(["simulate", "--policy", str(out), "--approach", "vector2", "--out", str(tmp_path)]) == 2
+    assert "holds a 'yawpitch' policy" in capsys.readouterr().err
+    assert cli.main(["train", "--approach", "vector2", "--set", "small", "--envs", "8", "--batch-size", "6",
+                     "--num-minibatches", "1", "--out", str(tmp_path / "bad")]) == 2
+    assert "must be divisible by num_envs" in capsys.readouterr().err
+    assert cli.main(["train", "--approach", "teleport", "--out", str(tmp_path / "bad")]) == 2
+    assert cli.main(["train", "--approach", "weights", "--set", "medium", "--out", str(tmp_path / "bad")]) == 2
+    assert "unknown training set 'medium'" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------- brax adapter
+def test_brax_adapter_runs_brax_ppo_train_unchanged(tmp_path):
+    import jaxflock.learning  # noqa: F401
+    from brax.training.agents.ppo import networks as ppo_networks
+    from brax.training.agents.ppo import train as brax_ppo
+
+    from jaxflock.learning.brax_env import CentralFlockEnv
+    from jaxflock.learning.policy import NetworkPolicy
+
+    env = CentralFlockEnv(build_slot_params(plan_slots("small", 3, 0)))
+    assert env.observation_size == approaches.get("central").obs_size and env.action_size == 5
+    make_policy, params, metrics = brax_ppo.train(
+        env, num_timesteps=2000, episode_length=100, num_envs=8, batch_size=8, num_minibatches=2, unroll_length=5,
+        num_updates_per_batch=1, num_evals=2, num_eval_envs=2, seed=0, normalize_observations=True,
+        network_factory=functools.partial(ppo_networks.make_ppo_networks, policy_hidden_layer_sizes=(16, 16),
+                                          value_hidden_layer_sizes=(16, 16)))
+    assert "eval/episode_reward" in metrics and np.isfinite(float(metrics["eval/episode_reward"]))
+    policy = NetworkPolicy(params[0], params[1], approach="central", policy_hidden=(16, 16), value_hidden=(16, 16))
+    run = jaxflock.FlockEnv(Scene.reference(0), "test").rollout(policy, steps=40)
+    assert run.per_env()[0]["steps"] == 40
+    w = np.asarray(policy.act(jnp.zeros((1, env.observation_size)), None))
+    assert w.shape == (1, 5) and w.min() >= 1e-4 and w.max() <= 1.0
