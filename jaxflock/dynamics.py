@@ -10,7 +10,8 @@ remove drones (kind: drone-drone over obstacle over floor); (4) the principle
 vectors of the new snapshot are computed and cached in the state, sharing the
 distances of step (3).
 
-A finished episode (``done``) is frozen: stepping it returns it unchanged.
+A finished episode (``done``) is frozen: stepping it changes nothing (its
+principle vectors are recomputed from the unchanged snapshot).
 """
 
 from __future__ import annotations
@@ -189,18 +190,25 @@ def step(params: EnvParams, state: SwarmState, member_dirs: jax.Array) -> tuple[
       The state at t + 1 and the removal kinds [N] int8 of this step.
     """
     n = state.pos.shape[0]
+    # A finished episode stays as it is: nobody moves, the leader does not
+    # turn and the clock stops. Masking does this at the cost of a few
+    # selects; a select over the whole state would double the step's cost.
+    active = ~state.done
+    moving = state.alive & active
     code = params.codes[jnp.clip(state.t, 0, params.codes.shape[0] - 1)]
-    yaw, pitch = leader_turn(state.yaw, state.pitch, code, params.turn_rate)
+    turned_yaw, turned_pitch = leader_turn(state.yaw, state.pitch, code, params.turn_rate)
+    yaw = jnp.where(active, turned_yaw, state.yaw)
+    pitch = jnp.where(active, turned_pitch, state.pitch)
     is_leader = (jnp.arange(n) == 0)[:, None]
     new_dir = jnp.where(is_leader, heading(yaw, pitch)[None, :], member_dirs.astype(state.dir.dtype))
-    new_dir = jnp.where(state.alive[:, None], new_dir, state.dir)
-    pos = jnp.where(state.alive[:, None], state.pos + params.speed * new_dir, state.pos)
+    new_dir = jnp.where(moving[:, None], new_dir, state.dir)
+    pos = jnp.where(moving[:, None], state.pos + params.speed * new_dir, state.pos)
 
     sur = sense(pos, params.grid, params.centres, params.radii)
-    kind = collisions(params, sur, pos, state.alive)
+    kind = collisions(params, sur, pos, moving)
     hit = kind != NONE
     alive = state.alive & ~hit
-    t = state.t + 1
+    t = state.t + active.astype(state.t.dtype)
     new = SwarmState(
         pos=pos,
         dir=new_dir,
@@ -208,13 +216,12 @@ def step(params: EnvParams, state: SwarmState, member_dirs: jax.Array) -> tuple[
         yaw=yaw,
         pitch=pitch,
         t=t,
-        done=hit[0] | (t >= params.path_len),
+        done=state.done | hit[0] | (t >= params.path_len),
         removed_at=jnp.where(hit, state.t, state.removed_at),
         removal_kind=jnp.where(hit, kind, state.removal_kind),
         principles=principle_vectors(sur, pos, params.speed * new_dir, alive, params.perception_radius),
     )
-    frozen = jax.tree_util.tree_map(lambda old, upd: jnp.where(state.done, old, upd), state, new)
-    return frozen, jnp.where(state.done, NONE, kind).astype(jnp.int8)
+    return new, kind
 
 
 def leader_distance(state: SwarmState) -> tuple[jax.Array, jax.Array]:

@@ -28,7 +28,7 @@ from .policies import member_directions
 from .scene import Scene
 
 #: Default broadphase cell edge (world units); see benchmarks/NOTES.md.
-DEFAULT_CELL_SIZE = 10.0
+DEFAULT_CELL_SIZE = 7.5
 
 
 def float_dtype():
@@ -315,11 +315,13 @@ class FlockEnv:
             def body(carry, i):
                 s, k = carry
                 k, sub = jax.random.split(k)
-                new, kinds = one_step(params, s, policy, self._keys(sub))
                 run = i < n_valid
-                new = jax.tree_util.tree_map(lambda a, b: jnp.where(run, a, b), new, s)
-                metrics = metrics_fn(s, new, kinds)
-                metrics = metrics.replace(active=metrics.active & run)
+                # a step past n_valid runs on a state marked done, which the step leaves as it is
+                # (cheaper than selecting between two whole states)
+                held = s.replace(done=s.done | ~run)
+                new, kinds = one_step(params, held, policy, self._keys(sub))
+                new = new.replace(done=jnp.where(run, new.done, s.done))
+                metrics = metrics_fn(held, new, kinds)
                 if record:
                     metrics = (metrics, (new.pos, new.alive))
                 return (new, k), metrics
