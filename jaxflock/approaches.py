@@ -21,7 +21,7 @@ import jax.numpy as jnp
 
 from . import neighbours
 from .dynamics import EnvParams, SwarmState, heading
-from .perception import safe_norm, sense, unit_or
+from .perception import pair_mask, safe_norm, sense, unit_or
 from .principles import ALIGNMENT, AVOIDANCE, COHESION, LEADER, SEPARATION
 
 WEIGHT_LOW, WEIGHT_HIGH = 1e-4, 1.0
@@ -175,7 +175,7 @@ def nearest_features(params: EnvParams, state: SwarmState):
     Returns:
       drones [N, 10, 4] and obstacles [N, 5, 4].
     """
-    sur = sense(state.pos, params.grid, params.centres, params.radii)
+    sur = sense(state.pos, params.grid, params.centres, params.radii, state.neighbours)
     r = params.perception_radius
 
     def pack(d2, offsets, mask, k):
@@ -187,7 +187,7 @@ def nearest_features(params: EnvParams, state: SwarmState):
         feat = jnp.concatenate([dist[..., None], unit], axis=-1)
         return jnp.where(valid[..., None], feat, 0.0)
 
-    nb_mask = neighbours.within(sur.d2, neighbours.others_alive(state.alive), r)
+    nb_mask = neighbours.within(sur.d2, pair_mask(sur, state.alive), r)
     drones = pack(sur.d2, sur.diff, nb_mask, N_NEIGHBOURS)
     ob_mask = sur.obst_valid & (sur.obst_d2 < r * r) & (sur.obst_d2 > 0)
     obstacles = pack(sur.obst_d2, -sur.obst_rel, ob_mask, N_OBSTACLES)

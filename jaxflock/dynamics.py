@@ -22,7 +22,8 @@ from flax import struct
 
 from . import neighbours
 from .broadphase import ObstacleGrid
-from .perception import Surroundings, sense
+from .neighbours import ListSpec, NeighbourList
+from .perception import Surroundings, pair_mask, sense
 from .principles import principle_vectors
 
 #: Removal kinds, as recorded in ``SwarmState.removal_kind``.
@@ -47,6 +48,8 @@ class EnvParams:
       path_yaw, path_pitch: [T + 1] leader angles along the path.
       speed, turn_rate, perception_radius, drone_radius: scalars (SPEC 1).
       n_obstacles: int32, the real obstacle count (padding excluded).
+      list_spec: static; None for all-pairs neighbours, else the sizes of
+        the neighbour list (large swarms).
     """
 
     starts: jax.Array
@@ -63,6 +66,7 @@ class EnvParams:
     perception_radius: jax.Array
     drone_radius: jax.Array
     n_obstacles: jax.Array
+    list_spec: ListSpec | None = struct.field(pytree_node=False, default=None)
 
     @property
     def n_drones(self) -> int:
@@ -83,6 +87,7 @@ class SwarmState:
       removed_at: [N] int32, step index t at which the drone was removed, -1 if alive.
       removal_kind: [N] int8, NONE / FLOOR / OBSTACLE / DRONE.
       principles: [N, 5, 3] principle vectors at this snapshot (cached).
+      neighbours: the neighbour list (large swarms), or None (all pairs).
     """
 
     pos: jax.Array
@@ -95,6 +100,7 @@ class SwarmState:
     removed_at: jax.Array
     removal_kind: jax.Array
     principles: jax.Array
+    neighbours: NeighbourList | None = None
 
     def velocity(self, params: EnvParams) -> jax.Array:
         """[N, 3] velocities ``speed * dir``."""
@@ -129,8 +135,9 @@ def make_state(params: EnvParams, pos, dir, alive, yaw, pitch, t, removed_at=Non
         removed_at = jnp.where(alive, -1, 0).astype(jnp.int32)
     if removal_kind is None:
         removal_kind = jnp.zeros(n, jnp.int8)
-    sur = sense(pos, params.grid, params.centres, params.radii)
     t = jnp.asarray(t, jnp.int32)
+    nl = None if params.list_spec is None else neighbours.build_list(pos, alive, params.list_spec, t)
+    sur = sense(pos, params.grid, params.centres, params.radii, nl)
     return SwarmState(
         pos=pos,
         dir=dir,
@@ -142,6 +149,7 @@ def make_state(params: EnvParams, pos, dir, alive, yaw, pitch, t, removed_at=Non
         removed_at=jnp.asarray(removed_at, jnp.int32),
         removal_kind=jnp.asarray(removal_kind, jnp.int8),
         principles=principle_vectors(sur, pos, params.speed * dir, alive, params.perception_radius),
+        neighbours=nl,
     )
 
 
@@ -173,7 +181,7 @@ def collisions(params: EnvParams, sur: Surroundings, pos: jax.Array, alive: jax.
     floor = pos[:, 2] < rd
     reach = sur.obst_radius + rd
     obstacle = jnp.any(sur.obst_valid & (sur.obst_d2 < reach * reach), axis=1)
-    drone = jnp.any(neighbours.within(sur.d2, neighbours.others_alive(alive), 2 * rd), axis=1)
+    drone = jnp.any(neighbours.within(sur.d2, pair_mask(sur, alive), 2 * rd), axis=1)
     kind = jnp.where(drone, DRONE, jnp.where(obstacle, OBSTACLE, jnp.where(floor, FLOOR, NONE)))
     return jnp.where(alive, kind, NONE).astype(jnp.int8)
 
@@ -204,11 +212,14 @@ def step(params: EnvParams, state: SwarmState, member_dirs: jax.Array) -> tuple[
     new_dir = jnp.where(moving[:, None], new_dir, state.dir)
     pos = jnp.where(moving[:, None], state.pos + params.speed * new_dir, state.pos)
 
-    sur = sense(pos, params.grid, params.centres, params.radii)
+    t = state.t + active.astype(state.t.dtype)
+    nl = state.neighbours
+    if params.list_spec is not None:
+        nl = neighbours.refresh_list(nl, pos, moving, params.list_spec, t)
+    sur = sense(pos, params.grid, params.centres, params.radii, nl)
     kind = collisions(params, sur, pos, moving)
     hit = kind != NONE
     alive = state.alive & ~hit
-    t = state.t + active.astype(state.t.dtype)
     new = SwarmState(
         pos=pos,
         dir=new_dir,
@@ -220,6 +231,7 @@ def step(params: EnvParams, state: SwarmState, member_dirs: jax.Array) -> tuple[
         removed_at=jnp.where(hit, state.t, state.removed_at),
         removal_kind=jnp.where(hit, kind, state.removal_kind),
         principles=principle_vectors(sur, pos, params.speed * new_dir, alive, params.perception_radius),
+        neighbours=nl,
     )
     return new, kind
 

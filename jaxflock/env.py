@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from . import broadphase, dynamics
+from . import broadphase, dynamics, neighbours
 from .dynamics import EnvParams, SwarmState
 from .paths import LeaderPath
 from .policies import member_directions
@@ -50,11 +50,36 @@ def _grid_spec(scenes: Sequence[Scene], cell_size: float) -> broadphase.GridSpec
     return broadphase.GridSpec.covering(lo, hi, reach, cell_size)
 
 
+class NeighbourOverflowError(RuntimeError):
+    """A neighbour list or cell held more drones than its capacity."""
+
+
+def size_neighbour_list(scenes: Sequence[Scene], paths: Sequence[LeaderPath]) -> neighbours.ListSpec:
+    """List sizes that fit the start layouts (measured on the host, with 25% headroom)."""
+    from scipy.spatial import cKDTree
+
+    world = scenes[0].world
+    spec = neighbours.ListSpec.for_swarm(scenes[0].n_drones, world.perception_radius, world.speed,
+                                         capacity=8, budget=8)
+    offsets = np.array([[a, b, c] for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)])
+    most, most_candidates = 1, 1
+    for scene, path in zip(scenes, paths):
+        pos = scene.starts + (path.start - scene.starts[0])
+        counts = np.array([len(c) - 1 for c in cKDTree(pos).query_ball_point(pos, spec.cutoff)])
+        cells = np.floor(pos / spec.cutoff).astype(np.int64)
+        per_bucket = np.bincount(spec.bucket_of(cells), minlength=int(np.prod(spec.hash_dims)))
+        candidates = per_bucket[spec.bucket_of(cells[:, None, :] + offsets[None])].sum(axis=1)
+        most = max(most, int(counts.max()))
+        most_candidates = max(most_candidates, int(candidates.max()))
+    return spec.resized(most, most_candidates)
+
+
 def build_params(
     scenes: Scene | Sequence[Scene],
     paths: LeaderPath | Sequence[LeaderPath],
     cell_size: float = DEFAULT_CELL_SIZE,
     capacity: int | None = None,
+    neighbour_list: bool | None = None,
 ) -> EnvParams:
     """Device parameters for one scene, or stacked [E, ...] for a list.
 
@@ -62,6 +87,10 @@ def build_params(
     obstacle count, grid capacity and path length (padding never enters a
     computation: padded obstacles are listed in no cell, padded codes lie
     past ``path_len``).
+
+    Args:
+      neighbour_list: use neighbour lists instead of all pairs; default:
+        above :data:`jaxflock.neighbours.LIST_ABOVE` drones.
     """
     single = isinstance(scenes, Scene)
     scene_list = [scenes] if single else list(scenes)
@@ -86,7 +115,11 @@ def build_params(
     m_max = max(s.n_obstacles for s in scene_list)
     t_max = max(len(p) for p in path_list)
     dtype = float_dtype()
-    items = [_one_params(s, p, spec, l, k, m_max, t_max, dtype) for s, p, l in zip(scene_list, path_list, lists)]
+    n = scene_list[0].n_drones
+    use_list = n > neighbours.LIST_ABOVE if neighbour_list is None else bool(neighbour_list)
+    list_spec = size_neighbour_list(scene_list, path_list) if use_list else None
+    items = [_one_params(s, p, spec, l, k, m_max, t_max, dtype).replace(list_spec=list_spec)
+             for s, p, l in zip(scene_list, path_list, lists)]
     if single:
         return items[0]
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *items)
@@ -226,6 +259,9 @@ class FlockEnv:
       cell_size: broadphase cell edge (world units).
       num_envs: with one scene, run this many copies of it that share its
         parameters (no per-environment copy of the obstacle grid).
+      neighbour_list: neighbour lists instead of all pairs (default: above
+        ``jaxflock.neighbours.LIST_ABOVE`` drones). Their capacity is sized
+        on the start layout; ``rollout`` grows it when a swarm crowds.
 
     Example::
 
@@ -237,7 +273,8 @@ class FlockEnv:
         run.per_env()[0]["alive_end"]
     """
 
-    def __init__(self, scene, path="test", cell_size: float = DEFAULT_CELL_SIZE, num_envs: int | None = None):
+    def __init__(self, scene, path="test", cell_size: float = DEFAULT_CELL_SIZE, num_envs: int | None = None,
+                 neighbour_list: bool | None = None):
         if isinstance(scene, Scene):
             self.scenes = [scene]
             per_env_params = False
@@ -253,7 +290,8 @@ class FlockEnv:
         else:
             self.paths = [LeaderPath.load(path)]
         self.params = build_params(self.scenes if per_env_params else scene,
-                                   self.paths[0] if len(self.paths) == 1 else self.paths, cell_size)
+                                   self.paths[0] if len(self.paths) == 1 else self.paths, cell_size,
+                                   neighbour_list=neighbour_list)
         self.num_envs = len(self.scenes) if per_env_params else num_envs
         #: 0 when every environment has its own params, None when they share one scene
         self.params_axis = 0 if per_env_params else None
@@ -331,6 +369,38 @@ class FlockEnv:
 
         return jax.jit(chunk)
 
+    # -------------------------------------------------------- neighbour lists
+    def neighbour_overflow(self, state: SwarmState) -> bool:
+        """Whether a neighbour list or cell of ``state`` overflowed (host check)."""
+        return state.neighbours is not None and bool(np.any(np.asarray(state.neighbours.overflow)))
+
+    def check(self, state: SwarmState) -> None:
+        """Raise :class:`NeighbourOverflowError` if ``state``'s neighbour list
+        overflowed (``rollout`` does this itself and resizes)."""
+        if self.neighbour_overflow(state):
+            nl = state.neighbours
+            raise NeighbourOverflowError(
+                f"a drone had {int(np.max(np.asarray(nl.max_count)))} neighbours (capacity "
+                f"{self.params.list_spec.capacity}) or {int(np.max(np.asarray(nl.max_candidates)))} candidates "
+                f"(budget {self.params.list_spec.budget}); use rollout(), which resizes")
+
+    def _grow_neighbour_list(self, state: SwarmState):
+        nl = state.neighbours
+        old = self.params.list_spec
+        new = old.resized(int(np.max(np.asarray(nl.max_count))), int(np.max(np.asarray(nl.max_candidates))))
+        sys.stderr.write(f"jaxflock: neighbour list capacity {old.capacity} (candidates {old.budget}) too small, "
+                         f"resized to {new.capacity} ({new.budget}) and reran the chunk\n")
+        self.params = self.params.replace(list_spec=new)
+        self._compiled.clear()
+
+    def refresh_neighbours(self, state: SwarmState) -> SwarmState:
+        """``state`` with its neighbour list rebuilt under the current sizes."""
+        if self.params.list_spec is None:
+            return state
+        fn = lambda p, s: dynamics.make_state(p, s.pos, s.dir, s.alive, s.yaw, s.pitch, s.t,  # noqa: E731
+                                              s.removed_at, s.removal_kind).replace(done=s.done)
+        return jax.jit(self._vmap(fn, 1))(self.params, state)
+
     def compile_chunk(self, policy, length: int, state: SwarmState, key: jax.Array, record: bool = False):
         """A compiled ``run(state, key, n_valid) -> (state, key, StepMetrics)``
         doing ``length`` steps under one ``lax.scan`` (the first ``n_valid``
@@ -381,9 +451,16 @@ class FlockEnv:
         done_steps, elapsed = 0, 0.0
         while done_steps < total:
             t0 = time.perf_counter()
+            before, key_before = state, key
             state, key, metrics = run_chunk(state, key, min(chunk, total - done_steps))
             jax.block_until_ready((state, metrics))
             dt = time.perf_counter() - t0
+            if self.neighbour_overflow(state):
+                # never silently truncated: grow the list and redo this chunk from its start
+                self._grow_neighbour_list(state)
+                state, key = self.refresh_neighbours(before), key_before
+                run_chunk = self.compile_chunk(policy, chunk, state, key, record_positions)
+                continue
             if record_positions:
                 metrics, (pos, alive_mask) = metrics
                 tracks.append((np.asarray(pos), np.asarray(alive_mask)))

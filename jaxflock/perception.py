@@ -20,12 +20,14 @@ class Surroundings:
     """Geometry of one swarm at one snapshot.
 
     Attributes:
-      diff: [N, N, 3] ``p_j - p_i``.
-      d2: [N, N] squared drone-drone distances.
+      diff: [N, J, 3] ``p_j - p_i`` for J partners (J = N: all drones).
+      d2: [N, J] squared drone-drone distances.
       obst_rel: [N, K, 3] ``p_i - c_k`` for the K candidate obstacles.
       obst_d2: [N, K] squared centre distances.
       obst_radius: [N, K] candidate radii.
       obst_valid: [N, K] False on the grid's empty slots.
+      partner: None when J = N (column j is drone j), else [N, J] drone
+        indices of a neighbour list (N = empty slot).
     """
 
     diff: jax.Array
@@ -34,9 +36,25 @@ class Surroundings:
     obst_d2: jax.Array
     obst_radius: jax.Array
     obst_valid: jax.Array
+    partner: jax.Array | None = None
 
 
-def sense(pos: jax.Array, grid: broadphase.ObstacleGrid, centres: jax.Array, radii: jax.Array) -> Surroundings:
+def pair_mask(sur: Surroundings, alive: jax.Array) -> jax.Array:
+    """[N, J] pairs of two different alive drones."""
+    if sur.partner is None:
+        return neighbours.others_alive(alive)
+    return neighbours.list_pair_mask(sur.partner, alive)
+
+
+def partner_values(sur: Surroundings, values: jax.Array) -> jax.Array:
+    """Per-drone ``values`` [N, ...] seen from each pair: [N, J, ...] (or broadcastable)."""
+    if sur.partner is None:
+        return values[None]
+    return values[jnp.clip(sur.partner, 0, values.shape[0] - 1)]
+
+
+def sense(pos: jax.Array, grid: broadphase.ObstacleGrid, centres: jax.Array, radii: jax.Array,
+          neighbour_list: neighbours.NeighbourList | None = None) -> Surroundings:
     """Surroundings of every drone.
 
     Args:
@@ -44,8 +62,14 @@ def sense(pos: jax.Array, grid: broadphase.ObstacleGrid, centres: jax.Array, rad
       grid: the field's obstacle grid.
       centres: [M + 1, 3] obstacle centres, the last row the padding obstacle.
       radii: [M + 1] obstacle radii.
+      neighbour_list: partners to look at (large swarms); None: all drones.
     """
-    diff, d2 = neighbours.pairwise(pos)
+    if neighbour_list is None:
+        diff, d2 = neighbours.pairwise(pos)
+        partner = None
+    else:
+        diff, d2 = neighbours.list_pairs(pos, neighbour_list)
+        partner = neighbour_list.partner
     cand = broadphase.candidates(grid, pos)  # [N, K]
     rel = pos[:, None, :] - centres[cand]
     return Surroundings(
@@ -55,6 +79,7 @@ def sense(pos: jax.Array, grid: broadphase.ObstacleGrid, centres: jax.Array, rad
         obst_d2=jnp.sum(rel * rel, axis=-1),
         obst_radius=radii[cand],
         obst_valid=cand < centres.shape[0] - 1,
+        partner=partner,
     )
 
 

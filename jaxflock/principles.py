@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 
 from . import neighbours
-from .perception import Surroundings, safe_norm, unit_or
+from .perception import Surroundings, pair_mask, partner_values, safe_norm, unit_or
 
 ALIGNMENT, COHESION, SEPARATION, LEADER, AVOIDANCE = range(5)
 NAMES = ("alignment", "cohesion", "separation", "leader_following", "obstacle_avoidance")
@@ -21,13 +21,13 @@ def neighbour_sums(sur: Surroundings, vel: jax.Array, alive: jax.Array, radius):
     Returns:
       count [N], sum_diff [N, 3] (sum of ``p_j - p_i``), sum_vel [N, 3].
     """
-    mask = neighbours.within(sur.d2, neighbours.others_alive(alive), radius)
+    mask = neighbours.within(sur.d2, pair_mask(sur, alive), radius)
     maskf = mask.astype(vel.dtype)
     count = jnp.sum(maskf, axis=1)
     # elementwise products and sums, not dots: XLA then fuses them and sums in
     # the same order batched or not, so a vmapped step equals a single one bit for bit
     sum_diff = jnp.sum(maskf[:, :, None] * sur.diff, axis=1)
-    return count, sum_diff, jnp.sum(maskf[:, :, None] * vel[None, :, :], axis=1)
+    return count, sum_diff, jnp.sum(maskf[:, :, None] * partner_values(sur, vel), axis=1)
 
 
 def avoidance(sur: Surroundings, radius) -> jax.Array:

@@ -155,11 +155,24 @@ class Scene:
         world = world or WorldConfig()
         saved = np.random.get_state()
         try:
-            starts = _reference_starts(n_drones)
+            starts = _reference_starts(n_drones, world.start_box)
             centres, radii = _reference_obstacles(obstacles)
         finally:
             np.random.set_state(saved)
         return cls(starts, centres, radii, world, name=f"reference-{obstacles}")
+
+    @classmethod
+    def large_swarm(cls, n_drones: int, obstacles: int = 750, world: WorldConfig | None = None) -> "Scene":
+        """The reference layout for any swarm size, with the start box widened
+        in x and y so the drones start as densely packed as the paper's 30
+        (one drone per 66.7 cubic units)."""
+        world = world or WorldConfig()
+        scale = math.sqrt(n_drones / 30.0)
+        (x0, x1), (y0, y1), z = world.start_box
+        cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+        box = ((cx + (x0 - cx) * scale, cx + (x1 - cx) * scale), (cy + (y0 - cy) * scale, cy + (y1 - cy) * scale), z)
+        scene = cls.reference(obstacles, n_drones=n_drones, world=dataclasses.replace(world, start_box=box))
+        return dataclasses.replace(scene, name=f"large-{n_drones}-{obstacles}")
 
     @classmethod
     def random(
@@ -227,13 +240,12 @@ class Scene:
         return dataclasses.replace(self, centres=self.centres[keep], radii=self.radii[keep])
 
 
-def _reference_starts(n_drones: int) -> np.ndarray:
+def _reference_starts(n_drones: int, box: Box) -> np.ndarray:
     np.random.seed(42)
     out = np.empty((n_drones, 3))
     for i in range(n_drones):  # x, y, z in that order for each drone, as the paper drew them
-        out[i, 0] = np.random.uniform(-10, 10)
-        out[i, 1] = np.random.uniform(-10, 10)
-        out[i, 2] = np.random.uniform(5, 10)
+        for k in range(3):
+            out[i, k] = np.random.uniform(*box[k])
     return out
 
 

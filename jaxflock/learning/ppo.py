@@ -445,6 +445,14 @@ class Trainer:
         for _ in range(start_it, total):
             t0 = time.perf_counter()
             state, metrics = run(state)
+            nl = state.env_state.swarm.neighbours
+            if nl is not None and bool(np.any(np.asarray(nl.overflow))):
+                from ..env import NeighbourOverflowError
+
+                raise NeighbourOverflowError(
+                    f"a training swarm outgrew its neighbour list (a drone had {int(np.max(np.asarray(nl.max_count)))} "
+                    f"neighbours, capacity {self.env_params.list_spec.capacity}); use fewer drones or build the "
+                    "environment parameters with a larger list_spec")
             metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
             dt = time.perf_counter() - t0
             done_its += 1
