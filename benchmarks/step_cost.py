@@ -1,18 +1,22 @@
-"""Per-drone update cost of the jitted boids step, against envs and obstacles,
-and of the PyBullet reference environment's step, as ratios from the same run.
+"""Per-drone update cost: boids against envs, obstacles and swarm size; every
+learned approach with policy inference; the PyBullet reference; peak memory.
 
-Each configuration runs ``steps`` steps of 30-drone swarms under one jitted
-``lax.scan`` (compiled ahead of timing), timed with ``block_until_ready``,
-``--repeats`` times; the median is reported. Swarms start at the middle of
-the test path, inside the obstacle field. The cost of a step does not depend
-on how many drones are alive (fixed shapes), so ``ns_per_drone_update`` is
-median time / (steps * envs * drones). The PyBullet step loops over alive
-drones, so its cost is per alive drone update.
+Method: every configuration is one jitted ``lax.scan`` over ``steps_per_call``
+steps, compiled ahead of timing, called ``repeats`` times with
+``block_until_ready``; the median is reported. Configurations whose ratio
+matters are timed round-robin (A B C A B C ...) so machine drift hits them
+alike. Swarms start in the middle of the test path (step 3000), inside the
+obstacle field; large swarms start as densely as the paper's 30
+(``Scene.large_swarm``). A step's cost does not depend on how many drones are
+alive (fixed shapes), so ``ns_per_drone_update`` = time / (steps * envs *
+drones). The PyBullet step loops over alive drones: its cost is per alive
+drone update.
 
-    python benchmarks/step_cost.py            # quick: envs 1, 64, 256
-    python benchmarks/step_cost.py --full     # envs 1, 64, 256, 1024
+    python benchmarks/step_cost.py            # quick
+    python benchmarks/step_cost.py --full     # the README table (about 10 minutes)
+    python benchmarks/step_cost.py --smoke    # seconds; checks the script runs
 
-Writes benchmarks/results/step_cost.json.
+Writes benchmarks/results/step_cost.json (and step_cost.png).
 """
 
 from __future__ import annotations
@@ -21,25 +25,46 @@ import argparse
 import json
 import os
 import statistics
+import subprocess
 import sys
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+TARGET_UPDATES = 300_000  # drone updates per timed call
 
 
-def make_runner(scene, envs: int, target_updates: int = 300_000, start_step: int = 3000):
-    """A compiled boids rollout of ``steps`` steps for ``envs`` copies of ``scene``."""
+def network_policy(approach: str, hidden=(64, 64)):
+    """A freshly initialised 2x64 policy: inference costs what a trained one does."""
+    import jax
+
+    import jaxflock.learning  # noqa: F401  (first: it keeps brax's import chatter quiet)
+    from brax.training.acme import running_statistics, specs
+    from jaxflock import approaches
+    from jaxflock.learning.policy import NetworkPolicy
+    from jaxflock.learning.ppo import make_networks
+
+    nets = make_networks(approach, tuple(hidden), tuple(hidden))
+    spec = approaches.get(approach)
+    return NetworkPolicy(running_statistics.init_state(specs.Array((spec.obs_size,), jax.numpy.float32)),
+                         nets.policy_network.init(jax.random.PRNGKey(0)), approach=approach,
+                         policy_hidden=tuple(hidden), value_hidden=tuple(hidden))
+
+
+def make_runner(scene, envs: int, policy=None, approach: str = "boids", start_step: int = 3000,
+                neighbour_list=None, steps: int | None = None):
+    """(time one call, info) for a compiled rollout of ``envs`` copies of ``scene``."""
     import jax
 
     import jaxflock
 
-    env = jaxflock.FlockEnv(scene, "test", num_envs=envs if envs > 1 else None)
+    env = jaxflock.FlockEnv(scene, "test", num_envs=envs if envs > 1 else None, neighbour_list=neighbour_list)
     n = scene.n_drones
-    steps = int(min(2000, max(10, target_updates // (envs * n))))
-    state0 = env.reset(start_step=start_step)
+    steps = steps or int(min(2000, max(10, TARGET_UPDATES // (envs * n))))
+    state0 = env.refresh_neighbours(env.reset(start_step=start_step))
     key = jax.random.PRNGKey(0)
+    policy = policy or jaxflock.BoidsPolicy.option(4)
     t0 = time.perf_counter()
-    run = env.compile_chunk(jaxflock.BoidsPolicy.option(4), steps, state0, key)
+    run = env.compile_chunk(policy, steps, state0, key)
     compile_s = time.perf_counter() - t0
     jax.block_until_ready(run(state0, key))  # warm-up, not timed
 
@@ -48,28 +73,28 @@ def make_runner(scene, envs: int, target_updates: int = 300_000, start_step: int
         jax.block_until_ready(run(state0, key))
         return time.perf_counter() - t0
 
-    info = {"approach": "boids", "envs": envs, "drones": n, "obstacles": scene.n_obstacles,
+    spec = env.params.list_spec
+    info = {"approach": approach, "envs": envs, "drones": n, "obstacles": scene.n_obstacles,
+            "neighbours": "all pairs" if spec is None else f"list (capacity {spec.capacity})",
             "steps_per_call": steps, "compile_s": compile_s, "grid_capacity": env.params.grid.capacity}
     return once, info
 
 
 def time_interleaved(runners: list, repeats: int) -> list[dict]:
-    """Time several runners round-robin (A B C A B C ...), so machine drift
-    hits all alike; median per runner."""
+    """Round-robin timing; median per runner."""
     times = [[] for _ in runners]
     for _ in range(repeats):
         for k, (once, _) in enumerate(runners):
             times[k].append(once())
     rows = []
-    for (once, info), ts in zip(runners, times):
+    for (_, info), ts in zip(runners, times):
         med = statistics.median(ts)
         rows.append(dict(info, repeats=repeats, median_s=med, min_s=min(ts), max_s=max(ts),
                          ns_per_drone_update=1e9 * med / (info["steps_per_call"] * info["envs"] * info["drones"])))
     return rows
 
 
-def time_pybullet(scene, steps: int, repeats: int, start_step: int = 3000):
-    """Per-drone cost of the PyBullet reference step (ns per alive drone update)."""
+def time_pybullet(scene, steps: int, repeats: int, start_step: int = 3000) -> dict:
     import jaxflock
     from jaxflock.parity import BulletFlockEnv
 
@@ -91,23 +116,91 @@ def time_pybullet(scene, steps: int, repeats: int, start_step: int = 3000):
             per_update.append(1e9 * seconds / updates)
     finally:
         bullet.close()
-    return {
-        "approach": "boids",
-        "engine": "pybullet",
-        "envs": 1,
-        "drones": scene.n_drones,
-        "obstacles": scene.n_obstacles,
-        "steps_per_repeat": steps,
-        "repeats": repeats,
-        "ns_per_drone_update": statistics.median(per_update),
-        "min_ns": min(per_update),
-        "max_ns": max(per_update),
-    }
+    return {"approach": "boids", "engine": "pybullet", "envs": 1, "drones": scene.n_drones,
+            "obstacles": scene.n_obstacles, "steps_per_repeat": steps, "repeats": repeats,
+            "ns_per_drone_update": statistics.median(per_update), "min_ns": min(per_update),
+            "max_ns": max(per_update)}
+
+
+MEMORY_SCRIPT = """
+import json, resource, sys, time
+import jax, jaxflock
+from jaxflock.runtime import enable_compilation_cache
+enable_compilation_cache()
+scene = jaxflock.Scene.reference(1500)
+envs = int(sys.argv[1])
+# one parameter set per environment (as with per-environment random fields), the stricter case
+env = jaxflock.FlockEnv([scene] * envs, "test")
+state = env.reset(start_step=3000)
+key = jax.random.PRNGKey(0)
+run = env.compile_chunk(jaxflock.BoidsPolicy.option(4), 10, state, key)
+compiled = env._compiled[[k for k in env._compiled if isinstance(k, tuple) and k[0] == "compiled"][0]]
+mem = compiled.memory_analysis()
+jax.block_until_ready(run(state, key))
+leaves = jax.tree_util.tree_leaves((env.params, state))
+print(json.dumps({"envs": envs, "drones": 30, "obstacles": 1500,
+    "params_and_state_bytes": int(sum(x.nbytes for x in leaves)),
+    "xla_argument_bytes": int(mem.argument_size_in_bytes), "xla_temp_bytes": int(mem.temp_size_in_bytes),
+    "xla_output_bytes": int(mem.output_size_in_bytes),
+    "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}))
+"""
+
+
+def measure_memory(envs: int = 1024) -> dict:
+    env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3")
+    proc = subprocess.run([sys.executable, "-c", MEMORY_SCRIPT, str(envs)], capture_output=True, text=True, env=env,
+                          timeout=1800)
+    if proc.returncode:
+        raise RuntimeError(proc.stderr[-2000:])
+    row = json.loads(proc.stdout.strip().splitlines()[-1])
+    row["fits_2_gib"] = row["peak_rss_bytes"] < 2 * 1024 ** 3
+    return row
+
+
+def plot(result: dict, path: str):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    rows = result["envs_obstacles"]
+    for m in sorted({r["obstacles"] for r in rows}):
+        sel = sorted((r for r in rows if r["obstacles"] == m), key=lambda r: r["envs"])
+        a.plot([r["envs"] for r in sel], [r["ns_per_drone_update"] for r in sel], marker="o", label=f"{m} obstacles")
+    for r in result["approaches"]:
+        if r["approach"] != "boids":
+            a.scatter([r["envs"]], [r["ns_per_drone_update"]], marker="x")
+            a.annotate(r["approach"], (r["envs"], r["ns_per_drone_update"]), fontsize=7)
+    a.axhline(100, color="gray", linestyle=":", label="100 ns target (boids)")
+    a.set_xscale("log")
+    a.set_yscale("log")
+    a.set_xlabel("environments")
+    a.set_ylabel("ns per drone update")
+    a.set_title("30 drones: boids (lines), learned approaches at 750 obstacles (x)")
+    a.legend(fontsize=7)
+    for mode in ("all pairs", "list"):
+        sel = sorted((r for r in result["drones"] if r["neighbours"].startswith(mode)), key=lambda r: r["drones"])
+        if sel:
+            b.plot([r["drones"] for r in sel], [r["ns_per_drone_update"] for r in sel], marker="o", label=mode)
+    b.set_xscale("log")
+    b.set_yscale("log")
+    b.set_xlabel("drones in the swarm (one environment, 750 obstacles)")
+    b.set_ylabel("ns per drone update")
+    b.set_title("swarm size")
+    b.legend(fontsize=8)
+    for ax in (a, b):
+        ax.grid(alpha=0.3, which="both")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--full", action="store_true", help="the whole table (envs up to 1024)")
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--full", action="store_true", help="the whole table")
+    mode.add_argument("--smoke", action="store_true", help="tiny sizes: checks that the script works")
     parser.add_argument("--repeats", type=int, default=None, help="timed calls per configuration")
     parser.add_argument("--out", default=os.path.join(HERE, "results", "step_cost.json"))
     args = parser.parse_args(argv)
@@ -118,50 +211,101 @@ def main(argv=None) -> int:
     enable_compilation_cache()
     from jaxflock.scene import Scene
 
-    envs_list = (1, 64, 256, 1024) if args.full else (1, 64, 256)
-    repeats = args.repeats or (9 if args.full else 5)
-    obstacle_counts = (0, 750, 1500)
+    if args.full:
+        envs_list, drones_list, approach_envs, repeats = (1, 64, 256, 1024), (30, 100, 300, 1000, 4096), (1, 256), 9
+    elif args.smoke:
+        envs_list, drones_list, approach_envs, repeats = (1, 8), (30, 200), (8,), 2
+    else:
+        envs_list, drones_list, approach_envs, repeats = (1, 64, 256), (30, 300, 1000), (256,), 5
+    repeats = args.repeats or repeats
+    log = lambda text: print(text, file=sys.stderr, flush=True)  # noqa: E731
+    result = {"benchmark": "step_cost", "mode": "full" if args.full else "smoke" if args.smoke else "quick",
+              "machine": machine_info(), "method": __doc__.split("\n\n")[1].replace("\n", " ")}
+
+    # 1. boids against envs and obstacles (obstacle counts of one env count round-robin)
+    obstacle_counts = (0, 750) if args.smoke else (0, 750, 1500)
     scenes = {m: Scene.reference(m) for m in obstacle_counts}
     rows = []
     for envs in envs_list:
-        # the obstacle counts of one env count are timed interleaved: their ratio is what matters
         batch = time_interleaved([make_runner(scenes[m], envs) for m in obstacle_counts], repeats)
         rows += batch
-        for row in batch:
-            print(f"boids  envs {envs:5d}  obstacles {row['obstacles']:5d}  "
-                  f"{row['ns_per_drone_update']:9.1f} ns/drone-update  (K={row['grid_capacity']}, "
-                  f"{row['steps_per_call']} steps/call)", file=sys.stderr)
-    bullet_rows = []
-    for obstacles in (0, 750):
-        row = time_pybullet(Scene.reference(obstacles), steps=60 if args.full else 30, repeats=repeats)
-        bullet_rows.append(row)
-        print(f"pybullet reference  obstacles {obstacles:5d}  {row['ns_per_drone_update']:9.1f} ns/drone-update",
-              file=sys.stderr)
+        for r in batch:
+            log(f"boids     envs {envs:5d} obstacles {r['obstacles']:5d} {r['ns_per_drone_update']:9.1f} ns (K={r['grid_capacity']})")
+    result["envs_obstacles"] = rows
+
+    # 2. every approach with its policy's inference, against boids at the same envs
+    approach_rows = []
+    names = ("vector2",) if args.smoke else ("weights", "central", "vector1", "vector2", "yawpitch")
+    for envs in approach_envs:
+        runners = [make_runner(scenes[750], envs)] + [
+            make_runner(scenes[750], envs, network_policy(a), approach=a) for a in names]
+        batch = time_interleaved(runners, repeats)
+        boids_ns = batch[0]["ns_per_drone_update"]
+        for r in batch:
+            r["ratio_to_boids"] = r["ns_per_drone_update"] / boids_ns
+            log(f"{r['approach']:9s} envs {envs:5d} obstacles   750 {r['ns_per_drone_update']:9.1f} ns "
+                f"({r['ratio_to_boids']:.2f}x boids)")
+        approach_rows += batch
+    result["approaches"] = approach_rows
+
+    # 3. swarm size: all pairs against neighbour lists, one environment
+    runners = []
+    for n in drones_list:
+        scene = Scene.large_swarm(n, 750)
+        for use_list in (False, True):
+            if (not use_list and n > 1000) or (use_list and n < 100):
+                continue
+            runners.append(make_runner(scene, 1, neighbour_list=use_list, start_step=0))
+    drone_rows = time_interleaved(runners, repeats)
+    for r in drone_rows:
+        log(f"boids     drones {r['drones']:5d} {r['neighbours']:22s} {r['ns_per_drone_update']:9.1f} ns")
+    result["drones"] = drone_rows
+
+    # 4. the PyBullet reference
+    bullet_rows = [time_pybullet(scenes[m], steps=10 if args.smoke else 30, repeats=min(repeats, 3))
+                   for m in ((750,) if args.smoke else (0, 750))]
+    for r in bullet_rows:
+        log(f"pybullet  obstacles {r['obstacles']:5d} {r['ns_per_drone_update']:9.1f} ns")
+    result["pybullet"] = bullet_rows
+
+    # 5. memory
+    if args.full:
+        result["memory"] = measure_memory(1024)
+        log(f"memory 1024 envs x 30 drones x 1500 obstacles: peak RSS {result['memory']['peak_rss_bytes'] / 2**20:.0f} MiB")
+
+    # ratios, each from one round-robin group
+    ns = lambda rows, **kw: next(r["ns_per_drone_update"] for r in rows if all(r[k] == v for k, v in kw.items()))  # noqa: E731
     ratios = {}
+    for envs in envs_list:
+        ratios[f"envs={envs}: ns({max(obstacle_counts)} obstacles) / ns(0 obstacles)"] = (
+            ns(rows, envs=envs, obstacles=max(obstacle_counts)) / ns(rows, envs=envs, obstacles=0))
     for b in bullet_rows:
         for envs in (1, max(envs_list)):
-            jax_ns = next(r["ns_per_drone_update"] for r in rows if r["envs"] == envs and r["obstacles"] == b["obstacles"])
-            ratios[f"obstacles={b['obstacles']}: pybullet / jax(envs={envs})"] = b["ns_per_drone_update"] / jax_ns
-    for envs in envs_list:
-        by_m = {r["obstacles"]: r["ns_per_drone_update"] for r in rows if r["envs"] == envs}
-        ratios[f"envs={envs}: ns(1500 obstacles) / ns(0 obstacles)"] = by_m[1500] / by_m[0]
-    result = {
-        "benchmark": "step_cost",
-        "mode": "full" if args.full else "quick",
-        "machine": machine_info(),
-        "method": ("median of repeated calls of one compiled lax.scan over `steps_per_call` boids steps "
-                   "(option 4, test path from step 3000), block_until_ready, compile excluded; the three "
-                   "obstacle counts of one env count timed round-robin"),
-        "rows": rows,
-        "pybullet_rows": bullet_rows,
-        "ratios": ratios,
-    }
+            ratios[f"obstacles={b['obstacles']}: pybullet / jax(envs={envs})"] = (
+                b["ns_per_drone_update"] / ns(rows, envs=envs, obstacles=b["obstacles"]))
+    big = max(drones_list)
+    auto = lambda n: next(r for r in drone_rows if r["drones"] == n and r["neighbours"].startswith(  # noqa: E731
+        "list" if n > 150 else "all pairs"))
+    ratios[f"drones={big} / drones=30 (automatic neighbour search, 1 env)"] = (
+        auto(big)["ns_per_drone_update"] / auto(30)["ns_per_drone_update"])
+    result["ratios"] = ratios
+    targets = {}
+    at = [r for r in rows if r["envs"] >= 256 and r["obstacles"] == 750]
+    if at:
+        targets["boids <= 100 ns (30 drones, 750 obstacles, >= 256 envs)"] = min(r["ns_per_drone_update"] for r in at)
+    v2 = [r for r in approach_rows if r["approach"] == "vector2" and r["envs"] >= 256]
+    if v2:
+        targets["vector2 with policy <= 300 ns (30 drones, 750 obstacles, >= 256 envs)"] = v2[0]["ns_per_drone_update"]
+    targets[f"drones {big}: <= 3x the cost at 30"] = ratios[f"drones={big} / drones=30 (automatic neighbour search, 1 env)"]
+    result["targets"] = targets
+    for k, v in list(ratios.items()) + list(targets.items()):
+        log(f"{k}: {v:.2f}")
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as fh:
         json.dump(result, fh, indent=1)
-    for k, v in ratios.items():
-        print(f"{k}: {v:.2f}", file=sys.stderr)
-    print(f"wrote {args.out}", file=sys.stderr)
+    if not args.smoke:
+        plot(result, os.path.splitext(args.out)[0] + ".png")
+    log(f"wrote {args.out}")
     return 0
 
 

@@ -9,6 +9,7 @@ training loop) times the N - 1 members each step moves.
 
     python benchmarks/train_throughput.py            # quick
     python benchmarks/train_throughput.py --full     # more envs and iterations
+    python benchmarks/train_throughput.py --smoke    # seconds; checks the script runs
 
 Writes benchmarks/results/train_throughput.json.
 """
@@ -88,7 +89,9 @@ def time_brax_central(envs: int, env_steps: int, hidden=(64, 64)) -> dict:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--full", action="store_true")
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--full", action="store_true")
+    mode.add_argument("--smoke", action="store_true", help="tiny sizes: checks that the script works")
     parser.add_argument("--out", default=os.path.join(HERE, "results", "train_throughput.json"))
     args = parser.parse_args(argv)
 
@@ -96,19 +99,22 @@ def main(argv=None) -> int:
 
     quiet_cache_warnings()
     enable_compilation_cache()
-    iterations = 7 if args.full else 3
+    iterations = 7 if args.full else 1 if args.smoke else 3
     rows = []
-    envs_list = (64, 256) if args.full else (64,)
-    for approach in ("vector2", "weights", "vector1", "yawpitch"):
+    envs_list = (64, 256) if args.full else (8,) if args.smoke else (64,)
+    names = ("vector2",) if args.smoke else ("vector2", "weights", "vector1", "yawpitch")
+    for approach in names:
         for envs in envs_list:
-            row = time_trainer(approach, envs, iterations)
+            row = time_trainer(approach, envs, iterations, hidden=(16, 16) if args.smoke else (64, 64))
             rows.append(row)
             print(f"{approach:9s} envs {envs:4d}  {row['drone_steps_per_s']:12,.0f} drone-steps/s "
                   f"(compile {row['compile_s']:.0f}s)", file=sys.stderr)
-    row = time_brax_central(64, 300_000 if args.full else 120_000)
-    rows.append(row)
-    print(f"central   envs   64  {row['drone_steps_per_s']:12,.0f} drone-steps/s (brax ppo.train)", file=sys.stderr)
-    result = {"benchmark": "train_throughput", "mode": "full" if args.full else "quick", "machine": machine_info(),
+    if not args.smoke:
+        row = time_brax_central(64, 300_000 if args.full else 120_000)
+        rows.append(row)
+        print(f"central   envs   64  {row['drone_steps_per_s']:12,.0f} drone-steps/s (brax ppo.train)", file=sys.stderr)
+    mode_name = "full" if args.full else "smoke" if args.smoke else "quick"
+    result = {"benchmark": "train_throughput", "mode": mode_name, "machine": machine_info(),
               "method": ("median wall time of one compiled training iteration (rollouts + all SGD epochs), "
                          "block_until_ready, compile excluded; drone-steps are member transitions"),
               "rows": rows}

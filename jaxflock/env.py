@@ -108,7 +108,9 @@ def build_params(
         if len(p) == 0:
             raise ValueError(f"path {p.name!r} has no steps")
     spec = _grid_spec(scene_list, cell_size)
-    lists = [broadphase.cell_lists(spec, s.centres)[0] for s in scene_list]
+    unique = {id(s): s for s in scene_list}  # a scene repeated in a batch is gridded once
+    grids = {key: broadphase.cell_lists(spec, s.centres)[0] for key, s in unique.items()}
+    lists = [grids[id(s)] for s in scene_list]
     k = max(l.shape[1] for l in lists)
     if capacity is not None:
         k = max(k, int(capacity))
@@ -118,8 +120,13 @@ def build_params(
     n = scene_list[0].n_drones
     use_list = n > neighbours.LIST_ABOVE if neighbour_list is None else bool(neighbour_list)
     list_spec = size_neighbour_list(scene_list, path_list) if use_list else None
-    items = [_one_params(s, p, spec, l, k, m_max, t_max, dtype).replace(list_spec=list_spec)
-             for s, p, l in zip(scene_list, path_list, lists)]
+    memo: dict = {}
+    items = []
+    for s, p, l in zip(scene_list, path_list, lists):
+        key = (id(s), id(p))
+        if key not in memo:
+            memo[key] = _one_params(s, p, spec, l, k, m_max, t_max, dtype).replace(list_spec=list_spec)
+        items.append(memo[key])
     if single:
         return items[0]
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *items)

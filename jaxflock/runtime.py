@@ -3,8 +3,31 @@ JAX's persistent compilation cache and a description of the machine."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import platform
+import sys
+
+
+@contextlib.contextmanager
+def quiet_native_stdout():
+    """Silence what C code prints to file descriptor 1 meanwhile (PyBullet
+    prints its build time on import and "argv[0]=" on connect)."""
+    try:
+        sys.stdout.flush()
+        saved = os.dup(1)
+    except (OSError, ValueError):  # no real descriptor 1: nothing to silence
+        yield
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        _flush_c_stdio()  # C's stdout buffer still holds the text: flush it into /dev/null
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
 
 
 def quiet_cache_warnings() -> None:
@@ -17,6 +40,15 @@ def quiet_cache_warnings() -> None:
     imported; Python-level errors are unaffected.
     """
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+
+
+def _flush_c_stdio() -> None:
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):
+        pass
 
 
 def enable_compilation_cache(path: str | None = None) -> str:

@@ -1,6 +1,11 @@
 """The PyBullet reference environment and the harness that compares it with
 the JAX environment."""
 
-from .bullet_env import BulletFlockEnv
+from ..runtime import quiet_native_stdout
+
+with quiet_native_stdout():
+    import pybullet  # noqa: F401  (its C code prints the build time on import)
+
+from .bullet_env import BulletFlockEnv  # noqa: E402
 
 __all__ = ["BulletFlockEnv"]

@@ -36,6 +36,7 @@ import pybullet
 from pybullet_utils import bullet_client
 
 from .. import approaches as approach_defs
+from ..runtime import quiet_native_stdout
 from ..paths import LeaderPath
 from ..scene import Scene
 
@@ -103,7 +104,8 @@ class BulletFlockEnv:
         self.world = scene.world
         self.path = LeaderPath.load(path)
         self.gui = gui
-        self.pb = bullet_client.BulletClient(connection_mode=pybullet.GUI if gui else pybullet.DIRECT)
+        with quiet_native_stdout():  # PyBullet's C code prints "argv[0]=" on connect
+            self.pb = bullet_client.BulletClient(connection_mode=pybullet.GUI if gui else pybullet.DIRECT)
         # disconnect when collected or at exit, while the interpreter still works
         self._finalizer = weakref.finalize(self, _disconnect, self.pb)
         if gui:
