@@ -61,7 +61,7 @@ class CentralFlockEnv(Env):
         k_pick, k_start = jax.random.split(rng)
         index = jax.random.randint(k_pick, (), 0, self.pool_size)
         params = self._params(index)
-        swarm = rl_env._start(params, k_start, self.cfg)
+        swarm = rl_env.start_state(params, k_start, self.cfg)
         obs = self.spec.observe(params, swarm)[0]
         zero = jnp.zeros((), obs.dtype)
         metrics = {"alive_fraction": jnp.ones((), obs.dtype), "removed": zero}

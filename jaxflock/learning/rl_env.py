@@ -92,7 +92,8 @@ def members(swarm: SwarmState) -> jax.Array:
     return swarm.alive & (jnp.arange(swarm.pos.shape[0]) > 0)
 
 
-def _start(params: EnvParams, key: jax.Array, cfg: RLConfig) -> SwarmState:
+def start_state(params: EnvParams, key: jax.Array, cfg: RLConfig) -> SwarmState:
+    """The swarm at the start of an episode (random start along the path if configured)."""
     if not cfg.random_starts:
         return dynamics.reset(params)
     k_step, k_off = jax.random.split(key)
@@ -107,8 +108,8 @@ def _start(params: EnvParams, key: jax.Array, cfg: RLConfig) -> SwarmState:
 def reset(params: EnvParams, key: jax.Array, cfg: RLConfig) -> RLState:
     key, k_now, k_next = jax.random.split(key, 3)
     spec = approaches.get(cfg.approach)
-    swarm = _start(params, k_now, cfg)
-    start = _start(params, k_next, cfg)
+    swarm = start_state(params, k_now, cfg)
+    start = start_state(params, k_next, cfg)
     n = swarm.pos.shape[0]
     zeros = jnp.zeros(n, swarm.pos.dtype)
     return RLState(
@@ -129,7 +130,7 @@ def reset(params: EnvParams, key: jax.Array, cfg: RLConfig) -> RLState:
 def refresh_start(params: EnvParams, state: RLState, cfg: RLConfig) -> RLState:
     """Draw a new prepared start for the next episode."""
     key, k_next = jax.random.split(state.key)
-    start = _start(params, k_next, cfg)
+    start = start_state(params, k_next, cfg)
     return state.replace(key=key, start=start, start_obs=approaches.get(cfg.approach).observe(params, start))
 
 
