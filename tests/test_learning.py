@@ -293,6 +293,8 @@ def test_train_and_simulate_cli(tmp_path, capsys):
                      "--num-minibatches", "1", "--out", str(tmp_path / "bad")]) == 2
     assert "must be divisible by num_envs" in capsys.readouterr().err
     assert cli.main(["train", "--approach", "teleport", "--out", str(tmp_path / "bad")]) == 2
+    assert cli.main(["train", "--approach", "central", "--resume", "--out", str(out)]) == 2
+    assert "not available for 'central'" in capsys.readouterr().err
     assert cli.main(["train", "--approach", "weights", "--set", "medium", "--out", str(tmp_path / "bad")]) == 2
     assert "unknown training set 'medium'" in capsys.readouterr().err
 

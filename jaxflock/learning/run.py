@@ -85,6 +85,9 @@ def train(cfg: PPOConfig, out: str, resume: bool = False, checkpoint_every: int 
     stream = stream or sys.stderr
     os.makedirs(out, exist_ok=True)
     if cfg.approach == "central":
+        if resume:
+            raise ValueError("--resume is not available for 'central': it trains through brax's own ppo.train, "
+                             "which restarts from scratch; train it again with more --steps")
         return train_central(cfg, out, quiet=quiet, stream=stream)
     trainer = Trainer(cfg)
     state = trainer.init()
