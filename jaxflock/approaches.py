@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from . import neighbours
 from .dynamics import EnvParams, SwarmState, heading
 from .perception import pair_mask, safe_norm, sense, unit_or
-from .principles import ALIGNMENT, AVOIDANCE, COHESION, LEADER, SEPARATION
+from .principles import AVOIDANCE, COHESION, LEADER, SEPARATION
 
 WEIGHT_LOW, WEIGHT_HIGH = 1e-4, 1.0
 N_NEIGHBOURS, N_OBSTACLES = 10, 5

@@ -13,7 +13,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
-from typing import Sequence
 
 import numpy as np
 
@@ -209,13 +208,6 @@ class Scene:
         return scene
 
     # ------------------------------------------------------------ transforms
-    def with_obstacles(self, n: int) -> "Scene":
-        """The first ``n`` obstacles of this scene (with their radii)."""
-        n = check_count("obstacles", n)
-        if n > self.n_obstacles:
-            raise ValueError(f"obstacles={n} exceeds the {self.n_obstacles} this scene has")
-        return dataclasses.replace(self, centres=self.centres[:n], radii=self.radii[:n])
-
     def cleared_around(self, trajectory: np.ndarray, clearance: float = 2.0) -> "Scene":
         """Drop obstacles whose surface lies within ``clearance`` of a trajectory.
 

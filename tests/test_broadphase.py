@@ -1,6 +1,5 @@
 """The obstacle grid against brute force over all obstacles, on many random fields."""
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest

@@ -1,7 +1,6 @@
 """The environment as a user calls it; batching against a loop; determinism."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

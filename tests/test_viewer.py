@@ -10,7 +10,6 @@ import jaxflock
 from jaxflock import cli
 from jaxflock.parity import BulletFlockEnv
 from jaxflock.parity.viewer import KeyboardLeader, VideoWriter, record_flight
-from jaxflock.paths import LeaderPath
 from jaxflock.scene import Scene
 
 DOWN, TRIGGERED, RELEASED = pybullet.KEY_IS_DOWN, pybullet.KEY_WAS_TRIGGERED, pybullet.KEY_WAS_RELEASED
