@@ -14,12 +14,7 @@ import time
 
 import numpy as np
 
-PAPER_TABLE2 = {  # SPEC 6: boids options on the paper's machine (alive of 30, ms, leader distance)
-    1: (10, 0.14, 7.53),
-    2: (10, 0.13, 8.58),
-    3: (12, 0.13, 16.51),
-    4: (16, 0.19, 6.88),
-}
+from .evaluation import PAPER_TABLE2, series_dict, summarise
 
 
 class CliError(Exception):
@@ -148,10 +143,18 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--engine", choices=("pybullet",), default="pybullet", help="the reference engine (pybullet)")
     _add_scene_args(rep)
     _add_policy_args(rep)
-    rep.add_argument("--precision", choices=("float64", "float32"), default="float64",
-                     help="JAX precision (default float64: compares the dynamics, not float32 rounding)")
-    rep.add_argument("--tolerance", type=_positive("--tolerance"), default=1e-3,
-                     help="largest position difference that still agrees (default 1e-3)")
+    rep.add_argument("--precision", choices=("float64", "float32"), default=None,
+                     help="JAX precision (default float64: compares the dynamics, not float32 rounding; "
+                          "float32 with --scenes, the speed path)")
+    rep.add_argument("--tolerance", type=_positive("--tolerance"), default=None,
+                     help="largest position difference that still agrees (default 1e-3; 1e-6 with --resync)")
+    mode = rep.add_mutually_exclusive_group()
+    mode.add_argument("--resync", type=_int_at_least(1, "--resync"), default=None, metavar="W",
+                      help="whole-episode parity: every W steps restart PyBullet from the JAX snapshot and "
+                           "compare each window (SPEC 6.2; W = 100 is the spec's default)")
+    mode.add_argument("--scenes", type=_int_at_least(1, "--scenes"), default=None, metavar="K",
+                      help="statistical parity: JAX against PyBullet on the random-K scenes of the test suite, "
+                           "paired differences of survivors and leader distance with 95 %% intervals")
     rep.add_argument("--out", default="runs/replay", help="output directory (default runs/replay)")
     rep.add_argument("--gui", action="store_true", help="show the PyBullet window with a chase camera (needs a display)")
     rep.add_argument("--video", default=None, help="render frames headless to this .gif (or .mp4 with ffmpeg)")
@@ -159,6 +162,30 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--video-size", default="320x240", help="frame size WxH (default 320x240)")
     rep.add_argument("--quiet", action="store_true", help="no progress line")
     rep.set_defaults(func=cmd_replay)
+
+    ev = sub.add_parser("evaluate", help="run policies on an evaluation suite with 95 % intervals (SPEC 6.1)",
+                        description="Run every policy on the suite's scenes (the reference layout and random-K "
+                                    "scenes, keys PRNGKey(10000 + k) for the test suite) as one vmapped rollout "
+                                    "each; print one table with every policy side by side (reference value, "
+                                    "random-K mean and 95 %% Student t interval); with --baseline, the paired "
+                                    "differences on the same scenes. Writes evaluation.json and plots to --out.")
+    ev.add_argument("policies", nargs="+", metavar="POLICY",
+                    help="boids:1 .. boids:4, weights:a,b,c,d,e, or a training run directory")
+    ev.add_argument("--baseline", default=None, help="compare every other policy with this one, paired")
+    ev.add_argument("--suite", choices=("test", "validation"), default="test",
+                    help="test: path test, reference + random-K (default); validation: random-K on the training "
+                         "paths, keys PRNGKey(20000 + k), for model selection")
+    ev.add_argument("--path", default=None, help="fly this path instead (shipped name or .json file)")
+    ev.add_argument("--obstacles", type=_int_at_least(0, "--obstacles"), default=None,
+                    help="obstacles per field (default 750)")
+    ev.add_argument("--scenes", type=_int_at_least(1, "--scenes"), default=32, help="random scenes K (default 32)")
+    ev.add_argument("--drones", type=_int_at_least(2, "--drones"), default=30, help="swarm size N (default 30)")
+    ev.add_argument("--steps", type=_int_at_least(1, "--steps"), default=None, help="stop after this many steps")
+    ev.add_argument("--seed", type=_int_at_least(0, "--seed"), default=0, help="key of stochastic policies")
+    ev.add_argument("--out", default="runs/evaluate", help="output directory (default runs/evaluate)")
+    ev.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    ev.add_argument("--quiet", action="store_true", help="no progress lines")
+    ev.set_defaults(func=cmd_evaluate)
 
     rec = sub.add_parser("record", help="fly the leader with the arrow keys and save the path",
                          description="Open the PyBullet window (needs a display); the arrow keys steer the leader "
@@ -257,27 +284,6 @@ def world_config(args):
     return WorldConfig(**changes)
 
 
-def _stats(values):
-    vals = [v for v in values if v is not None]
-    if not vals:
-        return None, None
-    return float(np.mean(vals)), float(np.std(vals))
-
-
-def summarise(per_env: list[dict], base: dict) -> dict:
-    out = dict(base)
-    for key in ("steps", "alive_end", "update_ms", "mean_leader_distance"):
-        mean, std = _stats([e[key] for e in per_env])
-        out[key] = mean if len(per_env) > 1 else per_env[0][key]
-        if len(per_env) > 1:
-            out[key + "_std"] = std
-    out["collisions"] = {k: float(np.mean([e["collisions"][k] for e in per_env])) if len(per_env) > 1
-                         else per_env[0]["collisions"][k] for k in per_env[0]["collisions"]}
-    if len(per_env) > 1:
-        out["per_env"] = per_env
-    return out
-
-
 def _fmt(value, std=None, digits=2) -> str:
     if value is None:
         return "-"
@@ -311,33 +317,6 @@ def print_table(summary: dict, paper: tuple | None, stream=None):
     print(f"{'':<{w0}}  {'jaxflock':>{w1}}  {'paper (Table 2)' if paper else ''}", file=stream)
     for a, b, c in rows:
         print(f"{a:<{w0}}  {b:>{w1}}  {c}", file=stream)
-
-
-def series_dict(run, chunk: int) -> dict:
-    m = {k: (v if run.batched else v[:, None, ...]) for k, v in run.metrics.items()}
-    steps = np.arange(1, m["alive"].shape[0] + 1)
-    collided = np.cumsum(m["removed"][..., 1:].sum(axis=-1) * m["active"], axis=0)
-    dist = np.where(m["members_alive"] > 0, m["leader_distance"], np.nan)
-    ms = run.update_ms_per_step()
-
-    def rows(a):  # [S, E] -> per env lists, NaN -> None
-        return [[None if not np.isfinite(v) else float(v) for v in a[:, e]] for e in range(a.shape[1])]
-
-    return {
-        "timing": (f"timed per chunk of {chunk} steps around one jitted lax.scan (compile excluded); "
-                   "update_ms at a step = chunk wall time / chunk steps / drones updated at that step, "
-                   "summed over environments"),
-        "step": steps.tolist(),
-        "alive": np.nanmean(m["alive"], axis=1).tolist(),
-        "collided": np.nanmean(collided, axis=1).tolist(),
-        "removed_by_kind": {k: m["removed"][..., i].sum(axis=1).tolist() for i, k in enumerate(
-            ("none", "floor", "obstacle", "drone")) if i},
-        "leader_distance": [None if not np.isfinite(v) else float(v)
-                            for v in (np.nanmean(dist, axis=1) if np.isfinite(dist).any() else dist[:, 0])],
-        "update_ms": [None if not np.isfinite(v) else float(v) for v in ms],
-        "per_env": {"alive": rows(m["alive"].astype(float)), "collided": rows(collided.astype(float)),
-                    "leader_distance": rows(dist)},
-    }
 
 
 # ------------------------------------------------------------------ commands
@@ -414,12 +393,98 @@ def print_side_by_side(rows: list[tuple[str, str, str]], head: str, stream=None)
         print(f"{a:<{w0}}  {b:>{w1}}  {c}", file=stream)
 
 
+def cmd_evaluate(args) -> int:
+    from . import evaluation
+    from .env import progress_printer
+    from .outputs import check_output_dir, staged_output
+    from .runtime import machine_info
+
+    check_output_dir(args.out, ("evaluation.json", "survivors.png", "leader_distance.png",
+                                "survivors_per_scene.png"))
+    names = list(dict.fromkeys(args.policies))  # a policy named twice runs once
+    if args.baseline is not None and args.baseline not in names:
+        names.insert(0, args.baseline)
+    policies = [(name, evaluation.parse_policy(name)) for name in names]
+    suite = evaluation.Suite.named(args.suite, path=args.path, obstacles=args.obstacles, scenes=args.scenes,
+                                   n_drones=args.drones)
+    printers: dict = {}
+
+    def progress(name, done, total, seconds):
+        printers.setdefault(name, progress_printer(f"{name}: "))(done, total, seconds)
+
+    t0 = time.perf_counter()
+    ev = evaluation.evaluate(policies, suite, baseline=args.baseline, steps=args.steps, seed=args.seed,
+                             progress=None if args.quiet else progress)
+    result = ev.to_json()
+    result.update({"wall_seconds": time.perf_counter() - t0, "steps_limit": args.steps, "machine": machine_info()})
+    with staged_output(args.out) as tmp:
+        with open(os.path.join(tmp, "evaluation.json"), "w") as fh:
+            json.dump(result, fh, indent=1)
+        if not args.no_plots:
+            evaluation.plot_evaluation(ev, tmp)
+    print(ev.table())
+    print(f"wrote {args.out}/evaluation.json" + ("" if args.no_plots else
+                                                 ", survivors.png, leader_distance.png, survivors_per_scene.png"))
+    return 0
+
+
 def cmd_replay(args) -> int:
     import jax
 
+    if args.precision is None:
+        args.precision = "float32" if args.scenes is not None else "float64"
+    if args.tolerance is None:
+        args.tolerance = 1e-6 if args.resync is not None else 1e-3
     # every array of this run takes this precision; the caller's setting is restored after
     with jax.enable_x64(args.precision == "float64"):
+        if args.scenes is not None:
+            return _replay_statistical(args)
         return _replay(args)
+
+
+def _replay_statistical(args) -> int:
+    import jax
+
+    from .env import progress_printer
+    from .evaluation import Suite
+    from .outputs import check_output_dir, staged_output
+    from .parity.compare import replay_statistical
+    from .runtime import machine_info
+    from .viz import plot_per_scene
+
+    if args.gui or args.video:
+        raise CliError("--scenes runs many scenes headless: drop --gui/--video")
+    if args.layout is not None or args.envs != 1:
+        raise CliError("--scenes uses the suite's random scenes: drop --layout/--envs")
+    check_output_dir(args.out, ("parity_report.json", "parity_scenes.png"))
+    policy, label = resolve_policy(args)
+    suite = Suite.named("test", path=args.path if args.path != "test" else None, obstacles=args.obstacles,
+                        scenes=args.scenes, n_drones=args.drones)
+    progress = None if args.quiet else progress_printer("pybullet scene ")
+    report = replay_statistical(suite, policy, steps=args.steps, key=jax.random.PRNGKey(args.seed),
+                                progress=progress)
+    result = report.to_json()
+    result.update({"policy": label, "approach": args.approach, "machine": machine_info()})
+    with staged_output(args.out) as tmp:
+        with open(os.path.join(tmp, "parity_report.json"), "w") as fh:
+            json.dump(result, fh, indent=1)
+        plot_per_scene({f"JAX {args.precision}": [r["alive_end_jax"] for r in report.per_scene],
+                        "PyBullet": [r["alive_end_pybullet"] for r in report.per_scene]}, {},
+                       os.path.join(tmp, "parity_scenes.png"),
+                       f"{label}: drones alive at the end, random-{args.scenes}", "drones alive at end")
+    print(f"{label} | random-{args.scenes} scenes of suite test ({suite.describe()['key_stream']}) | "
+          f"JAX {args.precision} vs PyBullet float64")
+    for m, text in (("alive_end", "drones alive at end"), ("mean_leader_distance", "mean leader distance")):
+        p = report.paired[m]
+        jm = np.mean([r[f"{m}_jax"] for r in report.per_scene if r[f"{m}_jax"] is not None])
+        bm = np.mean([r[f"{m}_pybullet"] for r in report.per_scene if r[f"{m}_pybullet"] is not None])
+        print(f"{text:22s} jax {jm:7.2f}  pybullet {bm:7.2f}  paired jax - pybullet {p['mean']:+.2f} "
+              f"[{p['ci_low']:+.2f}, {p['ci_high']:+.2f}] ({p['verdict']})" if p["ci_low"] is not None else
+              f"{text:22s} jax {jm:7.2f}  pybullet {bm:7.2f}  (one scene: no interval)")
+    print(f"engines {'agree' if report.agree else 'DISAGREE'} statistically "
+          f"(every 95 % interval of the paired differences {'contains' if report.agree else 'must contain'} 0)")
+    print(f"wrote {args.out}/parity_report.json and parity_scenes.png")
+    return 0 if report.agree else 1
 
 
 def _replay(args) -> int:
@@ -427,7 +492,7 @@ def _replay(args) -> int:
 
     from .env import progress_printer
     from .parity.bullet_env import BulletFlockEnv
-    from .parity.compare import replay
+    from .parity.compare import replay, replay_windows
     from .parity.viewer import VideoWriter, has_display
     from .paths import LeaderPath
     from .runtime import machine_info
@@ -454,8 +519,13 @@ def _replay(args) -> int:
 
     progress = None if args.quiet else progress_printer("pybullet ")
     try:
-        report = replay(scene, path, policy, steps=args.steps, key=jax.random.PRNGKey(args.seed),
-                        tolerance=args.tolerance, bullet=bullet, progress=progress, on_step=on_step)
+        if args.resync is not None:
+            report = replay_windows(scene, path, policy, window=args.resync, steps=args.steps,
+                                    key=jax.random.PRNGKey(args.seed), tolerance=args.tolerance, bullet=bullet,
+                                    progress=progress, on_step=on_step)
+        else:
+            report = replay(scene, path, policy, steps=args.steps, key=jax.random.PRNGKey(args.seed),
+                            tolerance=args.tolerance, bullet=bullet, progress=progress, on_step=on_step)
     finally:
         bullet.close()
     result = report.to_json()
@@ -467,6 +537,8 @@ def _replay(args) -> int:
                         f"{label}, path {path.name}, {args.precision}")
     if writer is not None:
         print(f"wrote {writer.close()}")
+    if args.resync is not None:
+        return _print_windows(report, result, label, path, args, scene)
     j, b = result["jax"], result["pybullet"]
     rows = [
         ("drones alive at end", f"{j['alive_end']} / {scene.n_drones}", f"{b['alive_end']} / {scene.n_drones}"),
@@ -484,6 +556,25 @@ def _replay(args) -> int:
           f"{report.max_position_error:.3g} (tolerance {args.tolerance:g})")
     if not report.events_agree and report.first_disagreement():
         print(f"first difference: {report.first_disagreement()}")
+    print(f"wrote {args.out}/parity_report.json and position_error.png")
+    return 0 if report.agree else 1
+
+
+def _print_windows(report, result, label, path, args, scene) -> int:
+    j = result["jax"]
+    print(f"{label} | path {path.name} | {args.obstacles} obstacles | {scene.n_drones} drones | JAX {args.precision} "
+          f"vs PyBullet, re-synchronised every {args.resync} steps")
+    print(f"steps {result['steps']}, JAX: alive at end {j['alive_end']} / {scene.n_drones}, mean leader distance "
+          f"{_fmt(j['mean_leader_distance'])}, removals floor/obstacle/drone "
+          + "/".join(str(j["collisions"][k]) for k in ("floor", "obstacle", "drone")))
+    verdict = "agree" if report.agree else "DISAGREE"
+    print(f"engines {verdict}: {report.windows_agree} of {report.windows} windows agree ({result['events']} removal "
+          f"events), max position error in a window {report.max_window_position_error:.3g} "
+          f"(tolerance {args.tolerance:g})")
+    if not report.agree:
+        bad = next(r for r in result["per_window"] if not r["agree"])
+        print(f"first disagreeing window {bad['window']} (steps {bad['start']}-{bad['start'] + bad['steps'] - 1}): "
+              f"jax {bad['events_jax']} pybullet {bad['events_pybullet']}, error {bad['max_position_error']:.3g}")
     print(f"wrote {args.out}/parity_report.json and position_error.png")
     return 0 if report.agree else 1
 

@@ -6,7 +6,8 @@ over environments is done once, by ``jax.vmap`` in :mod:`jaxflock.env`.
 Order inside a step: (1) the leader reads its action code and turns; every
 member's new direction was computed by the caller from the snapshot at t;
 (2) alive drones move by ``speed * d'``; (3) collisions at the new positions
-remove drones (kind: drone-drone over obstacle over floor); (4) the principle
+remove drones (kind: drone-drone over obstacle over floor; a member that
+touches the leader is removed, the leader never by a member, SPEC 3.8); (4) the principle
 vectors of the new snapshot are computed and cached in the state, sharing the
 distances of step (3).
 
@@ -83,7 +84,8 @@ class SwarmState:
       alive: [N] bool.
       yaw, pitch: the leader's angles (rad).
       t: int32, index of the next path code (= steps flown since the path start).
-      done: bool, the episode has ended (leader removed or path used up).
+      done: bool, the episode has ended (path used up, or the leader hit the
+        floor or an obstacle; members never end it, SPEC 3.7).
       removed_at: [N] int32, step index t at which the drone was removed, -1 if alive.
       removal_kind: [N] int8, NONE / FLOOR / OBSTACLE / DRONE.
       principles: [N, 5, 3] principle vectors at this snapshot (cached).
@@ -176,12 +178,18 @@ def reset(params: EnvParams, start_step=0, offsets: jax.Array | None = None) -> 
 
 
 def collisions(params: EnvParams, sur: Surroundings, pos: jax.Array, alive: jax.Array) -> jax.Array:
-    """Removal kind [N] int8 of each drone alive before the step, at new positions."""
+    """Removal kind [N] int8 of each drone alive before the step, at new positions.
+
+    The leader (row 0) is removed only by the floor or an obstacle: a member
+    touching it is removed with kind DRONE, the leader stays (SPEC 3.6, 3.8).
+    """
     rd = params.drone_radius
     floor = pos[:, 2] < rd
     reach = sur.obst_radius + rd
     obstacle = jnp.any(sur.obst_valid & (sur.obst_d2 < reach * reach), axis=1)
     drone = jnp.any(neighbours.within(sur.d2, pair_mask(sur, alive), 2 * rd), axis=1)
+    # SPEC 3.8: a member touching the leader is removed, the leader is not
+    drone = drone & (jnp.arange(pos.shape[0]) > 0)
     kind = jnp.where(drone, DRONE, jnp.where(obstacle, OBSTACLE, jnp.where(floor, FLOOR, NONE)))
     return jnp.where(alive, kind, NONE).astype(jnp.int8)
 

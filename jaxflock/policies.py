@@ -67,7 +67,6 @@ class BoidsPolicy:
     """
 
     weights: jax.Array
-    label: str = struct.field(pytree_node=False, default="custom")
     approach: str = struct.field(pytree_node=False, default="boids")
 
     @classmethod
@@ -75,11 +74,12 @@ class BoidsPolicy:
         """Option 1-4 of the paper's Table 1."""
         if isinstance(k, bool) or k not in BOIDS_OPTIONS:
             raise ValueError(f"unknown boids option {k!r}: use 1, 2, 3 or 4")
-        return cls(jnp.asarray(BOIDS_OPTIONS[k]), label=f"option {k}")
+        # no label in the pytree: the four options are one compiled program
+        return cls(jnp.asarray(BOIDS_OPTIONS[k]))
 
     @classmethod
     def custom(cls, weights) -> "BoidsPolicy":
-        return cls(jnp.asarray(check_weights(weights)), label="custom")
+        return cls(jnp.asarray(check_weights(weights)))
 
     def act(self, obs: jax.Array, key: jax.Array) -> jax.Array:
         """The same five weights for every row of ``obs`` ([N, 0] for boids)."""

@@ -21,6 +21,12 @@ Box = tuple[tuple[float, float], tuple[float, float], tuple[float, float]]
 #: Obstacle counts the paper used (SPEC 1); any count >= 0 works.
 PAPER_OBSTACLE_COUNTS = (0, 250, 500, 750, 1000, 1250, 1500)
 
+#: Key streams of the evaluation suites (SPEC 6.1): random scene k of a suite
+#: is drawn from ``PRNGKey(base + k)``; see :mod:`jaxflock.evaluation`.
+SUITE_KEY_BASE = {"test": 10_000, "validation": 20_000}
+#: Training seeds stay below every suite key, so no training run draws a suite scene.
+MAX_TRAINING_SEED = min(SUITE_KEY_BASE.values()) - 1
+
 
 def check_count(name: str, value, minimum: int = 0) -> int:
     """Return ``value`` as an int, or raise a ValueError that names it."""

@@ -121,3 +121,60 @@ def plot_learning_curve(drone_steps, mean_reward, alive_fraction, path: str, tit
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+def _mean_band(per_scene: np.ndarray, level: float = 0.95):
+    """Mean over scenes and its Student t half-width per step ([S, E] in, NaN ignored)."""
+    from scipy import stats
+
+    ok = np.isfinite(per_scene)
+    n = ok.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.nanmean(np.where(ok, per_scene, np.nan), axis=1)
+        sd = np.nanstd(np.where(ok, per_scene, np.nan), axis=1, ddof=1)
+        half = stats.t.ppf(0.5 + level / 2, np.maximum(n - 1, 1)) * sd / np.sqrt(np.maximum(n, 1))
+    return mean, np.where(n > 1, half, np.nan)
+
+
+def plot_band_lines(series: dict, path: str, title: str, ylabel: str, ylim=None):
+    """One line per entry of ``series`` (name -> [S, E] per-step values), the
+    mean over E with its 95 % band."""
+    import warnings
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for k, (name, values) in enumerate(series.items()):
+        values = np.asarray(values, dtype=np.float64)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # steps with no value in any scene
+            mean, half = _mean_band(values)
+        x = np.arange(1, len(mean) + 1)
+        color = f"C{k % 10}"
+        ax.plot(x, mean, color=color, label=name, linewidth=1.2)
+        ax.fill_between(x, mean - half, mean + half, color=color, alpha=0.2, linewidth=0)
+    if ylim is not None:
+        ax.set_ylim(*ylim)
+    _finish(fig, ax, title, ylabel, path)
+
+
+def plot_per_scene(values: dict, reference: dict, path: str, title: str, ylabel: str):
+    """Box plot with every scene as a dot (jittered), one column per policy;
+    the reference scene's value as a red diamond."""
+    fig, ax = plt.subplots(figsize=(max(5, 1.6 * len(values) + 2), 4.5))
+    names = list(values)
+    data = [np.asarray(values[n], dtype=np.float64) for n in names]
+    ax.boxplot(data, widths=0.5, showfliers=False)
+    jitter = np.random.default_rng(0)  # fixed: the same figure every time
+    for k, d in enumerate(data, start=1):
+        ax.scatter(k + jitter.uniform(-0.15, 0.15, d.size), d, s=14, color="tab:blue", alpha=0.7, zorder=3)
+        if reference.get(names[k - 1]) is not None:
+            ax.scatter([k], [reference[names[k - 1]]], marker="D", s=40, color="tab:red", zorder=4,
+                       label="reference layout" if k == 1 else None)
+    ax.set_xticks(range(1, len(names) + 1), names, rotation=20 if len(names) > 4 else 0)
+    ax.set_title(title)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3, axis="y")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="best")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

@@ -105,3 +105,79 @@ def test_python_dash_m_entry_point(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "jaxflock", "simulate", "--option", "9"],
                          capture_output=True, text=True, env=env, timeout=300)
     assert bad.returncode == 2 and "'9'" in bad.stderr
+
+
+# ------------------------------------------------------------------ evaluate
+EVAL_SMALL = ["--obstacles", "250", "--drones", "8", "--steps", "200", "--scenes", "3", "--quiet"]
+
+
+def test_evaluate_writes_the_json_keys_and_plots(tmp_path, capsys):
+    out = tmp_path / "ev"
+    code, stdout, err = run(capsys, "evaluate", "boids:1", "weights:0.4,0.8,0.2,0.5,0.6", "--baseline", "boids:4",
+                            *EVAL_SMALL, "--out", str(out))
+    assert code == 0, err
+    result = json.loads((out / "evaluation.json").read_text())
+    assert set(result) >= {"suite", "scenes", "policies"} and result["scenes"] == 3
+    names = [p["name"] for p in result["policies"]]
+    assert names == ["boids:4", "boids:1", "weights:0.4,0.8,0.2,0.5,0.6"]  # the baseline is added
+    for p in result["policies"]:
+        assert set(p["reference"]) == {"alive_end", "mean_leader_distance", "steps", "collisions"}
+        assert set(p["random"]["alive_end"]) >= {"mean", "ci_low", "ci_high"}
+        assert len(p["per_scene"]) == 4 and p["per_scene"][0]["scene"] == "reference"
+    assert result["policies"][0]["paired_vs_baseline"] is None
+    paired = result["policies"][1]["paired_vs_baseline"]
+    assert paired["baseline"] == "boids:4" and set(paired["alive_end"]) >= {"mean", "ci_low", "ci_high"}
+    # the fixed weights equal to option 4 tie with it on every scene
+    tie = result["policies"][2]["paired_vs_baseline"]["alive_end"]
+    assert tie["mean"] == 0 and tie["ci_low"] == 0 and tie["ci_high"] == 0
+    for png in ("survivors.png", "leader_distance.png", "survivors_per_scene.png"):
+        assert (out / png).stat().st_size > 1000
+    assert "boids:1" in stdout and "paired vs boids:4" in stdout and "random-3" in stdout
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging left behind
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["boids:9"], "'boids:9'"),
+    (["boids:1", "--scenes", "0"], "'0'"),
+    (["boids:1", "--baseline", "oops"], "'oops'"),
+    (["boids:1", "--suite", "train"], "'train'"),
+    (["not_a_run_dir_made_here"], "'not_a_run_dir_made_here'"),
+])
+def test_evaluate_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, argv, needle):
+    out = tmp_path / "never"
+    code, _, err = run(capsys, "evaluate", *argv, "--out", str(out), "--quiet")
+    assert code == 2 and "Traceback" not in err
+    assert needle in err.strip().splitlines()[-1], err
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_evaluate_refuses_a_directory_that_is_not_a_run_and_a_bad_path_file(tmp_path, capsys):
+    empty = tmp_path / "empty_run"
+    empty.mkdir()
+    out = tmp_path / "never"
+    code, _, err = run(capsys, "evaluate", str(empty), "--out", str(out), "--quiet")
+    assert code == 2 and "is not a training run" in err and str(empty) in err and not out.exists()
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    code, _, err = run(capsys, "evaluate", "boids:4", "--path", str(bad), "--out", str(out), "--quiet")
+    assert code == 2 and "not valid JSON" in err and str(bad) in err and not out.exists()
+
+
+# -------------------------------------------------------------- replay modes
+def test_replay_resync_and_statistical_from_the_cli(tmp_path, capsys):
+    code, stdout, err = run(capsys, "replay", "--option", "2", "--obstacles", "250", "--steps", "250",
+                            "--resync", "100", "--quiet", "--out", str(tmp_path / "w"))
+    assert code == 0, err
+    rep = json.loads((tmp_path / "w" / "parity_report.json").read_text())
+    assert rep["windows"] == 3 and rep["windows_agree"] == 3 and rep["precision"] == "float64"
+    assert [w["steps"] for w in rep["per_window"]] == [100, 100, 50] and rep["tolerance"] == 1e-6
+    assert "3 of 3 windows agree" in stdout
+    code, stdout, err = run(capsys, "replay", "--option", "4", "--drones", "8", "--obstacles", "250", "--steps", "150",
+                            "--scenes", "2", "--quiet", "--out", str(tmp_path / "s"))
+    assert code in (0, 1), err
+    rep = json.loads((tmp_path / "s" / "parity_report.json").read_text())
+    assert rep["scenes"] == 2 and rep["precision_jax"] == "float32"
+    assert set(rep["paired_jax_minus_pybullet"]) == {"alive_end", "mean_leader_distance"}
+    assert code == (0 if rep["agree"] else 1)
+    code, _, err = run(capsys, "replay", "--resync", "100", "--scenes", "2", "--out", str(tmp_path / "x"))
+    assert code == 2 and "not allowed with" in err

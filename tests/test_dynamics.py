@@ -123,3 +123,33 @@ def test_direction_below_threshold_keeps_old_heading():
     np.testing.assert_allclose(np.asarray(dirs[1]), [0, 1, 0])
     new, _ = step(params, state, dirs)
     assert np.all(np.isfinite(np.asarray(new.pos)))
+
+
+def test_member_touching_the_leader_is_removed_and_the_leader_flies_on():
+    # member 1 flies head-on at the leader from 0.25 ahead; member 2 is far off
+    pos = [[10, 0, 10], [10.25, 0, 10], [0, 30, 10]]
+    params, state = setup(pos, [X, -X, X], codes=[0] * 10)
+    new, kinds = step(params, state, jnp.asarray([X, -X, X], jnp.float32))
+    # hand: leader at 10.1, member at 10.15: 0.05 apart < 0.2
+    np.testing.assert_array_equal(np.asarray(kinds), [dynamics.NONE, dynamics.DRONE, dynamics.NONE])
+    np.testing.assert_array_equal(np.asarray(new.alive), [True, False, True])
+    assert not bool(new.done) and int(new.removal_kind[0]) == dynamics.NONE
+    np.testing.assert_allclose(np.asarray(new.pos[0]), [10.1, 0, 10], atol=1e-6)
+    later, _ = step(params, new, new.dir)
+    assert bool(later.alive[0]) and int(later.t) == 2
+
+
+def test_two_members_touching_each_other_are_both_removed_beside_the_leader():
+    # two members meet head-on right next to the leader: both go, the leader stays
+    pos = [[10, 0, 10], [10.1, 0.12, 10], [10.4, 0.12, 10]]
+    params, state = setup(pos, [X, X, -X], codes=[0] * 10)
+    new, kinds = step(params, state, jnp.asarray([X, X, -X], jnp.float32))
+    np.testing.assert_array_equal(np.asarray(kinds), [dynamics.NONE, dynamics.DRONE, dynamics.DRONE])
+    assert bool(new.alive[0]) and not bool(new.done)
+
+
+def test_leader_hitting_an_obstacle_ends_the_episode():
+    pos = [[10, 0, 10], [0, 30, 10]]
+    params, state = setup(pos, [X, X], codes=[0] * 10, centres=[[11.15, 0, 10]], radii=[1.0])
+    new, kinds = step(params, state, state.dir)
+    assert int(kinds[0]) == dynamics.OBSTACLE and not bool(new.alive[0]) and bool(new.done)

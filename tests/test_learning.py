@@ -321,3 +321,20 @@ def test_brax_adapter_runs_brax_ppo_train_unchanged(tmp_path):
     assert run.per_env()[0]["steps"] == 40
     w = np.asarray(policy.act(jnp.zeros((1, env.observation_size)), None))
     assert w.shape == (1, 5) and w.min() >= 1e-4 and w.max() <= 1.0
+
+
+def test_member_touching_the_leader_gets_minus_1000_and_the_episode_goes_on():
+    # SPEC 3.8 / 5: the member that touches the leader is removed (-1000), the leader is not
+    params = _params(n=4)
+    cfg = rl_env.RLConfig(approach="vector2", random_starts=False, episode_length=0)
+    state = rl_env.reset(params, jax.random.PRNGKey(0), cfg)
+    pos = np.array([[0, 0, 10], [0.25, 0, 10], [0, 20, 10], [0, -20, 10.0]])
+    dirs = np.array([[1, 0, 0], [-1, 0, 0], [1, 0, 0], [1, 0, 0.0]])
+    swarm = dynamics.make_state(params, pos, dirs, np.ones(4, bool), 0.0, 0.0, 0)
+    spec = approaches.get("vector2")
+    state = state.replace(swarm=swarm, obs=spec.observe(params, swarm))
+    new = rl_env.step(params, state, jnp.asarray(dirs, jnp.float32), cfg)
+    assert float(new.reward[1]) == -1000.0
+    assert bool(new.member_done[1]) and not bool(new.member_done[2])
+    assert not bool(new.done) and bool(new.swarm.alive[0]) and not bool(new.swarm.alive[1])
+    assert float(new.reward[2]) == pytest.approx(20 - 20.0, abs=1e-4)

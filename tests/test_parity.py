@@ -4,6 +4,7 @@ The reference uses PyBullet bodies and queries (broadphase overlaps,
 narrowphase closest points, base poses) and its own float64 numpy maths.
 """
 
+import dataclasses
 import math
 
 import jax
@@ -15,7 +16,8 @@ from flax import struct
 import jaxflock
 from jaxflock import approaches, dynamics
 from jaxflock.parity import BulletFlockEnv
-from jaxflock.parity.compare import replay
+from jaxflock.evaluation import Suite
+from jaxflock.parity.compare import replay, replay_statistical, replay_windows
 from jaxflock.policies import member_directions
 from jaxflock.scene import Scene
 
@@ -169,15 +171,64 @@ def test_boids_option4_test_scene_float32(world):
     np.testing.assert_allclose(err[:s][horizon:], gap_to_64[horizon:], rtol=1e-3, atol=1e-6)
 
 
-def test_boids_option4_test_scene_float64_whole_episode_event_for_event(world):
+def test_member_touching_the_leader_in_both_engines(world):
+    # member 1 flies head-on at the leader; both engines remove the member, keep the leader
+    scene, env, bullet = world
+    pos = np.array(scene.starts, float)
+    pos[0] = [40.0, 45.0, 20.0]  # outside the field's y range: no obstacle near
+    pos[1] = pos[0] + [0.25, 0, 0]
+    pos[2:] = pos[0] + np.stack([np.zeros(28), 1.0 + np.arange(28), np.zeros(28)], axis=1)  # 1 apart in y
+    dirs = np.tile([1.0, 0, 0], (30, 1))
+    dirs[1] = [-1.0, 0, 0]
+    alive = np.ones(30, bool)
+    state = dynamics.make_state(env.params, pos, dirs, alive, 0.0, 0.0, 0)
+    new, kinds = jax.jit(dynamics.step)(env.params, state, jnp.asarray(dirs, state.dir.dtype))
+    bullet.set_state(pos, dirs, alive, 0.0, 0.0, 0)
+    b_kinds = bullet.step_directions(dirs)
+    assert int(kinds[1]) == dynamics.DRONE and int(kinds[0]) == dynamics.NONE
+    np.testing.assert_array_equal(np.asarray(kinds), b_kinds)
+    assert bullet.alive[0] and not bullet.alive[1] and not bullet.done and not bool(new.done)
+
+
+def test_boids_option4_whole_test_episode_float64_resync_windows(world):
+    """SPEC 6.2: the whole 6,706-step episode in windows of 100 steps, every
+    window event for event and to 1e-6 (the full grid is in docs/parity.md)."""
     scene, _, bullet = world
     with jax.enable_x64(True):
-        report = replay(scene, "test", jaxflock.BoidsPolicy.option(4), bullet=bullet)
+        report = replay_windows(scene, "test", jaxflock.BoidsPolicy.option(4), window=100, bullet=bullet)
     assert report.precision == "float64"
-    assert report.jax.events() == report.pybullet.events() and len(report.jax.events()) > 3
-    assert report.jax.steps == report.pybullet.steps
-    assert report.max_position_error < 1e-9
-    assert report.agree
+    steps = sum(r["steps"] for r in report.rows)
+    assert steps == len(jaxflock.load_path("test"))  # the leader flew the whole path
+    assert report.windows == 68 and report.agree, report.to_json()["first_disagreeing_window"]
+    assert report.max_window_position_error < 1e-6
+    assert sum(len(r["events_jax"]) for r in report.rows) > 10
+    assert report.jax.alive[:, 0].all()
+
+
+def test_resync_windows_catch_a_dynamics_mismatch():
+    # a reference engine with a 1 % larger perception radius: the windows must disagree
+    scene = Scene.reference(750)
+    wider = Scene(scene.starts, scene.centres, scene.radii,
+                  dataclasses.replace(scene.world, perception_radius=5.05))
+    with jax.enable_x64(True), BulletFlockEnv(wider, "test", visuals=False) as other:
+        report = replay_windows(scene, "test", jaxflock.BoidsPolicy.option(2), window=100, steps=300, bullet=other)
+    assert not report.agree and report.max_window_position_error > 1e-6
+
+
+def test_statistical_check_reports_paired_differences():
+    # two scenes, 200 steps: the structure and that identical dynamics give intervals around 0
+    suite = Suite.named("test", scenes=3, n_drones=10)
+    report = replay_statistical(suite, jaxflock.BoidsPolicy.option(4), steps=200)
+    assert len(report.per_scene) == 3 and [r["scene"] for r in report.per_scene] == [10_000, 10_001, 10_002]
+    for m in ("alive_end", "mean_leader_distance"):
+        p = report.paired[m]
+        assert p["n"] == 3 and p["ci_low"] <= p["mean"] <= p["ci_high"]
+        diffs = [r[f"{m}_jax"] - r[f"{m}_pybullet"] for r in report.per_scene]
+        assert p["mean"] == pytest.approx(np.mean(diffs))
+    assert report.precision == "float32"
+    # the first 200 float32 steps track float64 closely: leader distances agree to 1e-2
+    for r in report.per_scene:
+        assert r["mean_leader_distance_jax"] == pytest.approx(r["mean_leader_distance_pybullet"], abs=1e-2)
 
 
 def test_boids_option2_float64_600_steps_event_for_event(world):

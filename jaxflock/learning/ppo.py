@@ -46,6 +46,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .. import approaches
 from ..dynamics import EnvParams
+from ..scene import MAX_TRAINING_SEED
 from . import rl_env
 from .training_sets import TRAINING_SETS, build_slot_params, plan_slots
 
@@ -108,6 +109,10 @@ class PPOConfig:
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
         if self.n_drones < 2:
             raise ValueError(f"n_drones must be >= 2, got {self.n_drones}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= MAX_TRAINING_SEED:
+            # suites draw their scenes from PRNGKey(10000 + k) and up: training keys stay clear of them
+            raise ValueError(f"seed must be an integer in 0..{MAX_TRAINING_SEED} (larger keys belong to the "
+                             f"evaluation suites), got {self.seed!r}")
 
     @property
     def unrolls_per_iteration(self) -> int:

@@ -347,7 +347,8 @@ class BulletFlockEnv:
                         floor = True
                     elif other in self.obstacle_centre:
                         obstacle = True
-                    elif other in self._drone_index:
+                    elif other in self._drone_index and i != 0:
+                        # SPEC 3.8: the member touching the leader goes, the leader stays
                         drone = True
             kinds[i] = DRONE if drone else OBSTACLE if obstacle else FLOOR if floor else NONE
         return kinds

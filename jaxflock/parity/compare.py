@@ -201,3 +201,207 @@ def replay(scene, path, policy, steps: int | None = None, key=None, tolerance: f
             bullet.close()
     precision = "float64" if jax.config.jax_enable_x64 else "float32"
     return ParityReport(jax_run, bullet_run, tolerance, precision)
+
+
+# ============================================== re-synchronised windows (SPEC 6.2)
+def _window_events(removed_at: np.ndarray, removal_kind: np.ndarray, start: int, stop: int) -> list[Event]:
+    return sorted((int(t), int(i), KIND_NAMES[int(k)]) for i, (t, k) in enumerate(zip(removed_at, removal_kind))
+                  if start <= t < stop and k > 0)
+
+
+@dataclasses.dataclass
+class WindowReport:
+    """Whole-episode parity by re-synchronised windows.
+
+    Every ``window`` steps PyBullet is set to the JAX snapshot (positions,
+    directions, alive, leader yaw/pitch and path index) and both engines run
+    the next window; ``rows`` has one dict per window with its events and
+    largest position error. ``jax`` is the JAX engine's whole episode.
+    """
+
+    rows: list[dict]
+    window: int
+    tolerance: float
+    precision: str
+    jax: EngineRun
+
+    @property
+    def windows(self) -> int:
+        return len(self.rows)
+
+    @property
+    def windows_agree(self) -> int:
+        return sum(r["agree"] for r in self.rows)
+
+    @property
+    def max_window_position_error(self) -> float:
+        return max((r["max_position_error"] for r in self.rows), default=0.0)
+
+    @property
+    def agree(self) -> bool:
+        return self.windows_agree == self.windows
+
+    def position_error(self) -> np.ndarray:
+        """[S] largest position difference per step, windows concatenated."""
+        return np.concatenate([r["_error"] for r in self.rows]) if self.rows else np.zeros(0)
+
+    def to_json(self) -> dict:
+        return {
+            "mode": "resync",
+            "window": self.window,
+            "precision": self.precision,
+            "tolerance": self.tolerance,
+            "steps": int(sum(r["steps"] for r in self.rows)),
+            "windows": self.windows,
+            "windows_agree": self.windows_agree,
+            "max_window_position_error": self.max_window_position_error,
+            "events": int(sum(len(r["events_jax"]) for r in self.rows)),
+            "agree": self.agree,
+            "first_disagreeing_window": next((r["window"] for r in self.rows if not r["agree"]), None),
+            "alive_end_jax": self.jax.summary()["alive_end"],
+            "jax": self.jax.summary(),
+            "per_window": [{k: v for k, v in r.items() if not k.startswith("_")} for r in self.rows],
+        }
+
+
+def replay_windows(scene, path, policy, window: int = 100, steps: int | None = None, key=None,
+                   tolerance: float = 1e-6, bullet: BulletFlockEnv | None = None,
+                   progress: Callable[[int, int, float], None] | None = None,
+                   on_step: Callable[[int], None] | None = None) -> WindowReport:
+    """Run ``policy`` through a whole episode in JAX; every ``window`` steps
+    restart PyBullet from the JAX snapshot and compare the next window.
+
+    A window agrees when both engines remove the same drones at the same steps
+    with the same kinds, run the same number of steps, and every drone alive
+    in both stays within ``tolerance`` (SPEC 6.2: 1e-6 in float64).
+    """
+    import jax
+
+    if isinstance(window, bool) or not isinstance(window, int) or window < 1:
+        raise ValueError(f"window must be a positive integer, got {window!r}")
+    env = FlockEnv(scene, path)
+    state = env.reset()
+    key = jax.random.PRNGKey(0) if key is None else key
+    total = len(env.paths[0]) - int(state.t)
+    if steps is not None:
+        total = min(total, int(steps))
+    chunk = env.compile_chunk(policy, window, state, key, record=True)
+    own = bullet is None
+    bullet = bullet or BulletFlockEnv(scene, path, visuals=False)
+    rows, jax_pos, jax_alive, seconds = [], [], [], []
+    done_steps, t_start = 0, time.perf_counter()
+    try:
+        while done_steps < total and not bool(state.done):
+            n = min(window, total - done_steps)
+            t0 = int(state.t)
+            bullet.set_state(np.asarray(state.pos, np.float64), np.asarray(state.dir, np.float64),
+                             np.asarray(state.alive), float(state.yaw), float(state.pitch), t0)
+            c0 = time.perf_counter()
+            state, key, (metrics, (pos, alive)) = chunk(state, key, n)
+            jax.block_until_ready(state)
+            seconds.append((time.perf_counter() - c0) / n)
+            active = np.asarray(metrics.active, bool)[:n]
+            j_pos = np.asarray(pos, np.float64)[:n][active]
+            j_alive = np.asarray(alive, bool)[:n][active]
+            b_pos, b_alive = [], []
+            for k in range(n):
+                if bullet.done:
+                    break
+                bullet.step(policy, key)
+                p, _ = bullet.poses()
+                b_pos.append(p)
+                b_alive.append(bullet.alive)
+                if on_step is not None:
+                    on_step(done_steps + k)
+            s = min(len(j_pos), len(b_pos))
+            if s:
+                both = j_alive[:s] & np.asarray(b_alive[:s])
+                err = np.linalg.norm(j_pos[:s] - np.asarray(b_pos[:s]), axis=-1)
+                error = np.where(both.any(axis=1), np.max(np.where(both, err, 0.0), axis=1), 0.0)
+            else:
+                error = np.zeros(0)
+            stop = t0 + n
+            ev_j = _window_events(np.asarray(state.removed_at), np.asarray(state.removal_kind), t0, stop)
+            ev_b = _window_events(bullet.removed_at, bullet.removal_kind, t0, stop)
+            max_err = float(error.max()) if error.size else 0.0
+            rows.append({
+                "window": len(rows), "start": t0, "steps": int(len(j_pos)), "steps_pybullet": int(len(b_pos)),
+                "events_jax": [list(e) for e in ev_j], "events_pybullet": [list(e) for e in ev_b],
+                "events_agree": ev_j == ev_b, "max_position_error": max_err,
+                "agree": ev_j == ev_b and len(j_pos) == len(b_pos) and max_err <= tolerance,
+                "_error": error,
+            })
+            jax_pos.append(j_pos)
+            jax_alive.append(j_alive)
+            done_steps += n
+            if progress is not None:
+                progress(done_steps, total, time.perf_counter() - t_start)
+    finally:
+        if own:
+            bullet.close()
+    n_drones = env.n_drones
+    s_total = int(sum(len(p) for p in jax_pos))
+    jax_run = EngineRun(
+        pos=np.concatenate(jax_pos) if jax_pos else np.zeros((0, n_drones, 3)),
+        alive=np.concatenate(jax_alive) if jax_alive else np.zeros((0, n_drones), bool),
+        removed_at=np.asarray(state.removed_at), removal_kind=np.asarray(state.removal_kind),
+        step_seconds=np.repeat(seconds, [len(p) for p in jax_pos])[:s_total] if seconds else np.zeros(0),
+        n_drones=n_drones)
+    precision = "float64" if jax.config.jax_enable_x64 else "float32"
+    return WindowReport(rows, window, tolerance, precision, jax_run)
+
+
+# ==================================================== statistical check (SPEC 6.2)
+@dataclasses.dataclass
+class StatisticalReport:
+    """JAX against PyBullet over the random scenes of a suite: per-scene
+    survivors and mean leader distance, and their paired differences."""
+
+    suite: dict
+    per_scene: list[dict]
+    paired: dict
+    precision: str
+
+    @property
+    def agree(self) -> bool:
+        return all(p["verdict"] == "contains 0" for p in self.paired.values())
+
+    def to_json(self) -> dict:
+        return {"mode": "statistical", "suite": self.suite, "scenes": len(self.per_scene),
+                "precision_jax": self.precision, "paired_jax_minus_pybullet": self.paired, "agree": self.agree,
+                "per_scene": self.per_scene}
+
+
+def replay_statistical(suite, policy, steps: int | None = None, key=None,
+                       progress: Callable[[int, int, float], None] | None = None) -> StatisticalReport:
+    """SPEC 6.2's statistical check: the random scenes of ``suite`` in JAX (one
+    vmapped rollout, in the current precision: float32 is the speed path) and
+    in PyBullet (each from its own float64 start); the paired differences
+    JAX - PyBullet of survivors and mean leader distance with their 95 %
+    intervals. The engines agree when every interval contains zero."""
+    import jax
+
+    from ..evaluation import Suite, evaluate, paired
+
+    rand = Suite(name=suite.name, paths=suite.paths, obstacles=suite.obstacles, scenes=suite.scenes,
+                 reference=False, n_drones=suite.n_drones)
+    key = jax.random.PRNGKey(0) if key is None else key
+    ev = evaluate([("policy", policy)], rand, steps=steps)
+    jax_rows = ev.results[0].per_scene
+    scenes, paths = rand.build()
+    rows, t_start = [], time.perf_counter()
+    for k, (scene, path) in enumerate(zip(scenes, paths)):
+        with BulletFlockEnv(scene, path, visuals=False) as bullet:
+            run = run_bullet(bullet, policy, steps if steps is not None else len(path), key)
+        b = run.summary()
+        j = jax_rows[k]
+        rows.append({"scene": j["scene"], "alive_end_jax": j["alive_end"], "alive_end_pybullet": b["alive_end"],
+                     "mean_leader_distance_jax": j["mean_leader_distance"],
+                     "mean_leader_distance_pybullet": b["mean_leader_distance"],
+                     "steps_jax": j["steps"], "steps_pybullet": b["steps"]})
+        if progress is not None:
+            progress(k + 1, len(scenes), time.perf_counter() - t_start)
+    diffs = {m: paired([r[f"{m}_jax"] for r in rows], [r[f"{m}_pybullet"] for r in rows])
+             for m in ("alive_end", "mean_leader_distance")}
+    precision = "float64" if jax.config.jax_enable_x64 else "float32"
+    return StatisticalReport(rand.describe(), rows, diffs, precision)
