@@ -29,6 +29,8 @@ import subprocess
 import sys
 import time
 
+from jaxflock.outputs import atomic_path, write_json
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 TARGET_UPDATES = 300_000  # drone updates per timed call
 
@@ -192,7 +194,8 @@ def plot(result: dict, path: str):
     for ax in (a, b):
         ax.grid(alpha=0.3, which="both")
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100)
     plt.close(fig)
 
 
@@ -301,8 +304,7 @@ def main(argv=None) -> int:
     for k, v in list(ratios.items()) + list(targets.items()):
         log(f"{k}: {v:.2f}")
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as fh:
-        json.dump(result, fh, indent=1)
+    write_json(args.out, result)  # atomic: a result file is whole or absent
     if not args.smoke:
         plot(result, os.path.splitext(args.out)[0] + ".png")
     log(f"wrote {args.out}")

@@ -17,11 +17,12 @@ Writes benchmarks/results/train_throughput.json.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
 import time
+
+from jaxflock.outputs import write_json
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -119,8 +120,7 @@ def main(argv=None) -> int:
                          "block_until_ready, compile excluded; drone-steps are member transitions"),
               "rows": rows}
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as fh:
-        json.dump(result, fh, indent=1)
+    write_json(args.out, result)  # atomic: a result file is whole or absent
     print(f"wrote {args.out}", file=sys.stderr)
     return 0
 

@@ -25,7 +25,7 @@ class _Parser(argparse.ArgumentParser):
     """argparse that reports a bad argument in one line (no usage dump)."""
 
     def error(self, message):
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+        self.exit(2, f"jaxflock: error: {message} (see {self.prog} --help)\n")
 
 
 # ----------------------------------------------------------- argument types
@@ -109,6 +109,9 @@ def _add_scene_args(p: argparse.ArgumentParser):
     g.add_argument("--steps", type=_int_at_least(1, "--steps"), default=None, help="stop after this many steps")
     g.add_argument("--speed", type=_positive("--speed"), default=None, help="units per step (default 0.1)")
     g.add_argument("--radius", type=_positive("--radius"), default=None, help="perception radius R (default 5.0)")
+    g.add_argument("--allow-unsafe-path", action="store_true",
+                   help="fly a path that starts under the floor or inside an obstacle, or leaves the world "
+                        "(refused by default)")
 
 
 def _add_policy_args(p: argparse.ArgumentParser):
@@ -183,6 +186,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--steps", type=_int_at_least(1, "--steps"), default=None, help="stop after this many steps")
     ev.add_argument("--seed", type=_int_at_least(0, "--seed"), default=0, help="key of stochastic policies")
     ev.add_argument("--out", default="runs/evaluate", help="output directory (default runs/evaluate)")
+    ev.add_argument("--allow-unsafe-path", action="store_true",
+                    help="fly a path that starts under the floor or inside an obstacle, or leaves the world")
     ev.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     ev.add_argument("--quiet", action="store_true", help="no progress lines")
     ev.set_defaults(func=cmd_evaluate)
@@ -210,6 +215,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--envs", type=_int_at_least(1, "--envs"), default=32, help="parallel environments (num_envs)")
     tr.add_argument("--seed", type=_int_at_least(0, "--seed"), default=0)
     tr.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
+    tr.add_argument("--overwrite", action="store_true",
+                    help="empty the run directory --out first (a new run into a non-empty one is refused)")
     tr.add_argument("--random-fields", action="store_true", help="random obstacle fields cleared around the paths")
     tr.add_argument("--no-random-starts", action="store_true", help="always start at the path start")
     tr.add_argument("--hidden", type=_layers, default=(64, 64), help="hidden layer sizes of both networks (64,64)")
@@ -268,13 +275,23 @@ def build_scenes(args, path):
 
     from .scene import Scene
 
+    from .env import check_fits
+    from .paths import check_path_safety
+
     world = world_config(args)
     layout = args.layout or ("reference" if args.envs == 1 else "random")
+    # before anything is allocated: a run that cannot fit is refused, naming the estimate
+    check_fits(args.envs, args.drones, args.obstacles, scenes=1 if layout == "reference" else args.envs)
     if layout == "reference":
-        return [Scene.reference(args.obstacles, n_drones=args.drones, world=world)] * args.envs, layout
-    keys = jax.random.split(jax.random.PRNGKey(args.seed), args.envs)
-    traj = path.trajectory(world)
-    return [Scene.random(k, args.obstacles, n_drones=args.drones, world=world, clear_path=traj) for k in keys], layout
+        scenes = [Scene.reference(args.obstacles, n_drones=args.drones, world=world)] * args.envs
+    else:
+        keys = jax.random.split(jax.random.PRNGKey(args.seed), args.envs)
+        traj = path.trajectory(world)
+        scenes = [Scene.random(k, args.obstacles, n_drones=args.drones, world=world, clear_path=traj) for k in keys]
+    if not getattr(args, "allow_unsafe_path", False):
+        for scene in {id(s): s for s in scenes}.values():
+            check_path_safety(path, scene)
+    return scenes, layout
 
 
 def world_config(args):
@@ -320,20 +337,23 @@ def print_table(summary: dict, paper: tuple | None, stream=None):
 
 
 # ------------------------------------------------------------------ commands
+SIMULATE_FILES = ("summary.json", "series.json", "alive.png", "update_time.png", "leader_distance.png")
+REPLAY_FILES = ("parity_report.json", "position_error.png")
 def cmd_simulate(args) -> int:
     import warnings
 
     import jax
 
     from . import env as env_mod
+    from .outputs import check_output_dir, staged_output
     from .paths import LeaderPath
     from .runtime import machine_info
     from .viz import plot_series
 
+    check_output_dir(args.out, SIMULATE_FILES)
     path = LeaderPath.load(args.path)
     policy, label = resolve_policy(args)
     scenes, layout = build_scenes(args, path)
-    os.makedirs(args.out, exist_ok=True)
     env = env_mod.FlockEnv(scenes if args.envs > 1 else scenes[0], path)
     progress = None if args.quiet else env_mod.progress_printer()
     t0 = time.perf_counter()
@@ -360,12 +380,13 @@ def cmd_simulate(args) -> int:
         "machine": machine_info(),
     }
     summary = summarise(per_env, base)
-    with open(os.path.join(args.out, "summary.json"), "w") as fh:
-        json.dump(summary, fh, indent=1)
-    with open(os.path.join(args.out, "series.json"), "w") as fh:
-        json.dump(series, fh)
-    if not args.no_plots:
-        plot_series(series, args.out, env.n_drones, label)
+    with staged_output(args.out) as tmp:
+        with open(os.path.join(tmp, "summary.json"), "w") as fh:
+            json.dump(summary, fh, indent=1)
+        with open(os.path.join(tmp, "series.json"), "w") as fh:
+            json.dump(series, fh)
+        if not args.no_plots:
+            plot_series(series, tmp, env.n_drones, label)
     option = args.option if args.option is not None else (4 if args.weights is None else None)
     paper = PAPER_TABLE2.get(option) if args.approach == "boids" and args.drones == 30 else None
     print_table(summary, paper)
@@ -393,6 +414,22 @@ def print_side_by_side(rows: list[tuple[str, str, str]], head: str, stream=None)
         print(f"{a:<{w0}}  {b:>{w1}}  {c}", file=stream)
 
 
+def check_suite(suite, args) -> None:
+    """Refuse a suite that will not fit in memory, or whose path is unsafe
+    (start under the floor or in a reference obstacle, or under the floor later)."""
+    from .env import check_fits
+    from .paths import LeaderPath, check_path_safety
+    from .scene import Scene
+
+    envs = suite.scenes + int(suite.reference)
+    check_fits(envs, suite.n_drones, suite.obstacles, scenes=envs)
+    if getattr(args, "allow_unsafe_path", False):
+        return
+    scene = Scene.reference(suite.obstacles if suite.reference else 0, n_drones=suite.n_drones)
+    for p in suite.paths:
+        check_path_safety(LeaderPath.load(p), scene)
+
+
 def cmd_evaluate(args) -> int:
     from . import evaluation
     from .env import progress_printer
@@ -407,6 +444,7 @@ def cmd_evaluate(args) -> int:
     policies = [(name, evaluation.parse_policy(name)) for name in names]
     suite = evaluation.Suite.named(args.suite, path=args.path, obstacles=args.obstacles, scenes=args.scenes,
                                    n_drones=args.drones)
+    check_suite(suite, args)
     printers: dict = {}
 
     def progress(name, done, total, seconds):
@@ -460,6 +498,7 @@ def _replay_statistical(args) -> int:
     policy, label = resolve_policy(args)
     suite = Suite.named("test", path=args.path if args.path != "test" else None, obstacles=args.obstacles,
                         scenes=args.scenes, n_drones=args.drones)
+    check_suite(suite, args)
     progress = None if args.quiet else progress_printer("pybullet scene ")
     report = replay_statistical(suite, policy, steps=args.steps, key=jax.random.PRNGKey(args.seed),
                                 progress=progress)
@@ -492,6 +531,7 @@ def _replay(args) -> int:
 
     from .env import progress_printer
     from .parity.bullet_env import BulletFlockEnv
+    from .outputs import check_output_dir, check_output_file, staged_output
     from .parity.compare import replay, replay_windows
     from .parity.viewer import VideoWriter, has_display
     from .paths import LeaderPath
@@ -503,12 +543,14 @@ def _replay(args) -> int:
     if args.gui and not has_display():
         raise CliError("--gui needs a display (DISPLAY is not set); use --video FILE.gif to render headless")
     size = _video_size(args.video_size) if args.video else None
-    writer = VideoWriter(args.video) if args.video else None
+    check_output_dir(args.out, REPLAY_FILES)
+    if args.video:
+        check_output_file(args.video, "--video")
     path = LeaderPath.load(args.path)
     policy, label = resolve_policy(args)
     scenes, layout = build_scenes(args, path)
     scene = scenes[0]
-    os.makedirs(args.out, exist_ok=True)
+    writer = VideoWriter(args.video) if args.video else None
     bullet = BulletFlockEnv(scene, path, gui=args.gui, visuals=bool(args.gui or args.video))
 
     def on_step(t: int):
@@ -531,10 +573,11 @@ def _replay(args) -> int:
     result = report.to_json()
     result.update({"policy": label, "approach": args.approach, "path": path.name, "obstacles": args.obstacles,
                    "n_drones": scene.n_drones, "layout": layout, "machine": machine_info()})
-    with open(os.path.join(args.out, "parity_report.json"), "w") as fh:
-        json.dump(result, fh, indent=1)
-    plot_position_error(report.position_error(), args.tolerance, os.path.join(args.out, "position_error.png"),
-                        f"{label}, path {path.name}, {args.precision}")
+    with staged_output(args.out) as tmp:
+        with open(os.path.join(tmp, "parity_report.json"), "w") as fh:
+            json.dump(result, fh, indent=1)
+        plot_position_error(report.position_error(), args.tolerance, os.path.join(tmp, "position_error.png"),
+                            f"{label}, path {path.name}, {args.precision}")
     if writer is not None:
         print(f"wrote {writer.close()}")
     if args.resync is not None:
@@ -623,9 +666,10 @@ def cmd_train(args) -> int:
                     num_envs=args.envs, seed=args.seed, random_fields=args.random_fields,
                     random_starts=not args.no_random_starts, policy_hidden_layer_sizes=args.hidden,
                     value_hidden_layer_sizes=args.hidden, **changes)
-    if args.resume and not os.path.isdir(args.out):
-        raise CliError(f"--resume: {args.out!r} does not exist")
-    result = train(cfg, args.out, resume=args.resume, checkpoint_every=args.checkpoint_every, quiet=args.quiet)
+    if args.resume and args.overwrite:
+        raise CliError("give --resume or --overwrite, not both")
+    result = train(cfg, args.out, resume=args.resume, checkpoint_every=args.checkpoint_every, quiet=args.quiet,
+                   overwrite=args.overwrite)
     print(f"trained {cfg.approach} on set {cfg.training_set}: {result['drone_steps']:,} drone-steps in "
           f"{result['seconds']:.0f}s; wrote {args.out}/metrics.csv, learning_curve.png and checkpoints/")
     print(f"run it with: jaxflock simulate --policy {args.out}")
@@ -662,13 +706,45 @@ def cmd_make_paths(args) -> int:
     return 0
 
 
+def _one_line(err: BaseException) -> str:
+    return " ".join(str(err).split()) or type(err).__name__
+
+
+def _attach_dash_values(parser: argparse.ArgumentParser, argv: list[str]) -> list[str]:
+    """``--weights -1,1,1,1,1`` -> ``--weights=-1,1,1,1,1``: argparse takes a
+    value that starts with '-' for an option and then reports "expected one
+    argument" without the value; attached, the value reaches its check."""
+    takes_value = set()
+    parsers = [parser]
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            parsers += list(action.choices.values())
+    for p in parsers:
+        for action in p._actions:
+            if action.option_strings and action.nargs is None and not isinstance(
+                    action, (argparse._StoreTrueAction, argparse._StoreFalseAction, argparse._HelpAction)):
+                takes_value.update(action.option_strings)
+    known = {o for p in parsers for a in p._actions for o in a.option_strings}
+    out, i = [], 0
+    while i < len(argv):
+        tok = argv[i]
+        if tok in takes_value and i + 1 < len(argv) and argv[i + 1].startswith("-") and argv[i + 1] not in known:
+            out.append(f"{tok}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(tok)
+        i += 1
+    return out
+
+
 def main(argv=None) -> int:
     from .runtime import quiet_cache_warnings
 
     quiet_cache_warnings()
     parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
     try:
-        args = parser.parse_args(argv)
+        args = parser.parse_args(_attach_dash_values(parser, argv))
     except SystemExit as stop:  # --help or a bad argument: argparse has printed its line
         return int(stop.code or 0)
     if args.command is None:
@@ -680,7 +756,14 @@ def main(argv=None) -> int:
     try:
         return int(args.func(args) or 0)
     except (CliError, ValueError) as err:
-        print(f"jaxflock: error: {err}", file=sys.stderr)
+        print(f"jaxflock: error: {_one_line(err)}", file=sys.stderr)
+        return 2
+    except OSError as err:  # a file system fault the checks before could not foresee
+        where = f" {err.filename!r}" if getattr(err, "filename", None) else ""
+        print(f"jaxflock: error: cannot use{where}: {err.strerror or err}", file=sys.stderr)
+        return 2
+    except MemoryError:
+        print("jaxflock: error: out of memory: use fewer --envs, --drones or --obstacles", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("jaxflock: interrupted", file=sys.stderr)

@@ -75,6 +75,15 @@ def check_output_dir(out: str, files: Iterable[str] = (), what: str = "--out") -
     return path
 
 
+def check_output_file(file: str, what: str) -> str:
+    """Check that ``file`` can be written (not a directory, its folder writable)."""
+    path = os.path.abspath(os.fspath(file))
+    if os.path.isdir(path):
+        raise OutputError(f"{what} {file!r} is a directory, not a file")
+    check_output_dir(os.path.dirname(path), what=f"{what} {file!r}: folder")
+    return path
+
+
 @contextlib.contextmanager
 def staged_output(out: str, what: str = "--out") -> Iterator[str]:
     """Yield a temporary directory; on success move its contents into ``out``.
@@ -138,3 +147,34 @@ def _commit(tmp: str, path: str, out: str, what: str) -> None:
         os.rmdir(tmp)
     except OSError as err:
         raise OutputError(f"{what} {out!r} cannot be written ({_describe(err)})") from None
+
+
+@contextlib.contextmanager
+def atomic_path(path: str) -> Iterator[str]:
+    """Yield a temporary sibling of ``path`` (same extension, so writers that
+    pick a format from it still do); rename it into place on success."""
+    root, ext = os.path.splitext(os.fspath(path))
+    tmp = f"{root}.partial-{os.getpid()}{ext}"
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+@contextlib.contextmanager
+def atomic_file(path: str, newline: str | None = None):
+    """``open(path, "w")`` that leaves the old file (or none) until the block ends without error."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "w", newline=newline) as fh:
+            yield fh
+
+
+def write_json(path: str, obj, indent: int | None = 1) -> None:
+    """JSON into ``path`` atomically."""
+    import json
+
+    with atomic_file(path) as fh:
+        json.dump(obj, fh, indent=indent)
+

@@ -147,7 +147,7 @@ class LeaderPath:
             )
         except PathError:
             raise
-        except (TypeError, ValueError) as err:
+        except (TypeError, ValueError, AttributeError, OverflowError) as err:
             raise PathError(f"{where}: {err}") from None
 
     @classmethod
@@ -161,14 +161,27 @@ class LeaderPath:
             return cls.from_json(json.loads(raw), where=text)
         if not (text.endswith(".json") or os.path.exists(text)):
             raise PathError(f"unknown path {text!r}: use one of {', '.join(SHIPPED)} or a .json file")
+        if os.path.isdir(text):
+            raise PathError(f"path file {text!r} is a directory, not a .json file")
         try:
-            with open(text) as fh:
-                data = json.load(fh)
+            with open(text, "rb") as fh:
+                raw = fh.read()
         except FileNotFoundError:
             raise PathError(f"path file {text!r} does not exist") from None
+        except OSError as err:
+            raise PathError(f"path file {text!r} cannot be read: {err.strerror or err}") from None
+        try:
+            data = json.loads(raw.decode("utf-8"))
+        except UnicodeDecodeError:
+            raise PathError(f"path file {text!r} is not valid JSON: it is not UTF-8 text") from None
         except json.JSONDecodeError as err:
             raise PathError(f"path file {text!r} is not valid JSON: {err}") from None
-        return cls.from_json(data, where=text)
+        except RecursionError:
+            raise PathError(f"path file {text!r} is not valid JSON: nested too deeply") from None
+        path = cls.from_json(data, where=text)
+        if len(path) == 0:
+            raise PathError(f"path file {text!r} has no steps (its \"codes\" are empty)")
+        return path
 
     # ----------------------------------------------------------- kinematics
     def angles(self, world: WorldConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -486,3 +499,36 @@ def make_shipped_paths(out_dir: str | None = None) -> list[str]:
         path.save(file)
         files.append(file)
     return files
+
+
+def check_path_safety(path: LeaderPath, scene: Scene) -> None:
+    """Refuse a path on which the leader cannot fly from its first step.
+
+    Raises PathError naming the step and position when the path starts under
+    the floor (``z < r_d``) or inside an obstacle of ``scene``, or leaves the
+    world (goes under the floor) at a later step. An obstacle met later on
+    the path is allowed: the leader then hits it and the episode ends
+    (SPEC 3.7), a result in its own right.
+    """
+    world = scene.world
+    traj = path.trajectory(world)
+    rd = world.drone_radius
+    where = f"path {path.name!r}"
+    p0 = traj[0]
+    if p0[2] < rd:
+        raise PathError(f"{where} starts under the floor: step 0 at ({p0[0]:.3f}, {p0[1]:.3f}, {p0[2]:.3f}), "
+                        f"z < drone radius {rd:g}")
+    if scene.n_obstacles:
+        gap = np.linalg.norm(scene.centres - p0, axis=1) - scene.radii - rd
+        k = int(np.argmin(gap))
+        if gap[k] < 0:
+            c = scene.centres[k]
+            raise PathError(f"{where} starts inside obstacle {k} of scene {scene.name!r}: step 0 at "
+                            f"({p0[0]:.3f}, {p0[1]:.3f}, {p0[2]:.3f}), obstacle centre ({c[0]:.3f}, {c[1]:.3f}, "
+                            f"{c[2]:.3f}), radius {scene.radii[k]:.3f}")
+    below = np.flatnonzero(traj[:, 2] < rd)
+    if below.size:
+        t = int(below[0])
+        p = traj[t]
+        raise PathError(f"{where} leaves the world: at step {t} the leader is under the floor at "
+                        f"({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f})")

@@ -54,7 +54,7 @@ def check_weights(weights) -> np.ndarray:
         raise ValueError(f"boids weights must be 5 numbers ({', '.join(PRINCIPLE_NAMES)}), got {w.size}")
     for name, v in zip(PRINCIPLE_NAMES, w):
         if not math.isfinite(v) or v < 0:
-            raise ValueError(f"boids weight {name} must be a finite number >= 0, got {v!r}")
+            raise ValueError(f"boids weight {name} must be a finite number >= 0, got {float(v)!r}")
     return w
 
 

@@ -2,7 +2,6 @@
 definition, batched suite runs against one-scene runs, the leader flying
 every shipped path to its end."""
 
-import json
 
 import jax
 import numpy as np

@@ -13,12 +13,15 @@ A run directory holds ``checkpoints/<iteration>/`` with three items:
 from __future__ import annotations
 
 import os
+import shutil
+import warnings
 
 import jax
 import orbax.checkpoint as ocp
 from brax.training.acme import running_statistics, specs
 
 from .. import approaches
+from ..runtime import deferred_interrupt
 
 CHECKPOINT_DIR = "checkpoints"
 
@@ -46,28 +49,72 @@ def save(directory: str, step: int, config: dict, normalizer, policy_params, tra
              "policy": ocp.args.StandardSave({"normalizer": normalizer, "policy": policy_params})}
     if train_state is not None:
         items["train_state"] = ocp.args.StandardSave(train_state)
-    mgr.save(int(step), args=ocp.args.Composite(**items), force=True)
-    mgr.wait_until_finished()
-    if own:
-        mgr.close()
+    # Ctrl-C waits for the save: an interrupted save leaves orbax's threads
+    # writing into a closed interpreter (pages of tracebacks, a stale temp dir)
+    with deferred_interrupt():
+        mgr.save(int(step), args=ocp.args.Composite(**items), force=True)
+        mgr.wait_until_finished()
+        if own:
+            mgr.close()
     return os.path.join(os.path.abspath(directory), CHECKPOINT_DIR, str(int(step)))
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, unreadable, corrupted or of another run (the message names it)."""
+
+
+def remove_partial_saves(directory: str) -> list[str]:
+    """Delete the temporary directories an interrupted save left in
+    ``directory/checkpoints``; returns what was removed."""
+    path = checkpoint_dir(directory)
+    removed = []
+    if os.path.isdir(path):
+        for name in os.listdir(path):
+            if ".orbax-checkpoint-tmp" in name:
+                shutil.rmtree(os.path.join(path, name), ignore_errors=True)
+                removed.append(name)
+    return removed
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip().splitlines()
+    return f"{type(err).__name__}: {text[0][:200]}" if text else type(err).__name__
 
 
 def _latest(directory: str) -> tuple[ocp.CheckpointManager, int]:
     path = checkpoint_dir(directory)
     if not os.path.isdir(path):
-        raise ValueError(f"no checkpoints at {directory!r} (expected a run directory from jaxflock train)")
-    mgr = ocp.CheckpointManager(path)
-    step = mgr.latest_step()
+        raise CheckpointError(f"no checkpoints at {directory!r} (expected a run directory from jaxflock train)")
+    try:
+        mgr = ocp.CheckpointManager(path)
+        step = mgr.latest_step()
+    except Exception as err:  # orbax raises many kinds; all mean the same to a user
+        raise CheckpointError(f"checkpoints at {path!r} are unreadable ({_first_line(err)})") from None
     if step is None:
-        raise ValueError(f"no checkpoints at {directory!r} (expected a run directory from jaxflock train)")
+        raise CheckpointError(f"no checkpoints at {directory!r} (expected a run directory from jaxflock train)")
     return mgr, step
 
 
-def load_config(directory: str) -> tuple[dict, int]:
+def _restore(directory: str, item: str, restore_args):
+    """Restore one item of the latest checkpoint, or a CheckpointError naming it."""
     mgr, step = _latest(directory)
-    config = mgr.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore())).config
-    mgr.close()
+    where = os.path.join(checkpoint_dir(directory), str(step), item)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # orbax warns about sharding metadata on CPU
+            return getattr(mgr.restore(step, args=ocp.args.Composite(**{item: restore_args})), item), step
+    except Exception as err:
+        raise CheckpointError(f"checkpoint {where!r} is corrupted or does not match this run "
+                              f"({_first_line(err)})") from None
+    finally:
+        mgr.close()
+
+
+def load_config(directory: str) -> tuple[dict, int]:
+    config, step = _restore(directory, "config", ocp.args.JsonRestore())
+    if not isinstance(config, dict) or "approach" not in config:
+        where = os.path.join(checkpoint_dir(directory), str(step), "config")
+        raise CheckpointError(f"checkpoint {where!r} holds no jaxflock run configuration")
     return config, step
 
 
@@ -109,17 +156,32 @@ def load_policy(directory: str, approach: str | None = None, deterministic: bool
 
     config, step = load_config(directory)
     check_compatible(config, approach, where=f"checkpoint {directory!r}")
-    mgr, step = _latest(directory)
-    restored = mgr.restore(step, args=ocp.args.Composite(policy=ocp.args.StandardRestore(_policy_target(config))))
-    mgr.close()
-    return NetworkPolicy(normalizer=restored.policy["normalizer"], policy_params=restored.policy["policy"],
+    try:
+        target = _policy_target(config)
+    except (KeyError, TypeError, ValueError) as err:
+        raise CheckpointError(f"checkpoint {directory!r} has an unusable configuration ({_first_line(err)})") from None
+    restored, _ = _restore(directory, "policy", ocp.args.StandardRestore(target))
+    _check_shapes(restored, target, os.path.join(checkpoint_dir(directory), str(step), "policy"))
+    return NetworkPolicy(normalizer=restored["normalizer"], policy_params=restored["policy"],
                          approach=config["approach"], policy_hidden=tuple(config["policy_hidden_layer_sizes"]),
                          value_hidden=tuple(config["value_hidden_layer_sizes"]), deterministic=deterministic)
 
 
+def _check_shapes(restored, target, where: str) -> None:
+    got = [getattr(x, "shape", None) for x in jax.tree_util.tree_leaves(restored)]
+    want = [getattr(x, "shape", None) for x in jax.tree_util.tree_leaves(target)]
+    if got != want:
+        raise CheckpointError(f"checkpoint {where!r} does not match its configuration: array shapes differ")
+
+
 def restore_train_state(directory: str, target):
     """The full training state of the latest checkpoint, shaped like ``target``."""
+    state, step = _restore(directory, "train_state", ocp.args.StandardRestore(target))
+    _check_shapes(state, target, os.path.join(checkpoint_dir(directory), str(step), "train_state"))
+    return state
+
+
+def latest_step(directory: str) -> int:
     mgr, step = _latest(directory)
-    restored = mgr.restore(step, args=ocp.args.Composite(train_state=ocp.args.StandardRestore(target)))
     mgr.close()
-    return restored.train_state
+    return step

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import csv
 import functools
-import json
 import math
 import os
+import shutil
 import sys
 import time
 
@@ -15,6 +15,8 @@ import jax
 import numpy as np
 
 from .. import approaches
+from ..outputs import atomic_file, atomic_path, check_output_dir, write_json
+from ..runtime import GracefulInterrupt, deferred_interrupt
 from . import checkpoint
 from .ppo import PPOConfig, Trainer
 
@@ -36,14 +38,24 @@ def progress_line(row: dict, total: int) -> str:
 
 
 class MetricsLog:
-    """Appends rows to ``metrics.csv`` (the header from the first row)."""
+    """Appends rows to ``metrics.csv`` (the header from the first row).
 
-    def __init__(self, path: str, resume: bool):
+    On resume, rows past ``resume_iteration`` (logged after the checkpoint
+    that is resumed, so about to be logged again) are dropped first.
+    """
+
+    def __init__(self, path: str, resume: bool, resume_iteration: int | None = None):
         self.path = path
         self.fields: list[str] | None = None
         if resume and os.path.exists(path):
-            with open(path) as fh:
-                self.fields = next(csv.reader(fh), None)
+            with open(path, newline="") as fh:
+                rows = list(csv.reader(fh))
+            self.fields = rows[0] if rows else None
+            if self.fields and resume_iteration is not None and "iteration" in self.fields:
+                col = self.fields.index("iteration")
+                kept = [r for r in rows[1:] if len(r) > col and _as_int(r[col]) <= resume_iteration]
+                with atomic_file(path, newline="") as fh:
+                    csv.writer(fh).writerows([self.fields] + kept)
         elif os.path.exists(path):
             os.remove(path)
 
@@ -56,6 +68,42 @@ class MetricsLog:
             csv.writer(fh).writerow([row.get(k, "") for k in self.fields])
 
 
+def _as_int(text: str) -> float:
+    try:
+        return int(float(text))
+    except ValueError:
+        return math.inf
+
+
+def is_run_dir(path: str) -> bool:
+    """Whether ``path`` holds a jaxflock training run."""
+    return any(os.path.exists(os.path.join(path, f)) for f in ("config.json", METRICS_FILE,
+                                                                 checkpoint.CHECKPOINT_DIR))
+
+
+def prepare_run_dir(out: str, resume: bool, overwrite: bool) -> None:
+    """Check ``out`` before training: a new run into a non-empty directory is
+    refused unless ``overwrite`` (which empties a run directory) or ``resume``."""
+    check_output_dir(out)
+    exists = os.path.isdir(out)
+    busy = exists and bool(os.listdir(out))
+    if resume:
+        if not exists:
+            raise ValueError(f"--resume: {out!r} does not exist")
+        if not is_run_dir(out):
+            raise ValueError(f"--resume: {out!r} is not a training run directory")
+        checkpoint.remove_partial_saves(out)
+        return
+    if busy and not overwrite:
+        raise ValueError(f"{out!r} is not empty: pass --resume to continue that run or --overwrite to replace it")
+    if busy:
+        if not is_run_dir(out):
+            raise ValueError(f"--overwrite: {out!r} is not a training run directory; refusing to empty it")
+        for name in os.listdir(out):
+            target = os.path.join(out, name)
+            shutil.rmtree(target) if os.path.isdir(target) and not os.path.islink(target) else os.remove(target)
+
+
 def plot_learning_curve(metrics_csv: str, out_png: str, title: str = ""):
     from ..viz import plot_learning_curve as plot
 
@@ -66,7 +114,8 @@ def plot_learning_curve(metrics_csv: str, out_png: str, title: str = ""):
     x = np.array([float(r["drone_steps"]) for r in rows])
     y = np.array([float(r["mean_reward"]) for r in rows])
     alive = np.array([float(r["alive_fraction"]) for r in rows])
-    plot(x, y, alive, out_png, title)
+    with atomic_path(out_png) as tmp:
+        plot(x, y, alive, tmp, title)
 
 
 def config_json(cfg: PPOConfig, trainer: str = "jaxflock") -> dict:
@@ -75,20 +124,29 @@ def config_json(cfg: PPOConfig, trainer: str = "jaxflock") -> dict:
 
 
 def train(cfg: PPOConfig, out: str, resume: bool = False, checkpoint_every: int = 10, quiet: bool = False,
-          stream=None, min_interval: float = 2.0) -> dict:
+          stream=None, min_interval: float = 2.0, overwrite: bool = False) -> dict:
     """Train ``cfg`` into ``out``; returns a summary dict.
 
     With ``resume`` the latest checkpoint in ``out`` is restored (its saved
     configuration must match ``cfg`` except for ``num_timesteps``) and
-    training goes on exactly as if it had not stopped.
+    training goes on exactly as if it had not stopped; ``metrics.csv`` is cut
+    back to the restored iteration. A new run into a non-empty directory is
+    refused unless ``overwrite``. An interrupt (Ctrl-C) never cuts a
+    checkpoint save short, so the run stays resumable.
     """
-    stream = stream or sys.stderr
+    with GracefulInterrupt() as interrupt:
+        return _train(cfg, out, resume, checkpoint_every, quiet, stream or sys.stderr, min_interval, overwrite,
+                      interrupt)
+
+
+def _train(cfg, out, resume, checkpoint_every, quiet, stream, min_interval, overwrite, interrupt) -> dict:
+    if cfg.approach == "central" and resume:
+        raise ValueError("--resume is not available for 'central': it trains through brax's own ppo.train, "
+                         "which restarts from scratch; train it again with more --steps")
+    prepare_run_dir(out, resume, overwrite)
     os.makedirs(out, exist_ok=True)
     if cfg.approach == "central":
-        if resume:
-            raise ValueError("--resume is not available for 'central': it trains through brax's own ppo.train, "
-                             "which restarts from scratch; train it again with more --steps")
-        return train_central(cfg, out, quiet=quiet, stream=stream)
+        return train_central(cfg, out, quiet=quiet, stream=stream, interrupt=interrupt)
     trainer = Trainer(cfg)
     state = trainer.init()
     if resume:
@@ -99,12 +157,11 @@ def train(cfg: PPOConfig, out: str, resume: bool = False, checkpoint_every: int 
         if diff:
             raise ValueError(f"cannot resume {out!r} with a different configuration: {diff}")
         state = checkpoint.restore_train_state(out, state)
-    log = MetricsLog(os.path.join(out, METRICS_FILE), resume)
+    log = MetricsLog(os.path.join(out, METRICS_FILE), resume, int(state.iteration) if resume else None)
     mgr = checkpoint.manager(out)
     total = cfg.num_iterations * cfg.drone_steps_per_iteration
     last_print = [-math.inf]
-    with open(os.path.join(out, "config.json"), "w") as fh:
-        json.dump(config_json(cfg), fh, indent=1)
+    write_json(os.path.join(out, "config.json"), config_json(cfg))
 
     def save(st):
         from .ppo import policy_from_state
@@ -122,17 +179,22 @@ def train(cfg: PPOConfig, out: str, resume: bool = False, checkpoint_every: int 
             last_print[0] = row["seconds"]
             stream.write(progress_line(row, total) + "\n")
             stream.flush()
+        interrupt.check()  # a safe point: this iteration is logged and its checkpoint (if due) complete
 
     t0 = time.perf_counter()
-    state = trainer.train(state, on_iteration=on_iteration)
-    mgr.close()
+    try:
+        state = trainer.train(state, on_iteration=on_iteration)
+    finally:
+        with deferred_interrupt():
+            mgr.close()
     plot_learning_curve(os.path.join(out, METRICS_FILE), os.path.join(out, CURVE_FILE),
                         f"{cfg.approach}, set {cfg.training_set}")
     return {"out": out, "iterations": int(state.iteration), "drone_steps": int(state.env_steps),
             "seconds": time.perf_counter() - t0}
 
 
-def train_central(cfg: PPOConfig, out: str, quiet: bool = False, stream=None) -> dict:
+def train_central(cfg: PPOConfig, out: str, quiet: bool = False, stream=None,
+                  interrupt: GracefulInterrupt | None = None) -> dict:
     """The centralised approach through ``brax.training.agents.ppo.train``."""
     from brax.training.agents.ppo import networks as ppo_networks
     from brax.training.agents.ppo import train as brax_ppo
@@ -164,6 +226,8 @@ def train_central(cfg: PPOConfig, out: str, quiet: bool = False, stream=None) ->
         if not quiet:
             stream.write(progress_line(row, env_steps * members) + "\n")
             stream.flush()
+        if interrupt is not None:
+            interrupt.check()
 
     network_factory = functools.partial(ppo_networks.make_ppo_networks,
                                         policy_hidden_layer_sizes=cfg.policy_hidden_layer_sizes,
@@ -178,8 +242,7 @@ def train_central(cfg: PPOConfig, out: str, quiet: bool = False, stream=None) ->
         network_factory=network_factory, progress_fn=progress, seed=cfg.seed)
     normalizer, policy_params = params[0], params[1]
     config = config_json(cfg, trainer="brax")
-    with open(os.path.join(out, "config.json"), "w") as fh:
-        json.dump(config, fh, indent=1)
+    write_json(os.path.join(out, "config.json"), config)
     checkpoint.save(out, env_steps, config, jax.device_get(normalizer), jax.device_get(policy_params))
     plot_learning_curve(os.path.join(out, METRICS_FILE), os.path.join(out, CURVE_FILE),
                         f"central (brax ppo.train), set {cfg.training_set}")

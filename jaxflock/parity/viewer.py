@@ -10,6 +10,7 @@ from typing import Callable, Iterable, Mapping
 import numpy as np
 import pybullet
 
+from ..outputs import atomic_path
 from ..paths import CODE_NONE, CODE_PITCH_DOWN, CODE_PITCH_UP, CODE_YAW_LEFT, CODE_YAW_RIGHT, LeaderPath
 
 #: PyBullet key codes of the arrow keys, and which action each gives (SPEC 3.1).
@@ -100,18 +101,20 @@ class VideoWriter:
         if not self.frames:
             raise ValueError("no frames to write")
         os.makedirs(os.path.dirname(os.path.abspath(self.file)), exist_ok=True)
-        if self.ext == ".gif":
-            from PIL import Image
+        with atomic_path(self.file) as tmp:  # the file is whole or absent
+            if self.ext == ".gif":
+                from PIL import Image
 
-            images = [Image.fromarray(f).quantize(colors=64, method=Image.Quantize.MEDIANCUT) for f in self.frames]
-            images[0].save(self.file, save_all=True, append_images=images[1:], duration=int(1000 / self.fps),
-                           loop=0, optimize=True)
-        else:
-            import imageio.v2 as imageio
+                images = [Image.fromarray(f).quantize(colors=64, method=Image.Quantize.MEDIANCUT)
+                          for f in self.frames]
+                images[0].save(tmp, save_all=True, append_images=images[1:], duration=int(1000 / self.fps),
+                               loop=0, optimize=True)
+            else:
+                import imageio.v2 as imageio
 
-            with imageio.get_writer(self.file, fps=self.fps) as w:
-                for f in self.frames:
-                    w.append_data(f)
+                with imageio.get_writer(tmp, fps=self.fps) as w:
+                    for f in self.frames:
+                        w.append_data(f)
         return self.file
 
 
