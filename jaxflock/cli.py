@@ -152,9 +152,10 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--tolerance", type=_positive("--tolerance"), default=None,
                      help="largest position difference that still agrees (default 1e-3; 1e-6 with --resync)")
     mode = rep.add_mutually_exclusive_group()
-    mode.add_argument("--resync", type=_int_at_least(1, "--resync"), default=None, metavar="W",
+    mode.add_argument("--resync", type=_int_at_least(0, "--resync"), default=None, metavar="W",
                       help="whole-episode parity: every W steps restart PyBullet from the JAX snapshot and "
-                           "compare each window (SPEC 6.2; W = 100 is the spec's default)")
+                           "compare each window (SPEC 6.2; default 100). 0: one free run from the same start, "
+                           "which the flock's chaos parts after some 500-800 float64 steps")
     mode.add_argument("--scenes", type=_int_at_least(1, "--scenes"), default=None, metavar="K",
                       help="statistical parity: JAX against PyBullet on the random-K scenes of the test suite, "
                            "paired differences of survivors and leader distance with 95 %% intervals")
@@ -471,6 +472,10 @@ def cmd_replay(args) -> int:
 
     if args.precision is None:
         args.precision = "float32" if args.scenes is not None else "float64"
+    if args.resync is None and args.scenes is None:
+        args.resync = 100  # SPEC 6.2: whole episodes are compared in windows
+    if args.resync == 0:
+        args.resync = None  # a free run
     if args.tolerance is None:
         args.tolerance = 1e-6 if args.resync is not None else 1e-3
     # every array of this run takes this precision; the caller's setting is restored after

@@ -96,8 +96,8 @@ def test_replay_command_reports_agreement(tmp_path, capsys):
     import jax
 
     code = cli.main(["replay", "--engine", "pybullet", "--obstacles", "250", "--drones", "8", "--steps", "60",
-                     "--quiet", "--out", str(tmp_path), "--video", str(tmp_path / "v.gif"), "--video-every", "30",
-                     "--video-size", "64x48"])
+                     "--resync", "0", "--quiet", "--out", str(tmp_path), "--video", str(tmp_path / "v.gif"),
+                     "--video-every", "30", "--video-size", "64x48"])
     out = capsys.readouterr().out
     assert code == 0, out
     report = json.loads((tmp_path / "parity_report.json").read_text())
@@ -112,11 +112,13 @@ def test_replay_command_reports_agreement(tmp_path, capsys):
 
 def test_replay_exits_non_zero_when_engines_disagree(tmp_path, capsys):
     # float32 JAX against float64 PyBullet cannot meet a 1e-12 tolerance
-    code = cli.main(["replay", "--obstacles", "0", "--drones", "4", "--steps", "30", "--quiet", "--precision",
-                     "float32", "--tolerance", "1e-12", "--out", str(tmp_path)])
-    assert code == 1
-    assert "DISAGREE" in capsys.readouterr().out
-    assert json.loads((tmp_path / "parity_report.json").read_text())["agree"] is False
+    for mode in (["--resync", "0"], []):  # a free run, and the default re-synchronised windows
+        code = cli.main(["replay", "--obstacles", "0", "--drones", "4", "--steps", "30", "--quiet", "--precision",
+                         "float32", "--tolerance", "1e-12", "--out", str(tmp_path), *mode])
+        assert code == 1
+        assert "DISAGREE" in capsys.readouterr().out
+        report = json.loads((tmp_path / "parity_report.json").read_text())
+        assert report["agree"] is False and (report.get("mode") == "resync") == (not mode)
 
 
 def test_replay_refuses_what_it_cannot_do(tmp_path, capsys, monkeypatch):
