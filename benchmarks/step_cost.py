@@ -42,7 +42,7 @@ def network_policy(approach: str, hidden=(64, 64)):
     import jaxflock.learning  # noqa: F401  (first: it keeps brax's import chatter quiet)
     from brax.training.acme import running_statistics, specs
     from jaxflock import approaches
-    from jaxflock.learning.policy import NetworkPolicy
+    from jaxflock.learning.network_policy import NetworkPolicy
     from jaxflock.learning.ppo import make_networks
 
     nets = make_networks(approach, tuple(hidden), tuple(hidden))

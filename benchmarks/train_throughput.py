@@ -17,6 +17,7 @@ Writes benchmarks/results/train_throughput.json.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
 import sys
@@ -27,36 +28,82 @@ from jaxflock.outputs import write_json
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
-def time_trainer(approach: str, envs: int, iterations: int, hidden=(64, 64), **overrides) -> dict:
+def time_trainer(approach: str, envs: int, iterations: int, hidden=(64, 64), chunk: int = 10, **overrides) -> dict:
+    """Median time of one iteration, run as the CLI runs them: ``chunk``
+    iterations under one compiled ``lax.scan`` per host call."""
+    import functools
+
     import jax
 
-    from jaxflock.learning.ppo import PPOConfig, Trainer
+    from jaxflock.learning.ppo import PPOConfig, build_env_params, make_train
 
     cfg = PPOConfig(approach=approach, num_envs=envs, batch_size=envs, num_minibatches=4,
                     policy_hidden_layer_sizes=hidden, value_hidden_layer_sizes=hidden, **overrides)
-    trainer = Trainer(cfg)
-    state = trainer.init()
+    train = make_train(cfg)
+    params = build_env_params(cfg)
+    state = jax.jit(train.init)(jax.random.PRNGKey(0), params)
     t0 = time.perf_counter()
-    run = trainer.compile(state)
+    run = jax.jit(functools.partial(train.iterations, n=chunk), donate_argnums=(0,)).lower(state, params).compile()
     compile_s = time.perf_counter() - t0
-    state, _ = run(state)  # warm-up, not timed
+    state, _ = run(state, params)  # warm-up, not timed
     jax.block_until_ready(state)
     times = []
     for _ in range(iterations):
         t0 = time.perf_counter()
-        state, metrics = run(state)
+        state, metrics = run(state, params)
         jax.block_until_ready((state, metrics))
-        times.append(time.perf_counter() - t0)
+        times.append((time.perf_counter() - t0) / chunk)
     med = statistics.median(times)
     return {
-        "approach": approach, "trainer": "jaxflock", "envs": envs, "hidden": list(hidden),
+        "approach": approach, "trainer": "jaxflock", "envs": envs, "hidden": list(hidden), "chunk": chunk,
         "unroll_length": cfg.unroll_length, "batch_size": cfg.batch_size, "num_minibatches": cfg.num_minibatches,
         "num_updates_per_batch": cfg.num_updates_per_batch, "drone_steps_per_iteration": cfg.drone_steps_per_iteration,
-        "iterations": iterations, "compile_s": compile_s, "median_iteration_s": med,
+        "iterations": iterations * chunk, "compile_s": compile_s, "median_iteration_s": med,
         "drone_steps_per_s": cfg.drone_steps_per_iteration / med,
         "min_drone_steps_per_s": cfg.drone_steps_per_iteration / max(times),
         "max_drone_steps_per_s": cfg.drone_steps_per_iteration / min(times),
     }
+
+
+_WORKER = """
+import importlib.util, json, sys
+spec = importlib.util.spec_from_file_location("throughput_under_test", sys.argv[1])
+mod = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(mod)
+print(json.dumps(mod.time_trainer(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]))))
+"""
+
+
+def against(rev: str, approach: str = "vector2", envs: int = 64, rounds: int = 3, iterations: int = 3) -> dict:
+    """This tree's training throughput against commit ``rev``'s, in one run:
+    each round times both (each with its own ``time_trainer``, in a fresh
+    process with its own package on PYTHONPATH), alternating which goes
+    first; medians and their ratio."""
+    import subprocess
+    import tempfile
+
+    root = os.path.dirname(HERE)
+    base = tempfile.mkdtemp(prefix="jaxflock-baseline-")
+    archive = subprocess.run(["git", "-C", root, "archive", rev], capture_output=True, check=True).stdout
+    subprocess.run(["tar", "-x", "-C", base], input=archive, check=True)
+    sha = subprocess.run(["git", "-C", root, "rev-parse", rev], capture_output=True, text=True, check=True).stdout.strip()
+    trees = {"baseline": base, "current": root}
+    rates = {"baseline": [], "current": []}
+    for r in range(rounds):
+        order = ("baseline", "current") if r % 2 == 0 else ("current", "baseline")
+        for name in order:
+            env = dict(os.environ, PYTHONPATH=trees[name], TF_CPP_MIN_LOG_LEVEL="3")
+            proc = subprocess.run([sys.executable, "-c", _WORKER, os.path.join(trees[name], "benchmarks",
+                                   "train_throughput.py"), approach, str(envs), str(iterations)],
+                                  capture_output=True, text=True, env=env, cwd=trees[name])
+            if proc.returncode:
+                raise RuntimeError(f"{name} run failed: {proc.stderr[-2000:]}")
+            row = json.loads(proc.stdout.strip().splitlines()[-1])
+            rates[name].append(row["drone_steps_per_s"])
+            print(f"round {r + 1} {name:8s} {row['drone_steps_per_s']:12,.0f} drone-steps/s", file=sys.stderr)
+    med = {k: statistics.median(v) for k, v in rates.items()}
+    return {"baseline_commit": sha, "approach": approach, "envs": envs, "rounds": rounds, "rates": rates,
+            "median": med, "ratio_current_over_baseline": med["current"] / med["baseline"]}
 
 
 def time_brax_central(envs: int, env_steps: int, hidden=(64, 64)) -> dict:
@@ -66,7 +113,7 @@ def time_brax_central(envs: int, env_steps: int, hidden=(64, 64)) -> dict:
     from brax.training.agents.ppo import networks as ppo_networks
     from brax.training.agents.ppo import train as brax_ppo
 
-    from jaxflock.learning.brax_env import CentralFlockEnv
+    from jaxflock.learning.brax_central_env import CentralFlockEnv
     from jaxflock.learning.training_sets import build_slot_params, plan_slots
 
     env = CentralFlockEnv(build_slot_params(plan_slots("small", 9, 0)))
@@ -94,7 +141,19 @@ def main(argv=None) -> int:
     mode.add_argument("--full", action="store_true")
     mode.add_argument("--smoke", action="store_true", help="tiny sizes: checks that the script works")
     parser.add_argument("--out", default=os.path.join(HERE, "results", "train_throughput.json"))
+    parser.add_argument("--against", metavar="REV", default=None,
+                        help="only compare this tree with commit REV (vector2, 64 envs, alternating rounds); "
+                             "writes benchmarks/results/train_throughput_vs_<rev>.json")
     args = parser.parse_args(argv)
+    if args.against:
+        from jaxflock.runtime import machine_info
+
+        result = {"benchmark": "train_throughput_against", **against(args.against), "machine": machine_info(),
+                  "method": "median drone-steps/s over alternating rounds, each a fresh process timing its own tree"}
+        out = os.path.join(HERE, "results", f"train_throughput_vs_{result['baseline_commit'][:8]}.json")
+        write_json(out, result)
+        print(f"current / baseline = {result['ratio_current_over_baseline']:.3f}; wrote {out}", file=sys.stderr)
+        return 0
 
     from jaxflock.runtime import enable_compilation_cache, machine_info, quiet_cache_warnings
 
@@ -116,8 +175,9 @@ def main(argv=None) -> int:
         print(f"central   envs   64  {row['drone_steps_per_s']:12,.0f} drone-steps/s (brax ppo.train)", file=sys.stderr)
     mode_name = "full" if args.full else "smoke" if args.smoke else "quick"
     result = {"benchmark": "train_throughput", "mode": mode_name, "machine": machine_info(),
-              "method": ("median wall time of one compiled training iteration (rollouts + all SGD epochs), "
-                         "block_until_ready, compile excluded; drone-steps are member transitions"),
+              "method": ("median wall time of one training iteration (rollouts + all SGD epochs), run 10 per "
+                         "compiled lax.scan as the CLI runs them, block_until_ready, compile excluded; "
+                         "drone-steps are member transitions"),
               "rows": rows}
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     write_json(args.out, result)  # atomic: a result file is whole or absent

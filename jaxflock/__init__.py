@@ -7,19 +7,50 @@ Quick start::
     env = jaxflock.FlockEnv(scene, path="test")
     run = env.rollout(jaxflock.BoidsPolicy.option(4))
     print(run.per_env()[0])
+
+Importing the package imports nothing heavy: the names below load their
+module on first use, so ``import jaxflock`` starts no XLA backend and leaves
+the environment (``os.environ``) as it was, and the command line can set up
+logging before JAX is first imported.
 """
 
-from .runtime import quiet_cache_warnings
+from __future__ import annotations
 
-quiet_cache_warnings()  # before jax is first imported; see its docstring
-
-from .dynamics import EnvParams, SwarmState  # noqa: E402
-from .env import FlockEnv, Rollout, build_params  # noqa: E402
-from .paths import LeaderPath, load_path  # noqa: E402
-from .policies import BOIDS_OPTIONS, BoidsPolicy  # noqa: E402
-from .scene import Scene, WorldConfig  # noqa: E402
+import importlib
 
 __version__ = "0.1.0"
+
+_EXPORTS = {
+    "BOIDS_OPTIONS": "policies",
+    "BoidsPolicy": "policies",
+    "EnvParams": "dynamics",
+    "SwarmState": "dynamics",
+    "FlockEnv": "env",
+    "Rollout": "env",
+    "build_params": "env",
+    "LeaderPath": "paths",
+    "load_path": "paths",
+    "Scene": "scene",
+    "WorldConfig": "scene",
+    "Suite": "evaluation",
+    "evaluate": "evaluation",
+}
+_SUBMODULES = {"approaches", "broadphase", "cli", "dynamics", "env", "evaluation", "learning", "neighbours",
+               "outputs", "parity", "paths", "perception", "policies", "principles", "runtime", "scene", "viz"}
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    if name in _SUBMODULES:
+        return importlib.import_module(f".{name}", __name__)
+    raise AttributeError(f"module 'jaxflock' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS) | _SUBMODULES)
 
 
 def load_policy(run_dir: str, approach: str | None = None, deterministic: bool = True):
@@ -31,17 +62,4 @@ def load_policy(run_dir: str, approach: str | None = None, deterministic: bool =
     return load(run_dir, approach=approach, deterministic=deterministic)
 
 
-__all__ = [
-    "BOIDS_OPTIONS",
-    "BoidsPolicy",
-    "EnvParams",
-    "FlockEnv",
-    "LeaderPath",
-    "Rollout",
-    "Scene",
-    "SwarmState",
-    "WorldConfig",
-    "build_params",
-    "load_path",
-    "load_policy",
-]
+__all__ = sorted(_EXPORTS) + ["load_policy"]

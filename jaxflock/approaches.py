@@ -140,12 +140,8 @@ def _steer_yawpitch(params, state, action):
 
 
 # -------------------------------------------------------------- observations
-def _members(state: SwarmState) -> jax.Array:
-    return state.alive & (jnp.arange(state.pos.shape[0]) > 0)
-
-
 def _masked(state: SwarmState, obs: jax.Array) -> jax.Array:
-    return jnp.where(_members(state)[:, None], obs, 0.0)
+    return jnp.where(neighbours.alive_members(state.alive)[:, None], obs, 0.0)
 
 
 def _leader_offset(state: SwarmState):
@@ -204,7 +200,7 @@ def _obs_vector1(params, state):
 
 
 def _obs_central(params, state):
-    member = _members(state)
+    member = neighbours.alive_members(state.alive)
     mf = member.astype(state.pos.dtype)
     n_m = jnp.maximum(jnp.sum(mf), 1.0)
     _, dist = _leader_offset(state)

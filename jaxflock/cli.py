@@ -14,8 +14,6 @@ import time
 
 import numpy as np
 
-from .evaluation import PAPER_TABLE2, series_dict, summarise
-
 
 class CliError(Exception):
     """A user error: printed as one line, exit code 2."""
@@ -167,7 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--quiet", action="store_true", help="no progress line")
     rep.set_defaults(func=cmd_replay)
 
-    ev = sub.add_parser("evaluate", help="run policies on an evaluation suite with 95 % intervals (SPEC 6.1)",
+    ev = sub.add_parser("evaluate", help="run policies on an evaluation suite with 95 %% intervals (SPEC 6.1)",
                         description="Run every policy on the suite's scenes (the reference layout and random-K "
                                     "scenes, keys PRNGKey(10000 + k) for the test suite) as one vmapped rollout "
                                     "each; print one table with every policy side by side (reference value, "
@@ -214,7 +212,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--steps", type=_steps, default=2_000_000, help="member drone-steps to train (e.g. 5e6)")
     tr.add_argument("--out", required=True, help="run directory")
     tr.add_argument("--envs", type=_int_at_least(1, "--envs"), default=32, help="parallel environments (num_envs)")
-    tr.add_argument("--seed", type=_int_at_least(0, "--seed"), default=0)
+    tr.add_argument("--seed", type=_int_at_least(0, "--seed"), default=0, help="seed (0..9999; default 0)")
+    tr.add_argument("--seeds", type=_int_at_least(1, "--seeds"), default=1,
+                    help="train seeds --seed .. --seed + S - 1 side by side in one program, into --out/seed_<s>/")
     tr.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
     tr.add_argument("--overwrite", action="store_true",
                     help="empty the run directory --out first (a new run into a non-empty one is refused)")
@@ -229,7 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
                               ("--episode-length", "episode_length", int)):
         tr.add_argument(flag, dest=field, type=kind, default=None, help=f"PPO {field} (brax name)")
     tr.add_argument("--checkpoint-every", type=_int_at_least(1, "--checkpoint-every"), default=10,
-                    help="iterations between checkpoints")
+                    help="iterations between checkpoints, run as one lax.scan per host call (default 10)")
     tr.add_argument("--quiet", action="store_true")
     tr.set_defaults(func=cmd_train)
 
@@ -302,6 +302,12 @@ def world_config(args):
     return WorldConfig(**changes)
 
 
+def _removal_kinds() -> tuple[str, ...]:
+    from .dynamics import KIND_NAMES  # imported when printing, after JAX is up (see main)
+
+    return KIND_NAMES[1:]
+
+
 def _fmt(value, std=None, digits=2) -> str:
     if value is None:
         return "-"
@@ -325,7 +331,7 @@ def print_table(summary: dict, paper: tuple | None, stream=None):
         ("steps", _fmt(summary["steps"], summary.get("steps_std"), 0), ""),
         ("collisions floor/obstacle/drone",
          "/".join(_fmt(summary["collisions"][k], None, whole)
-                  for k in ("floor", "obstacle", "drone")), ""),
+                  for k in _removal_kinds()), ""),
     ]
     head = (f"{summary['policy']} | path {summary['path']} | {summary['obstacles']} obstacles | "
             f"{n} drones | {summary['envs']} env(s), {summary['layout']} layout")
@@ -346,6 +352,7 @@ def cmd_simulate(args) -> int:
     import jax
 
     from . import env as env_mod
+    from .evaluation import PAPER_TABLE2, series_dict, summarise
     from .outputs import check_output_dir, staged_output
     from .paths import LeaderPath
     from .runtime import machine_info
@@ -593,8 +600,8 @@ def _replay(args) -> int:
         ("update time per drone (ms)", _fmt(j["update_ms"], None, 5), _fmt(b["update_ms"], None, 5)),
         ("mean leader distance", _fmt(j["mean_leader_distance"]), _fmt(b["mean_leader_distance"])),
         ("steps", str(j["steps"]), str(b["steps"])),
-        ("collisions floor/obstacle/drone", "/".join(str(j["collisions"][k]) for k in ("floor", "obstacle", "drone")),
-         "/".join(str(b["collisions"][k]) for k in ("floor", "obstacle", "drone"))),
+        ("collisions floor/obstacle/drone", "/".join(str(j["collisions"][k]) for k in _removal_kinds()),
+         "/".join(str(b["collisions"][k]) for k in _removal_kinds())),
     ]
     print_side_by_side(rows, f"{label} | path {path.name} | {args.obstacles} obstacles | {scene.n_drones} drones | "
                              f"JAX {args.precision} vs PyBullet")
@@ -614,7 +621,7 @@ def _print_windows(report, result, label, path, args, scene) -> int:
           f"vs PyBullet, re-synchronised every {args.resync} steps")
     print(f"steps {result['steps']}, JAX: alive at end {j['alive_end']} / {scene.n_drones}, mean leader distance "
           f"{_fmt(j['mean_leader_distance'])}, removals floor/obstacle/drone "
-          + "/".join(str(j["collisions"][k]) for k in ("floor", "obstacle", "drone")))
+          + "/".join(str(j["collisions"][k]) for k in _removal_kinds()))
     verdict = "agree" if report.agree else "DISAGREE"
     print(f"engines {verdict}: {report.windows_agree} of {report.windows} windows agree ({result['events']} removal "
           f"events), max position error in a window {report.max_window_position_error:.3g} "
@@ -674,7 +681,13 @@ def cmd_train(args) -> int:
     if args.resume and args.overwrite:
         raise CliError("give --resume or --overwrite, not both")
     result = train(cfg, args.out, resume=args.resume, checkpoint_every=args.checkpoint_every, quiet=args.quiet,
-                   overwrite=args.overwrite)
+                   overwrite=args.overwrite, seeds=args.seeds)
+    if args.seeds > 1:
+        print(f"trained {cfg.approach} on set {cfg.training_set}, {args.seeds} seeds in one program: "
+              f"{result['drone_steps']:,} drone-steps in {result['seconds']:.0f}s; wrote {args.out}/metrics.csv "
+              f"(a column per seed), learning_curve.png and one run per seed")
+        print(f"evaluate them with: jaxflock evaluate {' '.join(result['runs'])}")
+        return 0
     print(f"trained {cfg.approach} on set {cfg.training_set}: {result['drone_steps']:,} drone-steps in "
           f"{result['seconds']:.0f}s; wrote {args.out}/metrics.csv, learning_curve.png and checkpoints/")
     print(f"run it with: jaxflock simulate --policy {args.out}")

@@ -189,7 +189,7 @@ def collisions(params: EnvParams, sur: Surroundings, pos: jax.Array, alive: jax.
     obstacle = jnp.any(sur.obst_valid & (sur.obst_d2 < reach * reach), axis=1)
     drone = jnp.any(neighbours.within(sur.d2, pair_mask(sur, alive), 2 * rd), axis=1)
     # SPEC 3.8: a member touching the leader is removed, the leader is not
-    drone = drone & (jnp.arange(pos.shape[0]) > 0)
+    drone = drone & (jnp.arange(pos.shape[0]) > 0)  # never the leader
     kind = jnp.where(drone, DRONE, jnp.where(obstacle, OBSTACLE, jnp.where(floor, FLOOR, NONE)))
     return jnp.where(alive, kind, NONE).astype(jnp.int8)
 
@@ -248,5 +248,12 @@ def leader_distance(state: SwarmState) -> tuple[jax.Array, jax.Array]:
     """Distance of each member to the leader [N] (0 for the leader), and the
     member mask [N] of members alive."""
     dist = jnp.sqrt(jnp.sum((state.pos - state.pos[0]) ** 2, axis=-1))
-    member = state.alive & (jnp.arange(state.pos.shape[0]) > 0)
-    return dist, member
+    return dist, neighbours.alive_members(state.alive)
+
+
+def mean_leader_distance(state: SwarmState) -> tuple[jax.Array, jax.Array]:
+    """Mean |p_L - p_i| over the alive members (0 when none is alive), and
+    their count: SPEC 6's per-step leader distance."""
+    dist, member = leader_distance(state)
+    n_m = jnp.sum(member)
+    return jnp.where(n_m > 0, jnp.sum(jnp.where(member, dist, 0.0)) / jnp.maximum(n_m, 1), 0.0), n_m

@@ -95,14 +95,13 @@ def size_neighbour_list(scenes: Sequence[Scene], paths: Sequence[LeaderPath]) ->
     world = scenes[0].world
     spec = neighbours.ListSpec.for_swarm(scenes[0].n_drones, world.perception_radius, world.speed,
                                          capacity=8, budget=8)
-    offsets = np.array([[a, b, c] for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)])
     most, most_candidates = 1, 1
     for scene, path in zip(scenes, paths):
         pos = scene.starts + (path.start - scene.starts[0])
         counts = np.array([len(c) - 1 for c in cKDTree(pos).query_ball_point(pos, spec.cutoff)])
         cells = np.floor(pos / spec.cutoff).astype(np.int64)
         per_bucket = np.bincount(spec.bucket_of(cells), minlength=int(np.prod(spec.hash_dims)))
-        candidates = per_bucket[spec.bucket_of(cells[:, None, :] + offsets[None])].sum(axis=1)
+        candidates = per_bucket[spec.bucket_of(cells[:, None, :] + neighbours.CELL_OFFSETS[None])].sum(axis=1)
         most = max(most, int(counts.max()))
         most_candidates = max(most_candidates, int(candidates.max()))
     return spec.resized(most, most_candidates)
@@ -224,16 +223,14 @@ class StepMetrics:
 
 
 def step_metrics(before: SwarmState, after: SwarmState, kinds: jax.Array) -> StepMetrics:
-    dist, member = dynamics.leader_distance(after)
-    n_m = jnp.sum(member)
-    mean = jnp.sum(jnp.where(member, dist, 0.0)) / jnp.maximum(n_m, 1)
+    mean, n_m = dynamics.mean_leader_distance(after)
     return StepMetrics(
         active=~before.done,
         updated=jnp.sum(before.alive).astype(jnp.int32),
         alive=jnp.sum(after.alive).astype(jnp.int32),
         members_alive=n_m.astype(jnp.int32),
         removed=jnp.stack([jnp.sum(kinds == k) for k in range(4)]).astype(jnp.int32),
-        leader_distance=jnp.where(n_m > 0, mean, 0.0),
+        leader_distance=mean,
         done=after.done,
     )
 
@@ -438,9 +435,12 @@ class FlockEnv:
         """``state`` with its neighbour list rebuilt under the current sizes."""
         if self.params.list_spec is None:
             return state
-        fn = lambda p, s: dynamics.make_state(p, s.pos, s.dir, s.alive, s.yaw, s.pitch, s.t,  # noqa: E731
-                                              s.removed_at, s.removal_kind).replace(done=s.done)
-        return jax.jit(self._vmap(fn, 1))(self.params, state)
+        def rebuilt(p, s):
+            return dynamics.make_state(p, s.pos, s.dir, s.alive, s.yaw, s.pitch, s.t, s.removed_at,
+                                       s.removal_kind).replace(done=s.done)
+
+        # list sizes are static: the cache is cleared when they change (_grow_neighbour_list)
+        return self._cached("refresh", lambda: jax.jit(self._vmap(rebuilt, 1)))(self.params, state)
 
     def compile_chunk(self, policy, length: int, state: SwarmState, key: jax.Array, record: bool = False):
         """A compiled ``run(state, key, n_valid) -> (state, key, StepMetrics)``

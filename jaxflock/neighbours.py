@@ -26,6 +26,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 #: Above this many drones the environment uses neighbour lists (measured, see benchmarks/NOTES.md).
@@ -43,6 +44,11 @@ def pairwise(pos: jax.Array) -> tuple[jax.Array, jax.Array]:
     """
     diff = pos[None, :, :] - pos[:, None, :]
     return diff, jnp.sum(diff * diff, axis=-1)
+
+
+def alive_members(alive: jax.Array) -> jax.Array:
+    """[N] mask of the members (drones 1..N-1, not the leader) that are alive."""
+    return alive & (jnp.arange(alive.shape[-1]) > 0)
 
 
 def others_alive(alive: jax.Array) -> jax.Array:
@@ -138,7 +144,9 @@ class NeighbourList:
     overflow: jax.Array
 
 
-_OFFSETS = jnp.array([[a, b, c] for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)], dtype=jnp.int32)
+#: The 27 cells around a cell (itself included), [27, 3]. Numpy, so importing
+#: jaxflock starts no XLA backend; the broadphase and list sizing share it.
+CELL_OFFSETS = np.array([[a, b, c] for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)], dtype=np.int32)
 
 
 def build_list(pos: jax.Array, alive: jax.Array, spec: ListSpec, t) -> NeighbourList:
@@ -159,7 +167,7 @@ def build_list(pos: jax.Array, alive: jax.Array, spec: ListSpec, t) -> Neighbour
     order = jnp.argsort(bucket)
     start = jnp.searchsorted(bucket[order], jnp.arange(n_buckets + 1), side="left")
     counts = start[1:] - start[:-1]
-    around = spec.bucket_of(cell[:, None, :] + _OFFSETS[None])  # [N, 27], all different
+    around = spec.bucket_of(cell[:, None, :] + CELL_OFFSETS[None])  # [N, 27], all different
     cell_count, cell_start = counts[around], start[around]
     cum = jnp.cumsum(cell_count, axis=1)  # drones in the first c+1 cells
     total = cum[:, -1]

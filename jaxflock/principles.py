@@ -63,5 +63,4 @@ def principle_vectors(sur: Surroundings, pos: jax.Array, vel: jax.Array, alive: 
     lead = pos[0][None, :] - pos
     avo = avoidance(sur, radius)
     out = jnp.stack([ali, coh, sep, lead, avo], axis=1)
-    member = alive & (jnp.arange(pos.shape[0]) > 0)
-    return jnp.where(member[:, None, None], out, 0.0)
+    return jnp.where(neighbours.alive_members(alive)[:, None, None], out, 0.0)

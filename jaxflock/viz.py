@@ -178,3 +178,28 @@ def plot_per_scene(values: dict, reference: dict, path: str, title: str, ylabel:
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+def plot_seed_curves(drone_steps, reward, alive, path: str, title: str = ""):
+    """Learning curves of S seeds trained side by side: the mean over seeds
+    with the band between the lowest and highest seed, for the mean reward
+    and the alive fraction ([I, S] arrays)."""
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    for ax, values, name, color in ((a, reward, "mean reward per member step", "tab:blue"),
+                                    (b, alive, "alive fraction of members", "tab:red")):
+        values = np.asarray(values, dtype=np.float64)
+        sigma = max(1.0, len(values) / 40)
+        smoothed = np.stack([smooth(values[:, k], sigma) for k in range(values.shape[1])], axis=1)
+        for k in range(values.shape[1]):
+            ax.plot(drone_steps, smoothed[:, k], color=color, alpha=0.25, linewidth=0.7)
+        ax.plot(drone_steps, smoothed.mean(axis=1), color=color, label=f"mean of {values.shape[1]} seeds")
+        ax.fill_between(drone_steps, smoothed.min(axis=1), smoothed.max(axis=1), color=color, alpha=0.15,
+                        linewidth=0, label="lowest to highest seed")
+        ax.set_xlabel("drone-steps per seed")
+        ax.set_ylabel(name)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower right")
+    fig.suptitle(title or "Learning curves")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

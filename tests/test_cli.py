@@ -181,3 +181,12 @@ def test_replay_resync_and_statistical_from_the_cli(tmp_path, capsys):
     assert code == (0 if rep["agree"] else 1)
     code, _, err = run(capsys, "replay", "--resync", "100", "--scenes", "2", "--out", str(tmp_path / "x"))
     assert code == 2 and "not allowed with" in err
+
+
+@pytest.mark.parametrize("command", [None, "simulate", "evaluate", "replay", "record", "train", "layouts",
+                                     "make-paths"])
+def test_help_of_every_command_prints(capsys, command):
+    code = cli.main(([command] if command else []) + ["--help"])
+    out, err = capsys.readouterr()
+    assert code == 0 and "usage:" in out and "Traceback" not in err
+

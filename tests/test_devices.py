@@ -12,15 +12,16 @@ pytestmark = pytest.mark.slow
 SCRIPT = textwrap.dedent("""
     import dataclasses, json, sys
     import jax, numpy as np
-    from jaxflock.learning.ppo import PPOConfig, Trainer
+    from jaxflock.learning.ppo import PPOConfig, build_env_params, device_mesh, fit, init_state, make_train
     assert len(jax.devices()) == 2, jax.devices()
     cfg = PPOConfig(approach="vector2", num_envs=8, batch_size=8, num_minibatches=2, unroll_length=10,
                     episode_length=200, policy_hidden_layer_sizes=(16, 16), value_hidden_layer_sizes=(16, 16))
     cfg = dataclasses.replace(cfg, num_timesteps=cfg.drone_steps_per_iteration * 3)
     out = {}
     for name, devices in (("one", jax.devices()[:1]), ("two", jax.devices())):
-        trainer = Trainer(cfg, devices=devices)
-        state = trainer.train()
+        train, mesh = make_train(cfg), device_mesh(devices)
+        params = build_env_params(cfg)
+        state = fit(train, init_state(train, jax.random.PRNGKey(cfg.seed), params, mesh), params, chunk=3, mesh=mesh)
         out[name + "_devices"] = sorted(str(d) for d in state.env_state.swarm.pos.sharding.device_set)
         out[name] = [np.asarray(x).tolist() for x in jax.tree_util.tree_leaves(state.params)]
         out[name + "_pos"] = np.asarray(state.env_state.swarm.pos).tolist()

@@ -26,7 +26,7 @@ def test_quickstart_api():
     run = env.rollout(policy, steps=SHORT)
     e = run.per_env()[0]
     assert set(e) >= {"steps", "alive_end", "update_ms", "mean_leader_distance", "collisions"}
-    assert e["steps"] <= SHORT and 1 <= e["alive_end"] <= 30
+    assert e["steps"] == SHORT and 1 <= e["alive_end"] <= 30  # the leader flies on (SPEC 3.8)
     assert e["update_ms"] > 0
     # alive at the end equals the final state's count
     assert e["alive_end"] == int(np.sum(np.asarray(run.final_state.alive)))
@@ -110,7 +110,7 @@ def test_start_part_way_along_the_path():
     offsets = np.asarray(state.pos - state.pos[0])
     np.testing.assert_allclose(offsets, Scene.reference(0).starts - Scene.reference(0).starts[0], atol=1e-3)
     run = env.rollout(jaxflock.BoidsPolicy.option(4), state=state)
-    assert run.per_env()[0]["steps"] <= len(path) - 3000
+    assert run.per_env()[0]["steps"] == len(path) - 3000  # to the path's end
 
 
 def test_batched_reset_and_step_shapes():

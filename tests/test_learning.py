@@ -12,8 +12,8 @@ import pytest
 
 import jaxflock
 from jaxflock import approaches, cli, dynamics
-from jaxflock.learning import checkpoint, rl_env
-from jaxflock.learning.ppo import Batch, PPOConfig, Trainer, policy_from_state
+from jaxflock.learning import checkpoint, training_env
+from jaxflock.learning.ppo import Batch, PPOConfig, build_env_params, make_train, policy_from_state
 from jaxflock.learning.run import train
 from jaxflock.learning.training_sets import TRAINING_SETS, build_slot_params, plan_slots
 from jaxflock.paths import TRAIN_PATHS
@@ -28,6 +28,15 @@ TINY = dict(num_envs=8, batch_size=8, num_minibatches=2, unroll_length=10, episo
 def tiny(approach="vector2", iterations=2, **kw):
     cfg = PPOConfig(approach=approach, **dict(TINY, **kw))
     return dataclasses.replace(cfg, num_timesteps=cfg.drone_steps_per_iteration * iterations)
+
+
+def run_pure(cfg):
+    """The whole run as one jitted pure function of the seed's key."""
+    return jax.jit(make_train(cfg))(jax.random.PRNGKey(cfg.seed), build_env_params(cfg))
+
+
+def init_pure(cfg):
+    return jax.jit(make_train(cfg).init)(jax.random.PRNGKey(cfg.seed), build_env_params(cfg))
 
 
 def leaves_equal(a, b):
@@ -87,7 +96,7 @@ def test_rewards_by_hand():
     dirs = np.array([[1, 0, 0], [1, 0, 0], [0, 0, -1], [1, 0, 0.0]])
     before = dynamics.make_state(params, pos, dirs, np.array([True, True, True, False]), 0.0, 0.0, 0)
     after, kinds = dynamics.step(params, before, before.dir)
-    reward, valid = rl_env.member_rewards(before, after, kinds)
+    reward, valid = training_env.member_rewards(before, after, kinds)
     np.testing.assert_array_equal(np.asarray(valid), [False, True, True, False])
     assert float(reward[1]) == pytest.approx(20 - 5.0, abs=1e-5)  # 5 units behind, both moved +0.1 x
     assert float(reward[2]) == -500.0  # the floor
@@ -96,25 +105,25 @@ def test_rewards_by_hand():
 
 def test_truncation_rules():
     params = _params(n=6)
-    cfg = rl_env.RLConfig(approach="vector2", episode_length=100)
+    cfg = training_env.RLConfig(approach="vector2", episode_length=100)
     pos = np.zeros((6, 3)) + [0, 0, 10]
     pos[1:, 0] = -60.0  # members 60 behind the leader
     s = dynamics.make_state(params, pos, np.tile([1.0, 0, 0], (6, 1)), np.ones(6, bool), 0.0, 0.0, 0)
-    assert bool(rl_env.truncation(s, jnp.int32(1), cfg))  # vector II: mean leader distance > 50
-    assert not bool(rl_env.truncation(s, jnp.int32(1), dataclasses.replace(cfg, approach="vector1")))
-    assert bool(rl_env.truncation(s, jnp.int32(100), dataclasses.replace(cfg, approach="vector1")))
+    assert bool(training_env.truncation(s, jnp.int32(1), cfg))  # vector II: mean leader distance > 50
+    assert not bool(training_env.truncation(s, jnp.int32(1), dataclasses.replace(cfg, approach="vector1")))
+    assert bool(training_env.truncation(s, jnp.int32(100), dataclasses.replace(cfg, approach="vector1")))
     few = s.replace(alive=jnp.array([True, True, False, False, False, False]))
-    assert bool(rl_env.truncation(few, jnp.int32(1), dataclasses.replace(cfg, approach="vector1")))  # 2 alive < 6/2
+    assert bool(training_env.truncation(few, jnp.int32(1), dataclasses.replace(cfg, approach="vector1")))  # 2 alive < 6/2
 
 
 def test_auto_reset_and_random_starts():
     params = _params(obstacles=250, codes=(0,) * 3000)
-    cfg = rl_env.RLConfig(approach="vector2", episode_length=5, min_remaining=100)
-    state = rl_env.reset(params, jax.random.PRNGKey(0), cfg)
+    cfg = training_env.RLConfig(approach="vector2", episode_length=5, min_remaining=100)
+    state = training_env.reset(params, jax.random.PRNGKey(0), cfg)
     assert 0 <= int(state.swarm.t) <= 2900
     start_t = int(state.start.t)
     for _ in range(5):
-        state = rl_env.step(params, state, jnp.tile(jnp.array([1.0, 0, 0]), (4, 1)), cfg)
+        state = training_env.step(params, state, jnp.tile(jnp.array([1.0, 0, 0]), (4, 1)), cfg)
     assert bool(state.done) and bool(state.truncated) and int(state.steps) == 0
     assert int(state.swarm.t) == start_t  # the prepared start took over
     np.testing.assert_array_equal(np.asarray(state.obs), np.asarray(state.start_obs))
@@ -124,9 +133,11 @@ def test_auto_reset_and_random_starts():
 @pytest.fixture(scope="module")
 def rollout_batch():
     cfg = tiny("vector2", iterations=1)
-    trainer = Trainer(cfg)
-    state = trainer.init()
-    env_state, data = jax.jit(trainer._unroll)(state.params, state.normalizer, state.env_state, jax.random.PRNGKey(1))
+    trainer = make_train(cfg)
+    params = build_env_params(cfg)
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(0), params)
+    env_state, data = jax.jit(trainer.unroll)(state.params, state.normalizer, params, state.env_state,
+                                              jax.random.PRNGKey(1))
     obs, raw, log_prob, reward, valid, term, trunc, done = data
     sw = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  [T, E, ...] -> [E, T, ...]
     batch = Batch(obs=sw(obs), raw_action=sw(raw), log_prob=sw(log_prob), reward=sw(reward), valid=sw(valid),
@@ -138,7 +149,7 @@ def test_transitions_after_removal_change_no_gradient(rollout_batch):
     trainer, state, batch = rollout_batch
     valid = np.asarray(batch.valid)
     assert (~valid[:, :, 1:]).any() and valid.any()  # some members were removed or invalid
-    grad = jax.jit(jax.grad(lambda p, b: trainer._loss(p, state.normalizer, b, jax.random.PRNGKey(2))[0]))
+    grad = jax.jit(jax.grad(lambda p, b: trainer.loss(p, state.normalizer, b, jax.random.PRNGKey(2))[0]))
     g0 = grad(state.params, batch)
     rng = np.random.default_rng(0)
     inval = ~valid
@@ -166,7 +177,7 @@ def test_transitions_after_removal_change_no_gradient(rollout_batch):
 def test_masked_gradient_differs_when_valid_data_changes(rollout_batch):
     # the same check can fail: changing valid rows does change the gradient
     trainer, state, batch = rollout_batch
-    grad = jax.jit(jax.grad(lambda p, b: trainer._loss(p, state.normalizer, b, jax.random.PRNGKey(2))[0]))
+    grad = jax.jit(jax.grad(lambda p, b: trainer.loss(p, state.normalizer, b, jax.random.PRNGKey(2))[0]))
     g0 = grad(state.params, batch)
     g1 = grad(state.params, batch.replace(reward=batch.reward + 1.0 * batch.valid))
     diff = max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree_util.tree_leaves(g0), jax.tree_util.tree_leaves(g1)))
@@ -184,14 +195,13 @@ def test_bad_configs_are_named():
     with pytest.raises(ValueError, match="learning_rate"):
         PPOConfig(learning_rate=-1.0)
     with pytest.raises(ValueError, match="brax"):
-        Trainer(tiny("central"))
+        make_train(tiny("central"))
 
 
 def test_same_seed_same_parameters_and_other_seed_differs():
     runs = []
     for seed in (0, 0, 1):
-        trainer = Trainer(tiny("weights", seed=seed))
-        runs.append(trainer.train())
+        runs.append(run_pure(tiny("weights", seed=seed))[0])
     leaves_equal(runs[0].params, runs[1].params)
     assert not np.array_equal(np.asarray(jax.tree_util.tree_leaves(runs[0].params)[0]),
                               np.asarray(jax.tree_util.tree_leaves(runs[2].params)[0]))
@@ -203,8 +213,8 @@ def test_mean_reward_rises_on_a_tiny_configuration():
     cfg = PPOConfig(approach="weights", num_envs=16, batch_size=16, num_minibatches=4, unroll_length=20,
                     episode_length=300, learning_rate=1e-3, policy_hidden_layer_sizes=(32, 32),
                     value_hidden_layer_sizes=(32, 32), num_timesteps=37120 * 60, seed=0)
-    rewards = []
-    Trainer(cfg).train(progress=lambda row: rewards.append(row["mean_reward"]))
+    _, metrics = run_pure(cfg)
+    rewards = np.asarray(metrics["mean_reward"])
     assert len(rewards) == 60
     first, last = np.mean(rewards[:10]), np.mean(rewards[-10:])
     assert last - first >= 1.0, (first, last)
@@ -213,14 +223,13 @@ def test_mean_reward_rises_on_a_tiny_configuration():
 # --------------------------------------------------------------- checkpoints
 def test_checkpoint_round_trip_is_exact(tmp_path):
     cfg = tiny("vector1")
-    trainer = Trainer(cfg)
-    state = trainer.train()
+    state, _ = run_pure(cfg)
     from jaxflock.learning.run import config_json
 
     pol = policy_from_state(cfg, state)
     checkpoint.save(str(tmp_path), 2, config_json(cfg), pol.normalizer, pol.policy_params,
                     train_state=jax.device_get(state))
-    restored = checkpoint.restore_train_state(str(tmp_path), trainer.init())
+    restored = checkpoint.restore_train_state(str(tmp_path), init_pure(cfg))
     leaves_equal(jax.device_get(state), restored)
     loaded = checkpoint.load_policy(str(tmp_path))
     obs = jax.random.normal(jax.random.PRNGKey(0), (30, approaches.get("vector1").obs_size))
@@ -230,17 +239,24 @@ def test_checkpoint_round_trip_is_exact(tmp_path):
 def test_resume_equals_uninterrupted_training(tmp_path):
     whole = tiny("vector2", iterations=4)
     half = dataclasses.replace(whole, num_timesteps=whole.drone_steps_per_iteration * 2)
-    straight = Trainer(whole).train()
-    train(half, str(tmp_path), checkpoint_every=1, quiet=True)
-    train(whole, str(tmp_path), resume=True, checkpoint_every=1, quiet=True)
-    resumed = checkpoint.restore_train_state(str(tmp_path), Trainer(whole).init())
+    # uninterrupted, 2 iterations per host call; interrupted after 2 and resumed
+    train(whole, str(tmp_path / "straight"), checkpoint_every=2, quiet=True)
+    straight = checkpoint.restore_train_state(str(tmp_path / "straight"), init_pure(whole))
+    run_dir = str(tmp_path / "run")
+    train(half, run_dir, checkpoint_every=2, quiet=True)
+    train(whole, run_dir, resume=True, checkpoint_every=2, quiet=True)
+    resumed = checkpoint.restore_train_state(run_dir, init_pure(whole))
     assert int(resumed.iteration) == 4
-    leaves_equal(jax.device_get(straight.params), resumed.params)
-    leaves_equal(jax.device_get(straight.env_state), resumed.env_state)
-    rows = open(tmp_path / "metrics.csv").read().strip().splitlines()
+    leaves_equal(straight.params, resumed.params)
+    leaves_equal(straight.env_state, resumed.env_state)
+    # and the host loop computes what the pure function of the key computes
+    pure, _ = run_pure(whole)
+    for a, b in zip(jax.tree_util.tree_leaves(pure.params), jax.tree_util.tree_leaves(resumed.params)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    rows = open(tmp_path / "run" / "metrics.csv").read().strip().splitlines()
     assert len(rows) == 1 + 4  # header + one row per iteration, across both runs
     with pytest.raises(ValueError, match="different configuration"):
-        train(dataclasses.replace(whole, learning_rate=1e-2), str(tmp_path), resume=True, quiet=True)
+        train(dataclasses.replace(whole, learning_rate=1e-2), run_dir, resume=True, quiet=True)
 
 
 def test_trained_policy_runs_in_both_engines(tmp_path):
@@ -305,8 +321,8 @@ def test_brax_adapter_runs_brax_ppo_train_unchanged(tmp_path):
     from brax.training.agents.ppo import networks as ppo_networks
     from brax.training.agents.ppo import train as brax_ppo
 
-    from jaxflock.learning.brax_env import CentralFlockEnv
-    from jaxflock.learning.policy import NetworkPolicy
+    from jaxflock.learning.brax_central_env import CentralFlockEnv
+    from jaxflock.learning.network_policy import NetworkPolicy
 
     env = CentralFlockEnv(build_slot_params(plan_slots("small", 3, 0)))
     assert env.observation_size == approaches.get("central").obs_size and env.action_size == 5
@@ -326,15 +342,37 @@ def test_brax_adapter_runs_brax_ppo_train_unchanged(tmp_path):
 def test_member_touching_the_leader_gets_minus_1000_and_the_episode_goes_on():
     # SPEC 3.8 / 5: the member that touches the leader is removed (-1000), the leader is not
     params = _params(n=4)
-    cfg = rl_env.RLConfig(approach="vector2", random_starts=False, episode_length=0)
-    state = rl_env.reset(params, jax.random.PRNGKey(0), cfg)
+    cfg = training_env.RLConfig(approach="vector2", random_starts=False, episode_length=0)
+    state = training_env.reset(params, jax.random.PRNGKey(0), cfg)
     pos = np.array([[0, 0, 10], [0.25, 0, 10], [0, 20, 10], [0, -20, 10.0]])
     dirs = np.array([[1, 0, 0], [-1, 0, 0], [1, 0, 0], [1, 0, 0.0]])
     swarm = dynamics.make_state(params, pos, dirs, np.ones(4, bool), 0.0, 0.0, 0)
     spec = approaches.get("vector2")
     state = state.replace(swarm=swarm, obs=spec.observe(params, swarm))
-    new = rl_env.step(params, state, jnp.asarray(dirs, jnp.float32), cfg)
+    new = training_env.step(params, state, jnp.asarray(dirs, jnp.float32), cfg)
     assert float(new.reward[1]) == -1000.0
     assert bool(new.member_done[1]) and not bool(new.member_done[2])
     assert not bool(new.done) and bool(new.swarm.alive[0]) and not bool(new.swarm.alive[1])
     assert float(new.reward[2]) == pytest.approx(20 - 20.0, abs=1e-4)
+
+
+def test_seeds_side_by_side_equal_single_seed_runs(tmp_path, capsys):
+    # four seeds in one vmapped program; seed k equals a run of seed k alone (3 iterations)
+    cfg = tiny("weights", iterations=3)
+    argv = ["train", "--approach", "weights", "--set", "small", "--envs", "8", "--batch-size", "8",
+            "--num-minibatches", "2", "--unroll-length", "10", "--episode-length", "200", "--hidden", "16,16",
+            "--steps", str(cfg.num_timesteps), "--checkpoint-every", "3", "--quiet"]
+    assert cli.main(argv + ["--seeds", "4", "--seed", "5", "--out", str(tmp_path / "many")]) == 0, capsys.readouterr().err
+    header = open(tmp_path / "many" / "metrics.csv").readline().strip().split(",")
+    assert {f"mean_reward_seed{s}" for s in (5, 6, 7, 8)} <= set(header)
+    assert (tmp_path / "many" / "learning_curve.png").stat().st_size > 1000
+    for seed in (5, 8):
+        assert cli.main(argv + ["--seed", str(seed), "--out", str(tmp_path / f"one{seed}")]) == 0
+        target = init_pure(dataclasses.replace(cfg, seed=seed))
+        many = checkpoint.restore_train_state(str(tmp_path / "many" / f"seed_{seed}"), target)
+        one = checkpoint.restore_train_state(str(tmp_path / f"one{seed}"), target)
+        assert int(many.iteration) == int(one.iteration) == 3
+        for a, b in zip(jax.tree_util.tree_leaves(many.params), jax.tree_util.tree_leaves(one.params)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-6)
+    loaded = checkpoint.load_policy(str(tmp_path / "many" / "seed_6"))
+    assert loaded.approach == "weights"

@@ -23,6 +23,10 @@ def test_notebook_runs(path, tmp_path, monkeypatch):
     monkeypatch.setenv("TF_CPP_MIN_LOG_LEVEL", "3")
     nb = nbformat.read(path, as_version=4)
     assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code"), "commit notebooks without outputs"
+    # execute() raises CellExecutionError on the first failing cell
     NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}).execute()
-    errors = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "error"]
-    assert not errors
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    assert all(c.execution_count is not None for c in code)  # every cell ran, none was skipped
+    shown = [o for c in code for o in c.outputs if o.output_type in ("display_data", "execute_result", "stream")]
+    assert shown, "the notebook showed nothing"
+    assert (tmp_path / "runs").is_dir()  # it wrote its results where it says

@@ -22,6 +22,8 @@ from brax.training.acme import running_statistics, specs
 
 from .. import approaches
 from ..runtime import deferred_interrupt
+from .network_policy import NetworkPolicy
+from .networks import make_networks
 
 CHECKPOINT_DIR = "checkpoints"
 
@@ -119,8 +121,6 @@ def load_config(directory: str) -> tuple[dict, int]:
 
 
 def _policy_target(config: dict):
-    from .ppo import make_networks
-
     spec = approaches.get(config["approach"])
     nets = make_networks(spec.name, tuple(config["policy_hidden_layer_sizes"]),
                          tuple(config["value_hidden_layer_sizes"]))
@@ -152,8 +152,6 @@ def load_policy(directory: str, approach: str | None = None, deterministic: bool
       ValueError: no checkpoint there, or one of another approach (when
         ``approach`` is given) or of another observation size.
     """
-    from .policy import NetworkPolicy
-
     config, step = load_config(directory)
     check_compatible(config, approach, where=f"checkpoint {directory!r}")
     try:

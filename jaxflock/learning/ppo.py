@@ -1,14 +1,22 @@
-"""PPO for per-drone shared policies, built the brax way.
+"""PPO for per-drone shared policies, as one pure function of a key.
 
-One training iteration is one jitted function: ``batch_size * num_minibatches
-// num_envs`` unrolls of ``unroll_length`` steps (``lax.scan`` over the
-vmapped environments), then ``num_updates_per_batch`` epochs of SGD over
-``num_minibatches`` minibatches. Hyperparameters carry the names of
-``brax.training.agents.ppo.train``. What brax has is reused: its networks
-(:func:`brax.training.agents.ppo.networks.make_ppo_networks`), running
-statistics for observation normalisation, and GAE
-(:func:`brax.training.agents.ppo.losses.compute_gae`). What brax lacks is
-written here: the per-drone batch and the masks.
+``make_train(cfg)`` returns ``train(key, env_params) -> (train_state,
+metrics)``: the whole run (initialisation, a warm-up, then
+``cfg.num_iterations`` iterations under ``lax.scan``) as a pure function,
+jittable whole and vmappable over keys (many seeds in one program), in the
+shape of purejaxrl's ``make_train`` with brax's names. One iteration is
+``batch_size * num_minibatches // num_envs`` unrolls of ``unroll_length``
+steps (``lax.scan`` over the vmapped environments), then
+``num_updates_per_batch`` epochs of SGD over ``num_minibatches``
+minibatches. The pieces are exposed for the host loop: ``train.init(key,
+env_params)`` and ``train.iterations(state, env_params, n)`` (n iterations
+under one scan). :func:`fit` runs them K iterations per host call, checks
+the sticky neighbour-list overflow flag once per K and hands every K
+iterations to a callback (logging, checkpoints).
+
+What brax has is reused: its networks and running statistics
+(:mod:`jaxflock.learning.networks`). The masked GAE and loss are
+:mod:`jaxflock.learning.losses`.
 
 The batch: every environment trajectory of an unroll has N rows, one per
 drone, and all rows share one policy (parameter sharing). A row's
@@ -39,15 +47,17 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from brax.training.acme import running_statistics, specs
-from brax.training.agents.ppo import losses as brax_losses
-from brax.training.agents.ppo import networks as ppo_networks
 from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from .. import approaches
+from .. import approaches, neighbours
 from ..dynamics import EnvParams
+from ..env import NeighbourOverflowError, float_dtype
 from ..scene import MAX_TRAINING_SEED
-from . import rl_env
+from . import training_env
+from .losses import masked_gae, ppo_loss
+from .network_policy import NetworkPolicy
+from .networks import NetworkParams, make_networks, to_action_box
 from .training_sets import TRAINING_SETS, build_slot_params, plan_slots
 
 TRAINER_APPROACHES = ("weights", "vector1", "vector2", "yawpitch")
@@ -126,8 +136,8 @@ class PPOConfig:
     def num_iterations(self) -> int:
         return max(1, -(-self.num_timesteps // self.drone_steps_per_iteration))
 
-    def rl_config(self) -> rl_env.RLConfig:
-        return rl_env.RLConfig(approach=self.approach, random_starts=self.random_starts,
+    def rl_config(self) -> training_env.RLConfig:
+        return training_env.RLConfig(approach=self.approach, random_starts=self.random_starts,
                                episode_length=self.episode_length, reward_scaling=self.reward_scaling)
 
     def to_json(self) -> dict:
@@ -142,42 +152,22 @@ class PPOConfig:
         return cls(**data)
 
 
-@functools.lru_cache(maxsize=None)
-def make_networks(approach: str, policy_hidden: tuple[int, ...], value_hidden: tuple[int, ...]):
-    """brax PPO networks for an approach's observation and action sizes."""
-    spec = approaches.get(approach)
-    return ppo_networks.make_ppo_networks(
-        spec.obs_size, spec.action_size,
-        preprocess_observations_fn=running_statistics.normalize,
-        policy_hidden_layer_sizes=policy_hidden,
-        value_hidden_layer_sizes=value_hidden,
-    )
-
-
-def to_action_box(approach: str, u: jax.Array) -> jax.Array:
-    """Map tanh outputs in [-1, 1] to the approach's action box."""
-    spec = approaches.get(approach)
-    lo, hi = spec.action_low, spec.action_high
-    return lo + (u + 1.0) * 0.5 * (hi - lo)
-
-
-@struct.dataclass
-class NetworkParams:
-    policy: Any
-    value: Any
-
-
 @struct.dataclass
 class TrainState:
-    """Everything that evolves during training (checkpointed whole)."""
+    """Everything that evolves during training (checkpointed whole).
+
+    ``overflow`` is sticky: some neighbour list overflowed since the start.
+    Drone-steps so far are ``iteration * cfg.drone_steps_per_iteration``
+    (computed on the host, so no counter can wrap).
+    """
 
     params: NetworkParams
     normalizer: running_statistics.RunningStatisticsState
     opt_state: Any
-    env_state: rl_env.RLState
+    env_state: training_env.RLState
     key: jax.Array
-    env_steps: jax.Array
     iteration: jax.Array
+    overflow: jax.Array
 
 
 @struct.dataclass
@@ -204,60 +194,39 @@ def _optimizer(cfg: PPOConfig):
     return optax.chain(*chain, optax.adam(cfg.learning_rate))
 
 
-class Trainer:
-    """Builds the environments, the networks and the jitted iteration.
+def check_trainable(cfg: PPOConfig) -> None:
+    if cfg.approach not in TRAINER_APPROACHES:
+        raise ValueError(f"approach {cfg.approach!r} trains through brax.training.agents.ppo.train "
+                         "(jaxflock.learning.run.train_central), not this trainer")
 
-    Args:
-      cfg: the run's configuration.
-      env_params: optional stacked [E, ...] environment parameters (default:
-        built from ``cfg.training_set``).
-      devices: devices to shard environments over (default: all local).
+
+def build_env_params(cfg: PPOConfig) -> EnvParams:
+    """The stacked [E, ...] environments of ``cfg``'s training set and seed."""
+    plan = plan_slots(cfg.training_set, cfg.num_envs, cfg.seed, cfg.random_fields)
+    return build_slot_params(plan, cfg.n_drones)
+
+
+def make_train(cfg: PPOConfig):
+    """The training run of ``cfg`` as pure functions of a key and the environments.
+
+    Returns ``train(key, env_params) -> (state, metrics)`` (metrics: a dict of
+    [num_iterations] arrays), with attributes ``init(key, env_params) ->
+    TrainState``, ``iteration(state, env_params) -> (state, metrics)`` and
+    ``iterations(state, env_params, n) -> (state, metrics)`` (``n`` static),
+    ``networks`` and ``cfg``. Nothing is closed over but ``cfg``: parameters
+    enter as arguments, so ``jax.vmap`` over keys and parameters trains seeds
+    side by side.
     """
+    check_trainable(cfg)
+    rl_cfg = cfg.rl_config()
+    spec = approaches.get(cfg.approach)
+    nets = make_networks(cfg.approach, cfg.policy_hidden_layer_sizes, cfg.value_hidden_layer_sizes)
+    dist = nets.parametric_action_distribution
+    optimizer = _optimizer(cfg)
+    env_step = jax.vmap(functools.partial(training_env.step, cfg=rl_cfg))
 
-    def __init__(self, cfg: PPOConfig, env_params: EnvParams | None = None, devices=None):
-        if cfg.approach not in TRAINER_APPROACHES:
-            raise ValueError(f"approach {cfg.approach!r} trains through brax.training.agents.ppo.train "
-                             "(jaxflock.learning.run.train_central), not this trainer")
-        self.cfg = cfg
-        self.rl_cfg = cfg.rl_config()
-        self.spec = approaches.get(cfg.approach)
-        self.devices = list(devices) if devices is not None else jax.local_devices()
-        if cfg.num_envs % len(self.devices):
-            raise ValueError(f"num_envs ({cfg.num_envs}) must be divisible by the {len(self.devices)} devices")
-        if env_params is None:
-            plan = plan_slots(cfg.training_set, cfg.num_envs, cfg.seed, cfg.random_fields)
-            env_params = build_slot_params(plan, cfg.n_drones)
-            self.plan = plan
-        if env_params.starts.shape[0] != cfg.num_envs:
-            raise ValueError(f"env_params hold {env_params.starts.shape[0]} environments, cfg.num_envs is {cfg.num_envs}")
-        self.mesh = Mesh(np.asarray(self.devices), ("env",))
-        self.env_sharding = NamedSharding(self.mesh, PartitionSpec("env"))
-        self.replicated = NamedSharding(self.mesh, PartitionSpec())
-        self.env_params = jax.device_put(env_params, self.env_sharding)
-        self.networks = make_networks(cfg.approach, cfg.policy_hidden_layer_sizes, cfg.value_hidden_layer_sizes)
-        self.optimizer = _optimizer(cfg)
-        self._iteration = jax.jit(self._iteration_fn, donate_argnums=(0,))
-
-    # ------------------------------------------------------------------ init
-    def init(self, key: jax.Array | None = None) -> TrainState:
-        cfg = self.cfg
-        key = jax.random.PRNGKey(cfg.seed) if key is None else key
-        k_policy, k_value, k_env, key = jax.random.split(key, 4)
-        params = NetworkParams(self.networks.policy_network.init(k_policy),
-                               self.networks.value_network.init(k_value))
-        obs_dtype = jnp.zeros(()).dtype if jax.config.jax_enable_x64 else jnp.float32
-        normalizer = running_statistics.init_state(specs.Array((self.spec.obs_size,), obs_dtype))
-        k_env, k_clock = jax.random.split(k_env)
-        env_keys = jax.random.split(k_env, cfg.num_envs)
-        env_state = jax.jit(jax.vmap(functools.partial(rl_env.reset, cfg=self.rl_cfg)),
-                            out_shardings=self.env_sharding)(self.env_params, env_keys)
-        env_state, normalizer = self._warm_up(env_state, normalizer, k_clock)
-        state = TrainState(params=params, normalizer=normalizer, opt_state=self.optimizer.init(params),
-                           env_state=env_state, key=key, env_steps=jnp.zeros((), jnp.int32),
-                           iteration=jnp.zeros((), jnp.int32))
-        return self.place(state)
-
-    def _warm_up(self, env_state, normalizer, key):
+    # ---------------------------------------------------------------- init
+    def warm_up(env_params, env_state, normalizer, key):
         """Give every environment its own episode age, and the normaliser a start.
 
         Started together, all episodes would end together (truncation depends
@@ -269,132 +238,111 @@ class Trainer:
         behaviour at once (which would synchronise them again). Not counted
         as training.
         """
-        length = self.cfg.episode_length or 500
+        length = cfg.episode_length or 500
         k_when, k_act = jax.random.split(key)
-        restart_at = jax.random.randint(k_when, (self.cfg.num_envs,), 0, length)
-        step = jax.vmap(functools.partial(rl_env.step, cfg=self.rl_cfg))
-        lo, hi = self.spec.action_low, self.spec.action_high
-        normalize = self.cfg.normalize_observations
+        restart_at = jax.random.randint(k_when, (cfg.num_envs,), 0, length)
+        lo, hi = spec.action_low, spec.action_high
 
         def body(carry, inputs):
             state, norm = carry
             t, k = inputs
-            if normalize:
-                norm = running_statistics.update(norm, state.obs, weights=jax.vmap(rl_env.members)(state.swarm).astype(
-                    state.obs.dtype) if self.spec.per_drone else None)
-            action = jax.random.uniform(k, state.obs.shape[:-1] + (self.spec.action_size,), state.obs.dtype, lo, hi)
-            state = step(self.env_params, state, action)
+            if cfg.normalize_observations:
+                weights = neighbours.alive_members(state.swarm.alive).astype(state.obs.dtype) if spec.per_drone else None
+                norm = running_statistics.update(norm, state.obs, weights=weights)
+            action = jax.random.uniform(k, state.obs.shape[:-1] + (spec.action_size,), state.obs.dtype, lo, hi)
+            state = env_step(env_params, state, action)
             restart = restart_at == t
             swarm = jax.tree_util.tree_map(lambda a, b: jnp.where(_expand(restart, a), a, b), state.start, state.swarm)
             state = state.replace(swarm=swarm, obs=jnp.where(_expand(restart, state.obs), state.start_obs, state.obs),
                                   steps=jnp.where(restart, 0, state.steps))
             return (state, norm), None
 
-        def run(state, norm):
-            (state, norm), _ = jax.lax.scan(body, (state, norm), (jnp.arange(length), jax.random.split(k_act, length)))
-            return state, norm
+        (env_state, normalizer), _ = jax.lax.scan(body, (env_state, normalizer),
+                                                  (jnp.arange(length), jax.random.split(k_act, length)))
+        return env_state, normalizer
 
-        return jax.jit(run, out_shardings=(self.env_sharding, self.replicated))(env_state, normalizer)
+    def init(key, env_params: EnvParams) -> TrainState:
+        k_policy, k_value, k_env, key = jax.random.split(key, 4)
+        params = NetworkParams(nets.policy_network.init(k_policy), nets.value_network.init(k_value))
+        normalizer = running_statistics.init_state(specs.Array((spec.obs_size,), float_dtype()))
+        k_env, k_clock = jax.random.split(k_env)
+        env_state = jax.vmap(functools.partial(training_env.reset, cfg=rl_cfg))(
+            env_params, jax.random.split(k_env, cfg.num_envs))
+        env_state, normalizer = warm_up(env_params, env_state, normalizer, k_clock)
+        return TrainState(params=params, normalizer=normalizer, opt_state=optimizer.init(params),
+                          env_state=env_state, key=key, iteration=jnp.zeros((), jnp.int32),
+                          overflow=jnp.any(env_state.overflow))
 
-    def place(self, state: TrainState) -> TrainState:
-        """Shard the environment state over the devices, replicate the rest."""
-        shard = lambda tree, sh: jax.tree_util.tree_map(lambda x: jax.device_put(x, sh), tree)  # noqa: E731
-        return state.replace(
-            params=shard(state.params, self.replicated), normalizer=shard(state.normalizer, self.replicated),
-            opt_state=shard(state.opt_state, self.replicated), env_state=shard(state.env_state, self.env_sharding),
-            key=shard(state.key, self.replicated), env_steps=shard(state.env_steps, self.replicated),
-            iteration=shard(state.iteration, self.replicated))
-
-    # --------------------------------------------------------------- rollout
-    def _policy_sample(self, params, normalizer, obs, key):
-        dist = self.networks.parametric_action_distribution
-        logits = self.networks.policy_network.apply(normalizer, params.policy, obs)
+    # ------------------------------------------------------------- rollout
+    def policy_sample(params, normalizer, obs, key):
+        logits = nets.policy_network.apply(normalizer, params.policy, obs)
         raw = dist.sample_no_postprocessing(logits, key)
-        return raw, dist.log_prob(logits, raw), to_action_box(self.cfg.approach, dist.postprocess(raw))
+        return raw, dist.log_prob(logits, raw), to_action_box(cfg.approach, dist.postprocess(raw))
 
-    def _unroll(self, params, normalizer, env_state, key):
+    def unroll(params, normalizer, env_params, env_state, key):
         """``unroll_length`` steps of every environment: data [T, E, N, ...]."""
-        step = jax.vmap(functools.partial(rl_env.step, cfg=self.rl_cfg))
 
         def body(carry, _):
             state, key = carry
             key, k_act = jax.random.split(key)
-            raw, log_prob, action = self._policy_sample(params, normalizer, state.obs, k_act)
-            new = step(self.env_params, state, action)
+            raw, log_prob, action = policy_sample(params, normalizer, state.obs, k_act)
+            new = env_step(env_params, state, action)
             # a drone's trajectory ends at its removal, at termination, and where it is not valid
             term = (new.member_done | ~new.valid).astype(raw.dtype)
             trunc = (new.truncated[:, None] & ~new.member_done).astype(raw.dtype)
             data = (state.obs, raw, log_prob, new.reward, new.valid, term, trunc, new.done)
             return (new, key), data
 
-        (env_state, _), data = jax.lax.scan(body, (env_state, key), None, length=self.cfg.unroll_length)
+        (env_state, _), data = jax.lax.scan(body, (env_state, key), None, length=cfg.unroll_length)
         return env_state, data
 
-    # ------------------------------------------------------------------ loss
-    def _loss(self, params, normalizer, mb: Batch, key):
-        cfg = self.cfg
-        dist = self.networks.parametric_action_distribution
-        logits = self.networks.policy_network.apply(normalizer, params.policy, mb.obs)
-        values = self.networks.value_network.apply(normalizer, params.value, mb.obs)  # [B, T, N]
-        bootstrap = self.networks.value_network.apply(normalizer, params.value, mb.next_obs)  # [B, N]
+    # ---------------------------------------------------------------- loss
+    def loss(params, normalizer, mb: Batch, key):
+        logits = nets.policy_network.apply(normalizer, params.policy, mb.obs)
+        values = nets.value_network.apply(normalizer, params.value, mb.obs)  # [B, T, N]
+        bootstrap = nets.value_network.apply(normalizer, params.value, mb.next_obs)  # [B, N]
         b, t, n = values.shape
         to_tb = lambda x: jnp.swapaxes(x, 0, 1).reshape(t, b * n)  # noqa: E731  [B,T,N] -> [T, B*N]
-        vs, adv = brax_losses.compute_gae(
-            truncation=to_tb(mb.truncation), termination=to_tb(mb.termination), rewards=to_tb(mb.reward),
-            values=to_tb(values), bootstrap_value=bootstrap.reshape(b * n), lambda_=cfg.gae_lambda,
-            discount=cfg.discounting)
-        mask = to_tb(mb.valid & (mb.truncation == 0))
-        count = jnp.maximum(jnp.sum(mask), 1).astype(values.dtype)
-        # where, not a product: a masked row must not bring an inf or NaN into the sums
-        mean = lambda x: jnp.sum(jnp.where(mask, x, 0.0)) / count  # noqa: E731
-        if cfg.normalize_advantage:
-            mu = mean(adv)
-            adv = (adv - mu) * jax.lax.rsqrt(mean((adv - mu) ** 2) + 1e-8)
-        log_prob = to_tb(dist.log_prob(logits, mb.raw_action))
-        ratio = jnp.exp(log_prob - to_tb(mb.log_prob))
-        surrogate = jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clipping_epsilon, 1 + cfg.clipping_epsilon) * adv)
-        policy_loss = -mean(surrogate)
-        value_loss = cfg.vf_loss_coefficient * 0.5 * mean((vs - to_tb(values)) ** 2)
-        entropy = mean(to_tb(dist.entropy(logits, key)))
-        total = policy_loss + value_loss - cfg.entropy_cost * entropy
-        return total, {"policy_loss": policy_loss, "value_loss": value_loss, "entropy": entropy,
-                       "valid_samples": count}
+        targets, advantages = masked_gae(
+            rewards=to_tb(mb.reward), values=to_tb(values), bootstrap_value=bootstrap.reshape(b * n),
+            termination=to_tb(mb.termination), truncation=to_tb(mb.truncation),
+            discount=cfg.discounting, gae_lambda=cfg.gae_lambda)
+        return ppo_loss(
+            log_prob=to_tb(dist.log_prob(logits, mb.raw_action)), old_log_prob=to_tb(mb.log_prob),
+            advantages=advantages, values=to_tb(values), value_targets=targets,
+            entropy=to_tb(dist.entropy(logits, key)), mask=to_tb(mb.valid & (mb.truncation == 0)),
+            clipping_epsilon=cfg.clipping_epsilon, vf_loss_coefficient=cfg.vf_loss_coefficient,
+            entropy_cost=cfg.entropy_cost, normalize_advantage=cfg.normalize_advantage)
 
-    def _sgd(self, params, opt_state, normalizer, batch: Batch, key):
-        cfg = self.cfg
-        grad_fn = jax.grad(self._loss, has_aux=True)
+    grad_fn = jax.grad(loss, has_aux=True)
 
+    def sgd(params, opt_state, normalizer, batch: Batch, key):
         def minibatch_step(carry, mb):
             params, opt_state, key = carry
             key, k_loss = jax.random.split(key)
             grads, aux = grad_fn(params, normalizer, mb, k_loss)
-            updates, opt_state = self.optimizer.update(grads, opt_state, params)
+            updates, opt_state = optimizer.update(grads, opt_state, params)
             return (optax.apply_updates(params, updates), opt_state, key), aux
 
         def epoch(carry, _):
             params, opt_state, key = carry
             key, k_perm = jax.random.split(key)
-            total = batch.reward.shape[0]
-            perm = jax.random.permutation(k_perm, total)
+            perm = jax.random.permutation(k_perm, batch.reward.shape[0])
             shuffled = jax.tree_util.tree_map(
                 lambda x: x[perm].reshape((cfg.num_minibatches, cfg.batch_size) + x.shape[1:]), batch)
-            (params, opt_state, key), aux = jax.lax.scan(minibatch_step, (params, opt_state, key), shuffled)
-            return (params, opt_state, key), aux
+            return jax.lax.scan(minibatch_step, (params, opt_state, key), shuffled)
 
         (params, opt_state, _), aux = jax.lax.scan(epoch, (params, opt_state, key), None,
                                                    length=cfg.num_updates_per_batch)
         return params, opt_state, jax.tree_util.tree_map(jnp.mean, aux)
 
-    # ------------------------------------------------------------- iteration
-    def _iteration_fn(self, state: TrainState):
-        cfg = self.cfg
+    # ----------------------------------------------------------- iteration
+    def iteration(state: TrainState, env_params: EnvParams):
         key, k_unroll, k_sgd = jax.random.split(state.key, 3)
-        env_state = jax.vmap(functools.partial(rl_env.refresh_start, cfg=self.rl_cfg))(self.env_params,
-                                                                                        state.env_state)
+        env_state = jax.vmap(functools.partial(training_env.refresh_start, cfg=rl_cfg))(env_params, state.env_state)
 
-        def collect(carry, k):
-            env_state = carry
-            env_state, data = self._unroll(state.params, state.normalizer, env_state, k)
+        def collect(env_state, k):
+            env_state, data = unroll(state.params, state.normalizer, env_params, env_state, k)
             return env_state, (data, env_state.obs)
 
         env_state, (data, last_obs) = jax.lax.scan(
@@ -412,7 +360,7 @@ class Trainer:
         if cfg.normalize_observations:
             # statistics of valid member observations only
             normalizer = running_statistics.update(normalizer, batch.obs, weights=batch.valid.astype(obs.dtype))
-        params, opt_state, losses = self._sgd(state.params, state.opt_state, normalizer, batch, k_sgd)
+        params, opt_state, losses = sgd(state.params, state.opt_state, normalizer, batch, k_sgd)
         n_valid = jnp.maximum(jnp.sum(batch.valid), 1)
         metrics = dict(losses)
         metrics.update({
@@ -422,61 +370,113 @@ class Trainer:
             "removals": jnp.sum(term * valid),
         })
         new = TrainState(params=params, normalizer=normalizer, opt_state=opt_state, env_state=env_state, key=key,
-                         env_steps=state.env_steps + cfg.drone_steps_per_iteration,
-                         iteration=state.iteration + 1)
+                         iteration=state.iteration + 1, overflow=state.overflow | jnp.any(env_state.overflow))
         return new, metrics
 
-    def iteration(self, state: TrainState) -> tuple[TrainState, dict]:
-        """One jitted training iteration (the input state is donated)."""
-        return self._iteration(state)
+    def iterations(state: TrainState, env_params: EnvParams, n: int):
+        return jax.lax.scan(lambda s, _: iteration(s, env_params), state, None, length=n)
 
-    def compile(self, state: TrainState):
-        """Compile the iteration ahead of time (so timing excludes it)."""
-        return self._iteration.lower(state).compile()
+    def train(key, env_params: EnvParams):
+        return iterations(init(key, env_params), env_params, cfg.num_iterations)
 
-    # ----------------------------------------------------------------- train
-    def train(self, state: TrainState | None = None, progress: Callable[[dict], None] | None = None,
-              on_iteration: Callable[[TrainState, dict], None] | None = None) -> TrainState:
-        """Iterate until ``num_timesteps`` drone-steps (or resume from ``state``).
-
-        ``progress`` gets a dict per iteration: iteration, drone_steps,
-        drone_steps_per_s, seconds_left and the iteration's metrics.
-        """
-        state = self.init() if state is None else self.place(state)
-        start_it = int(state.iteration)
-        total = self.cfg.num_iterations
-        run = self.compile(state)  # ahead of the loop, so rates exclude compile time
-        t_start, done_its = time.perf_counter(), 0
-        for _ in range(start_it, total):
-            t0 = time.perf_counter()
-            state, metrics = run(state)
-            nl = state.env_state.swarm.neighbours
-            if nl is not None and bool(np.any(np.asarray(nl.overflow))):
-                from ..env import NeighbourOverflowError
-
-                raise NeighbourOverflowError(
-                    f"a training swarm outgrew its neighbour list (a drone had {int(np.max(np.asarray(nl.max_count)))} "
-                    f"neighbours, capacity {self.env_params.list_spec.capacity}); use fewer drones or build the "
-                    "environment parameters with a larger list_spec")
-            metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
-            dt = time.perf_counter() - t0
-            done_its += 1
-            rate = self.cfg.drone_steps_per_iteration / dt
-            elapsed = time.perf_counter() - t_start
-            row = {"iteration": int(state.iteration), "drone_steps": int(state.env_steps),
-                   "seconds": elapsed, "drone_steps_per_s": rate,
-                   "seconds_left": elapsed / done_its * (total - int(state.iteration)), **metrics}
-            if progress is not None:
-                progress(row)
-            if on_iteration is not None:
-                on_iteration(state, row)
-        return state
+    train.init = init
+    train.iteration = iteration
+    train.iterations = iterations
+    train.networks = nets
+    train.cfg = cfg
+    train.loss = loss
+    train.unroll = unroll
+    return train
 
 
-def policy_from_state(cfg: PPOConfig, state: TrainState, deterministic: bool = True):
-    """The trained policy (a :class:`~jaxflock.learning.policy.NetworkPolicy`)."""
-    from .policy import NetworkPolicy
+# =================================================================== host loop
+def device_mesh(devices=None) -> Mesh:
+    """A 1-D mesh ``env`` over ``devices`` (default: all local devices)."""
+    return Mesh(np.asarray(list(devices) if devices is not None else jax.local_devices()), ("env",))
 
+
+def place(tree, mesh: Mesh, env_axis: int):
+    """Shard ``tree``'s arrays along ``env_axis`` over the mesh (arrays with
+    fewer axes are replicated)."""
+    def put(x):
+        x = jnp.asarray(x)
+        parts = [None] * x.ndim
+        if x.ndim > env_axis:
+            parts[env_axis] = "env"
+        return jax.device_put(x, NamedSharding(mesh, PartitionSpec(*parts)))
+
+    return jax.tree_util.tree_map(put, tree)
+
+
+def place_state(state: TrainState, mesh: Mesh, seeds: bool = False) -> TrainState:
+    """Environment state sharded over the mesh, everything else replicated."""
+    lead = 1 if seeds else 0
+    env_state = place(state.env_state, mesh, lead)
+    rest = place(state.replace(env_state=None), mesh, 10**6)  # replicated
+    return rest.replace(env_state=env_state)
+
+
+def init_state(train, keys, env_params, mesh: Mesh, seeds: bool = False) -> TrainState:
+    """``train.init`` under jit (vmapped over seeds), placed on the mesh."""
+    fn = jax.vmap(train.init) if seeds else train.init
+    return place_state(jax.jit(fn)(keys, env_params), mesh, seeds)
+
+
+def fit(train, state: TrainState, env_params: EnvParams, chunk: int = 10, mesh: Mesh | None = None,
+        seeds: bool = False, on_chunk: Callable[[TrainState, dict, float, int], None] | None = None) -> TrainState:
+    """Run ``train``'s iterations from ``state`` to ``cfg.num_iterations``.
+
+    ``chunk`` iterations run per host call, in one compiled ``lax.scan``;
+    chunks are aligned to multiples of ``chunk`` (so a resumed run runs the
+    same programs as an uninterrupted one). After each chunk the sticky
+    overflow flag is checked and ``on_chunk(state, metrics, seconds, n)`` is
+    called with the chunk's metrics ([n] arrays, [S, n] with ``seeds``) and
+    its wall time, compile excluded.
+    """
+    cfg = train.cfg
+    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
+        raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
+    mesh = mesh or device_mesh()
+    state = place_state(state, mesh, seeds)
+    env_params = place(env_params, mesh, 1 if seeds else 0)
+    it = int(np.asarray(state.iteration).reshape(-1)[0])
+    compiled: dict[int, Any] = {}
+    while it < cfg.num_iterations:
+        n = min(chunk - it % chunk, cfg.num_iterations - it)
+        if n not in compiled:  # compiled ahead of the timing
+            fn = functools.partial(train.iterations, n=n)
+            fn = jax.vmap(fn) if seeds else fn
+            compiled[n] = jax.jit(fn, donate_argnums=(0,)).lower(state, env_params).compile()
+        t0 = time.perf_counter()
+        state, metrics = compiled[n](state, env_params)
+        metrics = jax.device_get(metrics)
+        seconds = time.perf_counter() - t0
+        if bool(np.any(np.asarray(state.overflow))):
+            raise NeighbourOverflowError(
+                "a training swarm outgrew its neighbour list; use fewer drones or build the environment "
+                "parameters with a larger list_spec")
+        it += n
+        if on_chunk is not None:
+            on_chunk(state, metrics, seconds, n)
+    return state
+
+
+def drone_steps(cfg: PPOConfig, state: TrainState) -> int:
+    """Member drone-steps trained so far (a Python int: it cannot wrap)."""
+    return int(np.asarray(state.iteration).reshape(-1)[0]) * cfg.drone_steps_per_iteration
+
+
+def seed_state(state: TrainState, k: int) -> TrainState:
+    """Seed k of a state trained with seeds side by side."""
+    return jax.tree_util.tree_map(lambda x: x[k], state)
+
+
+def stack_states(states: list[TrainState]) -> TrainState:
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
+
+
+def policy_from_state(cfg: PPOConfig, state: TrainState, deterministic: bool = True) -> NetworkPolicy:
+    """The trained policy (a :class:`~jaxflock.learning.network_policy.NetworkPolicy`)."""
     return NetworkPolicy(normalizer=jax.device_get(state.normalizer), policy_params=jax.device_get(state.params.policy),
                          approach=cfg.approach, policy_hidden=cfg.policy_hidden_layer_sizes,
                          value_hidden=cfg.value_hidden_layer_sizes, deterministic=deterministic)

@@ -4,6 +4,7 @@ checkpoints and resuming. Used by ``jaxflock train`` and the notebooks."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import functools
 import math
 import os
@@ -12,13 +13,16 @@ import sys
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from .. import approaches
 from ..outputs import atomic_file, atomic_path, check_output_dir, write_json
 from ..runtime import GracefulInterrupt, deferred_interrupt
 from . import checkpoint
-from .ppo import PPOConfig, Trainer
+from ..scene import MAX_TRAINING_SEED
+from .ppo import (PPOConfig, build_env_params, device_mesh, drone_steps, fit, init_state, make_train,
+                  policy_from_state, seed_state, stack_states)
 
 METRICS_FILE = "metrics.csv"
 CURVE_FILE = "learning_curve.png"
@@ -31,9 +35,11 @@ def _fmt_seconds(s: float) -> str:
     return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
 
 
-def progress_line(row: dict, total: int) -> str:
-    return (f"steps {row['drone_steps']:,}/{total:,} | {row['drone_steps_per_s']:,.0f} drone-steps/s | "
-            f"mean reward {row['mean_reward']:.2f} | alive {row['alive_fraction']:.2f} | "
+def progress_line(row: dict, total: int, seeds: int = 1) -> str:
+    which = f" x {seeds} seeds" if seeds > 1 else ""
+    mean = " (mean of seeds)" if seeds > 1 else ""
+    return (f"steps {row['drone_steps']:,}/{total:,}{which} | {row['drone_steps_per_s']:,.0f} drone-steps/s | "
+            f"mean reward {row['mean_reward']:.2f}{mean} | alive {row['alive_fraction']:.2f} | "
             f"left {_fmt_seconds(row['seconds_left'])}")
 
 
@@ -124,7 +130,7 @@ def config_json(cfg: PPOConfig, trainer: str = "jaxflock") -> dict:
 
 
 def train(cfg: PPOConfig, out: str, resume: bool = False, checkpoint_every: int = 10, quiet: bool = False,
-          stream=None, min_interval: float = 2.0, overwrite: bool = False) -> dict:
+          stream=None, min_interval: float = 2.0, overwrite: bool = False, seeds: int = 1) -> dict:
     """Train ``cfg`` into ``out``; returns a summary dict.
 
     With ``resume`` the latest checkpoint in ``out`` is restored (its saved
@@ -133,64 +139,153 @@ def train(cfg: PPOConfig, out: str, resume: bool = False, checkpoint_every: int 
     back to the restored iteration. A new run into a non-empty directory is
     refused unless ``overwrite``. An interrupt (Ctrl-C) never cuts a
     checkpoint save short, so the run stays resumable.
+
+    With ``seeds`` S > 1, seeds ``cfg.seed .. cfg.seed + S - 1`` train side by
+    side in one program (``jax.vmap`` of the training function) into
+    ``out/seed_<s>/`` (each a run directory of its own); ``out/metrics.csv``
+    has every metric once per seed and ``out/learning_curve.png`` shows their
+    mean and spread. ``checkpoint_every`` iterations run per host call.
     """
     with GracefulInterrupt() as interrupt:
         return _train(cfg, out, resume, checkpoint_every, quiet, stream or sys.stderr, min_interval, overwrite,
-                      interrupt)
+                      interrupt, seeds)
 
 
-def _train(cfg, out, resume, checkpoint_every, quiet, stream, min_interval, overwrite, interrupt) -> dict:
+def _train(cfg, out, resume, checkpoint_every, quiet, stream, min_interval, overwrite, interrupt, seeds=1) -> dict:
     if cfg.approach == "central" and resume:
         raise ValueError("--resume is not available for 'central': it trains through brax's own ppo.train, "
                          "which restarts from scratch; train it again with more --steps")
+    if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
+        raise ValueError(f"seeds must be a positive integer, got {seeds!r}")
+    if seeds > 1 and cfg.approach == "central":
+        raise ValueError("--seeds is not available for 'central' (brax's ppo.train trains one seed per call)")
+    if cfg.seed + seeds - 1 > MAX_TRAINING_SEED:
+        raise ValueError(f"seeds {cfg.seed}..{cfg.seed + seeds - 1} reach past {MAX_TRAINING_SEED} "
+                         "(larger keys belong to the evaluation suites)")
     prepare_run_dir(out, resume, overwrite)
     os.makedirs(out, exist_ok=True)
     if cfg.approach == "central":
         return train_central(cfg, out, quiet=quiet, stream=stream, interrupt=interrupt)
-    trainer = Trainer(cfg)
-    state = trainer.init()
+    cfgs = [dataclasses.replace(cfg, seed=cfg.seed + k) for k in range(seeds)]
+    dirs = [out] if seeds == 1 else [os.path.join(out, f"seed_{c.seed}") for c in cfgs]
+    for d in dirs[1:] if seeds == 1 else dirs:
+        prepare_run_dir(d, resume, overwrite)
+        os.makedirs(d, exist_ok=True)
+    many = seeds > 1
+    train_fn = make_train(cfg)
+    mesh = device_mesh()
+    params = [build_env_params(c) for c in cfgs]
+    env_params = stack_states(params) if many else params[0]
+    keys = jnp.stack([jax.random.PRNGKey(c.seed) for c in cfgs]) if many else jax.random.PRNGKey(cfg.seed)
+    state = init_state(train_fn, keys, env_params, mesh, seeds=many)
     if resume:
-        saved, _ = checkpoint.load_config(out)
-        mine = config_json(cfg)
-        diff = {k: (saved.get(k), v) for k, v in mine.items() if k != "num_timesteps" and saved.get(k) != v
-                and not (isinstance(v, tuple) and list(v) == saved.get(k))}
-        if diff:
-            raise ValueError(f"cannot resume {out!r} with a different configuration: {diff}")
-        state = checkpoint.restore_train_state(out, state)
-    log = MetricsLog(os.path.join(out, METRICS_FILE), resume, int(state.iteration) if resume else None)
-    mgr = checkpoint.manager(out)
+        restored = []
+        for k, (c, d) in enumerate(zip(cfgs, dirs)):
+            check_resumable(c, d)
+            restored.append(checkpoint.restore_train_state(d, seed_state(state, k) if many else state))
+        state = stack_states(restored) if many else restored[0]
+        steps = {int(s.iteration) for s in restored}
+        if len(steps) != 1:
+            raise ValueError(f"cannot resume {out!r}: its seeds stopped at different iterations {sorted(steps)}")
+    start_it = int(np.asarray(state.iteration).reshape(-1)[0])
+    logs = [MetricsLog(os.path.join(d, METRICS_FILE), resume, start_it if resume else None) for d in dirs]
+    combined = SeedTable(os.path.join(out, METRICS_FILE), [c.seed for c in cfgs], resume, start_it) if many else None
+    managers = [checkpoint.manager(d) for d in dirs]
+    for c, d in zip(cfgs, dirs):
+        write_json(os.path.join(d, "config.json"), config_json(c))
     total = cfg.num_iterations * cfg.drone_steps_per_iteration
     last_print = [-math.inf]
-    write_json(os.path.join(out, "config.json"), config_json(cfg))
+    t_start = time.perf_counter()
+    elapsed = [0.0]
 
-    def save(st):
-        from .ppo import policy_from_state
-
-        pol = policy_from_state(cfg, st)
-        checkpoint.save(out, int(st.iteration), config_json(cfg), pol.normalizer, pol.policy_params,
-                        train_state=jax.device_get(st), mgr=mgr)
-
-    def on_iteration(st, row):
-        log.write(row)
-        last = row["iteration"] >= cfg.num_iterations
-        if row["iteration"] % checkpoint_every == 0 or last:
-            save(st)
-        if not quiet and (last or row["seconds"] - last_print[0] >= min_interval):
-            last_print[0] = row["seconds"]
-            stream.write(progress_line(row, total) + "\n")
+    def on_chunk(st, metrics, seconds, n):
+        elapsed[0] += seconds
+        it = int(np.asarray(st.iteration).reshape(-1)[0])
+        rate = n * cfg.drone_steps_per_iteration * seeds / seconds if seconds > 0 else 0.0
+        per_it = elapsed[0] / max(it - start_it, 1)
+        rows_by_seed = []
+        for k in range(seeds):
+            rows = []
+            for i in range(n):
+                row_it = it - n + 1 + i
+                m = {name: float(np.asarray(v)[k, i] if many else np.asarray(v)[i]) for name, v in metrics.items()}
+                rows.append({"iteration": row_it, "drone_steps": row_it * cfg.drone_steps_per_iteration,
+                             "seconds": elapsed[0], "drone_steps_per_s": rate,
+                             "seconds_left": per_it * (cfg.num_iterations - it), **m})
+            rows_by_seed.append(rows)
+            for row in rows:
+                logs[k].write(row)
+        if combined is not None:
+            combined.write(rows_by_seed)
+        last = it >= cfg.num_iterations
+        if it % checkpoint_every == 0 or last:
+            host = jax.device_get(st)
+            for k, (c, d, mgr) in enumerate(zip(cfgs, dirs, managers)):
+                one = seed_state(host, k) if many else host
+                pol = policy_from_state(c, one)
+                checkpoint.save(d, it, config_json(c), pol.normalizer, pol.policy_params, train_state=one, mgr=mgr)
+        if not quiet and (last or elapsed[0] - last_print[0] >= min_interval):
+            last_print[0] = elapsed[0]
+            row = dict(rows_by_seed[0][-1])
+            row["mean_reward"] = float(np.mean([r[-1]["mean_reward"] for r in rows_by_seed]))
+            row["alive_fraction"] = float(np.mean([r[-1]["alive_fraction"] for r in rows_by_seed]))
+            stream.write(progress_line(row, total, seeds) + "\n")
             stream.flush()
-        interrupt.check()  # a safe point: this iteration is logged and its checkpoint (if due) complete
+        interrupt.check()  # a safe point: this chunk is logged and its checkpoint (if due) complete
 
-    t0 = time.perf_counter()
     try:
-        state = trainer.train(state, on_iteration=on_iteration)
+        state = fit(train_fn, state, env_params, chunk=checkpoint_every, mesh=mesh, seeds=many, on_chunk=on_chunk)
     finally:
         with deferred_interrupt():
-            mgr.close()
-    plot_learning_curve(os.path.join(out, METRICS_FILE), os.path.join(out, CURVE_FILE),
-                        f"{cfg.approach}, set {cfg.training_set}")
-    return {"out": out, "iterations": int(state.iteration), "drone_steps": int(state.env_steps),
-            "seconds": time.perf_counter() - t0}
+            for mgr in managers:
+                mgr.close()
+    for c, d in zip(cfgs, dirs):
+        plot_learning_curve(os.path.join(d, METRICS_FILE), os.path.join(d, CURVE_FILE),
+                            f"{c.approach}, set {c.training_set}, seed {c.seed}")
+    if combined is not None:
+        combined.plot(os.path.join(out, CURVE_FILE), f"{cfg.approach}, set {cfg.training_set}, {seeds} seeds")
+    return {"out": out, "runs": dirs, "iterations": int(np.asarray(state.iteration).reshape(-1)[0]),
+            "drone_steps": drone_steps(cfg, state) * seeds, "seconds": time.perf_counter() - t_start}
+
+
+def check_resumable(cfg: PPOConfig, run_dir: str) -> None:
+    saved, _ = checkpoint.load_config(run_dir)
+    mine = config_json(cfg)
+    diff = {k: (saved.get(k), v) for k, v in mine.items() if k != "num_timesteps" and saved.get(k) != v
+            and not (isinstance(v, tuple) and list(v) == saved.get(k))}
+    if diff:
+        raise ValueError(f"cannot resume {run_dir!r} with a different configuration: {diff}")
+
+
+class SeedTable:
+    """``metrics.csv`` of a many-seed run: one row per iteration, the shared
+    columns once and every metric once per seed (``mean_reward_seed3``)."""
+
+    SHARED = ("iteration", "drone_steps", "seconds", "drone_steps_per_s", "seconds_left")
+
+    def __init__(self, path: str, seeds: list[int], resume: bool, resume_iteration: int):
+        self.seeds = seeds
+        self.log = MetricsLog(path, resume, resume_iteration if resume else None)
+
+    def write(self, rows_by_seed: list[list[dict]]):
+        for i in range(len(rows_by_seed[0])):
+            row = {k: rows_by_seed[0][i][k] for k in self.SHARED}
+            for s, rows in zip(self.seeds, rows_by_seed):
+                row.update({f"{k}_seed{s}": v for k, v in rows[i].items() if k not in self.SHARED})
+            self.log.write(row)
+
+    def plot(self, out_png: str, title: str):
+        from ..viz import plot_seed_curves
+
+        with open(self.log.path, newline="") as fh:
+            rows = list(csv.DictReader(fh))
+        if not rows:
+            return
+        x = np.array([float(r["drone_steps"]) for r in rows])
+        reward = np.array([[float(r[f"mean_reward_seed{s}"]) for s in self.seeds] for r in rows])
+        alive = np.array([[float(r[f"alive_fraction_seed{s}"]) for s in self.seeds] for r in rows])
+        with atomic_path(out_png) as tmp:
+            plot_seed_curves(x, reward, alive, tmp, title)
 
 
 def train_central(cfg: PPOConfig, out: str, quiet: bool = False, stream=None,
@@ -199,8 +294,8 @@ def train_central(cfg: PPOConfig, out: str, quiet: bool = False, stream=None,
     from brax.training.agents.ppo import networks as ppo_networks
     from brax.training.agents.ppo import train as brax_ppo
 
-    from .brax_env import CentralFlockEnv
-    from .rl_env import RLConfig
+    from .brax_central_env import CentralFlockEnv
+    from .training_env import RLConfig
     from .training_sets import build_slot_params, plan_slots
 
     stream = stream or sys.stderr

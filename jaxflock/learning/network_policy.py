@@ -8,6 +8,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from .networks import make_networks, to_action_box
+
 
 @struct.dataclass
 class NetworkPolicy:
@@ -26,8 +28,6 @@ class NetworkPolicy:
     deterministic: bool = struct.field(pytree_node=False, default=True)
 
     def act(self, obs: jax.Array, key: jax.Array) -> jax.Array:
-        from .ppo import make_networks, to_action_box
-
         nets = make_networks(self.approach, tuple(self.policy_hidden), tuple(self.value_hidden))
         dist = nets.parametric_action_distribution
         logits = nets.policy_network.apply(self.normalizer, self.policy_params, obs)

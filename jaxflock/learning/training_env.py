@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from .. import approaches, dynamics
+from .. import approaches, dynamics, neighbours
 from ..dynamics import EnvParams, SwarmState
 
 
@@ -73,6 +73,8 @@ class RLState:
       done: the episode ended at the last step (then ``swarm`` is a new episode).
       truncated: it ended by truncation (not termination).
       start, start_obs: the prepared start state of the next episode.
+      overflow: a neighbour list overflowed at some step so far (sticky across
+        episodes, so a check once in a while misses none; large swarms only).
     """
 
     swarm: SwarmState
@@ -86,10 +88,7 @@ class RLState:
     truncated: jax.Array
     start: SwarmState
     start_obs: jax.Array
-
-
-def members(swarm: SwarmState) -> jax.Array:
-    return swarm.alive & (jnp.arange(swarm.pos.shape[0]) > 0)
+    overflow: jax.Array
 
 
 def start_state(params: EnvParams, key: jax.Array, cfg: RLConfig) -> SwarmState:
@@ -124,7 +123,14 @@ def reset(params: EnvParams, key: jax.Array, cfg: RLConfig) -> RLState:
         truncated=jnp.zeros((), bool),
         start=start,
         start_obs=spec.observe(params, start),
+        overflow=_overflowed(swarm),
     )
+
+
+def _overflowed(swarm: SwarmState) -> jax.Array:
+    if swarm.neighbours is None:
+        return jnp.zeros((), bool)
+    return jnp.any(swarm.neighbours.overflow)
 
 
 def refresh_start(params: EnvParams, state: RLState, cfg: RLConfig) -> RLState:
@@ -136,7 +142,7 @@ def refresh_start(params: EnvParams, state: RLState, cfg: RLConfig) -> RLState:
 
 def member_rewards(before: SwarmState, after: SwarmState, kinds: jax.Array) -> tuple[jax.Array, jax.Array]:
     """SPEC 5 rewards [N] and the valid mask [N] of one step."""
-    valid = members(before)
+    valid = neighbours.alive_members(before.alive)
     dist = jnp.sqrt(jnp.sum((after.pos - after.pos[0]) ** 2, axis=-1))
     r = jnp.where(kinds == dynamics.DRONE, -1000.0,
                   jnp.where((kinds == dynamics.OBSTACLE) | (kinds == dynamics.FLOOR), -500.0, 20.0 - dist))
@@ -149,8 +155,7 @@ def truncation(swarm: SwarmState, steps: jax.Array, cfg: RLConfig) -> jax.Array:
     n = swarm.pos.shape[0]
     out = jnp.sum(swarm.alive) < n / 2
     if cfg.approach == "vector2":
-        dist, member = dynamics.leader_distance(swarm)
-        mean = jnp.sum(jnp.where(member, dist, 0.0)) / jnp.maximum(jnp.sum(member), 1)
+        mean, _ = dynamics.mean_leader_distance(swarm)
         out = out | (mean > 50.0)
     if cfg.episode_length:
         out = out | (steps >= cfg.episode_length)
@@ -184,4 +189,5 @@ def step(params: EnvParams, state: RLState, action: jax.Array, cfg: RLConfig) ->
         member_done=member_done,
         done=done,
         truncated=truncated,
+        overflow=state.overflow | _overflowed(after),
     )

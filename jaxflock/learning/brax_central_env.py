@@ -20,10 +20,10 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State
 
-from .. import approaches, dynamics
+from .. import approaches, dynamics, neighbours
 from ..dynamics import EnvParams
-from . import rl_env
-from .ppo import to_action_box
+from . import training_env
+from .networks import to_action_box
 
 
 class CentralFlockEnv(Env):
@@ -32,8 +32,8 @@ class CentralFlockEnv(Env):
       cfg: episode rules; ``cfg.approach`` must be "central".
     """
 
-    def __init__(self, pool: EnvParams, cfg: rl_env.RLConfig | None = None):
-        self.cfg = cfg or rl_env.RLConfig(approach="central")
+    def __init__(self, pool: EnvParams, cfg: training_env.RLConfig | None = None):
+        self.cfg = cfg or training_env.RLConfig(approach="central")
         if self.cfg.approach != "central":
             raise ValueError(f"CentralFlockEnv is for approach 'central', got {self.cfg.approach!r}")
         self.pool = pool
@@ -61,7 +61,7 @@ class CentralFlockEnv(Env):
         k_pick, k_start = jax.random.split(rng)
         index = jax.random.randint(k_pick, (), 0, self.pool_size)
         params = self._params(index)
-        swarm = rl_env.start_state(params, k_start, self.cfg)
+        swarm = training_env.start_state(params, k_start, self.cfg)
         obs = self.spec.observe(params, swarm)[0]
         zero = jnp.zeros((), obs.dtype)
         metrics = {"alive_fraction": jnp.ones((), obs.dtype), "removed": zero}
@@ -73,11 +73,11 @@ class CentralFlockEnv(Env):
         before = state.pipeline_state
         weights = to_action_box("central", jnp.clip(action, -1.0, 1.0))[None, :]
         after, kinds = dynamics.step(params, before, self.spec.steer(params, before, weights))
-        reward, valid = rl_env.member_rewards(before, after, kinds)
+        reward, valid = training_env.member_rewards(before, after, kinds)
         reward = jnp.sum(reward) / jnp.maximum(jnp.sum(valid), 1) * self.cfg.reward_scaling
         steps = state.info["steps"] + 1
-        done = after.done | rl_env.truncation(after, steps, self._truncation_cfg)
-        members = rl_env.members(after)
+        done = after.done | training_env.truncation(after, steps, self._truncation_cfg)
+        members = neighbours.alive_members(after.alive)
         n = after.pos.shape[0]
         metrics = dict(state.metrics, alive_fraction=jnp.sum(members) / (n - 1),
                        removed=jnp.sum(kinds != 0).astype(reward.dtype))  # keep keys wrappers added
