@@ -43,7 +43,7 @@ def network_policy(approach: str, hidden=(64, 64)):
     from brax.training.acme import running_statistics, specs
     from jaxflock import approaches
     from jaxflock.learning.network_policy import NetworkPolicy
-    from jaxflock.learning.ppo import make_networks
+    from jaxflock.learning.networks import make_networks
 
     nets = make_networks(approach, tuple(hidden), tuple(hidden))
     spec = approaches.get(approach)

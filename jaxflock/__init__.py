@@ -26,8 +26,8 @@ _EXPORTS = {
     "EnvParams": "dynamics",
     "SwarmState": "dynamics",
     "FlockEnv": "env",
-    "Rollout": "env",
-    "build_params": "env",
+    "Rollout": "metrics",
+    "build_params": "params",
     "LeaderPath": "paths",
     "load_path": "paths",
     "Scene": "scene",
@@ -35,8 +35,8 @@ _EXPORTS = {
     "Suite": "evaluation",
     "evaluate": "evaluation",
 }
-_SUBMODULES = {"approaches", "broadphase", "cli", "dynamics", "env", "evaluation", "learning", "neighbours",
-               "outputs", "parity", "paths", "perception", "policies", "principles", "runtime", "scene", "viz"}
+_SUBMODULES = {"approaches", "broadphase", "cli", "dynamics", "env", "evaluation", "learning", "metrics", "neighbours",
+               "outputs", "params", "parity", "paths", "perception", "policies", "principles", "runtime", "scene", "viz"}
 
 
 def __getattr__(name: str):

@@ -355,7 +355,7 @@ def cmd_simulate(args) -> int:
     from .evaluation import PAPER_TABLE2, series_dict, summarise
     from .outputs import check_output_dir, staged_output
     from .paths import LeaderPath
-    from .runtime import machine_info
+    from .runtime import machine_info, progress_printer
     from .viz import plot_series
 
     check_output_dir(args.out, SIMULATE_FILES)
@@ -363,7 +363,7 @@ def cmd_simulate(args) -> int:
     policy, label = resolve_policy(args)
     scenes, layout = build_scenes(args, path)
     env = env_mod.FlockEnv(scenes if args.envs > 1 else scenes[0], path)
-    progress = None if args.quiet else env_mod.progress_printer()
+    progress = None if args.quiet else progress_printer()
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # empty means on steps without members are expected
@@ -440,7 +440,7 @@ def check_suite(suite, args) -> None:
 
 def cmd_evaluate(args) -> int:
     from . import evaluation
-    from .env import progress_printer
+    from .runtime import progress_printer
     from .outputs import check_output_dir, staged_output
     from .runtime import machine_info
 
@@ -495,7 +495,7 @@ def cmd_replay(args) -> int:
 def _replay_statistical(args) -> int:
     import jax
 
-    from .env import progress_printer
+    from .runtime import progress_printer
     from .evaluation import Suite
     from .outputs import check_output_dir, staged_output
     from .parity.compare import replay_statistical
@@ -541,7 +541,7 @@ def _replay_statistical(args) -> int:
 def _replay(args) -> int:
     import jax
 
-    from .env import progress_printer
+    from .runtime import progress_printer
     from .parity.bullet_env import BulletFlockEnv
     from .outputs import check_output_dir, check_output_file, staged_output
     from .parity.compare import replay, replay_windows

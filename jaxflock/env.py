@@ -1,4 +1,6 @@
-"""The JAX flocking environment: scenes and paths in, jitted rollouts out.
+"""The JAX flocking environment, the runner: scenes and paths in, jitted
+rollouts out (device parameters are built by :mod:`jaxflock.params`, per-step
+metrics by :mod:`jaxflock.metrics`).
 
 ``FlockEnv(scene, path)`` holds one swarm; ``FlockEnv(scenes, path)`` with a
 list of scenes holds E swarms, one per scene, stepped together by one
@@ -11,44 +13,21 @@ no Python in the loop; a chunk is timed around the whole scan (so
 from __future__ import annotations
 
 import dataclasses
-import math
 import sys
 import time
-from typing import Callable, Sequence
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
-from . import broadphase, dynamics, neighbours
-from .dynamics import EnvParams, SwarmState
+from . import dynamics, neighbours
+from .dynamics import SwarmState
+from .metrics import Rollout, StepMetrics, step_metrics
+from .params import DEFAULT_CELL_SIZE, build_params
 from .paths import LeaderPath
 from .policies import member_directions
 from .scene import Scene
-
-#: Default broadphase cell edge (world units); see benchmarks/NOTES.md.
-DEFAULT_CELL_SIZE = 7.5
-
-
-def float_dtype():
-    """float64 when ``jax_enable_x64`` is on, else float32."""
-    return jnp.zeros(()).dtype if jax.config.jax_enable_x64 else jnp.float32
-
-
-# ===================================================================== params
-def _grid_spec(scenes: Sequence[Scene], cell_size: float) -> broadphase.GridSpec:
-    reach = max(max(s.world.perception_radius,
-                    (float(s.radii.max()) if s.n_obstacles else 0.0) + s.world.drone_radius)
-                for s in scenes)
-    lo = np.min([[b[0] for b in s.world.field_box] for s in scenes], axis=0)
-    hi = np.max([[b[1] for b in s.world.field_box] for s in scenes], axis=0)
-    for s in scenes:
-        if s.n_obstacles:
-            lo = np.minimum(lo, s.centres.min(axis=0))
-            hi = np.maximum(hi, s.centres.max(axis=0))
-    return broadphase.GridSpec.covering(lo, hi, reach, cell_size)
-
 
 class ResourceError(ValueError):
     """A run that will not fit in this machine's memory (the message names the estimate)."""
@@ -86,204 +65,6 @@ def check_fits(envs: int, drones: int, obstacles: int, scenes: int | None = None
 
 class NeighbourOverflowError(RuntimeError):
     """A neighbour list or cell held more drones than its capacity."""
-
-
-def size_neighbour_list(scenes: Sequence[Scene], paths: Sequence[LeaderPath]) -> neighbours.ListSpec:
-    """List sizes that fit the start layouts (measured on the host, with 25% headroom)."""
-    from scipy.spatial import cKDTree
-
-    world = scenes[0].world
-    spec = neighbours.ListSpec.for_swarm(scenes[0].n_drones, world.perception_radius, world.speed,
-                                         capacity=8, budget=8)
-    most, most_candidates = 1, 1
-    for scene, path in zip(scenes, paths):
-        pos = scene.starts + (path.start - scene.starts[0])
-        counts = np.array([len(c) - 1 for c in cKDTree(pos).query_ball_point(pos, spec.cutoff)])
-        cells = np.floor(pos / spec.cutoff).astype(np.int64)
-        per_bucket = np.bincount(spec.bucket_of(cells), minlength=int(np.prod(spec.hash_dims)))
-        candidates = per_bucket[spec.bucket_of(cells[:, None, :] + neighbours.CELL_OFFSETS[None])].sum(axis=1)
-        most = max(most, int(counts.max()))
-        most_candidates = max(most_candidates, int(candidates.max()))
-    return spec.resized(most, most_candidates)
-
-
-def build_params(
-    scenes: Scene | Sequence[Scene],
-    paths: LeaderPath | Sequence[LeaderPath],
-    cell_size: float = DEFAULT_CELL_SIZE,
-    capacity: int | None = None,
-    neighbour_list: bool | None = None,
-) -> EnvParams:
-    """Device parameters for one scene, or stacked [E, ...] for a list.
-
-    Scenes of a batch share one grid geometry and are padded to a common
-    obstacle count, grid capacity and path length (padding never enters a
-    computation: padded obstacles are listed in no cell, padded codes lie
-    past ``path_len``).
-
-    Args:
-      neighbour_list: use neighbour lists instead of all pairs; default:
-        above :data:`jaxflock.neighbours.LIST_ABOVE` drones.
-    """
-    single = isinstance(scenes, Scene)
-    scene_list = [scenes] if single else list(scenes)
-    if not scene_list:
-        raise ValueError("no scenes given")
-    path_list = [paths] if isinstance(paths, LeaderPath) else list(paths)
-    if len(path_list) == 1:
-        path_list = path_list * len(scene_list)
-    if len(path_list) != len(scene_list):
-        raise ValueError(f"{len(path_list)} paths for {len(scene_list)} scenes")
-    n_set = {s.n_drones for s in scene_list}
-    if len(n_set) != 1:
-        raise ValueError(f"all scenes of a batch need the same drone count, got {sorted(n_set)}")
-    for p in path_list:
-        if len(p) == 0:
-            raise ValueError(f"path {p.name!r} has no steps")
-    spec = _grid_spec(scene_list, cell_size)
-    unique = {id(s): s for s in scene_list}  # a scene repeated in a batch is gridded once
-    grids = {key: broadphase.cell_lists(spec, s.centres)[0] for key, s in unique.items()}
-    lists = [grids[id(s)] for s in scene_list]
-    k = max(l.shape[1] for l in lists)
-    if capacity is not None:
-        k = max(k, int(capacity))
-    m_max = max(s.n_obstacles for s in scene_list)
-    t_max = max(len(p) for p in path_list)
-    dtype = float_dtype()
-    n = scene_list[0].n_drones
-    use_list = n > neighbours.LIST_ABOVE if neighbour_list is None else bool(neighbour_list)
-    list_spec = size_neighbour_list(scene_list, path_list) if use_list else None
-    memo: dict = {}
-    items = []
-    for s, p, l in zip(scene_list, path_list, lists):
-        key = (id(s), id(p))
-        if key not in memo:
-            memo[key] = _one_params(s, p, spec, l, k, m_max, t_max, dtype).replace(list_spec=list_spec)
-        items.append(memo[key])
-    if single:
-        return items[0]
-    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *items)
-
-
-def _one_params(scene, path, spec, lists, k, m_max, t_max, dtype) -> EnvParams:
-    m = scene.n_obstacles
-    # re-point empty slots at the common padding row, then widen to capacity k
-    cells = np.where(lists == m, m_max, lists)
-    cells = np.pad(cells, ((0, 0), (0, k - cells.shape[1])), constant_values=m_max)
-    centres = np.full((m_max + 1, 3), broadphase.SENTINEL_POSITION)
-    centres[:m] = scene.centres
-    radii = np.zeros(m_max + 1)
-    radii[:m] = scene.radii
-    world = scene.world
-    yaw, pitch = path.angles(world)
-    pos = path.trajectory(world)
-    pad_t = t_max - len(path)
-    f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
-    return EnvParams(
-        starts=f(scene.starts + (path.start - scene.starts[0])),
-        centres=f(centres),
-        radii=f(radii),
-        grid=broadphase.to_device(spec, cells, dtype),
-        codes=jnp.asarray(np.pad(path.codes.astype(np.int32), (0, pad_t)), jnp.int32),
-        path_len=jnp.asarray(len(path), jnp.int32),
-        path_pos=f(np.pad(pos, ((0, pad_t), (0, 0)), mode="edge")),
-        path_yaw=f(np.pad(yaw, (0, pad_t), mode="edge")),
-        path_pitch=f(np.pad(pitch, (0, pad_t), mode="edge")),
-        speed=f(world.speed),
-        turn_rate=f(world.turn_rate),
-        perception_radius=f(world.perception_radius),
-        drone_radius=f(world.drone_radius),
-        n_obstacles=jnp.asarray(m, jnp.int32),
-    )
-
-
-# ==================================================================== metrics
-@struct.dataclass
-class StepMetrics:
-    """Per-step metrics of one swarm (scalars; stacked over steps by a scan).
-
-    Attributes:
-      active: the step happened (the episode had not ended before it).
-      updated: drones alive before the step (the ones updated).
-      alive: drones alive after the step, of N, leader included.
-      members_alive: members alive after the step.
-      removed: [4] drones removed in this step, by kind (index 0 unused).
-      leader_distance: mean |p_L - p_i| over alive members after the step
-        (0 when no member is alive; see ``members_alive``).
-      done: the episode has ended after this step.
-    """
-
-    active: jax.Array
-    updated: jax.Array
-    alive: jax.Array
-    members_alive: jax.Array
-    removed: jax.Array
-    leader_distance: jax.Array
-    done: jax.Array
-
-
-def step_metrics(before: SwarmState, after: SwarmState, kinds: jax.Array) -> StepMetrics:
-    mean, n_m = dynamics.mean_leader_distance(after)
-    return StepMetrics(
-        active=~before.done,
-        updated=jnp.sum(before.alive).astype(jnp.int32),
-        alive=jnp.sum(after.alive).astype(jnp.int32),
-        members_alive=n_m.astype(jnp.int32),
-        removed=jnp.stack([jnp.sum(kinds == k) for k in range(4)]).astype(jnp.int32),
-        leader_distance=mean,
-        done=after.done,
-    )
-
-
-@dataclasses.dataclass
-class Rollout:
-    """What a rollout recorded (numpy, host-side).
-
-    Per-step arrays have shape [S] for one swarm or [S, E] for a batch
-    (``removed``: [S, 4] or [S, E, 4]). ``chunk_seconds`` is the wall time
-    of each timed chunk of ``chunk`` steps, compile time excluded.
-    """
-
-    metrics: dict[str, np.ndarray]
-    final_state: SwarmState
-    chunk: int
-    chunk_seconds: np.ndarray
-    n_drones: int
-
-    @property
-    def batched(self) -> bool:
-        return self.metrics["alive"].ndim == 2
-
-    def update_ms_per_step(self) -> np.ndarray:
-        """[S] ms per drone update at each step (chunk time / steps / drones
-        updated in all environments); NaN on steps where nothing ran."""
-        updated = self.metrics["updated"] * self.metrics["active"]
-        if self.batched:
-            updated = updated.sum(axis=1)
-        per_step = np.repeat(self.chunk_seconds / self.chunk, self.chunk)[: updated.shape[0]]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return np.where(updated > 0, 1e3 * per_step / updated, np.nan)
-
-    def per_env(self) -> list[dict]:
-        """The paper's numbers for each environment (SPEC 6)."""
-        m = {k: (v if self.batched else v[:, None, ...]) for k, v in self.metrics.items()}
-        ms = self.update_ms_per_step()
-        out = []
-        for e in range(m["alive"].shape[1]):
-            active = m["active"][:, e].astype(bool)
-            steps = int(active.sum())
-            with_members = active & (m["members_alive"][:, e] > 0)
-            dist = m["leader_distance"][:, e][with_members]
-            removed = m["removed"][:, e][active].sum(axis=0)
-            alive_end = int(m["alive"][:, e][active][-1]) if steps else self.n_drones
-            out.append({
-                "steps": steps,
-                "alive_end": alive_end,
-                "update_ms": float(np.nanmean(ms[active])) if steps else None,
-                "mean_leader_distance": float(dist.mean()) if dist.size else None,
-                "collisions": {name: int(removed[k]) for k, name in enumerate(dynamics.KIND_NAMES) if k},
-            })
-        return out
 
 
 # ======================================================================== env
@@ -519,25 +300,3 @@ class FlockEnv:
             stacked["pos"] = np.concatenate([t[0] for t in tracks])[:total]
             stacked["alive_mask"] = np.concatenate([t[1] for t in tracks])[:total]
         return Rollout(stacked, state, chunk, np.asarray(seconds), self.n_drones)
-
-
-def progress_printer(label: str = "", stream=None, min_interval: float = 1.0):
-    """A ``progress`` callback printing one updating line (a line per update
-    when the stream is not a terminal)."""
-    stream = stream or sys.stderr
-    tty = hasattr(stream, "isatty") and stream.isatty()
-    last = [0.0]
-
-    def show(done: int, total: int, seconds: float):
-        if done < total and seconds - last[0] < min_interval:
-            return
-        last[0] = seconds
-        rate = done / seconds if seconds > 0 else math.inf
-        eta = (total - done) / rate if rate > 0 else math.inf
-        line = f"{label}step {done}/{total} ({100 * done / total:3.0f}%)  {rate:,.0f} steps/s  eta {eta:4.1f}s"
-        stream.write(("\r" + line) if tty else (line + "\n"))
-        if tty and done >= total:
-            stream.write("\n")
-        stream.flush()
-
-    return show

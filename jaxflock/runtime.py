@@ -4,6 +4,7 @@ JAX's persistent compilation cache and a description of the machine."""
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import platform
 import signal
@@ -173,3 +174,24 @@ class GracefulInterrupt:
         if self.requested:
             raise KeyboardInterrupt
 
+
+def progress_printer(label: str = "", stream=None, min_interval: float = 1.0):
+    """A ``progress`` callback printing one updating line (a line per update
+    when the stream is not a terminal)."""
+    stream = stream or sys.stderr
+    tty = hasattr(stream, "isatty") and stream.isatty()
+    last = [0.0]
+
+    def show(done: int, total: int, seconds: float):
+        if done < total and seconds - last[0] < min_interval:
+            return
+        last[0] = seconds
+        rate = done / seconds if seconds > 0 else math.inf
+        eta = (total - done) / rate if rate > 0 else math.inf
+        line = f"{label}step {done}/{total} ({100 * done / total:3.0f}%)  {rate:,.0f} steps/s  eta {eta:4.1f}s"
+        stream.write(("\r" + line) if tty else (line + "\n"))
+        if tty and done >= total:
+            stream.write("\n")
+        stream.flush()
+
+    return show

@@ -7,7 +7,7 @@ import pytest
 from helpers import brute_nearest_obstacles, brute_obstacle_hits, near_threshold
 from jaxflock import broadphase, dynamics
 from jaxflock.approaches import nearest_features
-from jaxflock.env import build_params
+from jaxflock.params import build_params
 from jaxflock.paths import LeaderPath
 from jaxflock.perception import sense
 from jaxflock.principles import avoidance

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from jaxflock import dynamics
-from jaxflock.env import build_params
+from jaxflock.params import build_params
 from jaxflock.paths import LeaderPath
 from jaxflock.scene import Scene
 

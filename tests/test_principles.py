@@ -8,7 +8,7 @@ import pytest
 from helpers import brute_principles
 from jaxflock import dynamics
 from jaxflock.approaches import weighted_directions
-from jaxflock.env import build_params
+from jaxflock.params import build_params
 from jaxflock.paths import LeaderPath
 from jaxflock.scene import Scene
 

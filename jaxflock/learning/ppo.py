@@ -52,7 +52,8 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .. import approaches, neighbours
 from ..dynamics import EnvParams
-from ..env import NeighbourOverflowError, float_dtype
+from ..env import NeighbourOverflowError
+from ..params import float_dtype
 from ..scene import MAX_TRAINING_SEED
 from . import training_env
 from .losses import masked_gae, ppo_loss

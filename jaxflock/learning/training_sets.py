@@ -17,7 +17,7 @@ import jax
 import numpy as np
 
 from ..dynamics import EnvParams
-from ..env import build_params
+from ..params import build_params
 from ..paths import TRAIN_PATHS, LeaderPath
 from ..scene import Scene
 

@@ -363,7 +363,7 @@ class BulletFlockEnv:
         import jax
         import jax.numpy as jnp
 
-        from ..env import float_dtype
+        from ..params import float_dtype
 
         per = self.perceive()
         obs = jnp.asarray(self.observation(policy.approach, per), dtype=float_dtype())
