@@ -398,6 +398,8 @@ def cmd_simulate(args) -> int:
     option = args.option if args.option is not None else (4 if args.weights is None else None)
     paper = PAPER_TABLE2.get(option) if args.approach == "boids" and args.drones == 30 else None
     print_table(summary, paper)
+    if args.envs == 1:
+        print("one scene is one draw of a chaotic flock: `jaxflock evaluate` gives means with 95 % intervals")
     print(f"wrote {args.out}/summary.json, series.json" + ("" if args.no_plots else " and 3 plots"))
     return 0
 
