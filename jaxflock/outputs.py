@@ -97,6 +97,7 @@ def staged_output(out: str, what: str = "--out") -> Iterator[str]:
     try:
         os.makedirs(parent, exist_ok=True)
         tmp = tempfile.mkdtemp(prefix=f".{os.path.basename(path)}.partial-", dir=parent)
+        os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700; the result gets the usual mode
     except OSError as err:
         _remove_empty(made)
         raise OutputError(f"{what} {out!r} cannot be written ({_describe(err)})") from None
@@ -107,6 +108,12 @@ def staged_output(out: str, what: str = "--out") -> Iterator[str]:
         shutil.rmtree(tmp, ignore_errors=True)
         _remove_empty(made)
         raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def _missing_dirs(path: str) -> list[str]:

@@ -134,6 +134,9 @@ def test_evaluate_writes_the_json_keys_and_plots(tmp_path, capsys):
         assert (out / png).stat().st_size > 1000
     assert "boids:1" in stdout and "paired vs boids:4" in stdout and "random-3" in stdout
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging left behind
+    mask = os.umask(0)
+    os.umask(mask)
+    assert (out.stat().st_mode & 0o777) == 0o777 & ~mask  # the usual mode, not the staging dir's 0700
 
 
 @pytest.mark.parametrize("argv,needle", [
