@@ -1,8 +1,10 @@
 """Training throughput in member drone-steps per second, SGD updates included.
 
-For each approach and environment count, one training iteration (rollouts
-and all SGD epochs, one jitted call) is compiled ahead of timing, then run
-``--iterations`` times; the median iteration time gives drone-steps/s. The
+For each approach and environment count, 10 training iterations (rollouts
+and all SGD epochs) under one ``lax.scan``, as ``jaxflock train`` runs them,
+are compiled ahead of timing, then run a few times; the median time per
+iteration gives drone-steps/s. ``--against REV`` compares this tree with
+another commit in one run (alternating fresh processes). The
 centralised approach trains through brax's own ``ppo.train``: its throughput
 is brax's reported ``training/sps`` (environment steps per second of the
 training loop) times the N - 1 members each step moves.
@@ -159,7 +161,7 @@ def main(argv=None) -> int:
 
     quiet_cache_warnings()
     enable_compilation_cache()
-    iterations = 7 if args.full else 1 if args.smoke else 3
+    iterations = 3 if args.full else 1 if args.smoke else 2  # timed calls of 10 iterations each
     rows = []
     envs_list = (64, 256) if args.full else (8,) if args.smoke else (64,)
     names = ("vector2",) if args.smoke else ("vector2", "weights", "vector1", "yawpitch")
