@@ -396,13 +396,13 @@ def device_mesh(devices=None) -> Mesh:
     return Mesh(np.asarray(list(devices) if devices is not None else jax.local_devices()), ("env",))
 
 
-def place(tree, mesh: Mesh, env_axis: int):
-    """Shard ``tree``'s arrays along ``env_axis`` over the mesh (arrays with
-    fewer axes are replicated)."""
+def place(tree, mesh: Mesh, env_axis: int | None):
+    """Shard ``tree``'s arrays along ``env_axis`` over the mesh (None, or
+    arrays with fewer axes: replicated)."""
     def put(x):
         x = jnp.asarray(x)
         parts = [None] * x.ndim
-        if x.ndim > env_axis:
+        if env_axis is not None and x.ndim > env_axis:
             parts[env_axis] = "env"
         return jax.device_put(x, NamedSharding(mesh, PartitionSpec(*parts)))
 
@@ -413,7 +413,7 @@ def place_state(state: TrainState, mesh: Mesh, seeds: bool = False) -> TrainStat
     """Environment state sharded over the mesh, everything else replicated."""
     lead = 1 if seeds else 0
     env_state = place(state.env_state, mesh, lead)
-    rest = place(state.replace(env_state=None), mesh, 10**6)  # replicated
+    rest = place(state.replace(env_state=None), mesh, None)
     return rest.replace(env_state=env_state)
 
 

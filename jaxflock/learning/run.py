@@ -168,10 +168,11 @@ def _train(cfg, out, resume, checkpoint_every, quiet, stream, min_interval, over
         return train_central(cfg, out, quiet=quiet, stream=stream, interrupt=interrupt)
     cfgs = [dataclasses.replace(cfg, seed=cfg.seed + k) for k in range(seeds)]
     dirs = [out] if seeds == 1 else [os.path.join(out, f"seed_{c.seed}") for c in cfgs]
-    for d in dirs[1:] if seeds == 1 else dirs:
-        prepare_run_dir(d, resume, overwrite)
-        os.makedirs(d, exist_ok=True)
     many = seeds > 1
+    if many:  # out holds one run directory per seed
+        for d in dirs:
+            prepare_run_dir(d, resume, overwrite)
+            os.makedirs(d, exist_ok=True)
     train_fn = make_train(cfg)
     mesh = device_mesh()
     params = [build_env_params(c) for c in cfgs]
