@@ -178,8 +178,3 @@ def restore_train_state(directory: str, target):
     _check_shapes(state, target, os.path.join(checkpoint_dir(directory), str(step), "train_state"))
     return state
 
-
-def latest_step(directory: str) -> int:
-    mgr, step = _latest(directory)
-    mgr.close()
-    return step

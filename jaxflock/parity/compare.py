@@ -18,6 +18,7 @@ trajectories agree to 1e-3 only for the first couple of hundred steps; see
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from typing import Callable
 
@@ -46,8 +47,7 @@ class EngineRun:
         return int(self.pos.shape[0])
 
     def events(self) -> list[Event]:
-        return sorted((int(t), int(i), KIND_NAMES[int(k)])
-                      for i, (t, k) in enumerate(zip(self.removed_at, self.removal_kind)) if t >= 0 and k > 0)
+        return _window_events(self.removed_at, self.removal_kind, 0, math.inf)
 
     def summary(self) -> dict:
         """The paper's three numbers and the collisions by kind."""
@@ -381,10 +381,9 @@ def replay_statistical(suite, policy, steps: int | None = None, key=None,
     intervals. The engines agree when every interval contains zero."""
     import jax
 
-    from ..evaluation import Suite, evaluate, paired
+    from ..evaluation import evaluate, paired
 
-    rand = Suite(name=suite.name, paths=suite.paths, obstacles=suite.obstacles, scenes=suite.scenes,
-                 reference=False, n_drones=suite.n_drones)
+    rand = dataclasses.replace(suite, reference=False)
     key = jax.random.PRNGKey(0) if key is None else key
     ev = evaluate([("policy", policy)], rand, steps=steps)
     jax_rows = ev.results[0].per_scene
