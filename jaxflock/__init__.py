@@ -53,13 +53,21 @@ def __dir__():
     return sorted(set(globals()) | set(_EXPORTS) | _SUBMODULES)
 
 
-def load_policy(run_dir: str, approach: str | None = None, deterministic: bool = True):
-    """The trained policy of a ``jaxflock train`` run directory (see
-    :func:`jaxflock.learning.checkpoint.load_policy`); works in ``FlockEnv``
-    and in the PyBullet harness."""
-    from .learning.checkpoint import load_policy as load
+def load_policy(name_or_dir: str, approach: str | None = None, deterministic: bool = True):
+    """A trained policy: a shipped model's name (``"weights_small"``; the list:
+    :func:`shipped_models`), an exported model directory or a ``jaxflock
+    train`` run directory (its latest checkpoint). Works in ``FlockEnv`` and
+    in the PyBullet harness."""
+    from .learning.shipped import load
 
-    return load(run_dir, approach=approach, deterministic=deterministic)
+    return load(name_or_dir, approach=approach, deterministic=deterministic)
 
 
-__all__ = sorted(_EXPORTS) + ["load_policy"]
+def shipped_models() -> list[str]:
+    """Names of the trained models shipped in this install."""
+    from .learning.shipped import shipped_models as names
+
+    return names()
+
+
+__all__ = sorted(_EXPORTS) + ["load_policy", "shipped_models"]

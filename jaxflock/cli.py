@@ -205,22 +205,30 @@ def build_parser() -> argparse.ArgumentParser:
     tr = sub.add_parser("train", help="train a learning approach with PPO",
                         description="Train one of the paper's learning approaches with PPO on a training set "
                                     "(SPEC 6); writes metrics.csv, learning_curve.png and orbax checkpoints to --out.")
-    tr.add_argument("--approach", required=True, choices=("weights", "central", "vector1", "vector2", "yawpitch"),
+    tr.add_argument("--config", default=None, metavar="FILE",
+                    help="an experiment file (experiments/<name>.toml): its [train] table sets every PPO field; "
+                         "flags given as well override it")
+    tr.add_argument("--approach", default=None, choices=("weights", "central", "vector1", "vector2", "yawpitch"),
                     help="weights: decentralised weights; central: centralised weights (brax ppo.train); "
-                         "vector1 / vector2: movement vector I / II; yawpitch: yaw/pitch rates")
-    tr.add_argument("--set", dest="training_set", default="small", help="training set: small, big or combi")
-    tr.add_argument("--steps", type=_steps, default=2_000_000, help="member drone-steps to train (e.g. 5e6)")
-    tr.add_argument("--out", required=True, help="run directory")
-    tr.add_argument("--envs", type=_int_at_least(1, "--envs"), default=32, help="parallel environments (num_envs)")
-    tr.add_argument("--seed", type=_int_at_least(0, "--seed"), default=0, help="seed (0..9999; default 0)")
+                         "vector1 / vector2: movement vector I / II; yawpitch: yaw/pitch rates (required "
+                         "without --config)")
+    tr.add_argument("--set", dest="training_set", default=None,
+                    help="training set: small, big or combi (default small)")
+    tr.add_argument("--steps", dest="num_timesteps", type=_steps, default=None,
+                    help="member drone-steps to train (e.g. 5e6; default 2e6)")
+    tr.add_argument("--out", default=None, help="run directory (default runs/<config name> with --config)")
+    tr.add_argument("--envs", dest="num_envs", type=_int_at_least(1, "--envs"), default=None,
+                    help="parallel environments (num_envs, default 32)")
+    tr.add_argument("--seed", type=_int_at_least(0, "--seed"), default=None, help="seed (0..9999; default 0)")
     tr.add_argument("--seeds", type=_int_at_least(1, "--seeds"), default=1,
                     help="train seeds --seed .. --seed + S - 1 side by side in one program, into --out/seed_<s>/")
     tr.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
     tr.add_argument("--overwrite", action="store_true",
                     help="empty the run directory --out first (a new run into a non-empty one is refused)")
-    tr.add_argument("--random-fields", action="store_true", help="random obstacle fields cleared around the paths")
+    tr.add_argument("--random-fields", action="store_true", default=None,
+                    help="random obstacle fields cleared around the paths")
     tr.add_argument("--no-random-starts", action="store_true", help="always start at the path start")
-    tr.add_argument("--hidden", type=_layers, default=(64, 64), help="hidden layer sizes of both networks (64,64)")
+    tr.add_argument("--hidden", type=_layers, default=None, help="hidden layer sizes of both networks (64,64)")
     for flag, field, kind in (("--learning-rate", "learning_rate", float), ("--entropy-cost", "entropy_cost", float),
                               ("--discounting", "discounting", float), ("--reward-scaling", "reward_scaling", float),
                               ("--unroll-length", "unroll_length", int), ("--batch-size", "batch_size", int),
@@ -232,6 +240,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="iterations between checkpoints, run as one lax.scan per host call (default 10)")
     tr.add_argument("--quiet", action="store_true")
     tr.set_defaults(func=cmd_train)
+
+    mod = sub.add_parser("models", help="list the trained models shipped in this install",
+                         description="The shipped models (load them by name: --policy NAME, jaxflock evaluate NAME, "
+                                     "jaxflock.load_policy(NAME)), with how each was selected.")
+    mod.set_defaults(func=cmd_models)
 
     lay = sub.add_parser("layouts", help="print the observation layouts of the learning approaches (markdown)")
     lay.add_argument("--write", default=None, help="write them into this markdown file instead")
@@ -254,9 +267,9 @@ def resolve_policy(args):
     if args.policy is not None:
         if args.option is not None or args.weights is not None:
             raise CliError("--policy runs a trained network: drop --option/--weights")
-        from .learning.checkpoint import load_policy
+        from .learning.shipped import load
 
-        policy = load_policy(args.policy, approach=args.approach)
+        policy = load(args.policy, approach=args.approach)
         args.approach = policy.approach
         return policy, f"{policy.approach} policy {os.path.basename(os.path.normpath(args.policy))}"
     args.approach = args.approach or "boids"
@@ -669,17 +682,41 @@ def cmd_record(args) -> int:
     return 0
 
 
-def cmd_train(args) -> int:
+PPO_FLAGS = ("approach", "training_set", "num_timesteps", "num_envs", "seed", "random_fields", "learning_rate",
+             "entropy_cost", "discounting", "reward_scaling", "unroll_length", "batch_size", "num_minibatches",
+             "num_updates_per_batch", "episode_length")
+
+
+def train_config(args):
+    """The PPOConfig of ``jaxflock train``: the experiment file's (if any),
+    then every flag given on the command line."""
+    import dataclasses
+
     from .learning.ppo import PPOConfig
+
+    changes = {k: getattr(args, k) for k in PPO_FLAGS if getattr(args, k) is not None}
+    if args.no_random_starts:
+        changes["random_starts"] = False
+    if args.hidden is not None:
+        changes["policy_hidden_layer_sizes"] = changes["value_hidden_layer_sizes"] = args.hidden
+    if args.config is not None:
+        from .learning.experiment import load_experiment
+
+        exp = load_experiment(args.config)
+        if args.out is None:
+            args.out = os.path.join("runs", exp.name)
+        return dataclasses.replace(exp.ppo, **changes)
+    if args.approach is None:
+        raise CliError("give --approach (or --config FILE)")
+    if args.out is None:
+        raise CliError("give --out RUN_DIR")
+    return PPOConfig(**changes)
+
+
+def cmd_train(args) -> int:
     from .learning.run import train
 
-    changes = {k: getattr(args, k) for k in ("learning_rate", "entropy_cost", "discounting", "reward_scaling",
-                                             "unroll_length", "batch_size", "num_minibatches",
-                                             "num_updates_per_batch", "episode_length") if getattr(args, k) is not None}
-    cfg = PPOConfig(approach=args.approach, training_set=args.training_set, num_timesteps=args.steps,
-                    num_envs=args.envs, seed=args.seed, random_fields=args.random_fields,
-                    random_starts=not args.no_random_starts, policy_hidden_layer_sizes=args.hidden,
-                    value_hidden_layer_sizes=args.hidden, **changes)
+    cfg = train_config(args)
     if args.resume and args.overwrite:
         raise CliError("give --resume or --overwrite, not both")
     result = train(cfg, args.out, resume=args.resume, checkpoint_every=args.checkpoint_every, quiet=args.quiet,
@@ -693,6 +730,26 @@ def cmd_train(args) -> int:
     print(f"trained {cfg.approach} on set {cfg.training_set}: {result['drone_steps']:,} drone-steps in "
           f"{result['seconds']:.0f}s; wrote {args.out}/metrics.csv, learning_curve.png and checkpoints/")
     print(f"run it with: jaxflock simulate --policy {args.out}")
+    return 0
+
+
+def cmd_models(args) -> int:
+    from .learning.shipped import MODELS_DIR, read_meta, shipped_models
+
+    names = shipped_models()
+    if not names:
+        print("no trained models are shipped in this install")
+        return 0
+    print(f"{'model':16s} {'approach':9s} {'set':6s} {'drone-steps':>12s}  "
+          "validation suite: alive, leader distance, score")
+    for name in names:
+        meta = read_meta(os.path.join(MODELS_DIR, name))
+        v = meta.get("validation") or {}
+        cells = (f"{v['alive_end']['mean']:.1f}, {v['mean_leader_distance']['mean']:.2f}, {v['score']:.2f}"
+                 if v else "-")
+        print(f"{name:16s} {meta['config']['approach']:9s} {meta['config']['training_set']:6s} "
+              f"{meta.get('drone_steps', 0):>12,}  {cells}")
+    print(f"(in {MODELS_DIR}; results: docs/results.md)")
     return 0
 
 

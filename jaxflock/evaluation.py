@@ -139,7 +139,8 @@ def parse_policy(spec: str, approach: str | None = None):
     """A policy from its name on the command line.
 
     ``boids:1`` .. ``boids:4`` (SPEC 4), ``weights:a,b,c,d,e`` (fixed boids
-    weights), or a training run directory.
+    weights), a shipped model's name (``weights_small``), an exported model
+    directory or a training run directory.
 
     Raises:
       ValueError: naming the spec, for anything else.
@@ -159,14 +160,15 @@ def parse_policy(spec: str, approach: str | None = None):
             return BoidsPolicy.custom(check_weights(values))
         except ValueError as err:
             raise ValueError(f"policy {text!r}: {err}") from None
-    if os.path.isdir(text):
-        from .learning.checkpoint import load_policy
+    from .learning.shipped import load
 
-        try:
-            return load_policy(text, approach=approach)
-        except ValueError as err:
+    try:
+        return load(text, approach=approach)
+    except ValueError as err:
+        if os.path.isdir(text):
             raise ValueError(f"policy {text!r} is not a training run: {err}") from None
-    raise ValueError(f"unknown policy {text!r}: use boids:1..boids:4, weights:a,b,c,d,e or a training run directory")
+        raise ValueError(f"unknown policy {text!r}: use boids:1..boids:4, weights:a,b,c,d,e, a shipped model's "
+                         f"name or a training run directory ({err})") from None
 
 
 def paper_figures(name: str) -> tuple | None:

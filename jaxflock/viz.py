@@ -203,3 +203,94 @@ def plot_seed_curves(drone_steps, reward, alive, path: str, title: str = ""):
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+def plot_paper_panels(series: dict, n_drones: int, path: str, title: str = ""):
+    """The paper's Figures 4-7 side by side: one row per policy (name ->
+    series dict of one reference run, see ``evaluation.series_dict``), panels
+    alive / collided, update time per drone (smoothed) and leader distance."""
+    names = list(series)
+    fig, axes = plt.subplots(len(names), 3, figsize=(15, 2.6 * len(names)), squeeze=False)
+    for row, name in enumerate(names):
+        s = series[name]
+        steps = np.asarray(s["step"])
+        alive = np.asarray(s["per_env"]["alive"][0], dtype=np.float64)
+        collided = np.asarray(s["per_env"]["collided"][0], dtype=np.float64)
+        ms = np.asarray([np.nan if v is None else v for v in s["update_ms"]], dtype=np.float64)
+        dist = np.asarray([np.nan if v is None else v for v in s["per_env"]["leader_distance"][0]], dtype=np.float64)
+        ax = axes[row, 0]
+        ax.plot(steps, alive, color="tab:blue", label="alive")
+        ax.plot(steps, collided, color="tab:red", label="collided")
+        ax.set_ylim(0, n_drones + 1)
+        ax.set_ylabel(f"{name}\ndrones")
+        ax.legend(loc="center right", fontsize=8)
+        axes[row, 1].plot(steps, smooth(ms * 1e3), color="tab:green")
+        axes[row, 1].set_ylabel("us per drone update")
+        axes[row, 2].plot(steps, smooth(dist), color="tab:purple")
+        axes[row, 2].set_ylabel("leader distance")
+        for ax in axes[row]:
+            ax.grid(alpha=0.3)
+    for ax, head in zip(axes[0], ("alive / collided", f"update time (Gaussian sigma={SIGMA:g})",
+                                  f"mean leader distance (Gaussian sigma={SIGMA:g})")):
+        ax.set_title(head)
+    for ax in axes[-1]:
+        ax.set_xlabel("step")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def plot_obstacle_sweep(counts, summaries: dict, path: str, title: str, ylabel: str, ylim=None):
+    """Mean with its 95 % interval against obstacle count; ``summaries`` maps
+    a name to a list (one per count) of ``{"mean", "ci_low", "ci_high"}``."""
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for k, (name, rows) in enumerate(summaries.items()):
+        mean = np.array([np.nan if r["mean"] is None else r["mean"] for r in rows], dtype=np.float64)
+        lo = np.array([np.nan if r["ci_low"] is None else r["ci_low"] for r in rows], dtype=np.float64)
+        hi = np.array([np.nan if r["ci_high"] is None else r["ci_high"] for r in rows], dtype=np.float64)
+        color = f"C{k % 10}"
+        ax.plot(counts, mean, marker="o", color=color, label=name)
+        ax.fill_between(counts, lo, hi, color=color, alpha=0.15, linewidth=0)
+    if ylim is not None:
+        ax.set_ylim(*ylim)
+    ax.set_xlabel("obstacles")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_training_grid(curves: dict, path: str, title: str = ""):
+    """Learning curves of many runs: ``curves`` maps a panel title to
+    {label: (drone_steps, mean_reward, alive_fraction)}; rewards solid,
+    alive fraction dashed on a second axis."""
+    names = list(curves)
+    cols = min(3, len(names))
+    rows = -(-len(names) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 3.2 * rows), squeeze=False)
+    for ax, name in zip(axes.flat, names):
+        twin = ax.twinx()
+        for k, (label, (x, reward, alive)) in enumerate(curves[name].items()):
+            color = f"C{k % 10}"
+            ax.plot(x, smooth(reward, max(2.0, len(reward) / 20)) if len(reward) > 5 else reward, color=color,
+                    label=label)
+            twin.plot(x, alive, color=color, linestyle="--", alpha=0.6)
+        twin.set_ylim(0, 1.05)
+        twin.set_ylabel("alive fraction (dashed)")
+        ax.set_title(name)
+        ax.set_xlabel("drone-steps")
+        ax.set_ylabel("mean reward (solid)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="lower right")
+    for ax in list(axes.flat)[len(names):]:
+        ax.set_visible(False)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)

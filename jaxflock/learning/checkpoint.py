@@ -61,6 +61,12 @@ def save(directory: str, step: int, config: dict, normalizer, policy_params, tra
     return os.path.join(os.path.abspath(directory), CHECKPOINT_DIR, str(int(step)))
 
 
+def has_checkpoint(run_dir: str) -> bool:
+    """Whether ``run_dir`` holds at least one finished checkpoint."""
+    path = os.path.join(os.path.abspath(run_dir), CHECKPOINT_DIR)
+    return os.path.isdir(path) and any(n.isdigit() for n in os.listdir(path))
+
+
 class CheckpointError(ValueError):
     """A checkpoint that is missing, unreadable, corrupted or of another run (the message names it)."""
 

@@ -1,0 +1,62 @@
+"""Train, select and export every shipped model.
+
+    python experiments/train_all.py                    # all 15, resuming what is done
+    python experiments/train_all.py weights_small vector1_big
+
+Each model is one file ``experiments/<name>.toml`` (see
+``jaxflock.learning.experiment``). Training runs go to ``experiments/runs/``
+(not committed; rerunning resumes them), the selected policy of each model to
+``jaxflock/data/models/<name>/`` and its training and validation record to
+``experiments/results/<name>.json`` (with ``<name>_metrics.csv``). A model
+whose record and export already exist is skipped unless ``--retrain``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def main(argv=None) -> int:
+    from jaxflock.learning.experiment import load_experiment, run_experiment
+    from jaxflock.learning.shipped import MODEL_NAMES, MODELS_DIR, is_model_dir
+    from jaxflock.runtime import enable_compilation_cache
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("names", nargs="*", help=f"models to train (default all: {', '.join(MODEL_NAMES)})")
+    p.add_argument("--runs", default=os.path.join(HERE, "runs"), help="training run directories")
+    p.add_argument("--models", default=MODELS_DIR, help="where the selected models are exported")
+    p.add_argument("--results", default=os.path.join(HERE, "results"), help="training and selection records")
+    p.add_argument("--retrain", action="store_true", help="train again from scratch (deletes the runs)")
+    p.add_argument("--quiet", action="store_true")
+    args = p.parse_args(argv)
+    enable_compilation_cache()
+    names = args.names or list(MODEL_NAMES)
+    try:
+        experiments = [load_experiment(os.path.join(HERE, f"{n}.toml")) for n in names]
+    except ValueError as err:
+        print(f"train_all: error: {err}", file=sys.stderr)
+        return 2
+    t_all = time.perf_counter()
+    for exp in experiments:
+        record = os.path.join(args.results, f"{exp.name}.json")
+        if args.retrain:
+            shutil.rmtree(os.path.join(args.runs, exp.name), ignore_errors=True)
+        elif os.path.exists(record) and is_model_dir(os.path.join(args.models, exp.name)):
+            print(f"[{exp.name}] done already ({record}); --retrain to train it again", flush=True)
+            continue
+        t0 = time.perf_counter()
+        out = run_experiment(exp, args.runs, args.models, args.results, quiet=args.quiet)
+        print(f"[{exp.name}] {out['drone_steps']:,} drone-steps, {out['train_seconds']:.0f} s training, "
+              f"{time.perf_counter() - t0:.0f} s in all", flush=True)
+    print(f"all done in {time.perf_counter() - t_all:.0f} s", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,218 @@
+"""Experiment files, model selection, exported and shipped models."""
+
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+import jaxflock
+from jaxflock import cli
+from jaxflock.learning import checkpoint, shipped
+from jaxflock.learning.experiment import Experiment, load_experiment, run_experiment, selection_score
+from jaxflock.learning.ppo import PPOConfig
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+EXPERIMENTS = os.path.join(HERE, "..", "experiments")
+
+TINY_TOML = """
+name = "tiny"
+[train]
+approach = "weights"
+training_set = "small"
+num_timesteps = {steps}
+num_envs = 2
+batch_size = 2
+num_minibatches = 2
+unroll_length = 5
+episode_length = 50
+n_drones = 6
+policy_hidden_layer_sizes = [8, 8]
+value_hidden_layer_sizes = [8, 8]
+seed = 3
+[selection]
+candidates = 2
+validation_scenes = 2
+validation_steps = 40
+checkpoint_every = 1
+"""
+PER_ITERATION = 2 * 5 * 2 * 5  # unrolls x unroll length x envs x members
+
+
+def write(tmp_path, text, name="tiny.toml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return str(path)
+
+
+def run(capsys, *argv):
+    code = cli.main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+# ------------------------------------------------------------ experiment files
+@pytest.mark.parametrize("text, needle", [
+    ("[train]\napproach = 'weights'\nnum_envz = 4\n", "num_envz"),
+    ("[train]\napproach = 'weights'\n[selection]\ncandidatez = 2\n", "candidatez"),
+    ("[train]\napproach = 'weights'\nnum_envs = 0\n", "num_envs must be a positive integer"),
+    ("[train]\napproach = 'central'\n[selection]\ncandidates = 3\n", "candidates = 1"),
+    ("[train]\napproach = 'weights'\n[selection]\ncandidates = 0\n", "selection.candidates"),
+    ("[trian]\napproach = 'weights'\n", "trian"),
+    ("[train]\nlearning_rate = 1e-3\n", "at least 'approach'"),
+    ("[train\napproach = 'weights'\n", "not valid TOML"),
+])
+def test_bad_experiment_files_name_the_file_and_the_key(tmp_path, text, needle):
+    path = write(tmp_path, text)
+    with pytest.raises(ValueError, match=needle) as err:
+        load_experiment(path)
+    assert path in str(err.value)
+
+
+def test_missing_experiment_file_is_named(tmp_path):
+    with pytest.raises(ValueError, match="does not exist"):
+        load_experiment(str(tmp_path / "nope.toml"))
+
+
+def test_every_shipped_model_has_an_experiment_file():
+    for name in shipped.MODEL_NAMES:
+        exp = load_experiment(os.path.join(EXPERIMENTS, f"{name}.toml"))
+        approach, training_set = name.rsplit("_", 1)
+        assert (exp.name, exp.ppo.approach, exp.ppo.training_set) == (name, approach, training_set)
+
+
+def test_segments_end_on_checkpoint_boundaries():
+    # 108 iterations, 4 candidates, 10 per scan: ends 27 -> 20, 54 -> 50, 81 -> 80, and the last 108
+    cfg = PPOConfig(approach="weights", num_envs=64, batch_size=64, num_minibatches=4)
+    cfg = PPOConfig(**{**cfg.to_json(), "num_timesteps": 108 * cfg.drone_steps_per_iteration})
+    exp = Experiment(name="x", ppo=cfg, candidates=4, checkpoint_every=10)
+    assert [s // cfg.drone_steps_per_iteration for s in exp.segment_steps()] == [20, 50, 80, 108]
+    one = Experiment(name="x", ppo=cfg, candidates=1)
+    assert one.segment_steps() == [108 * cfg.drone_steps_per_iteration]
+
+
+def test_selection_score_by_hand():
+    assert selection_score(20.0, 5.0) == 20.0  # within 8 units: survivors alone
+    assert selection_score(20.0, 12.5) == 15.5  # 4.5 units beyond 8 cost 4.5 drones
+    assert selection_score(3.0, 8.0) == 3.0
+
+
+# ---------------------------------------------------- reproducing a model bit for bit
+def _arrays(model_dir):
+    with np.load(os.path.join(model_dir, shipped.PARAMS_FILE)) as data:
+        return {k: data[k] for k in data.files}
+
+
+def test_a_model_reproduces_bit_for_bit_from_its_file_and_seed(tmp_path):
+    cfg_file = write(tmp_path, TINY_TOML.format(steps=4 * PER_ITERATION))
+    exp = load_experiment(cfg_file)
+    assert exp.segment_steps() == [2 * PER_ITERATION, 4 * PER_ITERATION]
+    records = []
+    for k in (1, 2):
+        records.append(run_experiment(exp, str(tmp_path / f"runs{k}"), str(tmp_path / f"models{k}"),
+                                      str(tmp_path / f"results{k}"), quiet=True))
+    a, b = _arrays(tmp_path / "models1" / "tiny"), _arrays(tmp_path / "models2" / "tiny")
+    assert a.keys() == b.keys() and len(a) > 4
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    assert records[0]["validation"]["candidates"] == records[1]["validation"]["candidates"]
+    # the export is the chosen candidate, which is the run's checkpoint at that point
+    chosen = records[0]["chosen"]["drone_steps"]
+    assert chosen in exp.segment_steps()
+    cand = _arrays(tmp_path / "runs1" / "tiny" / "candidates" / str(chosen))
+    for key in a:
+        np.testing.assert_array_equal(a[key], cand[key])
+    last = checkpoint.load_policy(str(tmp_path / "runs1" / "tiny" / "run"))
+    final = shipped.load(str(tmp_path / "runs1" / "tiny" / "candidates" / str(4 * PER_ITERATION)))
+    obs = jax.random.normal(jax.random.PRNGKey(1), (6, 16))
+    np.testing.assert_array_equal(np.asarray(last.act(obs, None)), np.asarray(final.act(obs, None)))
+    # and its evaluation reproduces too
+    ev = [jaxflock.evaluate([("m", shipped.load(str(tmp_path / f"models{k}" / "tiny")))],
+                            jaxflock.Suite.named("validation", scenes=2, n_drones=6), steps=40).to_json()
+          for k in (1, 2)]
+    assert ev[0]["policies"][0]["per_scene"] == ev[1]["policies"][0]["per_scene"]
+    saved = json.loads((tmp_path / "results1" / "tiny.json").read_text())
+    assert saved["chosen"] == records[0]["chosen"]
+    assert (tmp_path / "results1" / "tiny_metrics.csv").exists()
+    # a rerun finds its candidates and trains nothing more
+    again = run_experiment(exp, str(tmp_path / "runs1"), str(tmp_path / "models3"), None, quiet=True)
+    assert again["validation"]["candidates"] == records[0]["validation"]["candidates"]
+
+
+def test_a_run_directory_of_another_experiment_is_refused(tmp_path):
+    exp = load_experiment(write(tmp_path, TINY_TOML.format(steps=PER_ITERATION)))
+    run_experiment(exp, str(tmp_path / "runs"), str(tmp_path / "models"), None, quiet=True)
+    other = load_experiment(write(tmp_path, TINY_TOML.format(steps=PER_ITERATION).replace("seed = 3", "seed = 4"),
+                                  "other.toml"))
+    other = Experiment(name="tiny", ppo=other.ppo, candidates=2, validation_scenes=2, validation_steps=40,
+                       checkpoint_every=1)
+    with pytest.raises(ValueError, match="another run"):
+        run_experiment(other, str(tmp_path / "runs"), str(tmp_path / "models"), None, quiet=True)
+
+
+def test_train_takes_an_experiment_file_and_flags_override_it(tmp_path, capsys):
+    cfg_file = write(tmp_path, TINY_TOML.format(steps=10 ** 9))
+    out = tmp_path / "run"
+    code, _, err = run(capsys, "train", "--config", cfg_file, "--steps", PER_ITERATION, "--out", out, "--quiet")
+    assert code == 0, err
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["num_timesteps"] == PER_ITERATION and saved["seed"] == 3 and saved["n_drones"] == 6
+    assert saved["policy_hidden_layer_sizes"] == [8, 8]
+    code, _, err = run(capsys, "train", "--out", out, "--quiet")
+    assert code == 2 and "--approach" in err and "Traceback" not in err
+    code, _, err = run(capsys, "train", "--config", str(tmp_path / "missing.toml"), "--out", out)
+    assert code == 2 and "does not exist" in err and len(err.strip().splitlines()) == 1
+
+
+# ------------------------------------------------------------- exported models
+def test_export_round_trip_and_corruption(tmp_path):
+    exp = load_experiment(write(tmp_path, TINY_TOML.format(steps=PER_ITERATION)))
+    from jaxflock.learning.run import config_json, train
+
+    train(exp.ppo, str(tmp_path / "run"), quiet=True)
+    pol = checkpoint.load_policy(str(tmp_path / "run"))
+    shipped.export(pol, config_json(exp.ppo), str(tmp_path / "m"), meta={"note": "x"})
+    back = jaxflock.load_policy(str(tmp_path / "m"))
+    obs = jax.random.normal(jax.random.PRNGKey(2), (6, 16))
+    np.testing.assert_array_equal(np.asarray(back.act(obs, None)), np.asarray(pol.act(obs, None)))
+    assert shipped.read_meta(str(tmp_path / "m"))["note"] == "x"
+    params = tmp_path / "m" / shipped.PARAMS_FILE
+    params.write_bytes(params.read_bytes()[:100])
+    with pytest.raises(checkpoint.CheckpointError, match="unreadable"):
+        jaxflock.load_policy(str(tmp_path / "m"))
+    with pytest.raises(ValueError, match="shipped models"):
+        jaxflock.load_policy("weights_tiny_no_such_model")
+
+
+# --------------------------------------------------------------- shipped models
+def test_all_fifteen_models_ship_small_and_load_by_name():
+    names = jaxflock.shipped_models()
+    assert names == list(shipped.MODEL_NAMES)
+    total = sum(os.path.getsize(os.path.join(shipped.MODELS_DIR, n, f)) for n in names
+                for f in os.listdir(os.path.join(shipped.MODELS_DIR, n)))
+    assert total <= 10 * 2 ** 20
+    for name in names:
+        pol = jaxflock.load_policy(name)
+        meta = shipped.read_meta(os.path.join(shipped.MODELS_DIR, name))
+        approach, training_set = name.rsplit("_", 1)
+        assert pol.approach == approach and meta["config"]["training_set"] == training_set
+        assert meta["selected_by"].startswith("validation suite")
+        assert meta["drone_steps"] in [c["drone_steps"] for c in
+                                        json.load(open(os.path.join(EXPERIMENTS, "results", f"{name}.json")))
+                                        ["validation"]["candidates"]]
+
+
+def test_shipped_models_run_from_the_command_line(tmp_path, capsys):
+    code, out, err = run(capsys, "simulate", "--policy", "vector1_small", "--obstacles", "100", "--steps", "30",
+                         "--quiet", "--no-plots", "--out", tmp_path / "sim")
+    assert code == 0, err
+    summary = json.loads((tmp_path / "sim" / "summary.json").read_text())
+    assert summary["steps"] == 30 and summary["approach"] == "vector1"
+    code, out, err = run(capsys, "evaluate", "weights_small", "boids:4", "--baseline", "boids:4", "--scenes", "2",
+                         "--steps", "30", "--obstacles", "100", "--quiet", "--no-plots", "--out", tmp_path / "ev")
+    assert code == 0, err
+    ev = json.loads((tmp_path / "ev" / "evaluation.json").read_text())
+    assert [p["name"] for p in ev["policies"]] == ["weights_small", "boids:4"]
+    code, _, err = run(capsys, "evaluate", "weights_tiny", "--quiet", "--out", tmp_path / "ev2")
+    assert code == 2 and "weights_small" in err and "Traceback" not in err
