@@ -186,7 +186,7 @@ def test_replay_resync_and_statistical_from_the_cli(tmp_path, capsys):
     assert code == 2 and "not allowed with" in err
 
 
-@pytest.mark.parametrize("command", [None, "simulate", "evaluate", "replay", "record", "train", "layouts",
+@pytest.mark.parametrize("command", [None, "simulate", "evaluate", "replay", "record", "train", "models", "layouts",
                                      "make-paths"])
 def test_help_of_every_command_prints(capsys, command):
     code = cli.main(([command] if command else []) + ["--help"])

@@ -216,3 +216,21 @@ def test_shipped_models_run_from_the_command_line(tmp_path, capsys):
     assert [p["name"] for p in ev["policies"]] == ["weights_small", "boids:4"]
     code, _, err = run(capsys, "evaluate", "weights_tiny", "--quiet", "--out", tmp_path / "ev2")
     assert code == 2 and "weights_small" in err and "Traceback" not in err
+
+
+def test_a_run_trained_past_a_new_candidate_is_refused(tmp_path):
+    exp = load_experiment(write(tmp_path, TINY_TOML.format(steps=4 * PER_ITERATION)))
+    run_experiment(exp, str(tmp_path / "runs"), str(tmp_path / "models"), None, quiet=True)
+    # the same training with a candidate after iteration 1: the run is at iteration 4 already
+    finer = Experiment(name="tiny", ppo=exp.ppo, candidates=4, validation_scenes=2, validation_steps=40,
+                       checkpoint_every=1)
+    assert finer.segment_steps()[0] == PER_ITERATION
+    with pytest.raises(ValueError, match="trained past"):
+        run_experiment(finer, str(tmp_path / "runs"), str(tmp_path / "models"), None, quiet=True)
+
+
+def test_models_command_lists_every_shipped_model(capsys):
+    code, out, _ = run(capsys, "models")
+    assert code == 0
+    listed = [line.split()[0] for line in out.splitlines()[1:-1]]
+    assert listed == jaxflock.shipped_models()

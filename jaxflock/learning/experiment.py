@@ -165,6 +165,9 @@ def run_experiment(exp: Experiment, runs_root: str, models_dir: str, results_dir
         if not shipped.is_model_dir(cand):
             cfg = dataclasses.replace(exp.ppo, num_timesteps=end)
             resume = cfg.approach != "central" and checkpoint.has_checkpoint(run_dir)
+            if resume and checkpoint.load_config(run_dir)[1] > cfg.num_iterations:
+                raise ValueError(f"{run_dir!r} has trained past {end:,} drone-steps, a candidate of experiment "
+                                 f"{exp.name!r}: remove it (train_all.py --retrain) to train it again")
             if not quiet:
                 stream.write(f"[{exp.name}] training to {end:,} drone-steps{' (resumed)' if resume else ''}\n")
             t0 = time.perf_counter()
