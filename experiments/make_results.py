@@ -274,7 +274,8 @@ def _parity_cell(res: dict, name: str) -> str:
     if rep.get("error"):
         return "failed: " + " ".join(rep["error"])
     word = "agree" if rep["agree"] else "DISAGREE"
-    return f"{word}: {rep['windows_agree']}/{rep['windows']} windows, max error {rep['max_window_position_error']:.1e}"
+    return (f"{word}: {rep['windows_agree']}/{rep['windows']} windows ({rep['steps']} steps), "
+            f"max error {rep['max_window_position_error']:.1e}")
 
 
 def write_page(res: dict, path: str, fig_rel: str):
@@ -294,8 +295,9 @@ def write_page(res: dict, path: str, fig_rel: str):
         "\"beats\" means the interval lies above zero on the good side (more survivors, smaller leader",
         "distance), \"loses\" on the bad side, \"ties\" otherwise.",
         "",
-        "Model selection never looked at the test suite: each model's checkpoint (after 1/4, 2/4, 3/4 or all",
-        "of its training) was chosen on the validation suite (random fields on the three training paths,",
+        "Model selection never looked at the test suite: each model is the policy after one of the equal",
+        "segments of its training (listed at the end; central, trained by brax in one go, has one), chosen",
+        "on the validation suite (16 random fields on the three training paths,",
         "`PRNGKey(20000 + k)`) by the score *mean survivors - max(0, mean leader distance - 8)*; the best",
         "boids option and the best model of each approach were chosen by the same score on the same suite.",
         f"The test suite ran once, for the final table. Best boids option by that rule: **{best_boids}**"
@@ -389,6 +391,13 @@ def write_page(res: dict, path: str, fig_rel: str):
               f"![learning curves]({fig_rel}/learning_curves.png)", ""]
     if os.path.exists(os.path.join(os.path.dirname(path), fig_rel, "learning_curve_seeds.png")):
         lines += [f"![learning curves of several seeds]({fig_rel}/learning_curve_seeds.png)", ""]
+    if res["pybullet"]:
+        steps = sorted({r.get("steps") for r in res["pybullet"].values() if r.get("steps")})
+        lines += ["PyBullet column: `jaxflock replay --policy NAME --resync 100"
+                  + (f" --steps {steps[-1]}`" if steps else "`")
+                  + " on the reference test scene (JAX float64; PyBullet restarted from the JAX state every 100 "
+                  "steps; a window agrees when both remove the same drones at the same steps and every position "
+                  "stays within 1e-6, SPEC 6.2).", ""]
     lines += ["## Candidates on the validation suite", "",
               "| model | " + " | ".join(["candidate (drone-steps): alive, leader distance, score"]) + " |", "|---|---|"]
     for n, m in res["models"].items():
