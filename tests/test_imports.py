@@ -66,7 +66,7 @@ def test_the_walker_sees_real_edges_and_would_see_a_cycle():
     graph = import_graph()
     assert "jaxflock.dynamics" in graph["jaxflock.env"]
     assert "jaxflock.learning.networks" in graph["jaxflock.learning.network_policy"]
-    assert "jaxflock.learning.checkpoint" in graph["jaxflock.evaluation"]  # a lazy import counts too
+    assert "jaxflock.learning.shipped" in graph["jaxflock.evaluation"]  # a lazy import counts too
     broken = {k: set(v) for k, v in graph.items()}
     broken["jaxflock.scene"].add("jaxflock.env")
     assert find_cycle(broken) is not None
