@@ -1,6 +1,6 @@
 """Generate ``docs/results.md`` and its figures from the shipped models.
 
-    python experiments/make_results.py            # the full page (about 20 minutes on 2 cores)
+    python experiments/make_results.py            # the full page (about 15 minutes on 2 cores)
     python experiments/make_results.py --quick    # a smoke run: few scenes, short episodes, no PyBullet
 
 Steps, each from the shipped models in ``jaxflock/data/models`` and their
@@ -14,7 +14,8 @@ records in ``experiments/results``:
    the test suite), flown through 0-1500 obstacles (test path, random-S);
 4. the paper's Figures 4-7 panels of those models on the reference scene;
 5. every shipped model replayed in PyBullet on the reference test scene in
-   windows of 100 steps (``jaxflock replay``, one process per model);
+   windows of 100 steps, the first 2,000 steps by default (``jaxflock replay``,
+   one process per model; a whole episode takes about 2 minutes per model);
 6. learning curves of every model.
 
 Everything lands in ``results.json`` beside the figures; the page is
@@ -416,7 +417,8 @@ def main(argv=None) -> int:
     p.add_argument("--validation-scenes", type=int, default=16, help="scenes to choose the best boids option")
     p.add_argument("--sweep-scenes", type=int, default=8, help="random scenes per obstacle count (default 8)")
     p.add_argument("--steps", type=int, default=None, help="cut every episode at this many steps")
-    p.add_argument("--replay-steps", type=int, default=None, help="PyBullet steps per model (default whole)")
+    p.add_argument("--replay-steps", type=int, default=2000,
+                   help="PyBullet steps per model (default 2000; 0 = the whole episode)")
     p.add_argument("--no-replay", action="store_true", help="skip PyBullet")
     p.add_argument("--quick", action="store_true", help="smoke run: 2 scenes, 300 steps, no PyBullet, to a temp dir")
     p.add_argument("--records", default=os.path.join(HERE, "results"))
