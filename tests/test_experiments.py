@@ -234,3 +234,22 @@ def test_models_command_lists_every_shipped_model(capsys):
     assert code == 0
     listed = [line.split()[0] for line in out.splitlines()[1:-1]]
     assert listed == jaxflock.shipped_models()
+
+
+def test_results_page_script_runs_on_the_shipped_models(tmp_path):
+    import subprocess
+    import sys
+
+    page = tmp_path / "results.md"
+    proc = subprocess.run([sys.executable, os.path.join(EXPERIMENTS, "make_results.py"), "--quick", "--page",
+                           str(page), "--quiet"], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    text = page.read_text()
+    res = json.loads((tmp_path / "results" / "results.json").read_text())
+    assert [p["name"] for p in res["test"]["policies"]] == ["boids:1", "boids:2", "boids:3", "boids:4"] + list(
+        shipped.MODEL_NAMES)
+    for name in shipped.MODEL_NAMES:  # one row per model in its approach's table
+        assert f"| {name}" in text
+    assert "## Headline" in text and res["best_model"] in text
+    for fig in ("survivors_vs_obstacles.png", "paper_figures_4_7.png", "learning_curves.png"):
+        assert (tmp_path / "results" / fig).stat().st_size > 10_000
