@@ -58,10 +58,9 @@ def log(msg: str):
 # ===================================================================== running
 def run_all(args) -> dict:
     import jax
-    import numpy as np
 
     from jaxflock.env import FlockEnv
-    from jaxflock.evaluation import Suite, evaluate, parse_policy, series_dict
+    from jaxflock.evaluation import Suite, evaluate, paired, parse_policy, series_dict
     from jaxflock.learning.experiment import selection_score
     from jaxflock.learning.shipped import load, read_meta, shipped_models, MODELS_DIR
     from jaxflock.runtime import machine_info
@@ -108,15 +107,11 @@ def run_all(args) -> dict:
     ev = evaluate(policies, suite, baseline=best_boids, steps=steps,
                   progress=None if args.quiet else _progress())
     out["test"] = ev.to_json()
-    for p in out["test"]["policies"]:
-        p.pop("per_scene_series", None)
     if most_alive != best_boids:
         other = {}
         base = ev.result(most_alive).random(suite)
         for r in ev.results:
             if r.name != most_alive:
-                from jaxflock.evaluation import paired
-
                 other[r.name] = {m: paired([x[m] for x in r.random(suite)], [x[m] for x in base])
                                  for m in ("alive_end", "mean_leader_distance")}
         out["paired_vs_most_surviving_boids"] = other
@@ -163,7 +158,7 @@ def run_all(args) -> dict:
             log(f"PyBullet replay of {name}")
             out["pybullet"][name] = replay(name, args.replay_steps)
     out["seconds"] = time.perf_counter() - t_all
-    return out, series, np
+    return out, series
 
 
 def _progress():
@@ -440,7 +435,7 @@ def main(argv=None) -> int:
         from jaxflock.runtime import enable_compilation_cache
 
         enable_compilation_cache()
-        res, series, _ = run_all(args)
+        res, series = run_all(args)
         os.makedirs(fig_dir, exist_ok=True)
         make_figures(res, series, fig_dir)
         with open(data_file, "w") as fh:

@@ -203,14 +203,14 @@ def run_experiment(exp: Experiment, runs_root: str, models_dir: str, results_dir
         "chosen": {"drone_steps": rows[best]["drone_steps"], "score": rows[best]["score"]},
     }
     chosen_dir = candidates[best][1]
-    config = shipped.read_meta(chosen_dir)["config"]
     out = os.path.join(models_dir, exp.name)
     if os.path.isdir(out):
         shutil.rmtree(out)
-    shipped.export(shipped.load_model_dir(chosen_dir), config, out,
-                   meta={"name": exp.name, "drone_steps": rows[best]["drone_steps"],
-                         "selected_by": "validation suite score " + record["validation"]["score"],
-                         "validation": rows[best]})
+    shutil.copytree(chosen_dir, out)  # the candidate is already an exported model: add how it was chosen
+    write_json(os.path.join(out, shipped.MODEL_FILE),
+               {**shipped.read_meta(chosen_dir), "name": exp.name, "drone_steps": rows[best]["drone_steps"],
+                "selected_by": "validation suite score " + record["validation"]["score"],
+                "validation": rows[best]})
     if results_dir is not None:
         os.makedirs(results_dir, exist_ok=True)
         write_json(os.path.join(results_dir, f"{exp.name}.json"), record)
