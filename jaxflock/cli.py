@@ -239,6 +239,17 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--checkpoint-every", type=_int_at_least(1, "--checkpoint-every"), default=10,
                     help="iterations between checkpoints, run as one lax.scan per host call (default 10)")
     tr.add_argument("--quiet", action="store_true")
+    dist = tr.add_argument_group(
+        "several processes (jax.distributed)",
+        "train one run across processes and hosts: every process runs this same command with its own "
+        "--process-id (or JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID set); environments are "
+        "sharded over the devices of all of them and process 0 writes --out")
+    dist.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                      help="address of process 0's coordination service (a free port on process 0's host)")
+    dist.add_argument("--num-processes", type=_int_at_least(1, "--num-processes"), default=None)
+    dist.add_argument("--process-id", type=_int_at_least(0, "--process-id"), default=None)
+    dist.add_argument("--distributed", action="store_true",
+                      help="join the cluster jax.distributed detects itself (SLURM, Open MPI) without the flags above")
     tr.set_defaults(func=cmd_train)
 
     mod = sub.add_parser("models", help="list the trained models shipped in this install",
@@ -713,14 +724,35 @@ def train_config(args):
     return PPOConfig(**changes)
 
 
+def join_processes(args) -> bool:
+    """Start the multi-process runtime the flags or JAX's variables ask for
+    (before any other JAX work); False for a one-process run."""
+    from .learning import distributed
+
+    flags = distributed.DistributedConfig(args.coordinator, args.num_processes, args.process_id,
+                                          auto=args.distributed)
+    try:
+        config = flags if flags.requested else distributed.from_environment()
+        return distributed.initialize(config)
+    except distributed.DistributedError as err:
+        raise CliError(str(err)) from None
+
+
 def cmd_train(args) -> int:
     from .learning.run import train
 
+    multi = join_processes(args)
     cfg = train_config(args)
     if args.resume and args.overwrite:
         raise CliError("give --resume or --overwrite, not both")
     result = train(cfg, args.out, resume=args.resume, checkpoint_every=args.checkpoint_every, quiet=args.quiet,
                    overwrite=args.overwrite, seeds=args.seeds)
+    if multi:
+        import jax
+
+        if jax.process_index() > 0:
+            print(f"process {jax.process_index()} of {jax.process_count()}: done ({args.out} is written by process 0)")
+            return 0
     if args.seeds > 1:
         print(f"trained {cfg.approach} on set {cfg.training_set}, {args.seeds} seeds in one program: "
               f"{result['drone_steps']:,} drone-steps in {result['seconds']:.0f}s; wrote {args.out}/metrics.csv "

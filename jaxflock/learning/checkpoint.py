@@ -18,7 +18,9 @@ import warnings
 
 import jax
 import orbax.checkpoint as ocp
+import numpy as np
 from brax.training.acme import running_statistics, specs
+from brax.training.types import UInt64
 
 from .. import approaches
 from ..runtime import deferred_interrupt
@@ -42,11 +44,35 @@ def manager(run_dir: str, max_to_keep: int = 3) -> ocp.CheckpointManager:
                                  options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True))
 
 
+def _numpy(tree):
+    """``tree`` for orbax in a multi-process run: numpy leaves, except brax's
+    UInt64 counters, whose constructor (orbax rebuilds the tree) turns numpy
+    into process-local jax arrays that orbax refuses; those become global
+    replicated arrays, built from this process's copy without communication."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    replicated = NamedSharding(Mesh(np.asarray(jax.devices()), ("all",)), PartitionSpec())
+
+    def global_copy(x):
+        x = np.asarray(x)
+        return jax.make_array_from_single_device_arrays(
+            x.shape, replicated, [jax.device_put(x, d) for d in jax.local_devices()])
+
+    def one(x):
+        if isinstance(x, UInt64):
+            return UInt64(hi=global_copy(x.hi), lo=global_copy(x.lo))
+        return x if x is None else np.asarray(x)
+
+    return jax.tree_util.tree_map(one, tree, is_leaf=lambda x: isinstance(x, UInt64))
+
+
 def save(directory: str, step: int, config: dict, normalizer, policy_params, train_state=None,
          mgr: ocp.CheckpointManager | None = None) -> str:
     """Write one checkpoint; returns its directory."""
     own = mgr is None
     mgr = mgr or manager(directory)
+    if jax.process_count() > 1:  # every process calls this (orbax's save is collective); process 0 writes
+        normalizer, policy_params, train_state = _numpy((normalizer, policy_params, train_state))
     items = {"config": ocp.args.JsonSave(config),
              "policy": ocp.args.StandardSave({"normalizer": normalizer, "policy": policy_params})}
     if train_state is not None:

@@ -26,10 +26,11 @@ value and entropy losses, out of the advantage normalisation, and out of the
 observation statistics. A drone's removal terminates its own trajectory, so
 no value flows back across it.
 
-Devices: environments are sharded over all local devices with
-``jax.sharding`` (``num_envs`` must divide by the device count); the program
-is the one-device program, partitioned by XLA, so results match one device
-to float rounding.
+Devices: environments are sharded over all devices with ``jax.sharding``
+(``num_envs`` must divide by the device count), the devices of every process
+in a multi-process run (:mod:`jaxflock.learning.distributed`); the program is
+the one-device program, partitioned by XLA, so results match one device to
+float rounding.
 
 ``num_timesteps`` counts member drone-steps (environment steps times N - 1).
 """
@@ -55,7 +56,7 @@ from ..dynamics import EnvParams
 from ..env import NeighbourOverflowError
 from ..params import float_dtype
 from ..scene import MAX_TRAINING_SEED
-from . import training_env
+from . import distributed, training_env
 from .losses import masked_gae, ppo_loss
 from .network_policy import NetworkPolicy
 from .networks import NetworkParams, make_networks, to_action_box
@@ -392,8 +393,8 @@ def make_train(cfg: PPOConfig):
 
 # =================================================================== host loop
 def device_mesh(devices=None) -> Mesh:
-    """A 1-D mesh ``env`` over ``devices`` (default: all local devices)."""
-    return Mesh(np.asarray(list(devices) if devices is not None else jax.local_devices()), ("env",))
+    """A 1-D mesh ``env`` over ``devices`` (default: every device of every process)."""
+    return Mesh(np.asarray(list(devices) if devices is not None else jax.devices()), ("env",))
 
 
 def place(tree, mesh: Mesh, env_axis: int | None):
@@ -404,7 +405,12 @@ def place(tree, mesh: Mesh, env_axis: int | None):
         parts = [None] * x.ndim
         if env_axis is not None and x.ndim > env_axis:
             parts[env_axis] = "env"
-        return jax.device_put(x, NamedSharding(mesh, PartitionSpec(*parts)))
+        sharding = NamedSharding(mesh, PartitionSpec(*parts))
+        if x.sharding == sharding:
+            return x
+        if not sharding.is_fully_addressable:  # other processes' devices: each process holds the whole value
+            return distributed.global_array(distributed.to_host(x), sharding)
+        return jax.device_put(x, sharding)
 
     return jax.tree_util.tree_map(put, tree)
 
@@ -440,7 +446,7 @@ def fit(train, state: TrainState, env_params: EnvParams, chunk: int = 10, mesh: 
     mesh = mesh or device_mesh()
     state = place_state(state, mesh, seeds)
     env_params = place(env_params, mesh, 1 if seeds else 0)
-    it = int(np.asarray(state.iteration).reshape(-1)[0])
+    it = iteration_of(state)
     compiled: dict[int, Any] = {}
     while it < cfg.num_iterations:
         n = min(chunk - it % chunk, cfg.num_iterations - it)
@@ -450,9 +456,9 @@ def fit(train, state: TrainState, env_params: EnvParams, chunk: int = 10, mesh: 
             compiled[n] = jax.jit(fn, donate_argnums=(0,)).lower(state, env_params).compile()
         t0 = time.perf_counter()
         state, metrics = compiled[n](state, env_params)
-        metrics = jax.device_get(metrics)
+        metrics = distributed.to_host(metrics)
         seconds = time.perf_counter() - t0
-        if bool(np.any(np.asarray(state.overflow))):
+        if bool(np.any(distributed.to_host(state.overflow))):
             raise NeighbourOverflowError(
                 "a training swarm outgrew its neighbour list; use fewer drones or build the environment "
                 "parameters with a larger list_spec")
@@ -462,9 +468,14 @@ def fit(train, state: TrainState, env_params: EnvParams, chunk: int = 10, mesh: 
     return state
 
 
+def iteration_of(state: TrainState) -> int:
+    """Iterations trained so far (of the first seed), on every process."""
+    return int(np.asarray(distributed.to_host(state.iteration)).reshape(-1)[0])
+
+
 def drone_steps(cfg: PPOConfig, state: TrainState) -> int:
     """Member drone-steps trained so far (a Python int: it cannot wrap)."""
-    return int(np.asarray(state.iteration).reshape(-1)[0]) * cfg.drone_steps_per_iteration
+    return iteration_of(state) * cfg.drone_steps_per_iteration
 
 
 def seed_state(state: TrainState, k: int) -> TrainState:

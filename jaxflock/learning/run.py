@@ -19,9 +19,9 @@ import numpy as np
 from .. import approaches
 from ..outputs import atomic_file, atomic_path, check_output_dir, write_json
 from ..runtime import GracefulInterrupt, deferred_interrupt
-from . import checkpoint
 from ..scene import MAX_TRAINING_SEED
-from .ppo import (PPOConfig, build_env_params, device_mesh, drone_steps, fit, init_state, make_train,
+from . import checkpoint, distributed
+from .ppo import (PPOConfig, build_env_params, device_mesh, drone_steps, fit, init_state, iteration_of, make_train,
                   policy_from_state, seed_state, stack_states)
 
 METRICS_FILE = "metrics.csv"
@@ -110,6 +110,11 @@ def prepare_run_dir(out: str, resume: bool, overwrite: bool) -> None:
             shutil.rmtree(target) if os.path.isdir(target) and not os.path.islink(target) else os.remove(target)
 
 
+def _primary_agrees(ok: bool) -> bool:
+    """Process 0's ``ok`` on every process (itself in a one-process run)."""
+    return bool(distributed.from_primary(np.asarray(ok, np.int32))) if distributed.multi_process() else ok
+
+
 def plot_learning_curve(metrics_csv: str, out_png: str, title: str = ""):
     from ..viz import plot_learning_curve as plot
 
@@ -162,19 +167,42 @@ def _train(cfg, out, resume, checkpoint_every, quiet, stream, min_interval, over
     if cfg.seed + seeds - 1 > MAX_TRAINING_SEED:
         raise ValueError(f"seeds {cfg.seed}..{cfg.seed + seeds - 1} reach past {MAX_TRAINING_SEED} "
                          "(larger keys belong to the evaluation suites)")
-    prepare_run_dir(out, resume, overwrite)
-    os.makedirs(out, exist_ok=True)
-    if cfg.approach == "central":
-        return train_central(cfg, out, quiet=quiet, stream=stream, interrupt=interrupt)
+    processes = jax.process_count()
+    if processes > 1 and (cfg.approach == "central" or seeds > 1):
+        raise ValueError(f"a {processes}-process run trains one seed of a decentralised approach; "
+                         f"{'central trains through brax ppo.train' if cfg.approach == 'central' else '--seeds'} "
+                         "runs in one process")
+    primary = distributed.is_primary()
     cfgs = [dataclasses.replace(cfg, seed=cfg.seed + k) for k in range(seeds)]
     dirs = [out] if seeds == 1 else [os.path.join(out, f"seed_{c.seed}") for c in cfgs]
     many = seeds > 1
-    if many:  # out holds one run directory per seed
-        for d in dirs:
-            prepare_run_dir(d, resume, overwrite)
-            os.makedirs(d, exist_ok=True)
+    # Only process 0 prepares the run directory; the others learn its verdict from it,
+    # so a refused directory stops every process instead of leaving them waiting.
+    # Checkpoints go through orbax, whose saves and restores are collective: every
+    # process takes part (the run directory must be on a file system all of them see),
+    # process 0 writes the files.
+    refusal = None
+    if primary:
+        try:
+            prepare_run_dir(out, resume, overwrite)
+            os.makedirs(out, exist_ok=True)
+            if many:  # out holds one run directory per seed
+                for d in dirs:
+                    prepare_run_dir(d, resume, overwrite)
+                    os.makedirs(d, exist_ok=True)
+        except ValueError as err:
+            refusal = str(err)
+    if not _primary_agrees(refusal is None):
+        raise ValueError(refusal or "process 0 refused the run directory (its output says why)")
+    if resume:
+        for c, d in zip(cfgs, dirs):
+            check_resumable(c, d)
+    if cfg.approach == "central":
+        return train_central(cfg, out, quiet=quiet, stream=stream, interrupt=interrupt)
     train_fn = make_train(cfg)
     mesh = device_mesh()
+    if cfg.num_envs % mesh.size:
+        raise ValueError(f"num_envs={cfg.num_envs} must be a multiple of the {mesh.size} devices it is sharded over")
     params = [build_env_params(c) for c in cfgs]
     env_params = stack_states(params) if many else params[0]
     keys = jnp.stack([jax.random.PRNGKey(c.seed) for c in cfgs]) if many else jax.random.PRNGKey(cfg.seed)
@@ -182,18 +210,19 @@ def _train(cfg, out, resume, checkpoint_every, quiet, stream, min_interval, over
     if resume:
         restored = []
         for k, (c, d) in enumerate(zip(cfgs, dirs)):
-            check_resumable(c, d)
             restored.append(checkpoint.restore_train_state(d, seed_state(state, k) if many else state))
         state = stack_states(restored) if many else restored[0]
-        steps = {int(s.iteration) for s in restored}
+        steps = {iteration_of(s) for s in restored}
         if len(steps) != 1:
             raise ValueError(f"cannot resume {out!r}: its seeds stopped at different iterations {sorted(steps)}")
-    start_it = int(np.asarray(state.iteration).reshape(-1)[0])
-    logs = [MetricsLog(os.path.join(d, METRICS_FILE), resume, start_it if resume else None) for d in dirs]
-    combined = SeedTable(os.path.join(out, METRICS_FILE), [c.seed for c in cfgs], resume, start_it) if many else None
+    start_it = iteration_of(state)
+    logs, combined = [], None
     managers = [checkpoint.manager(d) for d in dirs]
-    for c, d in zip(cfgs, dirs):
-        write_json(os.path.join(d, "config.json"), config_json(c))
+    if primary:
+        logs = [MetricsLog(os.path.join(d, METRICS_FILE), resume, start_it if resume else None) for d in dirs]
+        combined = SeedTable(os.path.join(out, METRICS_FILE), [c.seed for c in cfgs], resume, start_it) if many else None
+        for c, d in zip(cfgs, dirs):
+            write_json(os.path.join(d, "config.json"), config_json(c))
     total = cfg.num_iterations * cfg.drone_steps_per_iteration
     last_print = [-math.inf]
     t_start = time.perf_counter()
@@ -201,7 +230,7 @@ def _train(cfg, out, resume, checkpoint_every, quiet, stream, min_interval, over
 
     def on_chunk(st, metrics, seconds, n):
         elapsed[0] += seconds
-        it = int(np.asarray(st.iteration).reshape(-1)[0])
+        it = iteration_of(st)
         rate = n * cfg.drone_steps_per_iteration * seeds / seconds if seconds > 0 else 0.0
         per_it = elapsed[0] / max(it - start_it, 1)
         rows_by_seed = []
@@ -214,18 +243,18 @@ def _train(cfg, out, resume, checkpoint_every, quiet, stream, min_interval, over
                              "seconds": elapsed[0], "drone_steps_per_s": rate,
                              "seconds_left": per_it * (cfg.num_iterations - it), **m})
             rows_by_seed.append(rows)
-            for row in rows:
+            for row in rows if primary else ():
                 logs[k].write(row)
         if combined is not None:
             combined.write(rows_by_seed)
         last = it >= cfg.num_iterations
         if it % checkpoint_every == 0 or last:
-            host = jax.device_get(st)
+            host = distributed.to_host(st)  # every process: gathering is a collective
             for k, (c, d, mgr) in enumerate(zip(cfgs, dirs, managers)):
                 one = seed_state(host, k) if many else host
                 pol = policy_from_state(c, one)
                 checkpoint.save(d, it, config_json(c), pol.normalizer, pol.policy_params, train_state=one, mgr=mgr)
-        if not quiet and (last or elapsed[0] - last_print[0] >= min_interval):
+        if primary and not quiet and (last or elapsed[0] - last_print[0] >= min_interval):
             last_print[0] = elapsed[0]
             row = dict(rows_by_seed[0][-1])
             row["mean_reward"] = float(np.mean([r[-1]["mean_reward"] for r in rows_by_seed]))
@@ -240,12 +269,12 @@ def _train(cfg, out, resume, checkpoint_every, quiet, stream, min_interval, over
         with deferred_interrupt():
             for mgr in managers:
                 mgr.close()
-    for c, d in zip(cfgs, dirs):
+    for c, d in zip(cfgs, dirs) if primary else ():
         plot_learning_curve(os.path.join(d, METRICS_FILE), os.path.join(d, CURVE_FILE),
                             f"{c.approach}, set {c.training_set}, seed {c.seed}")
     if combined is not None:
         combined.plot(os.path.join(out, CURVE_FILE), f"{cfg.approach}, set {cfg.training_set}, {seeds} seeds")
-    return {"out": out, "runs": dirs, "iterations": int(np.asarray(state.iteration).reshape(-1)[0]),
+    return {"out": out, "runs": dirs, "iterations": iteration_of(state), "processes": processes,
             "drone_steps": drone_steps(cfg, state) * seeds, "seconds": time.perf_counter() - t_start}
 
 
