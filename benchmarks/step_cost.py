@@ -4,16 +4,27 @@ learned approach with policy inference; the PyBullet reference; peak memory.
 Method: every configuration is one jitted ``lax.scan`` over ``steps_per_call``
 steps, compiled ahead of timing, called ``repeats`` times with
 ``block_until_ready``; the median is reported. Configurations whose ratio
-matters are timed round-robin (A B C A B C ...) so machine drift hits them
-alike. Swarms start in the middle of the test path (step 3000), inside the
+matters are timed round-robin (each round in a fresh, seeded order) so
+machine drift hits them alike. Swarms start in the middle of the test path (step 3000), inside the
 obstacle field; large swarms start as densely as the paper's 30
 (``Scene.large_swarm``). A step's cost does not depend on how many drones are
 alive (fixed shapes), so ``ns_per_drone_update`` = time / (steps * envs *
 drones). The PyBullet step loops over alive drones: its cost is per alive
 drone update.
 
+The ceiling: in the same round-robin as the approaches, calibration kernels
+time what XLA CPU attains on this machine at this moment (a fused loop of
+dependent multiply-adds over a 4 MB array, the policy's hidden-layer matmul
+at the step's size, a streaming pass over the step's working set). Each approach's floor is
+its useful flops and bytes per drone-update (counted in
+``benchmarks/NOTES.md``) at those rates; ``fraction_of_ceiling`` = floor /
+measured time. ``--baseline REV`` also times commit REV's package, loaded in
+this process under another name, in the same round-robin (``--full`` does
+so against the commit before the speed work), so "x times faster" is a
+same-run ratio.
+
     python benchmarks/step_cost.py            # quick
-    python benchmarks/step_cost.py --full     # the README table (about 10 minutes)
+    python benchmarks/step_cost.py --full     # the README table (a few minutes)
     python benchmarks/step_cost.py --smoke    # seconds; checks the script runs
 
 Writes benchmarks/results/step_cost.json (and step_cost.png).
@@ -33,32 +44,132 @@ from jaxflock.outputs import atomic_path, write_json
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 TARGET_UPDATES = 300_000  # drone updates per timed call
+#: The commit before issue 12's speed work: ``--full`` times it beside this tree.
+SPEED_BASELINE = "76bc543"
+#: Useful work of one boids drone-update (30 drones, 750 obstacles), counted in NOTES.md.
+USEFUL_FLOPS, USEFUL_BYTES = 1000, 350
 
 
-def network_policy(approach: str, hidden=(64, 64)):
+def load_baseline(rev: str):
+    """Commit ``rev``'s package, imported as ``jaxflock_baseline`` (its
+    imports are relative, so the copy runs its own code)."""
+    import importlib
+    import tempfile
+
+    root = os.path.dirname(HERE)
+    sha = subprocess.run(["git", "-C", root, "rev-parse", rev], capture_output=True, text=True, check=True).stdout.strip()
+    base = tempfile.mkdtemp(prefix="jaxflock-baseline-")
+    archive = subprocess.run(["git", "-C", root, "archive", sha, "jaxflock"], capture_output=True, check=True).stdout
+    subprocess.run(["tar", "-x", "-C", base], input=archive, check=True)
+    os.rename(os.path.join(base, "jaxflock"), os.path.join(base, "jaxflock_baseline"))
+    sys.path.insert(0, base)
+    module = importlib.import_module("jaxflock_baseline")
+    module.COMMIT = sha
+    return module
+
+
+def policy_flops(policy) -> int:
+    """Flops per drone of the policy network's forward pass (2 per multiply-add)."""
+    import jax
+
+    if not hasattr(policy, "policy_params"):
+        return 0
+    kernels = [x for path, x in jax.tree_util.tree_leaves_with_path(policy.policy_params)
+               if "kernel" in jax.tree_util.keystr(path)]
+    return int(sum(2 * k.shape[0] * k.shape[1] for k in kernels))
+
+
+def calibration_runners(envs: int, drones: int) -> list:
+    """(time one call, info) for the ceiling kernels, sized like the step."""
+    import jax
+    import jax.numpy as jnp
+
+    def runner(name, body, x, consts, iterations, flops=0, nbytes=0):
+        """``iterations`` applications of ``body`` in one compiled loop, like a step chunk
+        (so a call's launch cost is spread as thinly as the step's)."""
+        fn = lambda x, *c: jax.lax.fori_loop(0, iterations, lambda i, v: body(v, *c), x)  # noqa: E731
+        run = jax.jit(fn).lower(x, *consts).compile()
+        jax.block_until_ready(run(x, *consts))
+
+        def once() -> float:
+            t0 = time.perf_counter()
+            jax.block_until_ready(run(x, *consts))
+            return time.perf_counter() - t0
+
+        return once, {"approach": "ceiling", "kernel": name, "iterations": iterations,
+                      "flops": flops * iterations, "bytes": nbytes * iterations}
+
+    a, b = jnp.float32(0.999), jnp.float32(0.001)
+    # 4 MB, 64 dependent multiply-adds per element in one fusion: what XLA's loop emitter
+    # attains on elementwise chains (it is latency-bound per element, as the step's code is)
+    fma_n, fma_reps = 1 << 20, 64
+
+    def fma(x, a, b):
+        for _ in range(fma_reps):
+            x = x * a + b
+        return x
+
+    rows = envs * drones
+    stream_n = max(1 << 14, rows * USEFUL_BYTES // 8)  # the step's working set, read once and written once
+    return [
+        runner("fma", fma, jnp.linspace(0, 1, fma_n, dtype=jnp.float32), (a, b), 10, flops=2 * fma_reps * fma_n),
+        runner("matmul", lambda x, w: jnp.tanh(x @ w), jnp.ones((rows, 64), jnp.float32),
+               (jnp.full((64, 64), 0.01, jnp.float32),), max(10, 300_000 // rows), flops=2 * rows * 64 * 64),
+        runner("stream", lambda x, a, b: x * a + b, jnp.ones(stream_n, jnp.float32), (a, b),
+               max(10, (20 << 20) // stream_n), nbytes=8 * stream_n),
+    ]
+
+
+def ceiling_rates(rows: list[dict]) -> dict:
+    """Attained GFLOP/s (fma, matmul) and GB/s (stream) of the calibration rows."""
+    out = {}
+    for r in rows:
+        if r["approach"] == "ceiling":
+            work = r["flops"] or r["bytes"]
+            r["rate"] = work / r["median_s"] / 1e9
+            out[r["kernel"]] = r["rate"]
+    return out
+
+
+def add_fractions(rows: list[dict], rates: dict) -> None:
+    """Each drone-step row's floor (useful work at the attained rates) and fraction of it."""
+    for r in rows:
+        if r["approach"] == "ceiling" or "ns_per_drone_update" not in r:
+            continue
+        mlp = r.get("policy_flops", 0)
+        flop_ns = USEFUL_FLOPS / rates["fma"] + mlp / rates["matmul"]
+        byte_ns = USEFUL_BYTES / rates["stream"]
+        r["useful_flops"], r["useful_bytes"] = USEFUL_FLOPS + mlp, USEFUL_BYTES
+        r["floor_ns"] = max(flop_ns, byte_ns)
+        r["fraction_of_ceiling"] = r["floor_ns"] / r["ns_per_drone_update"]
+
+
+def network_policy(approach: str, hidden=(64, 64), pkg=None):
     """A freshly initialised 2x64 policy: inference costs what a trained one does."""
+    import importlib
+
     import jax
 
     import jaxflock.learning  # noqa: F401  (first: it keeps brax's import chatter quiet)
     from brax.training.acme import running_statistics, specs
-    from jaxflock import approaches
-    from jaxflock.learning.network_policy import NetworkPolicy
-    from jaxflock.learning.networks import make_networks
 
+    name = (pkg or jaxflock).__name__
+    NetworkPolicy = importlib.import_module(f"{name}.learning.network_policy").NetworkPolicy
+    make_networks = importlib.import_module(f"{name}.learning.networks").make_networks
     nets = make_networks(approach, tuple(hidden), tuple(hidden))
-    spec = approaches.get(approach)
+    spec = importlib.import_module(f"{name}.approaches").get(approach)
     return NetworkPolicy(running_statistics.init_state(specs.Array((spec.obs_size,), jax.numpy.float32)),
                          nets.policy_network.init(jax.random.PRNGKey(0)), approach=approach,
                          policy_hidden=tuple(hidden), value_hidden=tuple(hidden))
 
 
 def make_runner(scene, envs: int, policy=None, approach: str = "boids", start_step: int = 3000,
-                neighbour_list=None, steps: int | None = None):
-    """(time one call, info) for a compiled rollout of ``envs`` copies of ``scene``."""
+                neighbour_list=None, steps: int | None = None, pkg=None):
+    """(time one call, info) for a compiled rollout of ``envs`` copies of ``scene``
+    (with ``pkg``, another copy of the package: scene and policy from it too)."""
     import jax
 
-    import jaxflock
-
+    jaxflock = pkg or __import__("jaxflock")
     env = jaxflock.FlockEnv(scene, "test", num_envs=envs if envs > 1 else None, neighbour_list=neighbour_list)
     n = scene.n_drones
     steps = steps or int(min(2000, max(10, TARGET_UPDATES // (envs * n))))
@@ -78,21 +189,28 @@ def make_runner(scene, envs: int, policy=None, approach: str = "boids", start_st
     spec = env.params.list_spec
     info = {"approach": approach, "envs": envs, "drones": n, "obstacles": scene.n_obstacles,
             "neighbours": "all pairs" if spec is None else f"list (capacity {spec.capacity})",
-            "steps_per_call": steps, "compile_s": compile_s, "grid_capacity": env.params.grid.capacity}
+            "steps_per_call": steps, "compile_s": compile_s, "grid_capacity": env.params.grid.capacity,
+            "policy_flops": policy_flops(policy), "code": "this tree" if pkg is None else f"baseline {pkg.COMMIT[:8]}"}
     return once, info
 
 
 def time_interleaved(runners: list, repeats: int) -> list[dict]:
-    """Round-robin timing; median per runner."""
+    """Round-robin timing, in a fresh (seeded) order each round so that no
+    configuration always follows the same one; median per runner."""
+    import random
+
+    order = random.Random(0)
     times = [[] for _ in runners]
     for _ in range(repeats):
-        for k, (once, _) in enumerate(runners):
-            times[k].append(once())
+        for k in order.sample(range(len(runners)), len(runners)):
+            times[k].append(runners[k][0]())
     rows = []
     for (_, info), ts in zip(runners, times):
         med = statistics.median(ts)
-        rows.append(dict(info, repeats=repeats, median_s=med, min_s=min(ts), max_s=max(ts),
-                         ns_per_drone_update=1e9 * med / (info["steps_per_call"] * info["envs"] * info["drones"])))
+        row = dict(info, repeats=repeats, median_s=med, min_s=min(ts), max_s=max(ts))
+        if "steps_per_call" in info:
+            row["ns_per_drone_update"] = 1e9 * med / (info["steps_per_call"] * info["envs"] * info["drones"])
+        rows.append(row)
     return rows
 
 
@@ -171,9 +289,10 @@ def plot(result: dict, path: str):
         sel = sorted((r for r in rows if r["obstacles"] == m), key=lambda r: r["envs"])
         a.plot([r["envs"] for r in sel], [r["ns_per_drone_update"] for r in sel], marker="o", label=f"{m} obstacles")
     for r in result["approaches"]:
-        if r["approach"] != "boids":
+        if r["approach"] != "boids" and r["code"] == "this tree":
             a.scatter([r["envs"]], [r["ns_per_drone_update"]], marker="x")
-            a.annotate(r["approach"], (r["envs"], r["ns_per_drone_update"]), fontsize=7)
+            a.annotate(f"{r['approach']} ({r['fraction_of_ceiling']:.0%} of ceiling)",
+                       (r["envs"], r["ns_per_drone_update"]), fontsize=7)
     a.axhline(100, color="gray", linestyle=":", label="100 ns target (boids)")
     a.set_xscale("log")
     a.set_yscale("log")
@@ -205,6 +324,9 @@ def main(argv=None) -> int:
     mode.add_argument("--full", action="store_true", help="the whole table")
     mode.add_argument("--smoke", action="store_true", help="tiny sizes: checks that the script works")
     parser.add_argument("--repeats", type=int, default=None, help="timed calls per configuration")
+    parser.add_argument("--baseline", metavar="REV", default=None,
+                        help=f"also time commit REV's package in the same round-robin (default with --full: "
+                             f"{SPEED_BASELINE}, the commit before the speed work; 'none' to skip)")
     parser.add_argument("--out", default=os.path.join(HERE, "results", "step_cost.json"))
     args = parser.parse_args(argv)
 
@@ -236,20 +358,46 @@ def main(argv=None) -> int:
             log(f"boids     envs {envs:5d} obstacles {r['obstacles']:5d} {r['ns_per_drone_update']:9.1f} ns (K={r['grid_capacity']})")
     result["envs_obstacles"] = rows
 
-    # 2. every approach with its policy's inference, against boids at the same envs
+    # 2. every approach with its policy's inference, against boids at the same envs, beside the
+    #    calibration kernels (the ceiling) and, with a baseline, the baseline's package: one round-robin
+    baseline_rev = args.baseline or (SPEED_BASELINE if args.full else None)
+    baseline = None if baseline_rev in (None, "none") else load_baseline(baseline_rev)
     approach_rows = []
     names = ("vector2",) if args.smoke else ("weights", "central", "vector1", "vector2", "yawpitch")
+    against = ("boids",) if args.smoke else ("boids", "vector2", "vector1")
     for envs in approach_envs:
         runners = [make_runner(scenes[750], envs)] + [
             make_runner(scenes[750], envs, network_policy(a), approach=a) for a in names]
+        if baseline is not None:
+            old_scene = baseline.Scene.reference(750)
+            runners += [make_runner(old_scene, envs, pkg=baseline) if a == "boids" else
+                        make_runner(old_scene, envs, network_policy(a, pkg=baseline), approach=a, pkg=baseline)
+                        for a in against]
+        runners += calibration_runners(envs, 30)
         batch = time_interleaved(runners, repeats)
-        boids_ns = batch[0]["ns_per_drone_update"]
+        rates = ceiling_rates(batch)
+        add_fractions(batch, rates)
+        mine = {r["approach"]: r for r in batch if r.get("code") == "this tree"}
         for r in batch:
-            r["ratio_to_boids"] = r["ns_per_drone_update"] / boids_ns
-            log(f"{r['approach']:9s} envs {envs:5d} obstacles   750 {r['ns_per_drone_update']:9.1f} ns "
-                f"({r['ratio_to_boids']:.2f}x boids)")
+            if r["approach"] == "ceiling":
+                unit = "GB/s" if r["kernel"] == "stream" else "GFLOP/s"
+                log(f"ceiling   envs {envs:5d} {r['kernel']:8s} {r['rate']:9.1f} {unit}")
+                continue
+            r["ratio_to_boids"] = r["ns_per_drone_update"] / mine["boids"]["ns_per_drone_update"]
+            if r["code"] != "this tree":
+                mine[r["approach"]]["ratio_to_baseline"] = (mine[r["approach"]]["ns_per_drone_update"]
+                                                            / r["ns_per_drone_update"])
+        for r in batch:
+            if r["approach"] != "ceiling":
+                log(f"{r['approach']:9s} envs {envs:5d} obstacles   750 {r['ns_per_drone_update']:9.1f} ns "
+                    f"({r['fraction_of_ceiling']:.1%} of ceiling, {r['ratio_to_boids']:.2f}x boids; {r['code']})")
         approach_rows += batch
-    result["approaches"] = approach_rows
+    result["approaches"] = [r for r in approach_rows if r["approach"] != "ceiling"]
+    result["ceiling"] = [r for r in approach_rows if r["approach"] == "ceiling"]
+    result["useful_work_per_drone_update"] = {"flops": USEFUL_FLOPS, "bytes": USEFUL_BYTES,
+                                              "policy": "plus 2 flops per multiply-add of the policy network"}
+    if baseline is not None:
+        result["baseline_commit"] = baseline.COMMIT
 
     # 3. swarm size: all pairs against neighbour lists, one environment
     runners = []
@@ -293,13 +441,21 @@ def main(argv=None) -> int:
         auto(big)["ns_per_drone_update"] / auto(30)["ns_per_drone_update"])
     result["ratios"] = ratios
     targets = {}
-    at = [r for r in rows if r["envs"] >= 256 and r["obstacles"] == 750]
-    if at:
-        targets["boids <= 100 ns (30 drones, 750 obstacles, >= 256 envs)"] = min(r["ns_per_drone_update"] for r in at)
-    v2 = [r for r in approach_rows if r["approach"] == "vector2" and r["envs"] >= 256]
-    if v2:
-        targets["vector2 with policy <= 300 ns (30 drones, 750 obstacles, >= 256 envs)"] = v2[0]["ns_per_drone_update"]
-    targets[f"drones {big}: <= 3x the cost at 30"] = ratios[f"drones={big} / drones=30 (automatic neighbour search, 1 env)"]
+    at = [r for r in approach_rows if r.get("code") == "this tree" and r["envs"] >= 256]
+    row = lambda name: next((r for r in at if r["approach"] == name), None)  # noqa: E731
+    if row("boids"):
+        targets["boids <= 100 ns (30 drones, 750 obstacles, 256 envs)"] = row("boids")["ns_per_drone_update"]
+        if "ratio_to_baseline" in row("boids"):
+            targets["boids: this tree / baseline <= 0.5 (same run)"] = row("boids")["ratio_to_baseline"]
+    if row("vector2"):
+        targets["vector2 with policy <= 250 ns"] = row("vector2")["ns_per_drone_update"]
+    if row("vector1"):
+        targets["vector1 with policy <= 600 ns"] = row("vector1")["ns_per_drone_update"]
+    targets[f"drones {big}: <= 1.85x the cost at 30"] = ratios[f"drones={big} / drones=30 (automatic neighbour search, 1 env)"]
+    for envs in envs_list:
+        if envs >= 256:
+            targets[f"envs={envs}: 1500 / 0 obstacles <= 1.38"] = ratios[
+                f"envs={envs}: ns({max(obstacle_counts)} obstacles) / ns(0 obstacles)"]
     result["targets"] = targets
     for k, v in list(ratios.items()) + list(targets.items()):
         log(f"{k}: {v:.2f}")

@@ -108,6 +108,34 @@ def against(rev: str, approach: str = "vector2", envs: int = 64, rounds: int = 3
             "median": med, "ratio_current_over_baseline": med["current"] / med["baseline"]}
 
 
+def time_cli(approach: str, envs: int, chunks: int = 4, chunk: int = 10) -> dict:
+    """The rate ``jaxflock train`` itself reports (its progress line and
+    ``metrics.csv``) for the configuration :func:`time_trainer` times:
+    median over its chunks after the first (the first pays one-off costs)."""
+    import csv
+    import subprocess
+    import tempfile
+
+    from jaxflock.learning.ppo import PPOConfig
+
+    cfg = PPOConfig(approach=approach, num_envs=envs, batch_size=envs, num_minibatches=4)
+    out = tempfile.mkdtemp(prefix="jaxflock-cli-rate-")
+    cmd = [sys.executable, "-m", "jaxflock", "train", "--approach", approach, "--envs", str(envs),
+           "--batch-size", str(envs), "--num-minibatches", "4", "--hidden", "64,64",
+           "--steps", str(cfg.drone_steps_per_iteration * chunk * chunks), "--checkpoint-every", str(chunk),
+           "--out", os.path.join(out, "run")]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3"))
+    if proc.returncode:
+        raise RuntimeError(f"jaxflock train failed: {proc.stderr[-2000:]}")
+    with open(os.path.join(out, "run", "metrics.csv")) as fh:
+        rows = list(csv.DictReader(fh))
+    rates = [float(r["drone_steps_per_s"]) for r in rows if int(r["iteration"]) % chunk == 0]
+    progress = [line for line in proc.stderr.splitlines() if line.startswith("steps ")]
+    return {"approach": approach, "trainer": "jaxflock train (CLI)", "envs": envs, "chunk": chunk,
+            "chunk_rates": rates, "drone_steps_per_s": statistics.median(rates[1:]),
+            "last_progress_line": progress[-1] if progress else None}
+
+
 def time_brax_central(envs: int, env_steps: int, hidden=(64, 64)) -> dict:
     import functools
 
@@ -171,6 +199,13 @@ def main(argv=None) -> int:
             rows.append(row)
             print(f"{approach:9s} envs {envs:4d}  {row['drone_steps_per_s']:12,.0f} drone-steps/s "
                   f"(compile {row['compile_s']:.0f}s)", file=sys.stderr)
+    if args.full:
+        cli = time_cli("vector2", 64)
+        bench = next(r for r in rows if r["approach"] == "vector2" and r["envs"] == 64)
+        cli["ratio_to_benchmark"] = cli["drone_steps_per_s"] / bench["drone_steps_per_s"]
+        rows.append(cli)
+        print(f"vector2   envs   64  {cli['drone_steps_per_s']:12,.0f} drone-steps/s (jaxflock train's own figure, "
+              f"{cli['ratio_to_benchmark']:.2f}x the benchmark's)", file=sys.stderr)
     if not args.smoke:
         row = time_brax_central(64, 300_000 if args.full else 120_000)
         rows.append(row)

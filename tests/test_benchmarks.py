@@ -12,21 +12,31 @@ pytestmark = pytest.mark.slow
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def run_script(name, out):
+def run_script(name, out, *extra):
     env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3")
-    proc = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", name), "--smoke", "--out", str(out)],
+    proc = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", name), "--smoke", "--out", str(out), *extra],
                           capture_output=True, text=True, env=env, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return json.loads(out.read_text())
 
 
 def test_step_cost_smoke(tmp_path):
-    result = run_script("step_cost.py", tmp_path / "step_cost.json")
+    # the baseline path on the checked-out commit: the same code timed twice in one round-robin
+    result = run_script("step_cost.py", tmp_path / "step_cost.json", "--baseline", "HEAD")
     assert result["machine"]["cores"] >= 1 and result["mode"] == "smoke"
     for row in result["envs_obstacles"] + result["approaches"] + result["drones"]:
         assert {"approach", "envs", "drones", "obstacles", "ns_per_drone_update"} <= set(row)
         assert row["ns_per_drone_update"] > 0
-    assert {r["approach"] for r in result["approaches"]} == {"boids", "vector2"}
+    assert {(r["approach"], r["code"] == "this tree") for r in result["approaches"]} == {
+        ("boids", True), ("vector2", True), ("boids", False)}
+    assert len(result["baseline_commit"]) == 40
+    assert {r["kernel"] for r in result["ceiling"]} == {"fma", "matmul", "stream"}
+    assert all(r["rate"] > 0 for r in result["ceiling"])
+    for row in result["approaches"]:  # a floor below the measured time, from the counted work
+        assert 0 < row["fraction_of_ceiling"] < 1 and row["floor_ns"] > 0
+    mine = {r["approach"]: r for r in result["approaches"] if r["code"] == "this tree"}
+    assert mine["vector2"]["policy_flops"] > 0 and mine["boids"]["policy_flops"] == 0
+    assert mine["boids"]["ratio_to_baseline"] > 0
     assert any(r["neighbours"].startswith("list") for r in result["drones"])
     assert result["pybullet"][0]["ns_per_drone_update"] > 0 and result["ratios"]
 
@@ -35,3 +45,12 @@ def test_train_throughput_smoke(tmp_path):
     result = run_script("train_throughput.py", tmp_path / "train_throughput.json")
     (row,) = result["rows"]
     assert row["approach"] == "vector2" and row["drone_steps_per_s"] > 0 and row["envs"] == 8
+
+
+def test_profile_step_smoke(tmp_path):
+    result = run_script("profile_step.py", tmp_path / "profile.json")
+    assert result["what"] == "rollout chunk" and result["wall_ms_per_call"] > 0
+    top = result["top"]
+    assert len(top) >= 5 and all(r["ms_per_call"] > 0 for r in top)
+    # the runtime's events are XLA's fusions, with the shapes the optimised HLO gives them
+    assert any("fusion" in r["name"] and r.get("shape", "").startswith(("f32[8,30", "pred[8,30")) for r in top)
