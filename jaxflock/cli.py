@@ -733,7 +733,7 @@ def join_processes(args) -> bool:
                                           auto=args.distributed)
     try:
         config = flags if flags.requested else distributed.from_environment()
-        return distributed.initialize(config)
+        return distributed.initialize(config, log=lambda line: print(f"jaxflock: {line}", file=sys.stderr, flush=True))
     except distributed.DistributedError as err:
         raise CliError(str(err)) from None
 

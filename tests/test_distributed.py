@@ -25,7 +25,9 @@ def free_port() -> int:
 
 
 def env(**extra):
-    e = {k: v for k, v in os.environ.items() if k not in distributed.ENV_VARS and k != "XLA_FLAGS"}
+    """This environment without JAX's process variables or a cluster's (so --distributed finds none)."""
+    e = {k: v for k, v in os.environ.items() if k not in distributed.ENV_VARS and k != "XLA_FLAGS"
+         and not k.startswith(("SLURM_", "OMPI_", "PMI_"))}
     return dict(e, TF_CPP_MIN_LOG_LEVEL="3", **extra)
 
 
@@ -117,6 +119,7 @@ def test_two_processes_train_like_one_process_with_two_devices(tmp_path):
     (["--num-processes", "2"], "missing coordinator, process_id"),
     (["--coordinator", "nohost", "--num-processes", "2", "--process-id", "0"], "coordinator must be HOST:PORT"),
     (["--coordinator", "localhost:1", "--num-processes", "2", "--process-id", "2"], "process_id must be in 0..1"),
+    (["--distributed"], "--distributed found no cluster to join"),
 ])
 def test_bad_process_settings_are_one_line(tmp_path, flags, message):
     proc = subprocess.run([sys.executable, "-m", "jaxflock", *TRAIN, "--steps", "4640", "--out", str(tmp_path / "r"),

@@ -50,6 +50,11 @@ class DistributedConfig:
     process_id: int | None = None
     auto: bool = False
 
+    def describe(self) -> str:
+        if self.coordinator is None:
+            return "the cluster jax.distributed detects"
+        return f"process {self.process_id} of {self.num_processes} at coordinator {self.coordinator}"
+
     @property
     def requested(self) -> bool:
         return self.auto or any(v is not None for v in (self.coordinator, self.num_processes, self.process_id))
@@ -96,19 +101,25 @@ def from_environment(environ=None) -> DistributedConfig:
                              integer("JAX_PROCESS_ID")).check()
 
 
-def initialize(config: DistributedConfig, timeout_s: int = 300) -> bool:
+def initialize(config: DistributedConfig, timeout_s: int = 300, log=None) -> bool:
     """Join the run described by ``config`` (before any other JAX work).
 
     Returns whether a multi-process runtime was started. One process
-    (``num_processes == 1``) starts nothing.
+    (``num_processes == 1``) starts nothing. ``log(line)`` hears that this
+    process is waiting for the others (up to ``timeout_s``).
     """
     config = config.check()
     if not config.requested or config.num_processes == 1:
         return False
     if jax.distributed.is_initialized():
         return True
+    if config.auto and config.coordinator is None and not _cluster_detected():
+        raise DistributedError("--distributed found no cluster to join (no SLURM, Open MPI or other environment "
+                               "jax.distributed detects); give --coordinator, --num-processes and --process-id")
     # CPU devices of different processes exchange data through gloo (the default has no collectives)
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    if log is not None:
+        log(f"joining a multi-process run as {config.describe()} (waiting up to {timeout_s} s for the others)")
     try:
         if config.auto and config.coordinator is None:
             jax.distributed.initialize(initialization_timeout=timeout_s)
@@ -117,8 +128,18 @@ def initialize(config: DistributedConfig, timeout_s: int = 300) -> bool:
                                        process_id=config.process_id, initialization_timeout=timeout_s)
     except (RuntimeError, ValueError) as err:
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise DistributedError(f"could not join the multi-process run ({config}): {first}") from None
+        raise DistributedError(f"could not join the multi-process run as {config.describe()}: {first}") from None
     return True
+
+
+def _cluster_detected() -> bool:
+    """Whether one of the cluster environments jax.distributed reads is present."""
+    try:
+        from jax._src.clusters import ClusterEnv
+
+        return any(env.is_env_present() for env in ClusterEnv._cluster_types)
+    except (ImportError, AttributeError):  # a private API: when it moves, let jax decide
+        return True
 
 
 def is_primary() -> bool:
