@@ -79,6 +79,27 @@ def policy_flops(policy) -> int:
     return int(sum(2 * k.shape[0] * k.shape[1] for k in kernels))
 
 
+def kernel_runners(scene, envs: int, names) -> list:
+    """The same rollouts with the CPU pair kernel (``JAXFLOCK_PAIR_KERNEL=1``), where it builds."""
+    from jaxflock import pair_kernel
+
+    if not pair_kernel.available():
+        return []
+    before = os.environ.get("JAXFLOCK_PAIR_KERNEL")
+    os.environ["JAXFLOCK_PAIR_KERNEL"] = "1"  # read while the step is traced, in make_runner
+    try:
+        runners = [make_runner(scene, envs) if a == "boids" else
+                   make_runner(scene, envs, network_policy(a), approach=a) for a in names]
+    finally:
+        if before is None:
+            os.environ.pop("JAXFLOCK_PAIR_KERNEL")
+        else:
+            os.environ["JAXFLOCK_PAIR_KERNEL"] = before
+    for _, info in runners:
+        info["code"] = "this tree + pair kernel"
+    return runners
+
+
 def calibration_runners(envs: int, drones: int) -> list:
     """(time one call, info) for the ceiling kernels, sized like the step."""
     import jax
@@ -373,20 +394,26 @@ def main(argv=None) -> int:
             runners += [make_runner(old_scene, envs, pkg=baseline) if a == "boids" else
                         make_runner(old_scene, envs, network_policy(a, pkg=baseline), approach=a, pkg=baseline)
                         for a in against]
+        runners += kernel_runners(scenes[750], envs, against)
         runners += calibration_runners(envs, 30)
         batch = time_interleaved(runners, repeats)
         rates = ceiling_rates(batch)
         add_fractions(batch, rates)
         mine = {r["approach"]: r for r in batch if r.get("code") == "this tree"}
+        kernel = {r["approach"]: r for r in batch if r.get("code") == "this tree + pair kernel"}
+        for name, r in kernel.items():
+            r["ratio_to_xla_step"] = r["ns_per_drone_update"] / mine[name]["ns_per_drone_update"]
         for r in batch:
             if r["approach"] == "ceiling":
                 unit = "GB/s" if r["kernel"] == "stream" else "GFLOP/s"
                 log(f"ceiling   envs {envs:5d} {r['kernel']:8s} {r['rate']:9.1f} {unit}")
                 continue
             r["ratio_to_boids"] = r["ns_per_drone_update"] / mine["boids"]["ns_per_drone_update"]
-            if r["code"] != "this tree":
-                mine[r["approach"]]["ratio_to_baseline"] = (mine[r["approach"]]["ns_per_drone_update"]
-                                                            / r["ns_per_drone_update"])
+            if r["code"].startswith("baseline"):
+                for own in (mine, kernel):
+                    if r["approach"] in own:
+                        own[r["approach"]]["ratio_to_baseline"] = (own[r["approach"]]["ns_per_drone_update"]
+                                                                   / r["ns_per_drone_update"])
         for r in batch:
             if r["approach"] != "ceiling":
                 log(f"{r['approach']:9s} envs {envs:5d} obstacles   750 {r['ns_per_drone_update']:9.1f} ns "
@@ -441,16 +468,17 @@ def main(argv=None) -> int:
         auto(big)["ns_per_drone_update"] / auto(30)["ns_per_drone_update"])
     result["ratios"] = ratios
     targets = {}
-    at = [r for r in approach_rows if r.get("code") == "this tree" and r["envs"] >= 256]
-    row = lambda name: next((r for r in at if r["approach"] == name), None)  # noqa: E731
-    if row("boids"):
-        targets["boids <= 100 ns (30 drones, 750 obstacles, 256 envs)"] = row("boids")["ns_per_drone_update"]
-        if "ratio_to_baseline" in row("boids"):
-            targets["boids: this tree / baseline <= 0.5 (same run)"] = row("boids")["ratio_to_baseline"]
-    if row("vector2"):
-        targets["vector2 with policy <= 250 ns"] = row("vector2")["ns_per_drone_update"]
-    if row("vector1"):
-        targets["vector1 with policy <= 600 ns"] = row("vector1")["ns_per_drone_update"]
+    for code, label in (("this tree", ""), ("this tree + pair kernel", " (pair kernel)")):
+        at = [r for r in approach_rows if r.get("code") == code and r["envs"] >= 256]
+        row = lambda name: next((r for r in at if r["approach"] == name), None)  # noqa: E731
+        if row("boids"):
+            targets[f"boids{label} <= 100 ns (30 drones, 750 obstacles, 256 envs)"] = row("boids")["ns_per_drone_update"]
+            if "ratio_to_baseline" in row("boids"):
+                targets[f"boids{label}: this tree / baseline <= 0.5 (same run)"] = row("boids")["ratio_to_baseline"]
+        if row("vector2"):
+            targets[f"vector2{label} with policy <= 250 ns"] = row("vector2")["ns_per_drone_update"]
+        if row("vector1"):
+            targets[f"vector1{label} with policy <= 600 ns"] = row("vector1")["ns_per_drone_update"]
     targets[f"drones {big}: <= 1.85x the cost at 30"] = ratios[f"drones={big} / drones=30 (automatic neighbour search, 1 env)"]
     for envs in envs_list:
         if envs >= 256:

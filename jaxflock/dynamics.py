@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from . import neighbours
+from . import neighbours, pair_kernel
 from .broadphase import ObstacleGrid
 from .neighbours import ListSpec, NeighbourList
 from .perception import Surroundings, pair_mask, sense
@@ -177,19 +177,26 @@ def reset(params: EnvParams, start_step=0, offsets: jax.Array | None = None) -> 
     return make_state(params, pos, direction, jnp.ones(n, bool), yaw, pitch, k)
 
 
-def collisions(params: EnvParams, sur: Surroundings, pos: jax.Array, alive: jax.Array) -> jax.Array:
+def static_hits(params: EnvParams, sur: Surroundings, pos: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """[N] obstacle and floor contacts at the new positions."""
+    rd = params.drone_radius
+    reach = sur.obst_radius + rd
+    return jnp.any(sur.obst_valid & (sur.obst_d2 < reach * reach), axis=1), pos[:, 2] < rd
+
+
+def collisions(params: EnvParams, sur: Surroundings, pos: jax.Array, alive: jax.Array,
+               drone: jax.Array | None = None) -> jax.Array:
     """Removal kind [N] int8 of each drone alive before the step, at new positions.
 
     The leader (row 0) is removed only by the floor or an obstacle: a member
     touching it is removed with kind DRONE, the leader stays (SPEC 3.6, 3.8).
+    ``drone`` [N]: the drone-drone contacts when already found (by the CPU pair kernel).
     """
-    rd = params.drone_radius
-    floor = pos[:, 2] < rd
-    reach = sur.obst_radius + rd
-    obstacle = jnp.any(sur.obst_valid & (sur.obst_d2 < reach * reach), axis=1)
-    drone = jnp.any(neighbours.within(sur.d2, pair_mask(sur, alive), 2 * rd), axis=1)
-    # SPEC 3.8: a member touching the leader is removed, the leader is not
-    drone = drone & (jnp.arange(pos.shape[0]) > 0)  # never the leader
+    obstacle, floor = static_hits(params, sur, pos)
+    if drone is None:
+        drone = jnp.any(neighbours.within(sur.d2, pair_mask(sur, alive), 2 * params.drone_radius), axis=1)
+        # SPEC 3.8: a member touching the leader is removed, the leader is not
+        drone = drone & (jnp.arange(pos.shape[0]) > 0)  # never the leader
     kind = jnp.where(drone, DRONE, jnp.where(obstacle, OBSTACLE, jnp.where(floor, FLOOR, NONE)))
     return jnp.where(alive, kind, NONE).astype(jnp.int8)
 
@@ -225,7 +232,17 @@ def step(params: EnvParams, state: SwarmState, member_dirs: jax.Array) -> tuple[
     if params.list_spec is not None:
         nl = neighbours.refresh_list(nl, pos, moving, params.list_spec, t)
     sur = sense(pos, params.grid, params.centres, params.radii, nl)
-    kind = collisions(params, sur, pos, moving)
+    vel = params.speed * new_dir
+    if nl is None and pair_kernel.enabled(pos):
+        # the CPU kernel finds the drone contacts and the neighbour sums in one pass over the pairs
+        obstacle, floor = static_hits(params, sur, pos)
+        two_rd = 2 * params.drone_radius
+        drone, *sums = pair_kernel.pair_terms(pos, sur.diff, sur.d2, vel, state.alive, moving, obstacle | floor,
+                                              two_rd * two_rd, params.perception_radius * params.perception_radius)
+        kind = collisions(params, sur, pos, moving, drone)
+    else:
+        sums = None
+        kind = collisions(params, sur, pos, moving)
     hit = kind != NONE
     alive = state.alive & ~hit
     new = SwarmState(
@@ -238,7 +255,7 @@ def step(params: EnvParams, state: SwarmState, member_dirs: jax.Array) -> tuple[
         done=state.done | hit[0] | (t >= params.path_len),
         removed_at=jnp.where(hit, state.t, state.removed_at),
         removal_kind=jnp.where(hit, kind, state.removal_kind),
-        principles=principle_vectors(sur, pos, params.speed * new_dir, alive, params.perception_radius),
+        principles=principle_vectors(sur, pos, vel, alive, params.perception_radius, sums),
         neighbours=nl,
     )
     return new, kind
