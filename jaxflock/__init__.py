@@ -36,7 +36,7 @@ _EXPORTS = {
     "evaluate": "evaluation",
 }
 _SUBMODULES = {"approaches", "broadphase", "cli", "dynamics", "env", "evaluation", "learning", "metrics", "neighbours",
-               "outputs", "params", "parity", "paths", "perception", "policies", "principles", "runtime", "scene", "viz"}
+               "outputs", "pair_kernel", "params", "parity", "paths", "perception", "policies", "principles", "runtime", "scene", "viz"}
 
 
 def __getattr__(name: str):
