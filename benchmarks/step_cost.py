@@ -54,13 +54,10 @@ def load_baseline(rev: str):
     """Commit ``rev``'s package, imported as ``jaxflock_baseline`` (its
     imports are relative, so the copy runs its own code)."""
     import importlib
-    import tempfile
 
-    root = os.path.dirname(HERE)
-    sha = subprocess.run(["git", "-C", root, "rev-parse", rev], capture_output=True, text=True, check=True).stdout.strip()
-    base = tempfile.mkdtemp(prefix="jaxflock-baseline-")
-    archive = subprocess.run(["git", "-C", root, "archive", sha, "jaxflock"], capture_output=True, check=True).stdout
-    subprocess.run(["tar", "-x", "-C", base], input=archive, check=True)
+    from checkout import checkout
+
+    base, sha = checkout(rev, "jaxflock")
     os.rename(os.path.join(base, "jaxflock"), os.path.join(base, "jaxflock_baseline"))
     sys.path.insert(0, base)
     module = importlib.import_module("jaxflock_baseline")

@@ -82,13 +82,11 @@ def against(rev: str, approach: str = "vector2", envs: int = 64, rounds: int = 3
     process with its own package on PYTHONPATH), alternating which goes
     first; medians and their ratio."""
     import subprocess
-    import tempfile
 
-    root = os.path.dirname(HERE)
-    base = tempfile.mkdtemp(prefix="jaxflock-baseline-")
-    archive = subprocess.run(["git", "-C", root, "archive", rev], capture_output=True, check=True).stdout
-    subprocess.run(["tar", "-x", "-C", base], input=archive, check=True)
-    sha = subprocess.run(["git", "-C", root, "rev-parse", rev], capture_output=True, text=True, check=True).stdout.strip()
+    from checkout import ROOT as root
+    from checkout import checkout
+
+    base, sha = checkout(rev)
     trees = {"baseline": base, "current": root}
     rates = {"baseline": [], "current": []}
     for r in range(rounds):

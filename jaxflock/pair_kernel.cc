@@ -6,12 +6,12 @@
 //   drone[b, i]  = i > 0 and some j != i with moving[i], moving[j] and d2 < collide_r2
 //   alive' [b, i] = alive[i] and not (moving[i] and (drone[i] or other_hit[i]))
 //   count, sum_diff, sum_vel over j != i with alive'[i], alive'[j], d2 < perceive_r2,
-//   each summed over j in increasing order from 0, like XLA's reduction.
+//   each summed over j in increasing order from 0 (a plain loop's order; XLA's
+//   fused reductions take another, an ulp away).
 // The loops run over i for each partner j (independent lanes, vectorised),
 // and swarms are split over XLA's intra-op thread pool.
 
 #include <algorithm>
-#include <atomic>
 #include <condition_variable>
 #include <cstdint>
 #include <mutex>

@@ -3,15 +3,17 @@
 XLA's CPU code for the masked sums over the 30 partners is a scalar loop per
 output element at the add latency (``benchmarks/NOTES.md``); this kernel runs
 the same loop over drones i for each partner j, 16 lanes at a time, and splits
-the swarms over XLA's thread pool. It computes exactly what
-:func:`pair_terms_reference` computes, in the same order, so a step with it is
-bit for bit the step without it (tested).
+the swarms over XLA's thread pool. It computes what :func:`pair_terms_reference`
+computes: the contact flags and counts exactly, the sums in partner order, bit
+for bit a plain float32 loop, while XLA's fused sums take another order and
+differ from it by an ulp (tested). Trajectories with and without it therefore
+part after enough steps of a chaotic flock, so it is opt-in.
 
-It is built from ``pair_kernel.cc`` with the machine's C++ compiler on first
-use (into ``~/.cache/jaxflock``, keyed by source, jaxlib and CPU) and is used
-only where it applies: float32, all-pairs swarms, a CPU device. Anywhere else,
-without a compiler, or with ``JAXFLOCK_PAIR_KERNEL=0`` in the environment, the
-step uses the reference JAX code.
+It is asked for with ``JAXFLOCK_PAIR_KERNEL=1`` (read when a step is traced),
+built from ``pair_kernel.cc`` with the machine's C++ compiler on first use
+(into ``~/.cache/jaxflock``, keyed by source, build flags, jaxlib and CPU) and
+used only where it applies: float32, all-pairs swarms, a CPU device. Anywhere
+else, and without a compiler, the step uses the reference JAX code.
 """
 
 from __future__ import annotations
@@ -30,6 +32,8 @@ from . import neighbours
 
 TARGET = "jaxflock_pair_terms"
 SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "pair_kernel.cc")
+# no contraction into fused multiply-adds: the sums stay those of a plain loop
+FLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fopenmp-simd", "-std=c++17", "-shared", "-fPIC")
 
 
 def pair_terms_reference(diff, d2, vel, alive, moving, other_hit, collide_r2, perceive_r2):
@@ -60,8 +64,8 @@ def _library_path() -> str:
 
     with open(SOURCE, "rb") as fh:
         source = fh.read()
-    key = hashlib.sha256(source + jaxlib.__version__.encode() + platform.machine().encode()
-                         + _cpu_flags().encode()).hexdigest()[:16]
+    key = hashlib.sha256(source + " ".join(FLAGS).encode() + jaxlib.__version__.encode()
+                         + platform.machine().encode() + _cpu_flags().encode()).hexdigest()[:16]
     cache = os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "jaxflock")
     return os.path.join(cache, f"pair_kernel_{key}.so")
 
@@ -80,8 +84,7 @@ def _cpu_flags() -> str:
 def _build(path: str) -> None:
     os.makedirs(os.path.dirname(path), exist_ok=True)
     tmp = f"{path}.{os.getpid()}.tmp"
-    cmd = [os.environ.get("CXX", "c++"), "-O3", "-march=native", "-ffp-contract=off", "-fopenmp-simd",
-           "-std=c++17", "-shared", "-fPIC", f"-I{jax.ffi.include_dir()}", SOURCE, "-o", tmp]
+    cmd = [os.environ.get("CXX", "c++"), *FLAGS, f"-I{jax.ffi.include_dir()}", SOURCE, "-o", tmp]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     if proc.returncode:
         raise RuntimeError(proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else "compiler failed")
@@ -122,9 +125,14 @@ def requested() -> bool:
     return os.environ.get("JAXFLOCK_PAIR_KERNEL", "0") == "1"
 
 
+def applies(pos: jax.Array) -> bool:
+    """Whether the kernel can stand in for the reference here: float32 and built."""
+    return pos.dtype == jnp.float32 and available()
+
+
 def enabled(pos: jax.Array) -> bool:
-    """Whether the step uses the kernel for these positions: asked for, float32, built."""
-    return requested() and pos.dtype == jnp.float32 and available()
+    """Whether the step uses the kernel for these positions: asked for, and it applies."""
+    return requested() and applies(pos)
 
 
 def pair_terms(pos, diff, d2, vel, alive, moving, other_hit, collide_r2, perceive_r2):
@@ -133,7 +141,7 @@ def pair_terms(pos, diff, d2, vel, alive, moving, other_hit, collide_r2, perceiv
     def reference(*_):
         return pair_terms_reference(diff, d2, vel, alive, moving, other_hit, collide_r2, perceive_r2)
 
-    if not (pos.dtype == jnp.float32 and available()):
+    if not applies(pos):
         return reference()
     return jax.lax.platform_dependent(pos, cpu=lambda p: _kernel(p, vel, alive, moving, other_hit, collide_r2,
                                                                   perceive_r2),

@@ -56,13 +56,16 @@ class DistributedConfig:
         return f"process {self.process_id} of {self.num_processes} at coordinator {self.coordinator}"
 
     @property
+    def explicit(self) -> bool:
+        """Any of coordinator, num_processes, process_id given."""
+        return any(v is not None for v in (self.coordinator, self.num_processes, self.process_id))
+
+    @property
     def requested(self) -> bool:
-        return self.auto or any(v is not None for v in (self.coordinator, self.num_processes, self.process_id))
+        return self.auto or self.explicit
 
     def check(self) -> "DistributedConfig":
-        if not self.requested:
-            return self
-        if self.auto and not any(v is not None for v in (self.coordinator, self.num_processes, self.process_id)):
+        if not self.explicit:  # nothing asked, or auto-detection left to jax
             return self
         missing = [name for name, v in (("coordinator", self.coordinator), ("num_processes", self.num_processes),
                                         ("process_id", self.process_id)) if v is None]
