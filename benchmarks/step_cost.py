@@ -77,23 +77,23 @@ def policy_flops(policy) -> int:
 
 
 def kernel_runners(scene, envs: int, names) -> list:
-    """The same rollouts with the CPU pair kernel (``JAXFLOCK_PAIR_KERNEL=1``), where it builds."""
-    from jaxflock import pair_kernel
+    """The same rollouts with the CPU step kernel (``JAXFLOCK_STEP_KERNEL=1``), where it builds."""
+    from jaxflock import step_kernel
 
-    if not pair_kernel.available():
+    if not step_kernel.available():
         return []
-    before = os.environ.get("JAXFLOCK_PAIR_KERNEL")
-    os.environ["JAXFLOCK_PAIR_KERNEL"] = "1"  # read while the step is traced, in make_runner
+    before = os.environ.get("JAXFLOCK_STEP_KERNEL")
+    os.environ["JAXFLOCK_STEP_KERNEL"] = "1"  # read while the step is traced, in make_runner
     try:
         runners = [make_runner(scene, envs) if a == "boids" else
                    make_runner(scene, envs, network_policy(a), approach=a) for a in names]
     finally:
         if before is None:
-            os.environ.pop("JAXFLOCK_PAIR_KERNEL")
+            os.environ.pop("JAXFLOCK_STEP_KERNEL")
         else:
-            os.environ["JAXFLOCK_PAIR_KERNEL"] = before
+            os.environ["JAXFLOCK_STEP_KERNEL"] = before
     for _, info in runners:
-        info["code"] = "this tree + pair kernel"
+        info["code"] = "this tree + step kernel"
     return runners
 
 
@@ -397,7 +397,7 @@ def main(argv=None) -> int:
         rates = ceiling_rates(batch)
         add_fractions(batch, rates)
         mine = {r["approach"]: r for r in batch if r.get("code") == "this tree"}
-        kernel = {r["approach"]: r for r in batch if r.get("code") == "this tree + pair kernel"}
+        kernel = {r["approach"]: r for r in batch if r.get("code") == "this tree + step kernel"}
         for name, r in kernel.items():
             r["ratio_to_xla_step"] = r["ns_per_drone_update"] / mine[name]["ns_per_drone_update"]
         for r in batch:
@@ -465,7 +465,7 @@ def main(argv=None) -> int:
         auto(big)["ns_per_drone_update"] / auto(30)["ns_per_drone_update"])
     result["ratios"] = ratios
     targets = {}
-    for code, label in (("this tree", ""), ("this tree + pair kernel", " (pair kernel)")):
+    for code, label in (("this tree", ""), ("this tree + step kernel", " (step kernel)")):
         at = [r for r in approach_rows if r.get("code") == code and r["envs"] >= 256]
         row = lambda name: next((r for r in at if r["approach"] == name), None)  # noqa: E731
         if row("boids"):

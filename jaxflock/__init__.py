@@ -36,7 +36,8 @@ _EXPORTS = {
     "evaluate": "evaluation",
 }
 _SUBMODULES = {"approaches", "broadphase", "cli", "dynamics", "env", "evaluation", "learning", "metrics", "neighbours",
-               "outputs", "pair_kernel", "params", "parity", "paths", "perception", "policies", "principles", "runtime", "scene", "viz"}
+               "outputs", "params", "parity", "paths", "perception", "policies", "principles", "runtime", "scene",
+               "step_kernel", "viz"}
 
 
 def __getattr__(name: str):

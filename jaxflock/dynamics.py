@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from . import neighbours, pair_kernel
+from . import neighbours, step_kernel
 from .broadphase import ObstacleGrid
 from .neighbours import ListSpec, NeighbourList
 from .perception import Surroundings, pair_mask, sense
@@ -177,28 +177,43 @@ def reset(params: EnvParams, start_step=0, offsets: jax.Array | None = None) -> 
     return make_state(params, pos, direction, jnp.ones(n, bool), yaw, pitch, k)
 
 
-def static_hits(params: EnvParams, sur: Surroundings, pos: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """[N] obstacle and floor contacts at the new positions."""
-    rd = params.drone_radius
-    reach = sur.obst_radius + rd
-    return jnp.any(sur.obst_valid & (sur.obst_d2 < reach * reach), axis=1), pos[:, 2] < rd
-
-
-def collisions(params: EnvParams, sur: Surroundings, pos: jax.Array, alive: jax.Array,
-               drone: jax.Array | None = None) -> jax.Array:
+def collisions(params: EnvParams, sur: Surroundings, pos: jax.Array, alive: jax.Array) -> jax.Array:
     """Removal kind [N] int8 of each drone alive before the step, at new positions.
 
     The leader (row 0) is removed only by the floor or an obstacle: a member
     touching it is removed with kind DRONE, the leader stays (SPEC 3.6, 3.8).
-    ``drone`` [N]: the drone-drone contacts when already found (by the CPU pair kernel).
     """
-    obstacle, floor = static_hits(params, sur, pos)
-    if drone is None:
-        drone = jnp.any(neighbours.within(sur.d2, pair_mask(sur, alive), 2 * params.drone_radius), axis=1)
-        # SPEC 3.8: a member touching the leader is removed, the leader is not
-        drone = drone & (jnp.arange(pos.shape[0]) > 0)  # never the leader
+    rd = params.drone_radius
+    floor = pos[:, 2] < rd
+    reach = sur.obst_radius + rd
+    obstacle = jnp.any(sur.obst_valid & (sur.obst_d2 < reach * reach), axis=1)
+    drone = jnp.any(neighbours.within(sur.d2, pair_mask(sur, alive), 2 * rd), axis=1)
+    # SPEC 3.8: a member touching the leader is removed, the leader is not
+    drone = drone & (jnp.arange(pos.shape[0]) > 0)  # never the leader
     kind = jnp.where(drone, DRONE, jnp.where(obstacle, OBSTACLE, jnp.where(floor, FLOOR, NONE)))
     return jnp.where(alive, kind, NONE).astype(jnp.int8)
+
+
+def member_terms(params: EnvParams, pos: jax.Array, vel: jax.Array, alive: jax.Array, moving: jax.Array,
+                 nl: NeighbourList | None = None) -> tuple[jax.Array, jax.Array]:
+    """Steps (3) and (4) at the new positions: removal kinds [N] int8 of the
+    moving drones, and the principle vectors [N, 5, 3] of the survivors.
+
+    On CPU devices, for float32 all-pairs swarms and when asked for
+    (``JAXFLOCK_STEP_KERNEL=1``), :mod:`jaxflock.step_kernel` computes both in one call.
+    """
+    if nl is None and step_kernel.enabled(pos):
+        return step_kernel.member_terms(pos, vel, alive, moving, params.grid, params.centres, params.radii,
+                                        params.drone_radius, params.perception_radius,
+                                        reference=lambda: member_terms_reference(params, pos, vel, alive, moving))
+    return member_terms_reference(params, pos, vel, alive, moving, nl)
+
+
+def member_terms_reference(params: EnvParams, pos, vel, alive, moving, nl=None):
+    """:func:`member_terms` in JAX (the definition; any device, dtype and neighbour mode)."""
+    sur = sense(pos, params.grid, params.centres, params.radii, nl)
+    kind = collisions(params, sur, pos, moving)
+    return kind, principle_vectors(sur, pos, vel, alive & ~(kind != NONE), params.perception_radius)
 
 
 def step(params: EnvParams, state: SwarmState, member_dirs: jax.Array) -> tuple[SwarmState, jax.Array]:
@@ -231,18 +246,7 @@ def step(params: EnvParams, state: SwarmState, member_dirs: jax.Array) -> tuple[
     nl = state.neighbours
     if params.list_spec is not None:
         nl = neighbours.refresh_list(nl, pos, moving, params.list_spec, t)
-    sur = sense(pos, params.grid, params.centres, params.radii, nl)
-    vel = params.speed * new_dir
-    if nl is None and pair_kernel.enabled(pos):
-        # the CPU kernel finds the drone contacts and the neighbour sums in one pass over the pairs
-        obstacle, floor = static_hits(params, sur, pos)
-        two_rd = 2 * params.drone_radius
-        drone, *sums = pair_kernel.pair_terms(pos, sur.diff, sur.d2, vel, state.alive, moving, obstacle | floor,
-                                              two_rd * two_rd, params.perception_radius * params.perception_radius)
-        kind = collisions(params, sur, pos, moving, drone)
-    else:
-        sums = None
-        kind = collisions(params, sur, pos, moving)
+    kind, principles = member_terms(params, pos, params.speed * new_dir, state.alive, moving, nl)
     hit = kind != NONE
     alive = state.alive & ~hit
     new = SwarmState(
@@ -255,7 +259,7 @@ def step(params: EnvParams, state: SwarmState, member_dirs: jax.Array) -> tuple[
         done=state.done | hit[0] | (t >= params.path_len),
         removed_at=jnp.where(hit, state.t, state.removed_at),
         removal_kind=jnp.where(hit, kind, state.removal_kind),
-        principles=principle_vectors(sur, pos, vel, alive, params.perception_radius, sums),
+        principles=principles,
         neighbours=nl,
     )
     return new, kind

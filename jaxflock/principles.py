@@ -44,8 +44,7 @@ def avoidance(sur: Surroundings, radius) -> jax.Array:
     return unit_or(a, jnp.zeros_like(a))
 
 
-def principle_vectors(sur: Surroundings, pos: jax.Array, vel: jax.Array, alive: jax.Array, radius,
-                      sums=None) -> jax.Array:
+def principle_vectors(sur: Surroundings, pos: jax.Array, vel: jax.Array, alive: jax.Array, radius) -> jax.Array:
     """The five vectors ``[ali, coh, sep, lead, avo]`` of every drone, [N, 5, 3].
 
     Args:
@@ -54,10 +53,8 @@ def principle_vectors(sur: Surroundings, pos: jax.Array, vel: jax.Array, alive: 
       vel: [N, 3] velocities.
       alive: [N] bool.
       radius: perception radius R.
-      sums: (count, sum_diff, sum_vel) of :func:`neighbour_sums` when already
-        computed (by the CPU pair kernel); None computes them here.
     """
-    count, sum_diff, sum_vel = neighbour_sums(sur, vel, alive, radius) if sums is None else sums
+    count, sum_diff, sum_vel = neighbour_sums(sur, vel, alive, radius)
     has = (count > 0)[:, None]
     inv = jnp.where(has, 1.0 / jnp.where(has, count[:, None], 1.0), 0.0)
     ali = jnp.where(has, sum_vel * inv - vel, 0.0)

@@ -37,10 +37,10 @@ def test_step_cost_smoke(tmp_path):
     mine = {r["approach"]: r for r in result["approaches"] if r["code"] == "this tree"}
     assert mine["vector2"]["policy_flops"] > 0 and mine["boids"]["policy_flops"] == 0
     assert mine["boids"]["ratio_to_baseline"] > 0
-    from jaxflock import pair_kernel
+    from jaxflock import step_kernel
 
-    if pair_kernel.available() or os.environ.get("CI"):  # the kernel's rows, timed in the same round-robin
-        kernel = [r for r in result["approaches"] if r["code"] == "this tree + pair kernel"]
+    if step_kernel.available() or os.environ.get("CI"):  # the kernel's rows, timed in the same round-robin
+        kernel = [r for r in result["approaches"] if r["code"] == "this tree + step kernel"]
         assert [r["approach"] for r in kernel] == ["boids"] and kernel[0]["ratio_to_xla_step"] > 0
     assert any(r["neighbours"].startswith("list") for r in result["drones"])
     assert result["pybullet"][0]["ns_per_drone_update"] > 0 and result["ratios"]

@@ -1,0 +1,368 @@
+// The member terms of one step (contacts, removal kinds and the five principle
+// vectors) for swarms of all-pairs neighbours, as an XLA FFI CPU kernel
+// (jaxflock/step_kernel.py builds and registers it, and states the contract).
+//
+// Per swarm, at the new positions p (float32, no fused multiply-adds, sums in
+// the order written here; a plain loop with the same order is the test oracle):
+//   obstacle candidates: the K slots of p's grid cell, cell = floor((p - origin) * inv_cell)
+//     clipped into the grid; slot value M (the padding obstacle) is empty;
+//   r = p - c_k and d2 = (rx*rx + ry*ry) + rz*rz (pairs alike, with p_j - p_i);
+//   obstacle[i] = some valid k with d2 < (r_k + r_d)^2;  floor[i] = z_i < r_d;
+//   drone[i] = i > 0 and some j != i with moving[i], moving[j] and |p_j - p_i|^2 < (2 r_d)^2;
+//   kind[i] = moving[i] ? (drone 3, else obstacle 2, else floor 1, else 0) : 0;
+//   alive'[i] = alive[i] and kind[i] == 0;
+//   count, sum of p_j - p_i, sum of v_j over j != i with alive'[i], alive'[j] and
+//     |p_j - p_i|^2 < R^2, summed over j in increasing order;
+//   avoidance a = sum over valid k with 0 < |r| < R, in slot order, of r * ((R - |r|) / (R |r|)),
+//     then a / |a| (0 where |a| < 1e-12);
+//   principles[i] = [alignment, cohesion, separation, leader, avoidance] (SPEC 3.3) for
+//     alive' members, 0 for the leader and removed drones.
+// Loops run over 16 drones at a time (one AVX-512 register per quantity) with the
+// partners or candidates as the inner loop; swarms are split over XLA's thread pool.
+// Arguments may carry leading (vmapped) dimensions of size 1 for what all swarms
+// share (the obstacle field of one scene), or of the batch's size.
+
+#include <algorithm>
+#include <cmath>
+#include <condition_variable>
+#include <cstdint>
+#include <mutex>
+#include <vector>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+constexpr int64_t kLane = 16;
+constexpr int8_t kNone = 0, kFloor = 1, kObstacle = 2, kDrone = 3;
+
+// Where batch element b of one argument starts: its leading dimensions are each
+// 1 (shared by all swarms) or the batch's size along that dimension.
+struct Strider {
+  std::vector<int64_t> shape, stride;
+  int64_t offset(int64_t b) const {
+    int64_t off = 0;
+    for (int64_t d = static_cast<int64_t>(shape.size()) - 1; d >= 0; --d) {
+      off += (b % shape[d]) * stride[d];
+      b /= shape[d];
+    }
+    return off;
+  }
+};
+
+bool make_strider(ffi::Span<const int64_t> dims, int64_t core_rank, const std::vector<int64_t>& batch,
+                  Strider* out) {
+  const int64_t rank = static_cast<int64_t>(dims.size());
+  const int64_t lead = rank - core_rank;
+  const int64_t nb = static_cast<int64_t>(batch.size());
+  if (lead < 0 || lead > nb) return false;
+  int64_t size = 1;
+  for (int64_t d = lead; d < rank; ++d) size *= dims[d];
+  out->shape = batch;
+  out->stride.assign(nb, 0);
+  for (int64_t d = nb - 1; d >= 0; --d) {
+    const int64_t a = d - (nb - lead);  // the argument's own dimension, right-aligned
+    const int64_t extent = a >= 0 ? dims[a] : 1;
+    if (extent == batch[d]) {
+      out->stride[d] = batch[d] == 1 ? 0 : size;
+    } else if (extent != 1) {
+      return false;
+    }
+    size *= extent;
+  }
+  return true;
+}
+
+struct Field {  // one swarm's obstacle field and constants
+  const int32_t* cells;
+  const float* centres;
+  const float* radii;
+  const float* origin;
+  float inv_cell, drone_radius, radius;
+  int64_t slots, padding, nx, ny, nz;
+};
+
+int32_t cell_of(float x, float y, float z, const Field& f) {
+  const auto axis = [&](float v, float o, int64_t n) {
+    float c = std::floor((v - o) * f.inv_cell);
+    c = std::min(std::max(c, 0.f), static_cast<float>(n - 1));
+    return c == c ? static_cast<int32_t>(c) : 0;  // NaN: any cell, the exact tests decide
+  };
+  const int32_t i = axis(x, f.origin[0], f.nx), j = axis(y, f.origin[1], f.ny), k = axis(z, f.origin[2], f.nz);
+  return static_cast<int32_t>((static_cast<int64_t>(i) * f.ny + j) * f.nz + k);
+}
+
+struct Scratch {
+  std::vector<float> buf, sums;
+  std::vector<int32_t> cell;
+};
+
+void swarm(int64_t n, const float* pos, const float* vel, const bool* alive, const bool* moving, const Field& f,
+           int8_t* kind, float* principles, Scratch& scratch) {
+  const int64_t l = (n + kLane - 1) / kLane * kLane;
+  scratch.buf.assign(13 * l, 0.f);
+  scratch.cell.assign(l, 0);
+  float* x = scratch.buf.data();
+  float *y = x + l, *z = y + l, *vx = z + l, *vy = vx + l, *vz = vy + l;
+  float *mv = vz + l, *al = mv + l, *idx = al + l, *obst = idx + l, *ax = obst + l, *ay = ax + l, *az = ay + l;
+  int32_t* cell = scratch.cell.data();
+  for (int64_t i = 0; i < n; ++i) {
+    x[i] = pos[3 * i];
+    y[i] = pos[3 * i + 1];
+    z[i] = pos[3 * i + 2];
+    vx[i] = vel[3 * i];
+    vy[i] = vel[3 * i + 1];
+    vz[i] = vel[3 * i + 2];
+    mv[i] = moving[i] ? 1.f : 0.f;
+  }
+#pragma omp simd
+  for (int64_t i = 0; i < l; ++i) {
+    idx[i] = static_cast<float>(i);
+    cell[i] = cell_of(x[i], y[i], z[i], f) * static_cast<int32_t>(f.slots);  // first slot of the cell
+  }
+
+  // obstacles: slot k of every drone's cell, 16 drones at a time (gathers)
+  const float rd = f.drone_radius, r = f.radius;
+  for (int64_t b = 0; b < l; b += kLane) {
+    for (int64_t k = 0; k < f.slots; ++k) {
+      const int32_t k32 = static_cast<int32_t>(k);
+      int32_t cand[kLane];
+      int any = 0;
+#pragma omp simd reduction(| : any)
+      for (int64_t q = 0; q < kLane; ++q) {
+        cand[q] = f.cells[cell[b + q] + k32];  // 32-bit indices: one gather instruction
+        any |= (cand[q] < f.padding) & (b + q < n);
+      }
+      if (!any) continue;  // most slots are empty (the padding obstacle) for the whole block
+#pragma omp simd
+      for (int64_t q = 0; q < kLane; ++q) {
+        const int64_t i = b + q;
+        const int32_t c = cand[q];
+        const float rx = x[i] - f.centres[3 * c], ry = y[i] - f.centres[3 * c + 1], rz = z[i] - f.centres[3 * c + 2];
+        const float d2 = rx * rx + ry * ry + rz * rz;
+        const bool valid = c < f.padding;
+        const float reach = f.radii[c] + rd;
+        obst[i] = (valid & (d2 < reach * reach)) ? 1.f : obst[i];
+        // every branch computed and selected, so the loop vectorises
+        const float dist = d2 > 0.f ? std::sqrt(d2 > 0.f ? d2 : 1.f) : 0.f;
+        const bool near = valid & (dist < r) & (dist > 0.f);
+        const float ratio = (r - dist) / (r * (near ? dist : 1.f));
+        const float w = near ? ratio : 0.f;
+        ax[i] += w * rx;
+        ay[i] += w * ry;
+        az[i] += w * rz;
+      }
+    }
+  }
+
+  // survivors of the static contacts, then one pass over the partners for the
+  // drone contacts and the neighbour sums; drone contacts are rare, and where
+  // one happens the sums are taken again over the true survivors
+  for (int64_t i = 0; i < n; ++i) {
+    const bool fl = z[i] < rd;
+    al[i] = alive[i] && !(moving[i] && (obst[i] > 0.f || fl)) ? 1.f : 0.f;
+  }
+  const float c2 = (2 * rd) * (2 * rd), r2 = r * r;
+  std::vector<float>& sums = scratch.sums;
+  sums.assign(7 * l + l, 0.f);
+  float* hitv = sums.data() + 7 * l;
+  bool any_hit = false;
+  for (int pass = 0; pass < 2; ++pass) {
+    for (int64_t b = 0; b < l; b += kLane) {
+      float cn[kLane] = {}, s0[kLane] = {}, s1[kLane] = {}, s2[kLane] = {}, t0[kLane] = {}, t1[kLane] = {},
+            t2[kLane] = {}, hit[kLane] = {};
+      for (int64_t j = 0; j < n; ++j) {
+        const float xj = x[j], yj = y[j], zj = z[j], aj = al[j], mj = mv[j], fj = static_cast<float>(j);
+        const float wx = vx[j], wy = vy[j], wz = vz[j];
+#pragma omp simd
+        for (int64_t q = 0; q < kLane; ++q) {
+          const int64_t i = b + q;
+          const float dx = xj - x[i], dy = yj - y[i], dz = zj - z[i];
+          const float d2 = dx * dx + dy * dy + dz * dz;
+          const bool other = idx[i] != fj;
+          hit[q] = (other & (mv[i] * mj > 0.f) & (d2 < c2)) ? 1.f : hit[q];
+          const float m = (other & (al[i] * aj > 0.f) & (d2 < r2)) ? 1.f : 0.f;
+          cn[q] += m;
+          s0[q] += m * dx;
+          s1[q] += m * dy;
+          s2[q] += m * dz;
+          t0[q] += m * wx;
+          t1[q] += m * wy;
+          t2[q] += m * wz;
+        }
+      }
+      float* out = sums.data();
+      for (int64_t q = 0; q < kLane; ++q) {
+        const int64_t i = b + q;
+        out[i] = cn[q];
+        out[l + i] = s0[q];
+        out[2 * l + i] = s1[q];
+        out[3 * l + i] = s2[q];
+        out[4 * l + i] = t0[q];
+        out[5 * l + i] = t1[q];
+        out[6 * l + i] = t2[q];
+        if (pass == 0) hitv[i] = hit[q];
+      }
+    }
+    if (pass == 1) break;
+    // removal kinds; a drone contact changes the survivors, so the sums are taken again
+    for (int64_t i = 0; i < n; ++i) {
+      int8_t k = kNone;
+      if (moving[i]) {
+        k = i > 0 && hitv[i] > 0.f ? kDrone : obst[i] > 0.f ? kObstacle : z[i] < rd ? kFloor : kNone;
+      }
+      kind[i] = k;
+      if (k == kDrone) {
+        any_hit = true;
+        al[i] = 0.f;
+      }
+    }
+    if (!any_hit) break;
+  }
+
+  // the five vectors, 16 drones at a time, then stored drone by drone
+  const float lx = x[0], ly = y[0], lz = z[0];
+  const float* cn = sums.data();
+  const float *s0 = cn + l, *s1 = s0 + l, *s2 = s1 + l, *t0 = s2 + l, *t1 = t0 + l, *t2 = t1 + l;
+  for (int64_t b = 0; b < l; b += kLane) {
+    float o[15][kLane];
+#pragma omp simd
+    for (int64_t q = 0; q < kLane; ++q) {
+      const int64_t i = b + q;
+      // masks as floats (1 or 0): GCC vectorises these selects, not mixed bool logic
+      const float member = idx[i] > 0.f ? al[i] : 0.f;
+      const float has = cn[i] > 0.f ? 1.f : 0.f;
+      const float inv_any = 1.f / (has > 0.f ? cn[i] : 1.f);
+      const float inv = has > 0.f ? inv_any : 0.f;
+      const float sq = ax[i] * ax[i] + ay[i] * ay[i] + az[i] * az[i];
+      const float root = std::sqrt(sq > 0.f ? sq : 1.f);
+      const float norm = sq > 0.f ? root : 0.f;
+      const float ok = norm >= 1e-12f ? member : 0.f;
+      const float un = norm >= 1e-12f ? norm : 1.f;
+      const float mh = has * member;
+      o[0][q] = mh > 0.f ? t0[i] * inv - vx[i] : 0.f;
+      o[1][q] = mh > 0.f ? t1[i] * inv - vy[i] : 0.f;
+      o[2][q] = mh > 0.f ? t2[i] * inv - vz[i] : 0.f;
+      o[3][q] = member > 0.f ? s0[i] * inv : 0.f;
+      o[4][q] = member > 0.f ? s1[i] * inv : 0.f;
+      o[5][q] = member > 0.f ? s2[i] * inv : 0.f;
+      o[6][q] = member > 0.f ? -s0[i] : 0.f;
+      o[7][q] = member > 0.f ? -s1[i] : 0.f;
+      o[8][q] = member > 0.f ? -s2[i] : 0.f;
+      o[9][q] = member > 0.f ? lx - x[i] : 0.f;
+      o[10][q] = member > 0.f ? ly - y[i] : 0.f;
+      o[11][q] = member > 0.f ? lz - z[i] : 0.f;
+      const float ux = ax[i] / un, uy = ay[i] / un, uz = az[i] / un;
+      o[12][q] = ok > 0.f ? ux : 0.f;
+      o[13][q] = ok > 0.f ? uy : 0.f;
+      o[14][q] = ok > 0.f ? uz : 0.f;
+    }
+    const int64_t lanes = std::min(kLane, n - b);
+    for (int64_t q = 0; q < lanes; ++q) {
+      float* out = principles + 15 * (b + q);
+#pragma GCC unroll 15
+      for (int v = 0; v < 15; ++v) out[v] = o[v][q];
+    }
+  }
+}
+
+// Runs body(lo, hi) over [0, batch) split into shares on XLA's pool, the last share here.
+template <typename Body>
+void parallel(ffi::ThreadPool& pool, int64_t batch, Body body) {
+  const int64_t threads = std::max<int64_t>(1, std::min<int64_t>(pool.num_threads(), batch / 8));
+  if (threads <= 1) {
+    body(0, batch);
+    return;
+  }
+  std::mutex mu;
+  std::condition_variable done;
+  int64_t left = threads - 1;
+  const int64_t per = (batch + threads - 1) / threads;
+  for (int64_t t = 0; t < threads - 1; ++t) {
+    const int64_t lo = t * per, hi = std::min(batch, lo + per);
+    pool.Schedule([&, lo, hi] {
+      body(lo, hi);
+      std::lock_guard<std::mutex> lock(mu);
+      if (--left == 0) done.notify_one();
+    });
+  }
+  body(std::min(batch, (threads - 1) * per), batch);
+  std::unique_lock<std::mutex> lock(mu);
+  done.wait(lock, [&] { return left == 0; });
+}
+
+ffi::Error MemberTermsImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> pos, ffi::Buffer<ffi::F32> vel,
+                           ffi::Buffer<ffi::PRED> alive, ffi::Buffer<ffi::PRED> moving,
+                           ffi::Buffer<ffi::S32> cells, ffi::Buffer<ffi::F32> centres, ffi::Buffer<ffi::F32> radii,
+                           ffi::Buffer<ffi::F32> origin, ffi::Buffer<ffi::F32> inv_cell,
+                           ffi::Buffer<ffi::F32> drone_radius, ffi::Buffer<ffi::F32> radius, int64_t nx, int64_t ny,
+                           int64_t nz, ffi::ResultBuffer<ffi::S8> kind, ffi::ResultBuffer<ffi::F32> principles) {
+  const auto out_dims = principles->dimensions();
+  const int64_t out_rank = static_cast<int64_t>(out_dims.size());
+  if (out_rank < 3 || out_dims[out_rank - 1] != 3 || out_dims[out_rank - 2] != 5) {
+    return ffi::Error::InvalidArgument("member_terms: principles must be [..., N, 5, 3]");
+  }
+  const int64_t n = out_dims[out_rank - 3];
+  const std::vector<int64_t> batch(out_dims.begin(), out_dims.end() - 3);
+  int64_t count = 1;
+  for (int64_t d : batch) count *= d;
+  const auto cdims = cells.dimensions();
+  const auto mdims = centres.dimensions();
+  if (cdims.size() < 2 || mdims.size() < 2 || mdims.back() != 3) {
+    return ffi::Error::InvalidArgument("member_terms: cells [..., C, K] and centres [..., M + 1, 3] expected");
+  }
+  const int64_t slots = cdims[cdims.size() - 1], n_cells = cdims[cdims.size() - 2];
+  const int64_t m1 = mdims[mdims.size() - 2];
+  if (n_cells != nx * ny * nz || m1 < 1) {
+    return ffi::Error::InvalidArgument("member_terms: the grid's cells do not match its dimensions");
+  }
+  Strider s_pos, s_vel, s_alive, s_moving, s_cells, s_centres, s_radii, s_origin, s_inv, s_rd, s_r;
+  const bool ok = make_strider(pos.dimensions(), 2, batch, &s_pos) && make_strider(vel.dimensions(), 2, batch, &s_vel) &&
+                  make_strider(alive.dimensions(), 1, batch, &s_alive) &&
+                  make_strider(moving.dimensions(), 1, batch, &s_moving) && make_strider(cdims, 2, batch, &s_cells) &&
+                  make_strider(mdims, 2, batch, &s_centres) && make_strider(radii.dimensions(), 1, batch, &s_radii) &&
+                  make_strider(origin.dimensions(), 1, batch, &s_origin) &&
+                  make_strider(inv_cell.dimensions(), 0, batch, &s_inv) &&
+                  make_strider(drone_radius.dimensions(), 0, batch, &s_rd) &&
+                  make_strider(radius.dimensions(), 0, batch, &s_r);
+  if (!ok || pos.dimensions()[pos.dimensions().size() - 2] != n) {
+    return ffi::Error::InvalidArgument("member_terms: the arguments do not form one batch of swarms");
+  }
+  parallel(pool, count, [&](int64_t lo, int64_t hi) {
+    Scratch scratch;
+    for (int64_t b = lo; b < hi; ++b) {
+      Field f{cells.typed_data() + s_cells.offset(b), centres.typed_data() + s_centres.offset(b),
+              radii.typed_data() + s_radii.offset(b), origin.typed_data() + s_origin.offset(b),
+              inv_cell.typed_data()[s_inv.offset(b)], drone_radius.typed_data()[s_rd.offset(b)],
+              radius.typed_data()[s_r.offset(b)], slots, m1 - 1, nx, ny, nz};
+      swarm(n, pos.typed_data() + s_pos.offset(b), vel.typed_data() + s_vel.offset(b),
+            alive.typed_data() + s_alive.offset(b), moving.typed_data() + s_moving.offset(b), f,
+            kind->typed_data() + b * n, principles->typed_data() + b * n * 15, scratch);
+    }
+  });
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxflockMemberTerms, MemberTermsImpl,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::PRED>>()
+                                  .Arg<ffi::Buffer<ffi::PRED>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Attr<int64_t>("nx")
+                                  .Attr<int64_t>("ny")
+                                  .Attr<int64_t>("nz")
+                                  .Ret<ffi::Buffer<ffi::S8>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());

@@ -1,0 +1,138 @@
+"""Steps (3) and (4) of a step, for the members, as one hand-written CPU
+kernel (an XLA FFI custom call): obstacle and drone contacts, removal kinds,
+the neighbour sums over the survivors and the five principle vectors.
+
+XLA's CPU code for the step's masked sums is a scalar loop per output element
+at the add latency, and its obstacle part gathers and reduces through a
+dozen fusions (``benchmarks/NOTES.md``); this kernel does the whole of
+:func:`jaxflock.dynamics.member_terms_reference` in one pass per swarm, 16
+drones at a time, and splits the swarms over XLA's thread pool. The flags and
+kinds equal the JAX code exactly; the sums are taken in partner (and
+candidate) order, bit for bit a plain float32 loop (tested), while XLA
+vectorises its fused sums with reassociation and so takes another order, an
+ulp away. Trajectories with and without it therefore part after enough steps
+of a chaotic flock, so it is opt-in.
+
+It is asked for with ``JAXFLOCK_STEP_KERNEL=1`` (read when a step is traced),
+built from ``step_kernel.cc`` with the machine's C++ compiler on first use
+(into ``~/.cache/jaxflock``, keyed by source, build flags, jaxlib and CPU) and
+used only where it applies: float32, all-pairs swarms, a CPU device. Anywhere
+else, and without a compiler, the step uses the JAX code.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+import platform
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+
+TARGET = "jaxflock_member_terms"
+SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "step_kernel.cc")
+# no contraction into fused multiply-adds: the sums stay those of a plain loop;
+# 512-bit vectors: one register holds the 16 drones of a block
+# (no errno from sqrt and no trapping maths, or its loops would not vectorise;
+# the IEEE results are the same)
+FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-ffp-contract=off", "-fno-math-errno",
+         "-fno-trapping-math", "-fopenmp-simd", "-std=c++17", "-shared", "-fPIC")
+
+
+def _library_path() -> str:
+    import jaxlib
+
+    with open(SOURCE, "rb") as fh:
+        source = fh.read()
+    key = hashlib.sha256(source + " ".join(FLAGS).encode() + jaxlib.__version__.encode()
+                         + platform.machine().encode() + _cpu_flags().encode()).hexdigest()[:16]
+    cache = os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "jaxflock")
+    return os.path.join(cache, f"step_kernel_{key}.so")
+
+
+def _cpu_flags() -> str:
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("flags"):
+                    return line
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def _build(path: str) -> None:
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    tmp = f"{path}.{os.getpid()}.tmp"
+    cmd = [os.environ.get("CXX", "c++"), *FLAGS, f"-I{jax.ffi.include_dir()}", SOURCE, "-o", tmp]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    if proc.returncode:
+        raise RuntimeError(proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else "compiler failed")
+    os.replace(tmp, path)  # atomic: another process may be building the same file
+
+
+@functools.lru_cache(maxsize=None)
+def available() -> bool:
+    """Whether the kernel is built and registered (once per process)."""
+    if sys.platform != "linux":
+        return False
+    import ctypes
+
+    path = _library_path()
+    try:
+        if not os.path.exists(path):
+            _build(path)
+        library = ctypes.cdll.LoadLibrary(path)
+        jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(library.JaxflockMemberTerms), platform="cpu")
+    except (OSError, RuntimeError, subprocess.SubprocessError, AttributeError) as err:
+        sys.stderr.write(f"jaxflock: the CPU step kernel is not available ({err}); using the JAX step\n")
+        return False
+    return True
+
+
+def requested() -> bool:
+    """Whether this process asked for the kernel (``JAXFLOCK_STEP_KERNEL=1``)."""
+    return os.environ.get("JAXFLOCK_STEP_KERNEL", "0") == "1"
+
+
+def applies(pos: jax.Array) -> bool:
+    """Whether the kernel can stand in for the JAX code here: float32 and built."""
+    return pos.dtype == jnp.float32 and available()
+
+
+def enabled(pos: jax.Array) -> bool:
+    """Whether the step uses the kernel for these positions: asked for, and it applies."""
+    return requested() and applies(pos)
+
+
+def _kernel(pos, vel, alive, moving, grid, centres, radii, drone_radius, perception_radius):
+    n = pos.shape[-2]
+    out = (jax.ShapeDtypeStruct((n,), jnp.int8), jax.ShapeDtypeStruct((n, 5, 3), pos.dtype))
+    # unbatched arguments (one scene's field shared by every environment) get
+    # size-1 leading dimensions instead of a copy per environment
+    call = jax.ffi.ffi_call(TARGET, out, vmap_method="expand_dims")
+    f32 = functools.partial(jnp.asarray, dtype=pos.dtype)
+    nx, ny, nz = grid.dims
+    return call(pos, f32(vel), alive, moving, grid.cells.astype(jnp.int32), f32(centres), f32(radii),
+                f32(grid.origin), f32(grid.inv_cell), f32(drone_radius), f32(perception_radius),
+                nx=nx, ny=ny, nz=nz)
+
+
+def member_terms(pos, vel, alive, moving, grid, centres, radii, drone_radius, perception_radius, reference):
+    """Removal kinds [N] int8 and principle vectors [N, 5, 3] of one swarm, by
+    the kernel on CPU devices and by ``reference()`` (the JAX code) elsewhere.
+
+    Args:
+      pos, vel: [N, 3] new positions and velocities (float32).
+      alive, moving: [N] alive before the step, and moving in it.
+      grid, centres, radii: the field's obstacle grid, [M + 1, 3] centres and [M + 1] radii.
+      drone_radius, perception_radius: r_d and R.
+      reference: the JAX computation of the same, for other devices.
+    """
+    if not applies(pos):
+        return reference()
+    args = (vel, alive, moving, grid, centres, radii, drone_radius, perception_radius)
+    return jax.lax.platform_dependent(pos, cpu=lambda p: _kernel(p, *args), default=lambda _: reference())

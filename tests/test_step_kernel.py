@@ -1,0 +1,244 @@
+"""The CPU step kernel (an XLA FFI custom call) against independent oracles: a
+plain numpy loop in the stated order, the JAX reference, the hand-built
+situations of the dynamics tests, and whole rollouts."""
+
+import inspect
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxflock
+from jaxflock import dynamics, step_kernel
+
+# CI machines have a compiler: there a missing kernel is a failure, not a skip
+pytestmark = pytest.mark.skipif(not step_kernel.available() and not os.environ.get("CI"),
+                                reason="no C++ compiler on this machine")
+f32 = np.float32
+
+
+def numpy_oracle(params, pos, vel, alive, moving):
+    """Drone by drone, partners and candidates in increasing order, float32 throughout."""
+    grid = params.grid
+    cells, origin, inv = np.asarray(grid.cells), np.asarray(grid.origin, f32), f32(grid.inv_cell)
+    centres, radii = np.asarray(params.centres, f32), np.asarray(params.radii, f32)
+    rd, r = f32(params.drone_radius), f32(params.perception_radius)
+    pad = centres.shape[0] - 1
+    n = pos.shape[0]
+
+    def d2_of(a):
+        return f32(f32(f32(a[0] * a[0]) + f32(a[1] * a[1])) + f32(a[2] * a[2]))
+
+    obstacle = np.zeros(n, bool)
+    avo = np.zeros((n, 3), f32)
+    for i in range(n):
+        ijk = np.floor((pos[i] - origin) * inv)
+        ijk = np.clip(ijk, 0, np.asarray(grid.dims) - 1).astype(int)
+        cell = (ijk[0] * grid.dims[1] + ijk[1]) * grid.dims[2] + ijk[2]
+        for c in cells[cell]:
+            rel = (pos[i] - centres[c]).astype(f32)
+            d2 = d2_of(rel)
+            reach = f32(radii[c] + rd)
+            if c < pad and d2 < f32(reach * reach):
+                obstacle[i] = True
+            dist = f32(np.sqrt(d2)) if d2 > 0 else f32(0)
+            if c < pad and 0 < dist < r:
+                w = f32(f32(r - dist) / f32(r * dist))
+                avo[i] = (avo[i] + (w * rel).astype(f32)).astype(f32)
+    d2 = np.array([[d2_of((pos[j] - pos[i]).astype(f32)) for j in range(n)] for i in range(n)])
+    two = f32(f32(2) * rd)
+    drone = np.array([i > 0 and moving[i] and any(j != i and moving[j] and d2[i, j] < f32(two * two)
+                                                  for j in range(n)) for i in range(n)])
+    floor = pos[:, 2] < rd
+    kind = np.where(drone, dynamics.DRONE, np.where(obstacle, dynamics.OBSTACLE,
+                                                    np.where(floor, dynamics.FLOOR, dynamics.NONE)))
+    kind = np.where(moving, kind, dynamics.NONE).astype(np.int8)
+    surv = alive & (kind == dynamics.NONE)
+    out = np.zeros((n, 5, 3), f32)
+    for i in range(1, n):
+        if not surv[i]:
+            continue
+        count, sd, sv = f32(0), np.zeros(3, f32), np.zeros(3, f32)
+        for j in range(n):
+            if j != i and surv[j] and d2[i, j] < f32(r * r):
+                count = f32(count + 1)
+                sd = (sd + (pos[j] - pos[i]).astype(f32)).astype(f32)
+                sv = (sv + vel[j]).astype(f32)
+        inv_c = f32(f32(1) / count) if count > 0 else f32(0)
+        out[i, 0] = (sv * inv_c - vel[i]).astype(f32) if count > 0 else 0
+        out[i, 1] = sd * inv_c
+        out[i, 2] = -sd
+        out[i, 3] = pos[0] - pos[i]
+        norm = f32(np.sqrt(d2_of(avo[i]))) if d2_of(avo[i]) > 0 else f32(0)
+        out[i, 4] = avo[i] / norm if norm >= f32(1e-12) else 0
+    return kind, out
+
+
+def scene_params(obstacles=750, envs=1):
+    return jaxflock.FlockEnv(jaxflock.Scene.reference(obstacles), "test", num_envs=envs).params
+
+
+def random_swarms(params, seed, e, n, spread=3.0):
+    """Swarms around obstacle centres, so contacts, avoidance, the floor and drone
+    contacts all occur; a member touching the leader in every swarm."""
+    rng = np.random.default_rng(seed)
+    centres = np.asarray(params.centres)[:-1]
+    radii = np.asarray(params.radii)[:-1]
+    k = rng.integers(0, len(centres), size=e)
+    pos = centres[k][:, None, :] + rng.normal(size=(e, n, 3)) * spread
+    touch = rng.random((e, n)) < 0.15  # some drones just inside an obstacle's skin
+    direction = rng.normal(size=(e, n, 3))
+    direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
+    pos = np.where(touch[..., None], centres[k][:, None, :] + direction * (radii[k][:, None, None] + 0.05), pos)
+    pos[:, -1, 2] = 0.05  # one on the floor
+    pos = pos.astype(f32)
+    if n > 1:
+        pos[:, 1] = pos[:, 0] + np.asarray([float(params.drone_radius), 0, 0], f32)
+    vel = (rng.normal(size=(e, n, 3)) * 0.1).astype(f32)
+    alive = rng.random((e, n)) < 0.9
+    alive[:, :2] = True
+    moving = alive & (rng.random((e, n)) < 0.95)
+    moving[:, :2] = True
+    return pos, vel, alive, moving
+
+
+def one_swarm(p, pos, vel, alive, moving):
+    return step_kernel.member_terms(pos, vel, alive, moving, p.grid, p.centres, p.radii, p.drone_radius,
+                                    p.perception_radius,
+                                    reference=lambda: dynamics.member_terms_reference(p, pos, vel, alive, moving))
+
+
+def kernel_fn(params_axis=None):
+    return jax.jit(jax.vmap(one_swarm, in_axes=(params_axis, 0, 0, 0, 0)))
+
+
+def reference_fn(params_axis=None):
+    return jax.jit(jax.vmap(dynamics.member_terms_reference, in_axes=(params_axis, 0, 0, 0, 0)))
+
+
+@pytest.mark.parametrize("n", [2, 17, 30, 33])
+def test_kernel_equals_a_plain_loop_bit_for_bit(n):
+    params = scene_params()
+    pos, vel, alive, moving = random_swarms(params, n, 4, n)
+    kind, principles = (np.asarray(x) for x in kernel_fn()(params, pos, vel, alive, moving))
+    seen = set()
+    for e in range(4):
+        want_kind, want = numpy_oracle(params, pos[e], vel[e], alive[e], moving[e])
+        np.testing.assert_array_equal(kind[e], want_kind)
+        np.testing.assert_array_equal(principles[e], want)
+        seen |= set(want_kind.tolist())
+    if n > 2:  # every kind of removal was exercised, and avoidance
+        assert seen == {dynamics.NONE, dynamics.FLOOR, dynamics.OBSTACLE, dynamics.DRONE}
+        assert np.abs(principles[:, :, 4]).sum() > 0
+    assert (kind[:, 0] != dynamics.DRONE).all() and (kind[:, 1] == dynamics.DRONE).all()  # SPEC 3.8
+
+
+def test_kernel_agrees_with_the_jax_reference():
+    """Kinds exactly; the vectors to float rounding (XLA's fused sums take another order)."""
+    params = scene_params()
+    pos, vel, alive, moving = random_swarms(params, 9, 32, 30)
+    got = [np.asarray(x) for x in kernel_fn()(params, pos, vel, alive, moving)]
+    want = [np.asarray(x) for x in reference_fn()(params, pos, vel, alive, moving)]
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_allclose(got[1], want[1], rtol=1e-5, atol=1e-5)
+
+
+def test_batched_kernel_equals_one_swarm_at_a_time_shared_or_own_fields():
+    params = scene_params()
+    pos, vel, alive, moving = random_swarms(params, 5, 6, 30)
+    shared = kernel_fn()(params, pos, vel, alive, moving)
+    # one parameter set per environment (random fields are stacked this way)
+    stacked = jax.tree.map(lambda a: jnp.stack([a] * 6), params)
+    own = kernel_fn(0)(stacked, pos, vel, alive, moving)
+    # and a vmap of a vmap (environments x seeds)
+    nested = jax.jit(jax.vmap(jax.vmap(one_swarm, in_axes=(None, 0, 0, 0, 0)), in_axes=(None, 0, 0, 0, 0)))(
+        params, *(x.reshape((2, 3) + x.shape[1:]) for x in (pos, vel, alive, moving)))
+    single = jax.jit(one_swarm)
+    for e in (0, 3, 5):
+        alone = single(params, pos[e], vel[e], alive[e], moving[e])
+        for batch in (shared, own):
+            for b, s in zip(batch, alone):
+                np.testing.assert_array_equal(np.asarray(b[e]), np.asarray(s))
+        for b, s in zip(nested, alone):
+            np.testing.assert_array_equal(np.asarray(b[e // 3, e % 3]), np.asarray(s))
+
+
+def test_the_hand_built_step_situations_hold_with_the_kernel(monkeypatch):
+    """Every hand-computed case of tests/test_dynamics.py, stepped by the kernel."""
+    import test_dynamics
+
+    monkeypatch.setenv("JAXFLOCK_STEP_KERNEL", "1")
+    monkeypatch.setattr(test_dynamics, "step", jax.jit(dynamics.step))
+    cases = [f for name, f in vars(test_dynamics).items()
+             if name.startswith("test_") and callable(f) and not inspect.signature(f).parameters]
+    assert len(cases) >= 8
+    for case in cases:
+        case()
+    params, state = test_dynamics.setup([[0, 0, 10], [0, 20, 10]], [test_dynamics.X] * 2)
+    assert step_kernel.TARGET in test_dynamics.step.lower(params, state, state.dir).as_text()
+
+
+def rollout(monkeypatch, kernel_on, scene, steps=100, envs=None):
+    monkeypatch.setenv("JAXFLOCK_STEP_KERNEL", "1" if kernel_on else "0")
+    env = jaxflock.FlockEnv(scene, "test", num_envs=envs)
+    return env.rollout(jaxflock.BoidsPolicy.option(4), steps=steps, state=env.reset(start_step=3000))
+
+
+def random_fields():
+    """Four random 1500-obstacle fields, the path not cleared: in 100 steps members
+    hit obstacles and each other, and one leader hits an obstacle."""
+    return [jaxflock.Scene.random(jax.random.PRNGKey(k), 1500) for k in range(4)]
+
+
+def test_a_rollout_with_the_kernel_flies_like_one_without(monkeypatch):
+    """The same removals at the same steps and positions a rounding apart, for 100
+    steps through four random fields (measured: 7.5e-5 apart at the end). A chaotic
+    flock magnifies rounding later on (one removal differed at step 147), so longer
+    horizons are compared statistically, not here."""
+    scenes = random_fields()
+    with_kernel = rollout(monkeypatch, True, scenes)
+    without = rollout(monkeypatch, False, scenes)
+    for name in ("alive", "removed", "done"):
+        np.testing.assert_array_equal(with_kernel.metrics[name], without.metrics[name])
+    removed = np.asarray(with_kernel.metrics["removed"]).sum(axis=(0, 1))
+    assert removed[dynamics.OBSTACLE] > 0 and removed[dynamics.DRONE] > 0 and with_kernel.metrics["done"][-1].any()
+    np.testing.assert_allclose(np.asarray(with_kernel.final_state.pos), np.asarray(without.final_state.pos), atol=1e-3)
+    np.testing.assert_allclose(with_kernel.metrics["leader_distance"], without.metrics["leader_distance"], atol=1e-4)
+
+
+def test_the_kernel_is_in_the_compiled_step_only_when_asked(monkeypatch):
+    env = jaxflock.FlockEnv(jaxflock.Scene.reference(0), "test", num_envs=2)
+    state, key, policy = env.reset(), jax.random.PRNGKey(0), jaxflock.BoidsPolicy.option(4)
+    texts = {}
+    for flag in ("0", "1"):
+        monkeypatch.setenv("JAXFLOCK_STEP_KERNEL", flag)
+        texts[flag] = env._chunk_fn(2).lower(env.params, state, policy, key, 2).as_text()
+    assert step_kernel.TARGET not in texts["0"] and step_kernel.TARGET in texts["1"]
+
+
+def test_float64_positions_do_not_use_the_kernel(monkeypatch):
+    monkeypatch.setenv("JAXFLOCK_STEP_KERNEL", "1")
+    assert step_kernel.enabled(np.zeros((3, 3), np.float32))
+    assert not step_kernel.enabled(np.zeros((3, 3), np.float64))
+
+
+def test_a_missing_compiler_falls_back_to_the_jax_step(tmp_path, monkeypatch):
+    script = (
+        "import jaxflock\n"
+        "from jaxflock import step_kernel\n"
+        "assert not step_kernel.available()\n"
+        "env = jaxflock.FlockEnv(jaxflock.Scene.reference(750), 'test', num_envs=2)\n"
+        "run = env.rollout(jaxflock.BoidsPolicy.option(4), steps=50, state=env.reset(start_step=3000))\n"
+        "print(run.metrics['alive'][-1].tolist())\n")
+    env = dict(os.environ, JAXFLOCK_STEP_KERNEL="1", CXX=str(tmp_path / "no-such-compiler"),
+               XDG_CACHE_HOME=str(tmp_path / "cache"), TF_CPP_MIN_LOG_LEVEL="3")
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    expect = rollout(monkeypatch, False, jaxflock.Scene.reference(750), steps=50, envs=2).metrics["alive"][-1].tolist()
+    assert proc.stdout.strip() == str(expect)
+    notes = [line for line in proc.stderr.splitlines() if "step kernel" in line]
+    assert len(notes) == 1 and "using the JAX step" in notes[0]
