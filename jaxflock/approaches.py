@@ -19,7 +19,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from . import neighbours
+from . import neighbours, step_kernel
 from .dynamics import EnvParams, SwarmState, heading
 from .perception import pair_mask, safe_norm, sense, unit_or
 from .principles import AVOIDANCE, COHESION, LEADER, SEPARATION
@@ -171,6 +171,15 @@ def nearest_features(params: EnvParams, state: SwarmState):
     Returns:
       drones [N, 10, 4] and obstacles [N, 5, 4].
     """
+    if state.neighbours is None and step_kernel.enabled(state.pos):
+        return step_kernel.nearest_features(state.pos, state.alive, params.grid, params.centres,
+                                            params.perception_radius, N_NEIGHBOURS, N_OBSTACLES,
+                                            reference=lambda: nearest_features_reference(params, state))
+    return nearest_features_reference(params, state)
+
+
+def nearest_features_reference(params: EnvParams, state: SwarmState):
+    """:func:`nearest_features` in JAX (any device, dtype and neighbour mode)."""
     sur = sense(state.pos, params.grid, params.centres, params.radii, state.neighbours)
     r = params.perception_radius
 

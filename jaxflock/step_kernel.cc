@@ -345,6 +345,135 @@ ffi::Error MemberTermsImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> pos, ffi:
   return ffi::Error::Success();
 }
 
+
+// ------------------------------------------------------ nearest features
+// For movement vector I's observation, per drone i of one swarm: if alive[i], the kd
+//   nearest other alive drones j with |p_j - p_i|^2 < R^2; and the ko nearest
+//   valid candidates of i's cell with 0 < |p_i - c_k|^2 < R^2, nearest first, ties
+//   to the lower index (lax.top_k's order); each slot (d, (q - p_i) / d) with
+//   d = sqrt(d2) for the partner or centre q, zeros where no entry is left.
+
+// |v|^2 as XLA's CPU code computes jnp.sum(v * v, axis=-1) of a 3-vector: the
+// products contracted into fused multiply-adds, y first (measured against it bit for bit)
+inline float xla_norm2(float x, float y, float z) { return std::fma(z, z, std::fma(x, x, y * y)); }
+
+// Offers (d2, index) to the sorted best-k list; candidates come in increasing index.
+inline void offer(float* best, int32_t* which, int64_t& count, int64_t k, float d2, int32_t index) {
+  if (count == k && !(d2 < best[k - 1])) return;
+  int64_t at = count < k ? count++ : k - 1;
+  for (; at > 0 && d2 < best[at - 1]; --at) {
+    best[at] = best[at - 1];
+    which[at] = which[at - 1];
+  }
+  best[at] = d2;
+  which[at] = index;
+}
+
+void pack(const float* best, const float* off, int64_t count, int64_t k, float* out) {
+  for (int64_t s = 0; s < k; ++s) {
+    float* slot = out + 4 * s;
+    if (s >= count) {
+      slot[0] = slot[1] = slot[2] = slot[3] = 0.f;
+      continue;
+    }
+    const float dist = std::sqrt(best[s]);
+    slot[0] = dist;
+    slot[1] = off[3 * s] / dist;
+    slot[2] = off[3 * s + 1] / dist;
+    slot[3] = off[3 * s + 2] / dist;
+  }
+}
+
+void nearest_swarm(int64_t n, const float* pos, const bool* alive, const Field& f, int64_t kd, int64_t ko,
+                   float* drones, float* obstacles, std::vector<float>& scratch, std::vector<int32_t>& which) {
+  scratch.assign(n + 3 * std::max(kd, ko) + std::max(kd, ko), 0.f);
+  which.assign(std::max(kd, ko), 0);
+  float* d2row = scratch.data();
+  float* off = d2row + n;
+  float* best = off + 3 * std::max(kd, ko);
+  const float r2 = f.radius * f.radius;
+  for (int64_t i = 0; i < n; ++i) {
+    const float xi = pos[3 * i], yi = pos[3 * i + 1], zi = pos[3 * i + 2];
+    int64_t count = 0;
+    if (alive[i]) {
+#pragma omp simd
+      for (int64_t j = 0; j < n; ++j) {
+        const float dx = pos[3 * j] - xi, dy = pos[3 * j + 1] - yi, dz = pos[3 * j + 2] - zi;
+        d2row[j] = xla_norm2(dx, dy, dz);
+      }
+      for (int64_t j = 0; j < n; ++j) {
+        if (j != i && alive[j] && d2row[j] < r2) offer(best, which.data(), count, kd, d2row[j], static_cast<int32_t>(j));
+      }
+    }
+    for (int64_t s = 0; s < count; ++s) {
+      const int64_t j = which[s];
+      off[3 * s] = pos[3 * j] - xi;
+      off[3 * s + 1] = pos[3 * j + 1] - yi;
+      off[3 * s + 2] = pos[3 * j + 2] - zi;
+    }
+    pack(best, off, count, kd, drones + 4 * kd * i);
+
+    count = 0;  // obstacles: whether or not drone i is alive, as the JAX code
+    const int32_t* slot = f.cells + static_cast<int64_t>(cell_of(xi, yi, zi, f)) * f.slots;
+    for (int64_t k = 0; k < f.slots; ++k) {
+      const int32_t c = slot[k];
+      const float rx = xi - f.centres[3 * c], ry = yi - f.centres[3 * c + 1], rz = zi - f.centres[3 * c + 2];
+      const float d2 = xla_norm2(rx, ry, rz);
+      if (c < f.padding && d2 < r2 && d2 > 0.f) offer(best, which.data(), count, ko, d2, static_cast<int32_t>(k));
+    }
+    for (int64_t s = 0; s < count; ++s) {
+      const int32_t c = slot[which[s]];
+      off[3 * s] = -(xi - f.centres[3 * c]);
+      off[3 * s + 1] = -(yi - f.centres[3 * c + 1]);
+      off[3 * s + 2] = -(zi - f.centres[3 * c + 2]);
+    }
+    pack(best, off, count, ko, obstacles + 4 * ko * i);
+  }
+}
+
+ffi::Error NearestFeaturesImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> pos, ffi::Buffer<ffi::PRED> alive,
+                               ffi::Buffer<ffi::S32> cells, ffi::Buffer<ffi::F32> centres,
+                               ffi::Buffer<ffi::F32> origin, ffi::Buffer<ffi::F32> inv_cell,
+                               ffi::Buffer<ffi::F32> radius, int64_t nx, int64_t ny, int64_t nz,
+                               ffi::ResultBuffer<ffi::F32> drones, ffi::ResultBuffer<ffi::F32> obstacles) {
+  const auto dd = drones->dimensions();
+  const auto od = obstacles->dimensions();
+  const int64_t rank = static_cast<int64_t>(dd.size());
+  if (rank < 3 || dd[rank - 1] != 4 || static_cast<int64_t>(od.size()) != rank || od[rank - 1] != 4) {
+    return ffi::Error::InvalidArgument("nearest_features: outputs [..., N, k, 4] expected");
+  }
+  const int64_t n = dd[rank - 3], kd = dd[rank - 2], ko = od[rank - 2];
+  const std::vector<int64_t> batch(dd.begin(), dd.end() - 3);
+  int64_t count = 1;
+  for (int64_t d : batch) count *= d;
+  const auto cdims = cells.dimensions();
+  const auto mdims = centres.dimensions();
+  if (cdims.size() < 2 || mdims.size() < 2 || mdims.back() != 3 || cdims[cdims.size() - 2] != nx * ny * nz) {
+    return ffi::Error::InvalidArgument("nearest_features: the grid's cells do not match its dimensions");
+  }
+  Strider s_pos, s_alive, s_cells, s_centres, s_origin, s_inv, s_r;
+  const bool ok = make_strider(pos.dimensions(), 2, batch, &s_pos) && make_strider(alive.dimensions(), 1, batch, &s_alive) &&
+                  make_strider(cdims, 2, batch, &s_cells) && make_strider(mdims, 2, batch, &s_centres) &&
+                  make_strider(origin.dimensions(), 1, batch, &s_origin) &&
+                  make_strider(inv_cell.dimensions(), 0, batch, &s_inv) && make_strider(radius.dimensions(), 0, batch, &s_r);
+  if (!ok || pos.dimensions()[pos.dimensions().size() - 2] != n) {
+    return ffi::Error::InvalidArgument("nearest_features: the arguments do not form one batch of swarms");
+  }
+  const int64_t slots = cdims[cdims.size() - 1], m1 = mdims[mdims.size() - 2];
+  parallel(pool, count, [&](int64_t lo, int64_t hi) {
+    std::vector<float> scratch;
+    std::vector<int32_t> which;
+    for (int64_t b = lo; b < hi; ++b) {
+      Field f{cells.typed_data() + s_cells.offset(b), centres.typed_data() + s_centres.offset(b), nullptr,
+              origin.typed_data() + s_origin.offset(b), inv_cell.typed_data()[s_inv.offset(b)], 0.f,
+              radius.typed_data()[s_r.offset(b)], slots, m1 - 1, nx, ny, nz};
+      nearest_swarm(n, pos.typed_data() + s_pos.offset(b), alive.typed_data() + s_alive.offset(b), f, kd, ko,
+                    drones->typed_data() + b * n * kd * 4, obstacles->typed_data() + b * n * ko * 4, scratch, which);
+    }
+  });
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxflockMemberTerms, MemberTermsImpl,
@@ -365,4 +494,20 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxflockMemberTerms, MemberTermsImpl,
                                   .Attr<int64_t>("ny")
                                   .Attr<int64_t>("nz")
                                   .Ret<ffi::Buffer<ffi::S8>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxflockNearestFeatures, NearestFeaturesImpl,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::PRED>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Attr<int64_t>("nx")
+                                  .Attr<int64_t>("ny")
+                                  .Attr<int64_t>("nz")
+                                  .Ret<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>());

@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 
 TARGET = "jaxflock_member_terms"
+NEAREST_TARGET = "jaxflock_nearest_features"
 SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "step_kernel.cc")
 # no contraction into fused multiply-adds: the sums stay those of a plain loop;
 # 512-bit vectors: one register holds the 16 drones of a block
@@ -87,6 +88,8 @@ def available() -> bool:
             _build(path)
         library = ctypes.cdll.LoadLibrary(path)
         jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(library.JaxflockMemberTerms), platform="cpu")
+        jax.ffi.register_ffi_target(NEAREST_TARGET, jax.ffi.pycapsule(library.JaxflockNearestFeatures),
+                                    platform="cpu")
     except (OSError, RuntimeError, subprocess.SubprocessError, AttributeError) as err:
         sys.stderr.write(f"jaxflock: the CPU step kernel is not available ({err}); using the JAX step\n")
         return False
@@ -136,3 +139,26 @@ def member_terms(pos, vel, alive, moving, grid, centres, radii, drone_radius, pe
         return reference()
     args = (vel, alive, moving, grid, centres, radii, drone_radius, perception_radius)
     return jax.lax.platform_dependent(pos, cpu=lambda p: _kernel(p, *args), default=lambda _: reference())
+
+
+def _nearest_kernel(pos, alive, grid, centres, perception_radius, k_drones, k_obstacles):
+    n = pos.shape[-2]
+    out = (jax.ShapeDtypeStruct((n, k_drones, 4), pos.dtype), jax.ShapeDtypeStruct((n, k_obstacles, 4), pos.dtype))
+    call = jax.ffi.ffi_call(NEAREST_TARGET, out, vmap_method="expand_dims")
+    f32 = functools.partial(jnp.asarray, dtype=pos.dtype)
+    nx, ny, nz = grid.dims
+    return call(pos, alive, grid.cells.astype(jnp.int32), f32(centres), f32(grid.origin), f32(grid.inv_cell),
+                f32(perception_radius), nx=nx, ny=ny, nz=nz)
+
+
+def nearest_features(pos, alive, grid, centres, perception_radius, k_drones, k_obstacles, reference):
+    """Movement vector I's (distance, unit direction) of the ``k_drones`` nearest
+    drones [N, k_drones, 4] and ``k_obstacles`` nearest obstacle centres
+    [N, k_obstacles, 4] within R, by the kernel on CPU devices and by
+    ``reference()`` (:func:`jaxflock.approaches.nearest_features`) elsewhere.
+    The same selection as ``lax.top_k`` (ties to the lower index) and the same
+    arithmetic, so equal to the JAX code bit for bit (tested)."""
+    if not applies(pos):
+        return reference()
+    args = (alive, grid, centres, perception_radius, k_drones, k_obstacles)
+    return jax.lax.platform_dependent(pos, cpu=lambda p: _nearest_kernel(p, *args), default=lambda _: reference())

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import jaxflock
-from jaxflock import dynamics, step_kernel
+from jaxflock import approaches, dynamics, step_kernel
 
 # CI machines have a compiler: there a missing kernel is a failure, not a skip
 pytestmark = pytest.mark.skipif(not step_kernel.available() and not os.environ.get("CI"),
@@ -242,3 +242,59 @@ def test_a_missing_compiler_falls_back_to_the_jax_step(tmp_path, monkeypatch):
     assert proc.stdout.strip() == str(expect)
     notes = [line for line in proc.stderr.splitlines() if "step kernel" in line]
     assert len(notes) == 1 and "using the JAX step" in notes[0]
+
+
+# ----------------------------------------------------- movement vector I's observation
+def nearest_pair(params_axis=None):
+    def kernel(p, s):
+        return step_kernel.nearest_features(s.pos, s.alive, p.grid, p.centres, p.perception_radius, 10, 5,
+                                            reference=lambda: approaches.nearest_features_reference(p, s))
+
+    return (jax.jit(jax.vmap(kernel, in_axes=(params_axis, 0))),
+            jax.jit(jax.vmap(approaches.nearest_features_reference, in_axes=(params_axis, 0))))
+
+
+@pytest.mark.parametrize("start_step", [0, 3000])
+def test_nearest_features_equal_the_jax_code_bit_for_bit(start_step):
+    """Random fields, a fifth of the drones dead; at step 0 the start lattice has exact
+    ties in distance, which both must break towards the lower index."""
+    env = jaxflock.FlockEnv(random_fields(), "test")
+    state = env.reset(start_step=start_step)
+    alive = np.asarray(state.alive) & (np.random.default_rng(3).random(state.alive.shape) < 0.8)
+    state = state.replace(alive=jnp.asarray(alive))
+    kernel, reference = nearest_pair(0)
+    got, want = kernel(env.params, state), reference(env.params, state)
+    for g, w in zip(got, want):
+        np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
+    assert (np.asarray(got[0])[..., 0] > 0).sum() > 100
+    if start_step:
+        assert (np.asarray(got[1])[..., 0] > 0).sum() > 10  # obstacles within R were seen
+
+
+def test_nearest_features_by_hand():
+    """Member 1 with partners 1, 2 and 3 units away, one dead at 0.5, one beyond R;
+    fewer drones than slots."""
+    import test_dynamics
+
+    pos = [[0, 0, 10], [20, 0, 10], [21, 0, 10], [20, 2, 10], [20, 0, 13], [20.5, 0, 10], [20, 0, 25]]
+    params, state = test_dynamics.setup(pos, [test_dynamics.X] * 7,
+                                        alive=np.array([True, True, True, True, True, False, True]))
+    drones, obstacles = jax.jit(lambda p, s: step_kernel.nearest_features(
+        s.pos, s.alive, p.grid, p.centres, p.perception_radius, 10, 5,
+        reference=lambda: approaches.nearest_features_reference(p, s)))(params, state)
+    want = np.zeros((10, 4), f32)
+    want[:3] = [[1, 1, 0, 0], [2, 0, 1, 0], [3, 0, 0, 1]]
+    np.testing.assert_allclose(np.asarray(drones)[1], want, atol=1e-6)
+    assert not np.asarray(drones)[5].any()  # a dead drone sees nothing
+    assert not np.asarray(obstacles).any()  # no obstacles in this scene
+
+
+def test_vector1_observation_uses_the_kernel_only_when_asked(monkeypatch):
+    env = jaxflock.FlockEnv(jaxflock.Scene.reference(750), "test", num_envs=2)
+    state, key = env.reset(), jax.random.PRNGKey(0)
+    policy = jaxflock.load_policy("vector1_small")
+    texts = {}
+    for flag in ("0", "1"):
+        monkeypatch.setenv("JAXFLOCK_STEP_KERNEL", flag)
+        texts[flag] = env._chunk_fn(2).lower(env.params, state, policy, key, 2).as_text()
+    assert step_kernel.NEAREST_TARGET not in texts["0"] and step_kernel.NEAREST_TARGET in texts["1"]
