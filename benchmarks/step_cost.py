@@ -382,7 +382,7 @@ def main(argv=None) -> int:
     baseline = None if baseline_rev in (None, "none") else load_baseline(baseline_rev)
     approach_rows = []
     names = ("vector2",) if args.smoke else ("weights", "central", "vector1", "vector2", "yawpitch")
-    against = ("boids",) if args.smoke else ("boids", "vector2", "vector1")
+    against = ("boids",) if args.smoke else ("boids",) + names
     for envs in approach_envs:
         runners = [make_runner(scenes[750], envs)] + [
             make_runner(scenes[750], envs, network_policy(a), approach=a) for a in names]
@@ -476,6 +476,9 @@ def main(argv=None) -> int:
             targets[f"vector2{label} with policy <= 250 ns"] = row("vector2")["ns_per_drone_update"]
         if row("vector1"):
             targets[f"vector1{label} with policy <= 600 ns"] = row("vector1")["ns_per_drone_update"]
+        for name in names:  # "2x or more for every learned approach with its policy"
+            if row(name) and "ratio_to_baseline" in row(name):
+                targets[f"{name}{label} with policy: this tree / baseline <= 0.5"] = row(name)["ratio_to_baseline"]
     targets[f"drones {big}: <= 1.85x the cost at 30"] = ratios[f"drones={big} / drones=30 (automatic neighbour search, 1 env)"]
     for envs in envs_list:
         if envs >= 256:
