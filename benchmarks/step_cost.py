@@ -65,15 +65,17 @@ def load_baseline(rev: str):
     return module
 
 
-def policy_flops(policy) -> int:
-    """Flops per drone of the policy network's forward pass (2 per multiply-add)."""
+def policy_flops(policy, drones: int, approach: str) -> int:
+    """Flops per drone-update of the policy network's forward pass (2 per
+    multiply-add): one pass per drone, or per swarm for the centralised approach."""
     import jax
 
     if not hasattr(policy, "policy_params"):
         return 0
     kernels = [x for path, x in jax.tree_util.tree_leaves_with_path(policy.policy_params)
                if "kernel" in jax.tree_util.keystr(path)]
-    return int(sum(2 * k.shape[0] * k.shape[1] for k in kernels))
+    per_pass = sum(2 * k.shape[0] * k.shape[1] for k in kernels)
+    return int(per_pass // drones if approach == "central" else per_pass)
 
 
 def kernel_runners(scene, envs: int, names) -> list:
@@ -208,7 +210,7 @@ def make_runner(scene, envs: int, policy=None, approach: str = "boids", start_st
     info = {"approach": approach, "envs": envs, "drones": n, "obstacles": scene.n_obstacles,
             "neighbours": "all pairs" if spec is None else f"list (capacity {spec.capacity})",
             "steps_per_call": steps, "compile_s": compile_s, "grid_capacity": env.params.grid.capacity,
-            "policy_flops": policy_flops(policy), "code": "this tree" if pkg is None else f"baseline {pkg.COMMIT[:8]}"}
+            "policy_flops": policy_flops(policy, n, approach), "code": "this tree" if pkg is None else f"baseline {pkg.COMMIT[:8]}"}
     return once, info
 
 
