@@ -16,7 +16,8 @@ of a chaotic flock, so it is opt-in.
 It is asked for with ``JAXFLOCK_STEP_KERNEL=1`` (read when a step is traced),
 built from ``step_kernel.cc`` with the machine's C++ compiler on first use
 (into ``~/.cache/jaxflock``, keyed by source, build flags, jaxlib and CPU) and
-used only where it applies: float32, all-pairs swarms, a CPU device. Anywhere
+used only where it applies: float32, all-pairs swarms, a process with one CPU
+device (XLA would run a custom call whole on every device of a mesh). Anywhere
 else, and without a compiler, the step uses the JAX code.
 """
 
@@ -101,9 +102,20 @@ def requested() -> bool:
     return os.environ.get("JAXFLOCK_STEP_KERNEL", "0") == "1"
 
 
+@functools.lru_cache(maxsize=None)
+def _one_device() -> bool:
+    """XLA cannot split a custom call over a mesh: with several devices it would
+    gather every environment onto each device and compute them all there."""
+    count = jax.device_count()
+    if count > 1 and requested():
+        sys.stderr.write(f"jaxflock: the CPU step kernel runs on one device, this process has {count}; "
+                         "using the JAX step\n")
+    return count == 1
+
+
 def applies(pos: jax.Array) -> bool:
-    """Whether the kernel can stand in for the JAX code here: float32 and built."""
-    return pos.dtype == jnp.float32 and available()
+    """Whether the kernel can stand in for the JAX code here: float32, one device, built."""
+    return pos.dtype == jnp.float32 and _one_device() and available()
 
 
 def enabled(pos: jax.Array) -> bool:

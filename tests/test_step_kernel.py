@@ -298,3 +298,22 @@ def test_vector1_observation_uses_the_kernel_only_when_asked(monkeypatch):
         monkeypatch.setenv("JAXFLOCK_STEP_KERNEL", flag)
         texts[flag] = env._chunk_fn(2).lower(env.params, state, policy, key, 2).as_text()
     assert step_kernel.NEAREST_TARGET not in texts["0"] and step_kernel.NEAREST_TARGET in texts["1"]
+
+
+def test_several_devices_use_the_jax_step_with_one_line():
+    """With a mesh XLA would gather every environment onto each device for the custom call."""
+    script = (
+        "import jax, jaxflock\n"
+        "from jaxflock import step_kernel\n"
+        "env = jaxflock.FlockEnv(jaxflock.Scene.reference(0), 'test', num_envs=2)\n"
+        "state = env.reset()\n"
+        "text = env._chunk_fn(2).lower(env.params, state, jaxflock.BoidsPolicy.option(4), jax.random.PRNGKey(0), 2)"
+        ".as_text()\n"
+        "print(jax.device_count(), step_kernel.TARGET in text)\n")
+    env = dict(os.environ, JAXFLOCK_STEP_KERNEL="1", XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               TF_CPP_MIN_LOG_LEVEL="3")
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.split() == ["2", "False"]
+    notes = [line for line in proc.stderr.splitlines() if "step kernel" in line]
+    assert len(notes) == 1 and "one device" in notes[0]
