@@ -476,38 +476,25 @@ ffi::Error NearestFeaturesImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> pos, 
 
 }  // namespace
 
+// Argument lists: the swarm's own arrays first, then the field (cells, centres, ...),
+// the grid's dimensions as attributes, then the results.
+using F32 = ffi::Buffer<ffi::F32>;
+using Pred = ffi::Buffer<ffi::PRED>;
+using S32 = ffi::Buffer<ffi::S32>;
+
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxflockMemberTerms, MemberTermsImpl,
                               ffi::Ffi::Bind()
                                   .Ctx<ffi::ThreadPool>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::PRED>>()
-                                  .Arg<ffi::Buffer<ffi::PRED>>()
-                                  .Arg<ffi::Buffer<ffi::S32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Attr<int64_t>("nx")
-                                  .Attr<int64_t>("ny")
-                                  .Attr<int64_t>("nz")
-                                  .Ret<ffi::Buffer<ffi::S8>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>());
+                                  .Arg<F32>().Arg<F32>().Arg<Pred>().Arg<Pred>()                // pos vel alive moving
+                                  .Arg<S32>().Arg<F32>().Arg<F32>().Arg<F32>().Arg<F32>()      // cells ... inv_cell
+                                  .Arg<F32>().Arg<F32>()                                        // r_d, R
+                                  .Attr<int64_t>("nx").Attr<int64_t>("ny").Attr<int64_t>("nz")
+                                  .Ret<ffi::Buffer<ffi::S8>>().Ret<F32>());                    // kind, principles
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxflockNearestFeatures, NearestFeaturesImpl,
                               ffi::Ffi::Bind()
                                   .Ctx<ffi::ThreadPool>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::PRED>>()
-                                  .Arg<ffi::Buffer<ffi::S32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Attr<int64_t>("nx")
-                                  .Attr<int64_t>("ny")
-                                  .Attr<int64_t>("nz")
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>());
+                                  .Arg<F32>().Arg<Pred>()                                       // pos alive
+                                  .Arg<S32>().Arg<F32>().Arg<F32>().Arg<F32>().Arg<F32>()      // cells ... R
+                                  .Attr<int64_t>("nx").Attr<int64_t>("ny").Attr<int64_t>("nz")
+                                  .Ret<F32>().Ret<F32>());                                      // drones, obstacles
