@@ -59,3 +59,17 @@ def test_profile_step_smoke(tmp_path):
     assert len(top) >= 5 and all(r["ms_per_call"] > 0 for r in top)
     # the runtime's events are XLA's fusions, with the shapes the optimised HLO gives them
     assert any("fusion" in r["name"] and r.get("shape", "").startswith(("f32[8,30", "pred[8,30")) for r in top)
+
+
+def test_step_kernel_agreement_smoke(tmp_path):
+    from jaxflock import step_kernel
+
+    if not step_kernel.available() and not os.environ.get("CI"):
+        pytest.skip("no C++ compiler on this machine")
+    result = run_script("step_kernel_agreement.py", tmp_path / "agreement.json")
+    assert [row["policy"] for row in result["policies"]] == ["boids:4", "vector2_small"]
+    for row in result["policies"]:
+        for metric in ("alive_end", "mean_leader_distance"):
+            diff = row[metric]["kernel_minus_default"]
+            assert diff["scenes"] == 2 and diff["ci95"][0] <= diff["mean"] <= diff["ci95"][1]
+            assert abs(row[metric]["kernel_mean"] - row[metric]["default_mean"] - diff["mean"]) < 1e-9
