@@ -1,6 +1,8 @@
 """Steps (3) and (4) of a step, for the members, as one hand-written CPU
 kernel (an XLA FFI custom call): obstacle and drone contacts, removal kinds,
-the neighbour sums over the survivors and the five principle vectors.
+the neighbour sums over the survivors and the five principle vectors; and a
+second one for movement vector I's nearest drones and obstacles
+(:func:`nearest_features`, equal to the JAX code bit for bit).
 
 XLA's CPU code for the step's masked sums is a scalar loop per output element
 at the add latency, and its obstacle part gathers and reduces through a
