@@ -85,7 +85,7 @@ def kernel_runners(scene, envs: int, names) -> list:
     if not step_kernel.available():
         return []
     before = os.environ.get("JAXFLOCK_STEP_KERNEL")
-    os.environ["JAXFLOCK_STEP_KERNEL"] = "1"  # read while the step is traced, in make_runner
+    os.environ["JAXFLOCK_STEP_KERNEL"] = "1"  # the default of the FlockEnv that make_runner builds
     try:
         runners = [make_runner(scene, envs) if a == "boids" else
                    make_runner(scene, envs, network_policy(a), approach=a) for a in names]

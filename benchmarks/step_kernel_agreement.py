@@ -4,7 +4,7 @@ Its sums are in partner order and XLA's are reassociated, so a long episode
 with it is another draw of the chaotic flock, not the same trajectory. This
 script evaluates policies on the test suite (the reference layout and
 random-32, the full path) once with ``JAXFLOCK_STEP_KERNEL=1`` and once
-without, each in its own process (the flag is read when a step is traced),
+without, each in its own process (the flag is the default of every FlockEnv),
 and reports per policy and metric the paired difference kernel - default on
 the same scenes with its 95 % Student t interval (SPEC 6.1's paired
 comparison), and how many scenes came out identical.

@@ -171,7 +171,7 @@ def nearest_features(params: EnvParams, state: SwarmState):
     Returns:
       drones [N, 10, 4] and obstacles [N, 5, 4].
     """
-    if state.neighbours is None and step_kernel.enabled(state.pos):
+    if state.neighbours is None and params.step_kernel and step_kernel.applies(state.pos):
         return step_kernel.nearest_features(state.pos, state.alive, params.grid, params.centres,
                                             params.perception_radius, N_NEIGHBOURS, N_OBSTACLES,
                                             reference=lambda: nearest_features_reference(params, state))

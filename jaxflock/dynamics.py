@@ -51,6 +51,9 @@ class EnvParams:
       n_obstacles: int32, the real obstacle count (padding excluded).
       list_spec: static; None for all-pairs neighbours, else the sizes of
         the neighbour list (large swarms).
+      step_kernel: static; step with the CPU step kernel where it applies
+        (:mod:`jaxflock.step_kernel`). Static, so programs with and without it
+        are compiled and cached apart.
     """
 
     starts: jax.Array
@@ -68,6 +71,7 @@ class EnvParams:
     drone_radius: jax.Array
     n_obstacles: jax.Array
     list_spec: ListSpec | None = struct.field(pytree_node=False, default=None)
+    step_kernel: bool = struct.field(pytree_node=False, default=False)
 
     @property
     def n_drones(self) -> int:
@@ -199,10 +203,10 @@ def member_terms(params: EnvParams, pos: jax.Array, vel: jax.Array, alive: jax.A
     """Steps (3) and (4) at the new positions: removal kinds [N] int8 of the
     moving drones, and the principle vectors [N, 5, 3] of the survivors.
 
-    On CPU devices, for float32 all-pairs swarms and when asked for
-    (``JAXFLOCK_STEP_KERNEL=1``), :mod:`jaxflock.step_kernel` computes both in one call.
+    When ``params.step_kernel`` asks for it, for float32 all-pairs swarms on a
+    CPU device, :mod:`jaxflock.step_kernel` computes both in one call.
     """
-    if nl is None and step_kernel.enabled(pos):
+    if nl is None and params.step_kernel and step_kernel.applies(pos):
         return step_kernel.member_terms(pos, vel, alive, moving, params.grid, params.centres, params.radii,
                                         params.drone_radius, params.perception_radius,
                                         reference=lambda: member_terms_reference(params, pos, vel, alive, moving))

@@ -81,6 +81,9 @@ class FlockEnv:
       neighbour_list: neighbour lists instead of all pairs (default: above
         ``jaxflock.neighbours.LIST_ABOVE`` drones). Their capacity is sized
         on the start layout; ``rollout`` grows it when a swarm crowds.
+      step_kernel: step with the CPU step kernel (:mod:`jaxflock.step_kernel`:
+        faster, the same in distribution, not bit for bit the JAX step);
+        default: ``JAXFLOCK_STEP_KERNEL=1`` in the environment.
 
     Example::
 
@@ -93,7 +96,7 @@ class FlockEnv:
     """
 
     def __init__(self, scene, path="test", cell_size: float = DEFAULT_CELL_SIZE, num_envs: int | None = None,
-                 neighbour_list: bool | None = None):
+                 neighbour_list: bool | None = None, step_kernel: bool | None = None):
         if isinstance(scene, Scene):
             self.scenes = [scene]
             per_env_params = False
@@ -110,7 +113,7 @@ class FlockEnv:
             self.paths = [LeaderPath.load(path)]
         self.params = build_params(self.scenes if per_env_params else scene,
                                    self.paths[0] if len(self.paths) == 1 else self.paths, cell_size,
-                                   neighbour_list=neighbour_list)
+                                   neighbour_list=neighbour_list, step_kernel=step_kernel)
         self.num_envs = len(self.scenes) if per_env_params else num_envs
         #: 0 when every environment has its own params, None when they share one scene
         self.params_axis = 0 if per_env_params else None

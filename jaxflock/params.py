@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import broadphase, neighbours
+from . import step_kernel as step_kernel_module
 from .dynamics import EnvParams
 from .paths import LeaderPath
 from .scene import Scene
@@ -68,6 +69,7 @@ def build_params(
     cell_size: float = DEFAULT_CELL_SIZE,
     capacity: int | None = None,
     neighbour_list: bool | None = None,
+    step_kernel: bool | None = None,
 ) -> EnvParams:
     """Device parameters for one scene, or stacked [E, ...] for a list.
 
@@ -79,6 +81,9 @@ def build_params(
     Args:
       neighbour_list: use neighbour lists instead of all pairs; default:
         above :data:`jaxflock.neighbours.LIST_ABOVE` drones.
+      step_kernel: step with the CPU step kernel where it applies
+        (:mod:`jaxflock.step_kernel`); default: ``JAXFLOCK_STEP_KERNEL=1`` in
+        the environment.
     """
     single = isinstance(scenes, Scene)
     scene_list = [scenes] if single else list(scenes)
@@ -108,12 +113,14 @@ def build_params(
     n = scene_list[0].n_drones
     use_list = n > neighbours.LIST_ABOVE if neighbour_list is None else bool(neighbour_list)
     list_spec = size_neighbour_list(scene_list, path_list) if use_list else None
+    kernel = step_kernel_module.requested() if step_kernel is None else bool(step_kernel)
     memo: dict = {}
     items = []
     for s, p, l in zip(scene_list, path_list, lists):
         key = (id(s), id(p))
         if key not in memo:
-            memo[key] = _one_params(s, p, spec, l, k, m_max, t_max, dtype).replace(list_spec=list_spec)
+            memo[key] = _one_params(s, p, spec, l, k, m_max, t_max, dtype).replace(list_spec=list_spec,
+                                                                                   step_kernel=kernel)
         items.append(memo[key])
     if single:
         return items[0]

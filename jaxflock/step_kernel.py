@@ -15,7 +15,9 @@ vectorises its fused sums with reassociation and so takes another order, an
 ulp away. Trajectories with and without it therefore part after enough steps
 of a chaotic flock, so it is opt-in.
 
-It is asked for with ``JAXFLOCK_STEP_KERNEL=1`` (read when a step is traced),
+It is asked for per environment (``FlockEnv(..., step_kernel=True)``, a static
+field of :class:`~jaxflock.dynamics.EnvParams`) or for the whole process with
+``JAXFLOCK_STEP_KERNEL=1`` (the default when parameters are built), and is
 built from ``step_kernel.cc`` with the machine's C++ compiler on first use
 (into ``~/.cache/jaxflock``, keyed by source, build flags, jaxlib and CPU) and
 used only where it applies: float32, all-pairs swarms, a process with one CPU
@@ -100,7 +102,8 @@ def available() -> bool:
 
 
 def requested() -> bool:
-    """Whether this process asked for the kernel (``JAXFLOCK_STEP_KERNEL=1``)."""
+    """Whether this process asks for the kernel by default (``JAXFLOCK_STEP_KERNEL=1``):
+    the default of ``build_params(..., step_kernel=None)`` and ``FlockEnv``."""
     return os.environ.get("JAXFLOCK_STEP_KERNEL", "0") == "1"
 
 
@@ -109,7 +112,7 @@ def _one_device() -> bool:
     """XLA cannot split a custom call over a mesh: with several devices it would
     gather every environment onto each device and compute them all there."""
     count = jax.device_count()
-    if count > 1 and requested():
+    if count > 1:
         sys.stderr.write(f"jaxflock: the CPU step kernel runs on one device, this process has {count}; "
                          "using the JAX step\n")
     return count == 1
@@ -118,11 +121,6 @@ def _one_device() -> bool:
 def applies(pos: jax.Array) -> bool:
     """Whether the kernel can stand in for the JAX code here: float32, one device, built."""
     return pos.dtype == jnp.float32 and _one_device() and available()
-
-
-def enabled(pos: jax.Array) -> bool:
-    """Whether the step uses the kernel for these positions: asked for, and it applies."""
-    return requested() and applies(pos)
 
 
 def _kernel(pos, vel, alive, moving, grid, centres, radii, drone_radius, perception_radius):

@@ -171,8 +171,7 @@ def test_the_hand_built_step_situations_hold_with_the_kernel(monkeypatch):
     """Every hand-computed case of tests/test_dynamics.py, stepped by the kernel."""
     import test_dynamics
 
-    monkeypatch.setenv("JAXFLOCK_STEP_KERNEL", "1")
-    monkeypatch.setattr(test_dynamics, "step", jax.jit(dynamics.step))
+    monkeypatch.setenv("JAXFLOCK_STEP_KERNEL", "1")  # the default of the parameters setup() builds
     cases = [f for name, f in vars(test_dynamics).items()
              if name.startswith("test_") and callable(f) and not inspect.signature(f).parameters]
     assert len(cases) >= 8
@@ -182,9 +181,8 @@ def test_the_hand_built_step_situations_hold_with_the_kernel(monkeypatch):
     assert step_kernel.TARGET in test_dynamics.step.lower(params, state, state.dir).as_text()
 
 
-def rollout(monkeypatch, kernel_on, scene, steps=100, envs=None):
-    monkeypatch.setenv("JAXFLOCK_STEP_KERNEL", "1" if kernel_on else "0")
-    env = jaxflock.FlockEnv(scene, "test", num_envs=envs)
+def rollout(kernel_on, scene, steps=100, envs=None):
+    env = jaxflock.FlockEnv(scene, "test", num_envs=envs, step_kernel=kernel_on)
     return env.rollout(jaxflock.BoidsPolicy.option(4), steps=steps, state=env.reset(start_step=3000))
 
 
@@ -194,14 +192,14 @@ def random_fields():
     return [jaxflock.Scene.random(jax.random.PRNGKey(k), 1500) for k in range(4)]
 
 
-def test_a_rollout_with_the_kernel_flies_like_one_without(monkeypatch):
+def test_a_rollout_with_the_kernel_flies_like_one_without():
     """The same removals at the same steps and positions a rounding apart, for 100
     steps through four random fields (measured: 7.5e-5 apart at the end). A chaotic
     flock magnifies rounding later on (one removal differed at step 147), so longer
     horizons are compared statistically, not here."""
     scenes = random_fields()
-    with_kernel = rollout(monkeypatch, True, scenes)
-    without = rollout(monkeypatch, False, scenes)
+    with_kernel = rollout(True, scenes)
+    without = rollout(False, scenes)
     for name in ("alive", "removed", "done"):
         np.testing.assert_array_equal(with_kernel.metrics[name], without.metrics[name])
     removed = np.asarray(with_kernel.metrics["removed"]).sum(axis=(0, 1))
@@ -211,22 +209,34 @@ def test_a_rollout_with_the_kernel_flies_like_one_without(monkeypatch):
 
 
 def test_the_kernel_is_in_the_compiled_step_only_when_asked(monkeypatch):
-    env = jaxflock.FlockEnv(jaxflock.Scene.reference(0), "test", num_envs=2)
-    state, key, policy = env.reset(), jax.random.PRNGKey(0), jaxflock.BoidsPolicy.option(4)
+    monkeypatch.delenv("JAXFLOCK_STEP_KERNEL", raising=False)
     texts = {}
-    for flag in ("0", "1"):
-        monkeypatch.setenv("JAXFLOCK_STEP_KERNEL", flag)
+    for flag in (False, True):
+        env = jaxflock.FlockEnv(jaxflock.Scene.reference(0), "test", num_envs=2, step_kernel=flag)
+        state, key, policy = env.reset(), jax.random.PRNGKey(0), jaxflock.BoidsPolicy.option(4)
         texts[flag] = env._chunk_fn(2).lower(env.params, state, policy, key, 2).as_text()
-    assert step_kernel.TARGET not in texts["0"] and step_kernel.TARGET in texts["1"]
+    assert step_kernel.TARGET not in texts[False] and step_kernel.TARGET in texts[True]
+    # the choice is a static field: one jitted function compiles both programs apart
+    step = jax.jit(dynamics.step)
+    for flag in (False, True, False):
+        env = jaxflock.FlockEnv(jaxflock.Scene.reference(0), "test", step_kernel=flag)
+        state = env.reset()
+        assert (step_kernel.TARGET in step.lower(env.params, state, state.dir).as_text()) == flag
 
 
-def test_float64_positions_do_not_use_the_kernel(monkeypatch):
-    monkeypatch.setenv("JAXFLOCK_STEP_KERNEL", "1")
-    assert step_kernel.enabled(np.zeros((3, 3), np.float32))
-    assert not step_kernel.enabled(np.zeros((3, 3), np.float64))
+def test_the_environment_variable_is_the_default(monkeypatch):
+    for value, expect in (("1", True), ("0", False)):
+        monkeypatch.setenv("JAXFLOCK_STEP_KERNEL", value)
+        assert jaxflock.FlockEnv(jaxflock.Scene.reference(0), "test").params.step_kernel is expect
+    assert jaxflock.FlockEnv(jaxflock.Scene.reference(0), "test", step_kernel=False).params.step_kernel is False
 
 
-def test_a_missing_compiler_falls_back_to_the_jax_step(tmp_path, monkeypatch):
+def test_float64_positions_do_not_use_the_kernel():
+    assert step_kernel.applies(np.zeros((3, 3), np.float32))
+    assert not step_kernel.applies(np.zeros((3, 3), np.float64))
+
+
+def test_a_missing_compiler_falls_back_to_the_jax_step(tmp_path):
     script = (
         "import jaxflock\n"
         "from jaxflock import step_kernel\n"
@@ -238,7 +248,7 @@ def test_a_missing_compiler_falls_back_to_the_jax_step(tmp_path, monkeypatch):
                XDG_CACHE_HOME=str(tmp_path / "cache"), TF_CPP_MIN_LOG_LEVEL="3")
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    expect = rollout(monkeypatch, False, jaxflock.Scene.reference(750), steps=50, envs=2).metrics["alive"][-1].tolist()
+    expect = rollout(False, jaxflock.Scene.reference(750), steps=50, envs=2).metrics["alive"][-1].tolist()
     assert proc.stdout.strip() == str(expect)
     notes = [line for line in proc.stderr.splitlines() if "step kernel" in line]
     assert len(notes) == 1 and "using the JAX step" in notes[0]
@@ -289,15 +299,13 @@ def test_nearest_features_by_hand():
     assert not np.asarray(obstacles).any()  # no obstacles in this scene
 
 
-def test_vector1_observation_uses_the_kernel_only_when_asked(monkeypatch):
-    env = jaxflock.FlockEnv(jaxflock.Scene.reference(750), "test", num_envs=2)
-    state, key = env.reset(), jax.random.PRNGKey(0)
+def test_vector1_observation_uses_the_kernel_only_when_asked():
     policy = jaxflock.load_policy("vector1_small")
     texts = {}
-    for flag in ("0", "1"):
-        monkeypatch.setenv("JAXFLOCK_STEP_KERNEL", flag)
-        texts[flag] = env._chunk_fn(2).lower(env.params, state, policy, key, 2).as_text()
-    assert step_kernel.NEAREST_TARGET not in texts["0"] and step_kernel.NEAREST_TARGET in texts["1"]
+    for flag in (False, True):
+        env = jaxflock.FlockEnv(jaxflock.Scene.reference(750), "test", num_envs=2, step_kernel=flag)
+        texts[flag] = env._chunk_fn(2).lower(env.params, env.reset(), policy, jax.random.PRNGKey(0), 2).as_text()
+    assert step_kernel.NEAREST_TARGET not in texts[False] and step_kernel.NEAREST_TARGET in texts[True]
 
 
 def test_several_devices_use_the_jax_step_with_one_line():
