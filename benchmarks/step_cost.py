@@ -79,21 +79,13 @@ def policy_flops(policy, drones: int, approach: str) -> int:
 
 
 def kernel_runners(scene, envs: int, names) -> list:
-    """The same rollouts with the CPU step kernel (``JAXFLOCK_STEP_KERNEL=1``), where it builds."""
+    """The same rollouts with the CPU step kernel, where it builds."""
     from jaxflock import step_kernel
 
     if not step_kernel.available():
         return []
-    before = os.environ.get("JAXFLOCK_STEP_KERNEL")
-    os.environ["JAXFLOCK_STEP_KERNEL"] = "1"  # the default of the FlockEnv that make_runner builds
-    try:
-        runners = [make_runner(scene, envs) if a == "boids" else
-                   make_runner(scene, envs, network_policy(a), approach=a) for a in names]
-    finally:
-        if before is None:
-            os.environ.pop("JAXFLOCK_STEP_KERNEL")
-        else:
-            os.environ["JAXFLOCK_STEP_KERNEL"] = before
+    runners = [make_runner(scene, envs, step_kernel=True) if a == "boids" else
+               make_runner(scene, envs, network_policy(a), approach=a, step_kernel=True) for a in names]
     for _, info in runners:
         info["code"] = "this tree + step kernel"
     return runners
@@ -184,13 +176,16 @@ def network_policy(approach: str, hidden=(64, 64), pkg=None):
 
 
 def make_runner(scene, envs: int, policy=None, approach: str = "boids", start_step: int = 3000,
-                neighbour_list=None, steps: int | None = None, pkg=None):
+                neighbour_list=None, steps: int | None = None, pkg=None, step_kernel: bool = False):
     """(time one call, info) for a compiled rollout of ``envs`` copies of ``scene``
-    (with ``pkg``, another copy of the package: scene and policy from it too)."""
+    (with ``pkg``, another copy of the package: scene and policy from it too;
+    ``step_kernel`` explicit, so ``JAXFLOCK_STEP_KERNEL`` in the environment changes no row)."""
     import jax
 
     jaxflock = pkg or __import__("jaxflock")
-    env = jaxflock.FlockEnv(scene, "test", num_envs=envs if envs > 1 else None, neighbour_list=neighbour_list)
+    kernel = {} if pkg is not None else {"step_kernel": step_kernel}  # older packages have no such option
+    env = jaxflock.FlockEnv(scene, "test", num_envs=envs if envs > 1 else None, neighbour_list=neighbour_list,
+                            **kernel)
     n = scene.n_drones
     steps = steps or int(min(2000, max(10, TARGET_UPDATES // (envs * n))))
     state0 = env.refresh_neighbours(env.reset(start_step=start_step))

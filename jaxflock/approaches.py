@@ -171,10 +171,10 @@ def nearest_features(params: EnvParams, state: SwarmState):
     Returns:
       drones [N, 10, 4] and obstacles [N, 5, 4].
     """
-    if state.neighbours is None and params.step_kernel and step_kernel.applies(state.pos):
-        return step_kernel.nearest_features(state.pos, state.alive, params.grid, params.centres,
-                                            params.perception_radius, N_NEIGHBOURS, N_OBSTACLES,
-                                            reference=lambda: nearest_features_reference(params, state))
+    if state.neighbours is None and params.step_kernel:  # the kernel where it applies, else the reference
+        return step_kernel.nearest_features(state.pos, state.alive, params.grid, params.centres, params.radii,
+                                            params.drone_radius, params.perception_radius, N_NEIGHBOURS,
+                                            N_OBSTACLES, reference=lambda: nearest_features_reference(params, state))
     return nearest_features_reference(params, state)
 
 

@@ -206,7 +206,7 @@ def member_terms(params: EnvParams, pos: jax.Array, vel: jax.Array, alive: jax.A
     When ``params.step_kernel`` asks for it, for float32 all-pairs swarms on a
     CPU device, :mod:`jaxflock.step_kernel` computes both in one call.
     """
-    if nl is None and params.step_kernel and step_kernel.applies(pos):
+    if nl is None and params.step_kernel:  # the kernel where it applies, else the reference
         return step_kernel.member_terms(pos, vel, alive, moving, params.grid, params.centres, params.radii,
                                         params.drone_radius, params.perception_radius,
                                         reference=lambda: member_terms_reference(params, pos, vel, alive, moving))
@@ -217,6 +217,8 @@ def member_terms_reference(params: EnvParams, pos, vel, alive, moving, nl=None):
     """:func:`member_terms` in JAX (the definition; any device, dtype and neighbour mode)."""
     sur = sense(pos, params.grid, params.centres, params.radii, nl)
     kind = collisions(params, sur, pos, moving)
+    # written as the step always wrote it (alive & ~hit): XLA fuses `kind == NONE` otherwise
+    # and its reassociated sums then round differently, changing committed trajectories
     return kind, principle_vectors(sur, pos, vel, alive & ~(kind != NONE), params.perception_radius)
 
 

@@ -94,6 +94,50 @@ int32_t cell_of(float x, float y, float z, const Field& f) {
   return static_cast<int32_t>((static_cast<int64_t>(i) * f.ny + j) * f.nz + k);
 }
 
+// The obstacle field's arguments (cells, centres, radii, origin, 1 / cell size, r_d, R),
+// each shared by every swarm or one per swarm, bound to a batch.
+struct FieldArgs {
+  const int32_t* cells;
+  const float *centres, *radii, *origin, *inv_cell, *drone_radius, *radius;
+  Strider s_cells, s_centres, s_radii, s_origin, s_inv, s_rd, s_r;
+  int64_t slots, padding, nx, ny, nz;
+
+  Field at(int64_t b) const {
+    return Field{cells + s_cells.offset(b),    centres + s_centres.offset(b), radii + s_radii.offset(b),
+                 origin + s_origin.offset(b),  inv_cell[s_inv.offset(b)],     drone_radius[s_rd.offset(b)],
+                 radius[s_r.offset(b)],        slots, padding, nx, ny, nz};
+  }
+};
+
+bool bind_field(const std::vector<int64_t>& batch, ffi::Buffer<ffi::S32> cells, ffi::Buffer<ffi::F32> centres,
+                ffi::Buffer<ffi::F32> radii, ffi::Buffer<ffi::F32> origin, ffi::Buffer<ffi::F32> inv_cell,
+                ffi::Buffer<ffi::F32> drone_radius, ffi::Buffer<ffi::F32> radius, int64_t nx, int64_t ny, int64_t nz,
+                FieldArgs* out) {
+  const auto cdims = cells.dimensions();
+  const auto mdims = centres.dimensions();
+  if (cdims.size() < 2 || mdims.size() < 2 || mdims.back() != 3 || cdims[cdims.size() - 2] != nx * ny * nz ||
+      mdims[mdims.size() - 2] < 1) {
+    return false;
+  }
+  *out = FieldArgs{cells.typed_data(), centres.typed_data(), radii.typed_data(), origin.typed_data(),
+                   inv_cell.typed_data(), drone_radius.typed_data(), radius.typed_data(), {}, {}, {}, {}, {}, {}, {},
+                   cdims[cdims.size() - 1], mdims[mdims.size() - 2] - 1, nx, ny, nz};
+  return make_strider(cdims, 2, batch, &out->s_cells) && make_strider(mdims, 2, batch, &out->s_centres) &&
+         make_strider(radii.dimensions(), 1, batch, &out->s_radii) &&
+         make_strider(origin.dimensions(), 1, batch, &out->s_origin) &&
+         make_strider(inv_cell.dimensions(), 0, batch, &out->s_inv) &&
+         make_strider(drone_radius.dimensions(), 0, batch, &out->s_rd) &&
+         make_strider(radius.dimensions(), 0, batch, &out->s_r);
+}
+
+// The batch's leading dimensions, from a result of core rank `core`, and their product.
+int64_t batch_of(ffi::Span<const int64_t> dims, int64_t core, std::vector<int64_t>* batch) {
+  batch->assign(dims.begin(), dims.end() - core);
+  int64_t count = 1;
+  for (int64_t d : *batch) count *= d;
+  return count;
+}
+
 struct Scratch {
   std::vector<float> buf, sums;
   std::vector<int32_t> cell;
@@ -166,10 +210,11 @@ void swarm(int64_t n, const float* pos, const float* vel, const bool* alive, con
   }
   const float c2 = (2 * rd) * (2 * rd), r2 = r * r;
   std::vector<float>& sums = scratch.sums;
-  sums.assign(7 * l + l, 0.f);
+  sums.assign(8 * l, 0.f);
   float* hitv = sums.data() + 7 * l;
-  bool any_hit = false;
-  for (int pass = 0; pass < 2; ++pass) {
+  // count, sums of offsets and velocities over the survivors al (and, if asked, the
+  // drone contacts among the moving): partners j inner, 16 drones i in registers
+  const auto neighbour_pass = [&](bool contacts) {
     for (int64_t b = 0; b < l; b += kLane) {
       float cn[kLane] = {}, s0[kLane] = {}, s1[kLane] = {}, s2[kLane] = {}, t0[kLane] = {}, t1[kLane] = {},
             t2[kLane] = {}, hit[kLane] = {};
@@ -203,24 +248,25 @@ void swarm(int64_t n, const float* pos, const float* vel, const bool* alive, con
         out[4 * l + i] = t0[q];
         out[5 * l + i] = t1[q];
         out[6 * l + i] = t2[q];
-        if (pass == 0) hitv[i] = hit[q];
+        if (contacts) hitv[i] = hit[q];
       }
     }
-    if (pass == 1) break;
-    // removal kinds; a drone contact changes the survivors, so the sums are taken again
-    for (int64_t i = 0; i < n; ++i) {
-      int8_t k = kNone;
-      if (moving[i]) {
-        k = i > 0 && hitv[i] > 0.f ? kDrone : obst[i] > 0.f ? kObstacle : z[i] < rd ? kFloor : kNone;
-      }
-      kind[i] = k;
-      if (k == kDrone) {
-        any_hit = true;
-        al[i] = 0.f;
-      }
+  };
+  neighbour_pass(true);
+  // removal kinds; a drone contact changes the survivors, so the sums are taken again
+  bool any_hit = false;
+  for (int64_t i = 0; i < n; ++i) {
+    int8_t k = kNone;
+    if (moving[i]) {
+      k = i > 0 && hitv[i] > 0.f ? kDrone : obst[i] > 0.f ? kObstacle : z[i] < rd ? kFloor : kNone;
     }
-    if (!any_hit) break;
+    kind[i] = k;
+    if (k == kDrone) {
+      any_hit = true;
+      al[i] = 0.f;
+    }
   }
+  if (any_hit) neighbour_pass(false);
 
   // the five vectors, 16 drones at a time, then stored drone by drone
   const float lx = x[0], ly = y[0], lz = z[0];
@@ -305,40 +351,24 @@ ffi::Error MemberTermsImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> pos, ffi:
     return ffi::Error::InvalidArgument("member_terms: principles must be [..., N, 5, 3]");
   }
   const int64_t n = out_dims[out_rank - 3];
-  const std::vector<int64_t> batch(out_dims.begin(), out_dims.end() - 3);
-  int64_t count = 1;
-  for (int64_t d : batch) count *= d;
-  const auto cdims = cells.dimensions();
-  const auto mdims = centres.dimensions();
-  if (cdims.size() < 2 || mdims.size() < 2 || mdims.back() != 3) {
-    return ffi::Error::InvalidArgument("member_terms: cells [..., C, K] and centres [..., M + 1, 3] expected");
+  std::vector<int64_t> batch;
+  const int64_t count = batch_of(out_dims, 3, &batch);
+  FieldArgs field;
+  if (!bind_field(batch, cells, centres, radii, origin, inv_cell, drone_radius, radius, nx, ny, nz, &field)) {
+    return ffi::Error::InvalidArgument("member_terms: the obstacle field does not fit the grid or the batch");
   }
-  const int64_t slots = cdims[cdims.size() - 1], n_cells = cdims[cdims.size() - 2];
-  const int64_t m1 = mdims[mdims.size() - 2];
-  if (n_cells != nx * ny * nz || m1 < 1) {
-    return ffi::Error::InvalidArgument("member_terms: the grid's cells do not match its dimensions");
-  }
-  Strider s_pos, s_vel, s_alive, s_moving, s_cells, s_centres, s_radii, s_origin, s_inv, s_rd, s_r;
+  Strider s_pos, s_vel, s_alive, s_moving;
   const bool ok = make_strider(pos.dimensions(), 2, batch, &s_pos) && make_strider(vel.dimensions(), 2, batch, &s_vel) &&
                   make_strider(alive.dimensions(), 1, batch, &s_alive) &&
-                  make_strider(moving.dimensions(), 1, batch, &s_moving) && make_strider(cdims, 2, batch, &s_cells) &&
-                  make_strider(mdims, 2, batch, &s_centres) && make_strider(radii.dimensions(), 1, batch, &s_radii) &&
-                  make_strider(origin.dimensions(), 1, batch, &s_origin) &&
-                  make_strider(inv_cell.dimensions(), 0, batch, &s_inv) &&
-                  make_strider(drone_radius.dimensions(), 0, batch, &s_rd) &&
-                  make_strider(radius.dimensions(), 0, batch, &s_r);
+                  make_strider(moving.dimensions(), 1, batch, &s_moving);
   if (!ok || pos.dimensions()[pos.dimensions().size() - 2] != n) {
     return ffi::Error::InvalidArgument("member_terms: the arguments do not form one batch of swarms");
   }
   parallel(pool, count, [&](int64_t lo, int64_t hi) {
     Scratch scratch;
     for (int64_t b = lo; b < hi; ++b) {
-      Field f{cells.typed_data() + s_cells.offset(b), centres.typed_data() + s_centres.offset(b),
-              radii.typed_data() + s_radii.offset(b), origin.typed_data() + s_origin.offset(b),
-              inv_cell.typed_data()[s_inv.offset(b)], drone_radius.typed_data()[s_rd.offset(b)],
-              radius.typed_data()[s_r.offset(b)], slots, m1 - 1, nx, ny, nz};
       swarm(n, pos.typed_data() + s_pos.offset(b), vel.typed_data() + s_vel.offset(b),
-            alive.typed_data() + s_alive.offset(b), moving.typed_data() + s_moving.offset(b), f,
+            alive.typed_data() + s_alive.offset(b), moving.typed_data() + s_moving.offset(b), field.at(b),
             kind->typed_data() + b * n, principles->typed_data() + b * n * 15, scratch);
     }
   });
@@ -432,10 +462,11 @@ void nearest_swarm(int64_t n, const float* pos, const bool* alive, const Field& 
 }
 
 ffi::Error NearestFeaturesImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> pos, ffi::Buffer<ffi::PRED> alive,
-                               ffi::Buffer<ffi::S32> cells, ffi::Buffer<ffi::F32> centres,
+                               ffi::Buffer<ffi::S32> cells, ffi::Buffer<ffi::F32> centres, ffi::Buffer<ffi::F32> radii,
                                ffi::Buffer<ffi::F32> origin, ffi::Buffer<ffi::F32> inv_cell,
-                               ffi::Buffer<ffi::F32> radius, int64_t nx, int64_t ny, int64_t nz,
-                               ffi::ResultBuffer<ffi::F32> drones, ffi::ResultBuffer<ffi::F32> obstacles) {
+                               ffi::Buffer<ffi::F32> drone_radius, ffi::Buffer<ffi::F32> radius, int64_t nx,
+                               int64_t ny, int64_t nz, ffi::ResultBuffer<ffi::F32> drones,
+                               ffi::ResultBuffer<ffi::F32> obstacles) {
   const auto dd = drones->dimensions();
   const auto od = obstacles->dimensions();
   const int64_t rank = static_cast<int64_t>(dd.size());
@@ -443,32 +474,24 @@ ffi::Error NearestFeaturesImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> pos, 
     return ffi::Error::InvalidArgument("nearest_features: outputs [..., N, k, 4] expected");
   }
   const int64_t n = dd[rank - 3], kd = dd[rank - 2], ko = od[rank - 2];
-  const std::vector<int64_t> batch(dd.begin(), dd.end() - 3);
-  int64_t count = 1;
-  for (int64_t d : batch) count *= d;
-  const auto cdims = cells.dimensions();
-  const auto mdims = centres.dimensions();
-  if (cdims.size() < 2 || mdims.size() < 2 || mdims.back() != 3 || cdims[cdims.size() - 2] != nx * ny * nz) {
-    return ffi::Error::InvalidArgument("nearest_features: the grid's cells do not match its dimensions");
+  std::vector<int64_t> batch;
+  const int64_t count = batch_of(dd, 3, &batch);
+  FieldArgs field;
+  if (!bind_field(batch, cells, centres, radii, origin, inv_cell, drone_radius, radius, nx, ny, nz, &field)) {
+    return ffi::Error::InvalidArgument("nearest_features: the obstacle field does not fit the grid or the batch");
   }
-  Strider s_pos, s_alive, s_cells, s_centres, s_origin, s_inv, s_r;
-  const bool ok = make_strider(pos.dimensions(), 2, batch, &s_pos) && make_strider(alive.dimensions(), 1, batch, &s_alive) &&
-                  make_strider(cdims, 2, batch, &s_cells) && make_strider(mdims, 2, batch, &s_centres) &&
-                  make_strider(origin.dimensions(), 1, batch, &s_origin) &&
-                  make_strider(inv_cell.dimensions(), 0, batch, &s_inv) && make_strider(radius.dimensions(), 0, batch, &s_r);
+  Strider s_pos, s_alive;
+  const bool ok = make_strider(pos.dimensions(), 2, batch, &s_pos) && make_strider(alive.dimensions(), 1, batch, &s_alive);
   if (!ok || pos.dimensions()[pos.dimensions().size() - 2] != n) {
     return ffi::Error::InvalidArgument("nearest_features: the arguments do not form one batch of swarms");
   }
-  const int64_t slots = cdims[cdims.size() - 1], m1 = mdims[mdims.size() - 2];
   parallel(pool, count, [&](int64_t lo, int64_t hi) {
     std::vector<float> scratch;
     std::vector<int32_t> which;
     for (int64_t b = lo; b < hi; ++b) {
-      Field f{cells.typed_data() + s_cells.offset(b), centres.typed_data() + s_centres.offset(b), nullptr,
-              origin.typed_data() + s_origin.offset(b), inv_cell.typed_data()[s_inv.offset(b)], 0.f,
-              radius.typed_data()[s_r.offset(b)], slots, m1 - 1, nx, ny, nz};
-      nearest_swarm(n, pos.typed_data() + s_pos.offset(b), alive.typed_data() + s_alive.offset(b), f, kd, ko,
-                    drones->typed_data() + b * n * kd * 4, obstacles->typed_data() + b * n * ko * 4, scratch, which);
+      nearest_swarm(n, pos.typed_data() + s_pos.offset(b), alive.typed_data() + s_alive.offset(b), field.at(b), kd,
+                    ko, drones->typed_data() + b * n * kd * 4, obstacles->typed_data() + b * n * ko * 4, scratch,
+                    which);
     }
   });
   return ffi::Error::Success();
@@ -495,6 +518,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxflockNearestFeatures, NearestFeaturesImpl,
                               ffi::Ffi::Bind()
                                   .Ctx<ffi::ThreadPool>()
                                   .Arg<F32>().Arg<Pred>()                                       // pos alive
-                                  .Arg<S32>().Arg<F32>().Arg<F32>().Arg<F32>().Arg<F32>()      // cells ... R
+                                  .Arg<S32>().Arg<F32>().Arg<F32>().Arg<F32>().Arg<F32>()      // cells ... inv_cell
+                                  .Arg<F32>().Arg<F32>()                                        // r_d, R
                                   .Attr<int64_t>("nx").Attr<int64_t>("ny").Attr<int64_t>("nz")
                                   .Ret<F32>().Ret<F32>());                                      // drones, obstacles

@@ -123,17 +123,25 @@ def applies(pos: jax.Array) -> bool:
     return pos.dtype == jnp.float32 and _one_device() and available()
 
 
+def _field(pos, grid, centres, radii, drone_radius, perception_radius) -> tuple[tuple, dict]:
+    """Both kernels' obstacle-field arguments and the grid's dimensions as attributes."""
+    f32 = functools.partial(jnp.asarray, dtype=pos.dtype)
+    nx, ny, nz = grid.dims
+    return ((grid.cells.astype(jnp.int32), f32(centres), f32(radii), f32(grid.origin), f32(grid.inv_cell),
+             f32(drone_radius), f32(perception_radius)), {"nx": nx, "ny": ny, "nz": nz})
+
+
+def _call(target: str, out, *args, **attrs):
+    # unbatched arguments (one scene's field shared by every environment) get
+    # size-1 leading dimensions instead of a copy per environment
+    return jax.ffi.ffi_call(target, out, vmap_method="expand_dims")(*args, **attrs)
+
+
 def _kernel(pos, vel, alive, moving, grid, centres, radii, drone_radius, perception_radius):
     n = pos.shape[-2]
     out = (jax.ShapeDtypeStruct((n,), jnp.int8), jax.ShapeDtypeStruct((n, 5, 3), pos.dtype))
-    # unbatched arguments (one scene's field shared by every environment) get
-    # size-1 leading dimensions instead of a copy per environment
-    call = jax.ffi.ffi_call(TARGET, out, vmap_method="expand_dims")
-    f32 = functools.partial(jnp.asarray, dtype=pos.dtype)
-    nx, ny, nz = grid.dims
-    return call(pos, f32(vel), alive, moving, grid.cells.astype(jnp.int32), f32(centres), f32(radii),
-                f32(grid.origin), f32(grid.inv_cell), f32(drone_radius), f32(perception_radius),
-                nx=nx, ny=ny, nz=nz)
+    field, attrs = _field(pos, grid, centres, radii, drone_radius, perception_radius)
+    return _call(TARGET, out, pos, jnp.asarray(vel, pos.dtype), alive, moving, *field, **attrs)
 
 
 def member_terms(pos, vel, alive, moving, grid, centres, radii, drone_radius, perception_radius, reference):
@@ -153,17 +161,15 @@ def member_terms(pos, vel, alive, moving, grid, centres, radii, drone_radius, pe
     return jax.lax.platform_dependent(pos, cpu=lambda p: _kernel(p, *args), default=lambda _: reference())
 
 
-def _nearest_kernel(pos, alive, grid, centres, perception_radius, k_drones, k_obstacles):
+def _nearest_kernel(pos, alive, grid, centres, radii, drone_radius, perception_radius, k_drones, k_obstacles):
     n = pos.shape[-2]
     out = (jax.ShapeDtypeStruct((n, k_drones, 4), pos.dtype), jax.ShapeDtypeStruct((n, k_obstacles, 4), pos.dtype))
-    call = jax.ffi.ffi_call(NEAREST_TARGET, out, vmap_method="expand_dims")
-    f32 = functools.partial(jnp.asarray, dtype=pos.dtype)
-    nx, ny, nz = grid.dims
-    return call(pos, alive, grid.cells.astype(jnp.int32), f32(centres), f32(grid.origin), f32(grid.inv_cell),
-                f32(perception_radius), nx=nx, ny=ny, nz=nz)
+    field, attrs = _field(pos, grid, centres, radii, drone_radius, perception_radius)
+    return _call(NEAREST_TARGET, out, pos, alive, *field, **attrs)
 
 
-def nearest_features(pos, alive, grid, centres, perception_radius, k_drones, k_obstacles, reference):
+def nearest_features(pos, alive, grid, centres, radii, drone_radius, perception_radius, k_drones, k_obstacles,
+                     reference):
     """Movement vector I's (distance, unit direction) of the ``k_drones`` nearest
     drones [N, k_drones, 4] and ``k_obstacles`` nearest obstacle centres
     [N, k_obstacles, 4] within R, by the kernel on CPU devices and by
@@ -172,5 +178,5 @@ def nearest_features(pos, alive, grid, centres, perception_radius, k_drones, k_o
     arithmetic, so equal to the JAX code bit for bit (tested)."""
     if not applies(pos):
         return reference()
-    args = (alive, grid, centres, perception_radius, k_drones, k_obstacles)
+    args = (alive, grid, centres, radii, drone_radius, perception_radius, k_drones, k_obstacles)
     return jax.lax.platform_dependent(pos, cpu=lambda p: _nearest_kernel(p, *args), default=lambda _: reference())

@@ -257,7 +257,8 @@ def test_a_missing_compiler_falls_back_to_the_jax_step(tmp_path):
 # ----------------------------------------------------- movement vector I's observation
 def nearest_pair(params_axis=None):
     def kernel(p, s):
-        return step_kernel.nearest_features(s.pos, s.alive, p.grid, p.centres, p.perception_radius, 10, 5,
+        return step_kernel.nearest_features(s.pos, s.alive, p.grid, p.centres, p.radii, p.drone_radius,
+                                            p.perception_radius, 10, 5,
                                             reference=lambda: approaches.nearest_features_reference(p, s))
 
     return (jax.jit(jax.vmap(kernel, in_axes=(params_axis, 0))),
@@ -290,7 +291,7 @@ def test_nearest_features_by_hand():
     params, state = test_dynamics.setup(pos, [test_dynamics.X] * 7,
                                         alive=np.array([True, True, True, True, True, False, True]))
     drones, obstacles = jax.jit(lambda p, s: step_kernel.nearest_features(
-        s.pos, s.alive, p.grid, p.centres, p.perception_radius, 10, 5,
+        s.pos, s.alive, p.grid, p.centres, p.radii, p.drone_radius, p.perception_radius, 10, 5,
         reference=lambda: approaches.nearest_features_reference(p, s)))(params, state)
     want = np.zeros((10, 4), f32)
     want[:3] = [[1, 1, 0, 0], [2, 0, 1, 0], [3, 0, 0, 1]]
