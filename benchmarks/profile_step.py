@@ -98,25 +98,26 @@ def step_target(approach: str, envs: int, obstacles: int, steps: int):
                                      "obstacles": obstacles, "steps_per_call": steps, "drones": 30}
 
 
-def train_target(approach: str, envs: int):
+def train_target(approach: str, envs: int, sgd_kernel: bool = False):
     import jax
 
     from jaxflock.learning.ppo import PPOConfig, build_env_params, make_train
 
-    cfg = PPOConfig(approach=approach, num_envs=envs, batch_size=envs, num_minibatches=4)
+    cfg = PPOConfig(approach=approach, num_envs=envs, batch_size=envs, num_minibatches=4, sgd_kernel=sgd_kernel)
     train = make_train(cfg)
     params = build_env_params(cfg)
     state = jax.jit(train.init)(jax.random.PRNGKey(0), params)
     compiled = jax.jit(functools.partial(train.iterations, n=1)).lower(state, params).compile()
     return (functools.partial(compiled, state, params), compiled.as_text(),
             {"what": "training iteration", "approach": approach, "envs": envs,
-             "drone_steps_per_call": cfg.drone_steps_per_iteration})
+             "drone_steps_per_call": cfg.drone_steps_per_iteration, "sgd_kernel": sgd_kernel})
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--approach", default="boids", help="boids (default) or a learned approach with a 2x64 policy")
     parser.add_argument("--train", metavar="APPROACH", default=None, help="profile one PPO iteration instead")
+    parser.add_argument("--sgd-kernel", action="store_true", help="with --train: SGD through the CPU kernel")
     parser.add_argument("--envs", type=int, default=None, help="environments (default 256; 64 with --train)")
     parser.add_argument("--obstacles", type=int, default=750)
     parser.add_argument("--top", type=int, default=25, help="fusions listed")
@@ -129,8 +130,9 @@ def main(argv=None) -> int:
     quiet_cache_warnings()
     enable_compilation_cache()
     if args.train:
-        run, hlo, info = train_target(args.train, 8 if args.smoke else args.envs or 64)
-        calls, name = 1 if args.smoke else 3, f"train_{args.train}"
+        run, hlo, info = train_target(args.train, 8 if args.smoke else args.envs or 64, args.sgd_kernel)
+        calls = 1 if args.smoke else 3
+        name = f"train_{args.train}" + ("_sgd_kernel" if args.sgd_kernel else "")
     else:
         run, hlo, info = step_target(args.approach, 8 if args.smoke else args.envs or 256, args.obstacles,
                                      5 if args.smoke else 39)

@@ -13,6 +13,11 @@ training loop) times the N - 1 members each step moves.
     python benchmarks/train_throughput.py --full     # more envs and iterations
     python benchmarks/train_throughput.py --smoke    # seconds; checks the script runs
 
+Every approach is timed as the recipes train it and, right after in the same
+run, with the CPU kernels (``JAXFLOCK_STEP_KERNEL=1 jaxflock train
+--sgd-kernel``: the step kernel in the rollouts, the SGD kernel for the
+networks' forward and backward), where they build.
+
 Writes benchmarks/results/train_throughput.json.
 """
 
@@ -30,9 +35,12 @@ from jaxflock.outputs import write_json
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
-def time_trainer(approach: str, envs: int, iterations: int, hidden=(64, 64), chunk: int = 10, **overrides) -> dict:
+def time_trainer(approach: str, envs: int, iterations: int, hidden=(64, 64), chunk: int = 10, kernels: bool = False,
+                 **overrides) -> dict:
     """Median time of one iteration, run as the CLI runs them: ``chunk``
-    iterations under one compiled ``lax.scan`` per host call."""
+    iterations under one compiled ``lax.scan`` per host call. ``kernels``: with
+    the CPU step kernel and the SGD kernel (``JAXFLOCK_STEP_KERNEL=1 jaxflock
+    train --sgd-kernel``)."""
     import functools
 
     import jax
@@ -40,9 +48,10 @@ def time_trainer(approach: str, envs: int, iterations: int, hidden=(64, 64), chu
     from jaxflock.learning.ppo import PPOConfig, build_env_params, make_train
 
     cfg = PPOConfig(approach=approach, num_envs=envs, batch_size=envs, num_minibatches=4,
-                    policy_hidden_layer_sizes=hidden, value_hidden_layer_sizes=hidden, **overrides)
+                    policy_hidden_layer_sizes=hidden, value_hidden_layer_sizes=hidden,
+                    **dict(overrides, sgd_kernel=kernels))
     train = make_train(cfg)
-    params = build_env_params(cfg)
+    params = build_env_params(cfg).replace(step_kernel=kernels)
     state = jax.jit(train.init)(jax.random.PRNGKey(0), params)
     t0 = time.perf_counter()
     run = jax.jit(functools.partial(train.iterations, n=chunk), donate_argnums=(0,)).lower(state, params).compile()
@@ -57,7 +66,8 @@ def time_trainer(approach: str, envs: int, iterations: int, hidden=(64, 64), chu
         times.append((time.perf_counter() - t0) / chunk)
     med = statistics.median(times)
     return {
-        "approach": approach, "trainer": "jaxflock", "envs": envs, "hidden": list(hidden), "chunk": chunk,
+        "approach": approach, "trainer": "jaxflock", "kernels": kernels, "envs": envs, "hidden": list(hidden),
+        "chunk": chunk,
         "unroll_length": cfg.unroll_length, "batch_size": cfg.batch_size, "num_minibatches": cfg.num_minibatches,
         "num_updates_per_batch": cfg.num_updates_per_batch, "drone_steps_per_iteration": cfg.drone_steps_per_iteration,
         "iterations": iterations * chunk, "compile_s": compile_s, "median_iteration_s": med,
@@ -106,7 +116,7 @@ def against(rev: str, approach: str = "vector2", envs: int = 64, rounds: int = 3
             "median": med, "ratio_current_over_baseline": med["current"] / med["baseline"]}
 
 
-def time_cli(approach: str, envs: int, chunks: int = 4, chunk: int = 10) -> dict:
+def time_cli(approach: str, envs: int, chunks: int = 4, chunk: int = 10, kernels: bool = False) -> dict:
     """The rate ``jaxflock train`` itself reports (its progress line and
     ``metrics.csv``) for the configuration :func:`time_trainer` times:
     median over its chunks after the first (the first pays one-off costs)."""
@@ -121,17 +131,25 @@ def time_cli(approach: str, envs: int, chunks: int = 4, chunk: int = 10) -> dict
     cmd = [sys.executable, "-m", "jaxflock", "train", "--approach", approach, "--envs", str(envs),
            "--batch-size", str(envs), "--num-minibatches", "4", "--hidden", "64,64",
            "--steps", str(cfg.drone_steps_per_iteration * chunk * chunks), "--checkpoint-every", str(chunk),
-           "--out", os.path.join(out, "run")]
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3"))
+           "--out", os.path.join(out, "run")] + (["--sgd-kernel"] if kernels else [])
+    env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3", JAXFLOCK_STEP_KERNEL="1" if kernels else "0")
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if proc.returncode:
         raise RuntimeError(f"jaxflock train failed: {proc.stderr[-2000:]}")
     with open(os.path.join(out, "run", "metrics.csv")) as fh:
         rows = list(csv.DictReader(fh))
     rates = [float(r["drone_steps_per_s"]) for r in rows if int(r["iteration"]) % chunk == 0]
     progress = [line for line in proc.stderr.splitlines() if line.startswith("steps ")]
-    return {"approach": approach, "trainer": "jaxflock train (CLI)", "envs": envs, "chunk": chunk,
+    return {"approach": approach, "trainer": "jaxflock train (CLI)", "kernels": kernels, "envs": envs, "chunk": chunk,
             "chunk_rates": rates, "drone_steps_per_s": statistics.median(rates[1:]),
             "last_progress_line": progress[-1] if progress else None}
+
+
+def kernels_available() -> bool:
+    from jaxflock import step_kernel
+    from jaxflock.learning import mlp_kernel
+
+    return step_kernel.available() and mlp_kernel.available()
 
 
 def time_brax_central(envs: int, env_steps: int, hidden=(64, 64)) -> dict:
@@ -191,19 +209,26 @@ def main(argv=None) -> int:
     rows = []
     envs_list = (64, 256) if args.full else (8,) if args.smoke else (64,)
     names = ("vector2",) if args.smoke else ("vector2", "weights", "vector1", "yawpitch")
+    with_kernels = kernels_available()
     for approach in names:
         for envs in envs_list:
-            row = time_trainer(approach, envs, iterations, hidden=(16, 16) if args.smoke else (64, 64))
-            rows.append(row)
-            print(f"{approach:9s} envs {envs:4d}  {row['drone_steps_per_s']:12,.0f} drone-steps/s "
-                  f"(compile {row['compile_s']:.0f}s)", file=sys.stderr)
+            # the kernels' row right after the default one: the same moment of a shared machine
+            for kernels in (False, True) if with_kernels and envs == envs_list[0] else (False,):
+                row = time_trainer(approach, envs, iterations, hidden=(16, 16) if args.smoke else (64, 64),
+                                   kernels=kernels)
+                rows.append(row)
+                print(f"{approach:9s} envs {envs:4d}{' kernels' if kernels else '        '} "
+                      f"{row['drone_steps_per_s']:12,.0f} drone-steps/s (compile {row['compile_s']:.0f}s)",
+                      file=sys.stderr)
     if args.full:
-        cli = time_cli("vector2", 64)
-        bench = next(r for r in rows if r["approach"] == "vector2" and r["envs"] == 64)
-        cli["ratio_to_benchmark"] = cli["drone_steps_per_s"] / bench["drone_steps_per_s"]
-        rows.append(cli)
-        print(f"vector2   envs   64  {cli['drone_steps_per_s']:12,.0f} drone-steps/s (jaxflock train's own figure, "
-              f"{cli['ratio_to_benchmark']:.2f}x the benchmark's)", file=sys.stderr)
+        for kernels in (False, True) if with_kernels else (False,):
+            cli = time_cli("vector2", 64, kernels=kernels)
+            bench = next(r for r in rows if r["approach"] == "vector2" and r["envs"] == 64 and r["kernels"] == kernels)
+            cli["ratio_to_benchmark"] = cli["drone_steps_per_s"] / bench["drone_steps_per_s"]
+            rows.append(cli)
+            print(f"vector2   envs   64{' kernels' if kernels else '        '} {cli['drone_steps_per_s']:12,.0f} "
+                  f"drone-steps/s (jaxflock train's own figure, {cli['ratio_to_benchmark']:.2f}x the benchmark's)",
+                  file=sys.stderr)
     if not args.smoke:
         row = time_brax_central(64, 300_000 if args.full else 120_000)
         rows.append(row)

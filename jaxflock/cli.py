@@ -236,6 +236,9 @@ def build_parser() -> argparse.ArgumentParser:
                               ("--num-updates-per-batch", "num_updates_per_batch", int),
                               ("--episode-length", "episode_length", int)):
         tr.add_argument(flag, dest=field, type=kind, default=None, help=f"PPO {field} (brax name)")
+    tr.add_argument("--sgd-kernel", action="store_true", default=None,
+                    help="the networks' forward and backward in SGD by jaxflock's CPU kernel (faster; the same "
+                         "function to float rounding, so another draw of the recipe; recorded in the config)")
     tr.add_argument("--checkpoint-every", type=_int_at_least(1, "--checkpoint-every"), default=10,
                     help="iterations between checkpoints, run as one lax.scan per host call (default 10)")
     tr.add_argument("--quiet", action="store_true")
@@ -695,7 +698,7 @@ def cmd_record(args) -> int:
 
 PPO_FLAGS = ("approach", "training_set", "num_timesteps", "num_envs", "seed", "random_fields", "learning_rate",
              "entropy_cost", "discounting", "reward_scaling", "unroll_length", "batch_size", "num_minibatches",
-             "num_updates_per_batch", "episode_length")
+             "num_updates_per_batch", "episode_length", "sgd_kernel")
 
 
 def train_config(args):

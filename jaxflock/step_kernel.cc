@@ -23,9 +23,12 @@
 // share (the obstacle field of one scene), or of the batch's size.
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <condition_variable>
 #include <cstdint>
+#include <functional>
+#include <memory>
 #include <mutex>
 #include <vector>
 
@@ -314,29 +317,39 @@ void swarm(int64_t n, const float* pos, const float* vel, const bool* alive, con
   }
 }
 
-// Runs body(lo, hi) over [0, batch) split into shares on XLA's pool, the last share here.
+// Runs body(lo, hi) over [0, count) split into shares, on XLA's pool and here.
 template <typename Body>
-void parallel(ffi::ThreadPool& pool, int64_t batch, Body body) {
-  const int64_t threads = std::max<int64_t>(1, std::min<int64_t>(pool.num_threads(), batch / 8));
+void parallel(ffi::ThreadPool& pool, int64_t count, Body body) {
+  const int64_t threads = std::max<int64_t>(1, std::min<int64_t>(pool.num_threads(), count / 8));
   if (threads <= 1) {
-    body(0, batch);
+    body(0, count);
     return;
   }
-  std::mutex mu;
-  std::condition_variable done;
-  int64_t left = threads - 1;
-  const int64_t per = (batch + threads - 1) / threads;
-  for (int64_t t = 0; t < threads - 1; ++t) {
-    const int64_t lo = t * per, hi = std::min(batch, lo + per);
-    pool.Schedule([&, lo, hi] {
-      body(lo, hi);
-      std::lock_guard<std::mutex> lock(mu);
-      if (--left == 0) done.notify_one();
-    });
-  }
-  body(std::min(batch, (threads - 1) * per), batch);
-  std::unique_lock<std::mutex> lock(mu);
-  done.wait(lock, [&] { return left == 0; });
+  // Shares are taken from a counter by the pool's tasks and by this thread alike, and
+  // this thread waits for the shares, not for the tasks: a task may start late (other
+  // custom calls running at once can hold every pool thread) or never before the work is
+  // done, and one that starts after finds nothing left. The state it reads is shared.
+  struct State {
+    std::atomic<int64_t> next{0};
+    std::mutex mu;
+    std::condition_variable cv;
+    int64_t done = 0;
+  };
+  auto state = std::make_shared<State>();
+  const int64_t per = (count + threads - 1) / threads;
+  const std::function<void(int64_t)> share = [&](int64_t s) { body(s * per, std::min(count, (s + 1) * per)); };
+  const std::function<void(int64_t)>* run = &share;  // read only while a share is left, so while this call waits
+  auto work = [state, run, threads] {
+    for (int64_t s; (s = state->next.fetch_add(1)) < threads;) {
+      (*run)(s);
+      std::lock_guard<std::mutex> lock(state->mu);
+      if (++state->done == threads) state->cv.notify_all();
+    }
+  };
+  for (int64_t t = 0; t < threads - 1; ++t) pool.Schedule([work] { work(); });
+  work();
+  std::unique_lock<std::mutex> lock(state->mu);
+  state->cv.wait(lock, [&] { return state->done == threads; });
 }
 
 ffi::Error MemberTermsImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> pos, ffi::Buffer<ffi::F32> vel,

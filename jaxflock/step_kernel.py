@@ -28,14 +28,12 @@ else, and without a compiler, the step uses the JAX code.
 from __future__ import annotations
 
 import functools
-import hashlib
 import os
-import platform
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
+
+from . import native
 
 TARGET = "jaxflock_member_terms"
 NEAREST_TARGET = "jaxflock_nearest_features"
@@ -44,61 +42,14 @@ SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "step_kernel.c
 # 512-bit vectors: one register holds the 16 drones of a block
 # (no errno from sqrt and no trapping maths, or its loops would not vectorise;
 # the IEEE results are the same)
-FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-ffp-contract=off", "-fno-math-errno",
-         "-fno-trapping-math", "-fopenmp-simd", "-std=c++17", "-shared", "-fPIC")
+FLAGS = native.COMMON_FLAGS + ("-ffp-contract=off", "-fopenmp-simd")
+WHAT = "CPU step kernel"
 
 
-def _library_path() -> str:
-    import jaxlib
-
-    with open(SOURCE, "rb") as fh:
-        source = fh.read()
-    key = hashlib.sha256(source + " ".join(FLAGS).encode() + jaxlib.__version__.encode()
-                         + platform.machine().encode() + _cpu_flags().encode()).hexdigest()[:16]
-    cache = os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "jaxflock")
-    return os.path.join(cache, f"step_kernel_{key}.so")
-
-
-def _cpu_flags() -> str:
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("flags"):
-                    return line
-    except OSError:
-        pass
-    return platform.processor()
-
-
-def _build(path: str) -> None:
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    tmp = f"{path}.{os.getpid()}.tmp"
-    cmd = [os.environ.get("CXX", "c++"), *FLAGS, f"-I{jax.ffi.include_dir()}", SOURCE, "-o", tmp]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    if proc.returncode:
-        raise RuntimeError(proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else "compiler failed")
-    os.replace(tmp, path)  # atomic: another process may be building the same file
-
-
-@functools.lru_cache(maxsize=None)
 def available() -> bool:
     """Whether the kernel is built and registered (once per process)."""
-    if sys.platform != "linux":
-        return False
-    import ctypes
-
-    path = _library_path()
-    try:
-        if not os.path.exists(path):
-            _build(path)
-        library = ctypes.cdll.LoadLibrary(path)
-        jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(library.JaxflockMemberTerms), platform="cpu")
-        jax.ffi.register_ffi_target(NEAREST_TARGET, jax.ffi.pycapsule(library.JaxflockNearestFeatures),
-                                    platform="cpu")
-    except (OSError, RuntimeError, subprocess.SubprocessError, AttributeError) as err:
-        sys.stderr.write(f"jaxflock: the CPU step kernel is not available ({err}); using the JAX step\n")
-        return False
-    return True
+    return native.load(SOURCE, FLAGS, ((TARGET, "JaxflockMemberTerms"), (NEAREST_TARGET, "JaxflockNearestFeatures")),
+                       WHAT, "the JAX step")
 
 
 def requested() -> bool:
@@ -107,20 +58,9 @@ def requested() -> bool:
     return os.environ.get("JAXFLOCK_STEP_KERNEL", "0") == "1"
 
 
-@functools.lru_cache(maxsize=None)
-def _one_device() -> bool:
-    """XLA cannot split a custom call over a mesh: with several devices it would
-    gather every environment onto each device and compute them all there."""
-    count = jax.device_count()
-    if count > 1:
-        sys.stderr.write(f"jaxflock: the CPU step kernel runs on one device, this process has {count}; "
-                         "using the JAX step\n")
-    return count == 1
-
-
 def applies(pos: jax.Array) -> bool:
     """Whether the kernel can stand in for the JAX code here: float32, one device, built."""
-    return pos.dtype == jnp.float32 and _one_device() and available()
+    return pos.dtype == jnp.float32 and native.one_device(WHAT, "the JAX step") and available()
 
 
 def _field(pos, grid, centres, radii, drone_radius, perception_radius) -> tuple[tuple, dict]:

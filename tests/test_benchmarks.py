@@ -47,9 +47,16 @@ def test_step_cost_smoke(tmp_path):
 
 
 def test_train_throughput_smoke(tmp_path):
+    from jaxflock import step_kernel
+    from jaxflock.learning import mlp_kernel
+
+    kernels = step_kernel.available() and mlp_kernel.available()
     result = run_script("train_throughput.py", tmp_path / "train_throughput.json")
-    (row,) = result["rows"]
-    assert row["approach"] == "vector2" and row["drone_steps_per_s"] > 0 and row["envs"] == 8
+    rows = result["rows"]
+    # the kernels' row beside the default one where they build (CI has a compiler)
+    assert [r["kernels"] for r in rows] == ([False, True] if kernels or os.environ.get("CI") else [False])
+    for row in rows:
+        assert row["approach"] == "vector2" and row["drone_steps_per_s"] > 0 and row["envs"] == 8
 
 
 def test_profile_step_smoke(tmp_path):

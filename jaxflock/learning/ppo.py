@@ -47,6 +47,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from brax.training import distribution
 from brax.training.acme import running_statistics, specs
 from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
@@ -56,7 +57,7 @@ from ..dynamics import EnvParams
 from ..env import NeighbourOverflowError
 from ..params import float_dtype
 from ..scene import MAX_TRAINING_SEED
-from . import distributed, training_env
+from . import distributed, mlp_kernel, training_env
 from .losses import masked_gae, ppo_loss
 from .network_policy import NetworkPolicy
 from .networks import NetworkParams, make_networks, to_action_box
@@ -97,6 +98,9 @@ class PPOConfig:
     random_fields: bool = False
     n_drones: int = 30
     seed: int = 0
+    # the networks' forward and backward in SGD by the CPU kernel (mlp_kernel):
+    # the same function to rounding, so another draw of the same recipe
+    sgd_kernel: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "policy_hidden_layer_sizes", tuple(int(v) for v in self.policy_hidden_layer_sizes))
@@ -119,6 +123,8 @@ class PPOConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
+        if not isinstance(self.sgd_kernel, bool):
+            raise ValueError(f"sgd_kernel must be true or false, got {self.sgd_kernel!r}")
         if self.n_drones < 2:
             raise ValueError(f"n_drones must be >= 2, got {self.n_drones}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= MAX_TRAINING_SEED:
@@ -143,7 +149,11 @@ class PPOConfig:
                                episode_length=self.episode_length, reward_scaling=self.reward_scaling)
 
     def to_json(self) -> dict:
-        return dataclasses.asdict(self)
+        data = dataclasses.asdict(self)
+        if not self.sgd_kernel:
+            # written only when on: every config saved before the field existed stays equal
+            del data["sgd_kernel"]
+        return data
 
     @classmethod
     def from_json(cls, data: dict) -> "PPOConfig":
@@ -206,6 +216,18 @@ def build_env_params(cfg: PPOConfig) -> EnvParams:
     """The stacked [E, ...] environments of ``cfg``'s training set and seed."""
     plan = plan_slots(cfg.training_set, cfg.num_envs, cfg.seed, cfg.random_fields)
     return build_slot_params(plan, cfg.n_drones)
+
+
+def entropy_drawn_once(dist, logits: jax.Array, key: jax.Array) -> jax.Array:
+    """brax's ``NormalTanhDistribution.entropy(logits, key)`` (its own terms and
+    the same normal draw) with the draw materialised once: XLA otherwise
+    recomputes the inverse-erf sampling inside every fusion of the gradient
+    (a tenth of an SGD step). The same function; the order of its rounding
+    may differ, so it goes with the SGD kernel."""
+    normal = dist.create_dist(logits)
+    noise = jax.lax.optimization_barrier(jax.random.normal(key, normal.loc.shape))
+    tanh_jacobian = distribution.TanhBijector().forward_log_det_jacobian(noise * normal.scale + normal.loc)
+    return jnp.sum(normal.entropy() + tanh_jacobian, axis=-1)
 
 
 def make_train(cfg: PPOConfig):
@@ -299,10 +321,25 @@ def make_train(cfg: PPOConfig):
         return env_state, data
 
     # ---------------------------------------------------------------- loss
+    def policy_logits(normalizer, params, obs):
+        if cfg.sgd_kernel and mlp_kernel.applies(params, obs):
+            return mlp_kernel.mlp(params, running_statistics.normalize(obs, normalizer))
+        return nets.policy_network.apply(normalizer, params, obs)
+
+    def value_of(normalizer, params, obs):
+        if cfg.sgd_kernel and mlp_kernel.applies(params, obs):
+            return mlp_kernel.mlp(params, running_statistics.normalize(obs, normalizer))[..., 0]
+        return nets.value_network.apply(normalizer, params, obs)
+
+    def entropy_of(logits, key):
+        if cfg.sgd_kernel and isinstance(dist, distribution.NormalTanhDistribution):
+            return entropy_drawn_once(dist, logits, key)
+        return dist.entropy(logits, key)
+
     def loss(params, normalizer, mb: Batch, key):
-        logits = nets.policy_network.apply(normalizer, params.policy, mb.obs)
-        values = nets.value_network.apply(normalizer, params.value, mb.obs)  # [B, T, N]
-        bootstrap = nets.value_network.apply(normalizer, params.value, mb.next_obs)  # [B, N]
+        logits = policy_logits(normalizer, params.policy, mb.obs)
+        values = value_of(normalizer, params.value, mb.obs)  # [B, T, N]
+        bootstrap = value_of(normalizer, params.value, mb.next_obs)  # [B, N]
         b, t, n = values.shape
         to_tb = lambda x: jnp.swapaxes(x, 0, 1).reshape(t, b * n)  # noqa: E731  [B,T,N] -> [T, B*N]
         targets, advantages = masked_gae(
@@ -312,7 +349,7 @@ def make_train(cfg: PPOConfig):
         return ppo_loss(
             log_prob=to_tb(dist.log_prob(logits, mb.raw_action)), old_log_prob=to_tb(mb.log_prob),
             advantages=advantages, values=to_tb(values), value_targets=targets,
-            entropy=to_tb(dist.entropy(logits, key)), mask=to_tb(mb.valid & (mb.truncation == 0)),
+            entropy=to_tb(entropy_of(logits, key)), mask=to_tb(mb.valid & (mb.truncation == 0)),
             clipping_epsilon=cfg.clipping_epsilon, vf_loss_coefficient=cfg.vf_loss_coefficient,
             entropy_cost=cfg.entropy_cost, normalize_advantage=cfg.normalize_advantage)
 

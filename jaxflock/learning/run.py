@@ -283,6 +283,8 @@ def check_resumable(cfg: PPOConfig, run_dir: str) -> None:
     mine = config_json(cfg)
     diff = {k: (saved.get(k), v) for k, v in mine.items() if k != "num_timesteps" and saved.get(k) != v
             and not (isinstance(v, tuple) and list(v) == saved.get(k))}
+    if saved.get("sgd_kernel", False) != cfg.sgd_kernel:  # written only when on (PPOConfig.to_json)
+        diff["sgd_kernel"] = (saved.get("sgd_kernel", False), cfg.sgd_kernel)
     if diff:
         raise ValueError(f"cannot resume {run_dir!r} with a different configuration: {diff}")
 
