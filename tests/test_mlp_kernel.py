@@ -14,7 +14,7 @@ import pytest
 
 from jaxflock.learning import mlp_kernel
 from jaxflock.learning.networks import make_networks
-from jaxflock.learning.ppo import PPOConfig, build_env_params, entropy_drawn_once, make_train
+from jaxflock.learning.ppo import PPOConfig, build_env_params, entropy_given_noise, make_train
 
 # CI machines have a compiler: there a missing kernel is a failure, not a skip
 pytestmark = pytest.mark.skipif(not mlp_kernel.available() and not os.environ.get("CI"),
@@ -186,6 +186,21 @@ def test_ppo_with_the_kernel_tracks_ppo_without_and_repeats_bit_for_bit():
     assert all(np.isfinite(np.asarray(v)).all() for v in jax.tree_util.tree_leaves(m_fast))
 
 
+def test_entropy_draws_made_ahead_are_the_losss_own_draws():
+    """With widths the kernel does not take, sgd_kernel leaves only the entropy's
+    draws made ahead of the minibatch loop: the update is PPO's without it (measured
+    bit for bit; another key for the draws moves it by 4e-3 of its size)."""
+    base = dict(TINY, policy_hidden_layer_sizes=(12, 12), value_hidden_layer_sizes=(12, 12))
+    results = {}
+    for flag in (False, True):
+        run, state = _iterations(PPOConfig(**base, sgd_kernel=flag), 1)
+        results[flag] = run(state)[0].params
+    for a, b, c in zip(jax.tree_util.tree_leaves(results[True]), jax.tree_util.tree_leaves(results[False]),
+                       jax.tree_util.tree_leaves(state.params)):
+        a, b, c = (np.asarray(v, np.float64) for v in (a, b, c))
+        assert np.max(np.abs(a - b)) <= 1e-4 * max(np.max(np.abs(b - c)), 1e-9)
+
+
 def test_the_program_calls_the_kernel_only_when_asked():
     texts = {}
     for flag in (False, True):
@@ -205,14 +220,15 @@ def test_the_program_calls_the_kernel_only_when_asked():
     assert mlp_kernel.FORWARD not in jax.jit(lambda s: train.iterations(s, params, 1)).lower(state).as_text()
 
 
-def test_entropy_drawn_once_is_braxs_entropy():
-    """The kernel's companion in the loss: brax's entropy and its gradient, the same draw."""
+def test_entropy_given_noise_is_braxs_entropy():
+    """The kernel's companion in the loss: brax's entropy and its gradient, with the same draw."""
     dist = make_networks("vector2", (16, 16), (16, 16)).parametric_action_distribution
     logits = jax.random.normal(jax.random.PRNGKey(0), (4, 5, 6))
     key = jax.random.PRNGKey(1)
+    noise = jax.random.normal(key, (4, 5, 3))
     for fn in (lambda f: f, jax.grad):
         want = jax.jit(fn(lambda lg: jnp.sum(dist.entropy(lg, key) ** 2)))(logits)
-        got = jax.jit(fn(lambda lg: jnp.sum(entropy_drawn_once(dist, lg, key) ** 2)))(logits)
+        got = jax.jit(fn(lambda lg: jnp.sum(entropy_given_noise(dist, lg, noise) ** 2)))(logits)
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-6)
 
 
@@ -253,7 +269,7 @@ def test_a_missing_compiler_falls_back_to_brax_networks(tmp_path):
     script = (
         "import jax\n"
         "from jaxflock.learning import mlp_kernel\n"
-        "from jaxflock.learning.ppo import PPOConfig, build_env_params, entropy_drawn_once, make_train\n"
+        "from jaxflock.learning.ppo import PPOConfig, build_env_params, entropy_given_noise, make_train\n"
         f"cfg = PPOConfig(**{TINY!r}, sgd_kernel=True)\n"
         "train = make_train(cfg)\n"
         "params = build_env_params(cfg)\n"

@@ -218,14 +218,15 @@ def build_env_params(cfg: PPOConfig) -> EnvParams:
     return build_slot_params(plan, cfg.n_drones)
 
 
-def entropy_drawn_once(dist, logits: jax.Array, key: jax.Array) -> jax.Array:
-    """brax's ``NormalTanhDistribution.entropy(logits, key)`` (its own terms and
-    the same normal draw) with the draw materialised once: XLA otherwise
-    recomputes the inverse-erf sampling inside every fusion of the gradient
-    (a tenth of an SGD step). The same function; the order of its rounding
-    may differ, so it goes with the SGD kernel."""
+def entropy_given_noise(dist, logits: jax.Array, noise: jax.Array) -> jax.Array:
+    """brax's ``NormalTanhDistribution.entropy(logits, key)``, its own terms,
+    with its normal draw ``noise = jax.random.normal(key, [..., action_size])``
+    passed in. Drawn inside the gradient, XLA recomputes the inverse-erf
+    sampling in every fusion of the backward pass (a tenth of an SGD step);
+    drawn ahead, before the minibatch loop, it is read from memory. The same
+    function and the same draw; the order of its rounding may differ, so it
+    goes with the SGD kernel."""
     normal = dist.create_dist(logits)
-    noise = jax.lax.optimization_barrier(jax.random.normal(key, normal.loc.shape))
     tanh_jacobian = distribution.TanhBijector().forward_log_det_jacobian(noise * normal.scale + normal.loc)
     return jnp.sum(normal.entropy() + tanh_jacobian, axis=-1)
 
@@ -331,12 +332,10 @@ def make_train(cfg: PPOConfig):
             return mlp_kernel.mlp(params, running_statistics.normalize(obs, normalizer))[..., 0]
         return nets.value_network.apply(normalizer, params, obs)
 
-    def entropy_of(logits, key):
-        if cfg.sgd_kernel and isinstance(dist, distribution.NormalTanhDistribution):
-            return entropy_drawn_once(dist, logits, key)
-        return dist.entropy(logits, key)
+    # the entropy's normal draws made before the minibatch loop (see entropy_given_noise)
+    draws_ahead = cfg.sgd_kernel and isinstance(dist, distribution.NormalTanhDistribution)
 
-    def loss(params, normalizer, mb: Batch, key):
+    def loss(params, normalizer, mb: Batch, key, noise):
         logits = policy_logits(normalizer, params.policy, mb.obs)
         values = value_of(normalizer, params.value, mb.obs)  # [B, T, N]
         bootstrap = value_of(normalizer, params.value, mb.next_obs)  # [B, N]
@@ -349,17 +348,19 @@ def make_train(cfg: PPOConfig):
         return ppo_loss(
             log_prob=to_tb(dist.log_prob(logits, mb.raw_action)), old_log_prob=to_tb(mb.log_prob),
             advantages=advantages, values=to_tb(values), value_targets=targets,
-            entropy=to_tb(entropy_of(logits, key)), mask=to_tb(mb.valid & (mb.truncation == 0)),
+            entropy=to_tb(dist.entropy(logits, key) if noise is None else entropy_given_noise(dist, logits, noise)),
+            mask=to_tb(mb.valid & (mb.truncation == 0)),
             clipping_epsilon=cfg.clipping_epsilon, vf_loss_coefficient=cfg.vf_loss_coefficient,
             entropy_cost=cfg.entropy_cost, normalize_advantage=cfg.normalize_advantage)
 
     grad_fn = jax.grad(loss, has_aux=True)
 
     def sgd(params, opt_state, normalizer, batch: Batch, key):
-        def minibatch_step(carry, mb):
+        def minibatch_step(carry, xs):
             params, opt_state, key = carry
+            mb, noise = xs
             key, k_loss = jax.random.split(key)
-            grads, aux = grad_fn(params, normalizer, mb, k_loss)
+            grads, aux = grad_fn(params, normalizer, mb, k_loss, noise)
             updates, opt_state = optimizer.update(grads, opt_state, params)
             return (optax.apply_updates(params, updates), opt_state, key), aux
 
@@ -369,7 +370,15 @@ def make_train(cfg: PPOConfig):
             perm = jax.random.permutation(k_perm, batch.reward.shape[0])
             shuffled = jax.tree_util.tree_map(
                 lambda x: x[perm].reshape((cfg.num_minibatches, cfg.batch_size) + x.shape[1:]), batch)
-            return jax.lax.scan(minibatch_step, (params, opt_state, key), shuffled)
+            noise = None
+            if draws_ahead:  # the k_loss keys minibatch_step will split, in its order
+                keys, k = [], key
+                for _ in range(cfg.num_minibatches):
+                    k, k_loss = jax.random.split(k)
+                    keys.append(k_loss)
+                shape = batch.raw_action.shape[1:]
+                noise = jnp.stack([jax.random.normal(k_loss, (cfg.batch_size,) + shape) for k_loss in keys])
+            return jax.lax.scan(minibatch_step, (params, opt_state, key), (shuffled, noise))
 
         (params, opt_state, _), aux = jax.lax.scan(epoch, (params, opt_state, key), None,
                                                    length=cfg.num_updates_per_batch)
