@@ -2,7 +2,7 @@
 package with the machine's compiler on first use.
 
 The shared library goes to ``~/.cache/jaxflock`` (``$XDG_CACHE_HOME/jaxflock``),
-named by a hash of the source, the build flags, jaxlib's version and the CPU's
+named by a hash of the source and the headers it includes, the build flags, jaxlib's version and the CPU's
 flags, so a changed source or another machine builds afresh; the file is
 written under a temporary name and renamed (atomic), so parallel processes
 building the same kernel are safe. Without a compiler, or off Linux, a
@@ -21,6 +21,8 @@ import sys
 
 import jax
 
+# headers the kernels include, hashed into every kernel's name so that a change rebuilds
+HEADERS = (os.path.join(os.path.dirname(os.path.abspath(__file__)), "kernel_parallel.h"),)
 COMMON_FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-fno-math-errno", "-fno-trapping-math",
                 "-std=c++17", "-shared", "-fPIC")
 
@@ -40,8 +42,10 @@ def library_path(source: str, flags: tuple[str, ...]) -> str:
     """Where the library built from ``source`` with ``flags`` lives."""
     import jaxlib
 
-    with open(source, "rb") as fh:
-        text = fh.read()
+    text = b""
+    for name in (source, *HEADERS):
+        with open(name, "rb") as fh:
+            text += fh.read()
     key = hashlib.sha256(text + " ".join(flags).encode() + jaxlib.__version__.encode()
                          + platform.machine().encode() + _cpu_flags().encode()).hexdigest()[:16]
     cache = os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "jaxflock")

@@ -23,16 +23,12 @@
 // share (the obstacle field of one scene), or of the batch's size.
 
 #include <algorithm>
-#include <atomic>
 #include <cmath>
-#include <condition_variable>
 #include <cstdint>
-#include <functional>
-#include <memory>
-#include <mutex>
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
+#include "kernel_parallel.h"
 
 namespace ffi = xla::ffi;
 
@@ -317,40 +313,6 @@ void swarm(int64_t n, const float* pos, const float* vel, const bool* alive, con
   }
 }
 
-// Runs body(lo, hi) over [0, count) split into shares, on XLA's pool and here.
-template <typename Body>
-void parallel(ffi::ThreadPool& pool, int64_t count, Body body) {
-  const int64_t threads = std::max<int64_t>(1, std::min<int64_t>(pool.num_threads(), count / 8));
-  if (threads <= 1) {
-    body(0, count);
-    return;
-  }
-  // Shares are taken from a counter by the pool's tasks and by this thread alike, and
-  // this thread waits for the shares, not for the tasks: a task may start late (other
-  // custom calls running at once can hold every pool thread) or never before the work is
-  // done, and one that starts after finds nothing left. The state it reads is shared.
-  struct State {
-    std::atomic<int64_t> next{0};
-    std::mutex mu;
-    std::condition_variable cv;
-    int64_t done = 0;
-  };
-  auto state = std::make_shared<State>();
-  const int64_t per = (count + threads - 1) / threads;
-  const std::function<void(int64_t)> share = [&](int64_t s) { body(s * per, std::min(count, (s + 1) * per)); };
-  const std::function<void(int64_t)>* run = &share;  // read only while a share is left, so while this call waits
-  auto work = [state, run, threads] {
-    for (int64_t s; (s = state->next.fetch_add(1)) < threads;) {
-      (*run)(s);
-      std::lock_guard<std::mutex> lock(state->mu);
-      if (++state->done == threads) state->cv.notify_all();
-    }
-  };
-  for (int64_t t = 0; t < threads - 1; ++t) pool.Schedule([work] { work(); });
-  work();
-  std::unique_lock<std::mutex> lock(state->mu);
-  state->cv.wait(lock, [&] { return state->done == threads; });
-}
 
 ffi::Error MemberTermsImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> pos, ffi::Buffer<ffi::F32> vel,
                            ffi::Buffer<ffi::PRED> alive, ffi::Buffer<ffi::PRED> moving,
@@ -377,7 +339,7 @@ ffi::Error MemberTermsImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> pos, ffi:
   if (!ok || pos.dimensions()[pos.dimensions().size() - 2] != n) {
     return ffi::Error::InvalidArgument("member_terms: the arguments do not form one batch of swarms");
   }
-  parallel(pool, count, [&](int64_t lo, int64_t hi) {
+  jaxflock::parallel(&pool, count, 8, [&](int64_t lo, int64_t hi) {
     Scratch scratch;
     for (int64_t b = lo; b < hi; ++b) {
       swarm(n, pos.typed_data() + s_pos.offset(b), vel.typed_data() + s_vel.offset(b),
@@ -498,7 +460,7 @@ ffi::Error NearestFeaturesImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> pos, 
   if (!ok || pos.dimensions()[pos.dimensions().size() - 2] != n) {
     return ffi::Error::InvalidArgument("nearest_features: the arguments do not form one batch of swarms");
   }
-  parallel(pool, count, [&](int64_t lo, int64_t hi) {
+  jaxflock::parallel(&pool, count, 8, [&](int64_t lo, int64_t hi) {
     std::vector<float> scratch;
     std::vector<int32_t> which;
     for (int64_t b = lo; b < hi; ++b) {

@@ -17,17 +17,13 @@
 // a batch of independent networks.
 
 #include <algorithm>
-#include <atomic>
 #include <cmath>
-#include <condition_variable>
 #include <cstdint>
 #include <cstring>
-#include <functional>
-#include <memory>
-#include <mutex>
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
+#include "../kernel_parallel.h"
 
 #ifdef __AVX512F__
 #include <immintrin.h>
@@ -320,40 +316,6 @@ void backward_rows(const Net& net, const Prepared& p, const float* x, const floa
   }
 }
 
-// Runs body(lo, hi) over [0, count) split into shares, on XLA's pool and here.
-template <typename Body>
-void parallel(ffi::ThreadPool* pool, int64_t count, Body body) {
-  const int64_t threads = pool ? std::max<int64_t>(1, std::min<int64_t>(pool->num_threads(), count)) : 1;
-  if (threads <= 1) {
-    body(0, count);
-    return;
-  }
-  // Shares are taken from a counter by the pool's tasks and by this thread alike, and
-  // this thread waits for the shares, not for the tasks: a task may start late (other
-  // custom calls running at once can hold every pool thread) or never before the work is
-  // done, and one that starts after finds nothing left. The state it reads is shared.
-  struct State {
-    std::atomic<int64_t> next{0};
-    std::mutex mu;
-    std::condition_variable cv;
-    int64_t done = 0;
-  };
-  auto state = std::make_shared<State>();
-  const int64_t per = (count + threads - 1) / threads;
-  const std::function<void(int64_t)> share = [&](int64_t s) { body(s * per, std::min(count, (s + 1) * per)); };
-  const std::function<void(int64_t)>* run = &share;  // read only while a share is left, so while this call waits
-  auto work = [state, run, threads] {
-    for (int64_t s; (s = state->next.fetch_add(1)) < threads;) {
-      (*run)(s);
-      std::lock_guard<std::mutex> lock(state->mu);
-      if (++state->done == threads) state->cv.notify_all();
-    }
-  };
-  for (int64_t t = 0; t < threads - 1; ++t) pool->Schedule([work] { work(); });
-  work();
-  std::unique_lock<std::mutex> lock(state->mu);
-  state->cv.wait(lock, [&] { return state->done == threads; });
-}
 
 // Forward of `batch` networks of `rows` rows each (arrays consecutive per network).
 void forward(ffi::ThreadPool* pool, const Net& net, int64_t batch, int64_t rows, const float* x, const float* params,
@@ -361,7 +323,7 @@ void forward(ffi::ThreadPool* pool, const Net& net, int64_t batch, int64_t rows,
   std::vector<Prepared> prep(batch);
   for (int64_t g = 0; g < batch; ++g) prep[g].init(net, params + g * net.params);
   const int64_t tiles = (rows + kTile - 1) / kTile;
-  parallel(pool, batch * tiles, [&](int64_t lo, int64_t hi) {
+  jaxflock::parallel(pool, batch * tiles, 1, [&](int64_t lo, int64_t hi) {
     for (int64_t i = lo; i < hi; ++i) {
       const int64_t g = i / tiles, t0 = (i % tiles) * kTile;
       forward_rows(net, prep[g], x + g * rows * net.d[0], y + g * rows * net.d[net.layers],
@@ -377,7 +339,7 @@ void backward(ffi::ThreadPool* pool, const Net& net, int64_t batch, int64_t rows
   const int64_t chunks = std::max<int64_t>(1, (rows + kChunk - 1) / kChunk);
   // partial gradients per (network, chunk), padded
   std::vector<std::vector<std::vector<float>>> gw(batch * chunks), gb(batch * chunks);
-  parallel(pool, batch * chunks, [&](int64_t lo, int64_t hi) {
+  jaxflock::parallel(pool, batch * chunks, 1, [&](int64_t lo, int64_t hi) {
     for (int64_t i = lo; i < hi; ++i) {
       const int64_t g = i / chunks, c = i % chunks;
       gw[i].resize(net.layers);
