@@ -335,7 +335,8 @@ def make_train(cfg: PPOConfig):
     # the entropy's normal draws made before the minibatch loop (see entropy_given_noise)
     draws_ahead = cfg.sgd_kernel and isinstance(dist, distribution.NormalTanhDistribution)
 
-    def loss(params, normalizer, mb: Batch, key, noise):
+    def loss(params, normalizer, mb: Batch, key, noise=None):
+        # noise: the entropy's normal draws made ahead (the SGD kernel's mode); None: brax's own draw
         logits = policy_logits(normalizer, params.policy, mb.obs)
         values = value_of(normalizer, params.value, mb.obs)  # [B, T, N]
         bootstrap = value_of(normalizer, params.value, mb.next_obs)  # [B, N]
