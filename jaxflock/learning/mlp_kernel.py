@@ -8,16 +8,19 @@ gradients, which reach half the matmul rate, and every SiLU and its
 derivative is a pass through memory (``benchmarks/NOTES.md``, training
 throughput). The kernel runs each network over tiles of 32 rows that stay in
 L1, layer by layer with AVX-512 fused multiply-adds, keeps each hidden
-layer's activation and sigmoid for the backward pass, and sums the
-gradient over fixed chunks of 512 rows, then the chunks in order, so the
-result does not depend on the number of threads (bit for bit).
+layer's activation and sigmoid for the backward pass (streamed past the
+caches), and sums the gradient per tile in registers, over fixed chunks of
+512 rows, then the chunks pairwise, so the result does not depend on the
+number of threads (bit for bit).
 
 The numbers are the same function as brax's MLP (``x W + b`` per layer, SiLU
 between, none after the last) to float32 rounding, not bit for bit: the
 sums run in another order and the sigmoid's ``exp`` is the kernel's own (about
-1 ulp). Training with it is therefore another draw of the same recipe, so it
-is opt-in (``PPOConfig.sgd_kernel``, ``jaxflock train --sgd-kernel``); the
-shipped models were trained without it.
+1 ulp); tested against brax's MLP and against a float64 backward by hand.
+Training with it is therefore another draw of the same recipe, so it is
+opt-in (``PPOConfig.sgd_kernel``, ``jaxflock train --sgd-kernel``; with it the
+entropy's normal draws are also made ahead of the minibatch loop, see
+``ppo.entropy_given_noise``); the shipped models were trained without it.
 
 Used where it applies: float32, one CPU device (XLA cannot split a custom
 call over a mesh), hidden widths that are multiples of 16 (up to 256);
