@@ -2,8 +2,9 @@
 package with the machine's compiler on first use.
 
 The shared library goes to ``~/.cache/jaxflock`` (``$XDG_CACHE_HOME/jaxflock``),
-named by a hash of the source and the headers it includes, the build flags, jaxlib's version and the CPU's
-flags, so a changed source or another machine builds afresh; the file is
+named by a hash of the source and the headers it includes, the build flags,
+jaxlib's version and the CPU's flags, so a changed source or another machine
+builds afresh; the file is
 written under a temporary name and renamed (atomic), so parallel processes
 building the same kernel are safe. Without a compiler, or off Linux, a
 kernel is not available and its callers use the JAX code.

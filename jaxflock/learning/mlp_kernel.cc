@@ -211,7 +211,7 @@ struct Net {
 
 struct Prepared {  // one network's parameters, padded
   std::vector<std::vector<float>> w, b, wt;  // w [d_l][dp_{l+1}], b [dp_{l+1}], wt [dp_{l+1}][dp_l]
-  void init(const Net& net, const float* flat) {
+  void init(const Net& net, const float* flat, bool transposed) {
     w.resize(net.layers);
     b.resize(net.layers);
     wt.resize(net.layers);
@@ -220,11 +220,11 @@ struct Prepared {  // one network's parameters, padded
       const float* src = flat + net.kernel_at(l);
       w[l].assign(in * outp, 0.f);
       b[l].assign(outp, 0.f);
-      wt[l].assign(outp * inp, 0.f);
+      if (transposed && l > 0) wt[l].assign(outp * inp, 0.f);  // the backward's products (none into x)
       for (int64_t i = 0; i < in; ++i)
         for (int64_t o = 0; o < out; ++o) {
           w[l][i * outp + o] = src[i * out + o];
-          wt[l][o * inp + i] = src[i * out + o];
+          if (!wt[l].empty()) wt[l][o * inp + i] = src[i * out + o];
         }
       for (int64_t o = 0; o < out; ++o) b[l][o] = src[in * out + o];
     }
@@ -321,7 +321,7 @@ void backward_rows(const Net& net, const Prepared& p, const float* x, const floa
 void forward(ffi::ThreadPool* pool, const Net& net, int64_t batch, int64_t rows, const float* x, const float* params,
              float* y, float* res) {
   std::vector<Prepared> prep(batch);
-  for (int64_t g = 0; g < batch; ++g) prep[g].init(net, params + g * net.params);
+  for (int64_t g = 0; g < batch; ++g) prep[g].init(net, params + g * net.params, false);
   const int64_t tiles = (rows + kTile - 1) / kTile;
   jaxflock::parallel(pool, batch * tiles, 1, [&](int64_t lo, int64_t hi) {
     for (int64_t i = lo; i < hi; ++i) {
@@ -335,7 +335,7 @@ void forward(ffi::ThreadPool* pool, const Net& net, int64_t batch, int64_t rows,
 void backward(ffi::ThreadPool* pool, const Net& net, int64_t batch, int64_t rows, const float* x,
               const float* params, const float* res, const float* dy, float* grad) {
   std::vector<Prepared> prep(batch);
-  for (int64_t g = 0; g < batch; ++g) prep[g].init(net, params + g * net.params);
+  for (int64_t g = 0; g < batch; ++g) prep[g].init(net, params + g * net.params, true);
   const int64_t chunks = std::max<int64_t>(1, (rows + kChunk - 1) / kChunk);
   // partial gradients per (network, chunk), padded
   std::vector<std::vector<std::vector<float>>> gw(batch * chunks), gb(batch * chunks);
@@ -389,7 +389,6 @@ bool shape_of(ffi::Span<const int64_t> x_dims, int64_t* batch, int64_t* rows) {
   return true;
 }
 
-#ifndef JAXFLOCK_MLP_NO_FFI
 ffi::Error ForwardImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> params,
                        ffi::Span<const int64_t> dims, ffi::ResultBuffer<ffi::F32> y,
                        ffi::ResultBuffer<ffi::F32> res) {
@@ -419,11 +418,9 @@ ffi::Error BackwardImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buff
            grad->typed_data());
   return ffi::Error::Success();
 }
-#endif
 
 }  // namespace
 
-#ifndef JAXFLOCK_MLP_NO_FFI
 using F32 = ffi::Buffer<ffi::F32>;
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxflockMlpForward, ForwardImpl,
@@ -439,4 +436,3 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxflockMlpBackward, BackwardImpl,
                                   .Arg<F32>().Arg<F32>().Arg<F32>().Arg<F32>()  // x, params, residuals, dy
                                   .Attr<ffi::Span<const int64_t>>("dims")
                                   .Ret<F32>());                              // gradient
-#endif

@@ -322,24 +322,21 @@ def make_train(cfg: PPOConfig):
         return env_state, data
 
     # ---------------------------------------------------------------- loss
-    def policy_logits(normalizer, params, obs):
-        if cfg.sgd_kernel and mlp_kernel.applies(params, obs):
-            return mlp_kernel.mlp(params, running_statistics.normalize(obs, normalizer))
-        return nets.policy_network.apply(normalizer, params, obs)
-
-    def value_of(normalizer, params, obs):
-        if cfg.sgd_kernel and mlp_kernel.applies(params, obs):
-            return mlp_kernel.mlp(params, running_statistics.normalize(obs, normalizer))[..., 0]
-        return nets.value_network.apply(normalizer, params, obs)
+    def forward(network, normalizer, params, obs):
+        """``network.apply``, by the SGD kernel where asked for and it applies."""
+        if not (cfg.sgd_kernel and mlp_kernel.applies(params, obs)):
+            return network.apply(normalizer, params, obs)
+        out = mlp_kernel.mlp(params, running_statistics.normalize(obs, normalizer))
+        return out[..., 0] if network is nets.value_network else out  # brax squeezes the value
 
     # the entropy's normal draws made before the minibatch loop (see entropy_given_noise)
     draws_ahead = cfg.sgd_kernel and isinstance(dist, distribution.NormalTanhDistribution)
 
     def loss(params, normalizer, mb: Batch, key, noise=None):
         # noise: the entropy's normal draws made ahead (the SGD kernel's mode); None: brax's own draw
-        logits = policy_logits(normalizer, params.policy, mb.obs)
-        values = value_of(normalizer, params.value, mb.obs)  # [B, T, N]
-        bootstrap = value_of(normalizer, params.value, mb.next_obs)  # [B, N]
+        logits = forward(nets.policy_network, normalizer, params.policy, mb.obs)
+        values = forward(nets.value_network, normalizer, params.value, mb.obs)  # [B, T, N]
+        bootstrap = forward(nets.value_network, normalizer, params.value, mb.next_obs)  # [B, N]
         b, t, n = values.shape
         to_tb = lambda x: jnp.swapaxes(x, 0, 1).reshape(t, b * n)  # noqa: E731  [B,T,N] -> [T, B*N]
         targets, advantages = masked_gae(

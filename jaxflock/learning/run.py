@@ -281,10 +281,13 @@ def _train(cfg, out, resume, checkpoint_every, quiet, stream, min_interval, over
 def check_resumable(cfg: PPOConfig, run_dir: str) -> None:
     saved, _ = checkpoint.load_config(run_dir)
     mine = config_json(cfg)
-    diff = {k: (saved.get(k), v) for k, v in mine.items() if k != "num_timesteps" and saved.get(k) != v
-            and not (isinstance(v, tuple) and list(v) == saved.get(k))}
-    if saved.get("sgd_kernel", False) != cfg.sgd_kernel:  # written only when on (PPOConfig.to_json)
-        diff["sgd_kernel"] = (saved.get("sgd_kernel", False), cfg.sgd_kernel)
+    # a field missing on either side is at its default (PPOConfig.to_json leaves some out when off)
+    defaults = {f.name: f.default for f in dataclasses.fields(PPOConfig)}
+    diff = {}
+    for k in (set(mine) | set(saved)) - {"num_timesteps"}:
+        old, new = saved.get(k, defaults.get(k)), mine.get(k, defaults.get(k))
+        if old != new and not (isinstance(new, tuple) and list(new) == old):
+            diff[k] = (old, new)
     if diff:
         raise ValueError(f"cannot resume {run_dir!r} with a different configuration: {diff}")
 
