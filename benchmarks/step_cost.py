@@ -316,7 +316,8 @@ def plot(result: dict, path: str):
     a.set_title("30 drones: boids (lines), learned approaches at 750 obstacles (x)")
     a.legend(fontsize=7)
     for mode in ("all pairs", "list"):
-        sel = sorted((r for r in result["drones"] if r["neighbours"].startswith(mode)), key=lambda r: r["drones"])
+        sel = sorted((r for r in result["drones"] if r["neighbours"].startswith(mode) and r["code"] == "this tree"),
+                     key=lambda r: r["drones"])
         if sel:
             b.plot([r["drones"] for r in sel], [r["ns_per_drone_update"] for r in sel], marker="o", label=mode)
     b.set_xscale("log")
@@ -428,9 +429,13 @@ def main(argv=None) -> int:
             if (not use_list and n > 1000) or (use_list and n < 100):
                 continue
             runners.append(make_runner(scene, 1, neighbour_list=use_list, start_step=0))
+    if baseline is not None:  # the swarm-size ratio of the baseline, in the same round-robin
+        for n in (min(drones_list), max(drones_list)):
+            runners.append(make_runner(baseline.Scene.large_swarm(n, 750), 1, neighbour_list=n > 150, start_step=0,
+                                       pkg=baseline))
     drone_rows = time_interleaved(runners, repeats)
     for r in drone_rows:
-        log(f"boids     drones {r['drones']:5d} {r['neighbours']:22s} {r['ns_per_drone_update']:9.1f} ns")
+        log(f"boids     drones {r['drones']:5d} {r['neighbours']:22s} {r['ns_per_drone_update']:9.1f} ns ({r['code']})")
     result["drones"] = drone_rows
 
     # 4. the PyBullet reference
@@ -456,10 +461,14 @@ def main(argv=None) -> int:
             ratios[f"obstacles={b['obstacles']}: pybullet / jax(envs={envs})"] = (
                 b["ns_per_drone_update"] / ns(rows, envs=envs, obstacles=b["obstacles"]))
     big = max(drones_list)
-    auto = lambda n: next(r for r in drone_rows if r["drones"] == n and r["neighbours"].startswith(  # noqa: E731
-        "list" if n > 150 else "all pairs"))
+    auto = lambda n, code="this tree": next(r for r in drone_rows if r["drones"] == n and r["code"] == code  # noqa: E731
+                                            and r["neighbours"].startswith("list" if n > 150 else "all pairs"))
     ratios[f"drones={big} / drones=30 (automatic neighbour search, 1 env)"] = (
         auto(big)["ns_per_drone_update"] / auto(30)["ns_per_drone_update"])
+    if baseline is not None:
+        old_code = f"baseline {baseline.COMMIT[:8]}"
+        ratios[f"drones={big} / drones=30 (automatic neighbour search, 1 env), baseline"] = (
+            auto(big, old_code)["ns_per_drone_update"] / auto(30, old_code)["ns_per_drone_update"])
     result["ratios"] = ratios
     targets = {}
     for code, label in (("this tree", ""), ("this tree + step kernel", " (step kernel)")):
@@ -477,6 +486,10 @@ def main(argv=None) -> int:
             if row(name) and "ratio_to_baseline" in row(name):
                 targets[f"{name}{label} with policy: this tree / baseline <= 0.5"] = row(name)["ratio_to_baseline"]
     targets[f"drones {big}: <= 1.85x the cost at 30"] = ratios[f"drones={big} / drones=30 (automatic neighbour search, 1 env)"]
+    if baseline is not None:  # "no worse than today": against the baseline's own ratio in this run
+        targets[f"drones {big}: ratio / baseline's ratio <= 1 (same run)"] = (
+            ratios[f"drones={big} / drones=30 (automatic neighbour search, 1 env)"]
+            / ratios[f"drones={big} / drones=30 (automatic neighbour search, 1 env), baseline"])
     for envs in envs_list:
         if envs >= 256:
             targets[f"envs={envs}: 1500 / 0 obstacles <= 1.38"] = ratios[

@@ -39,8 +39,13 @@ class Policy(Protocol):
 
 
 def member_directions(policy, params: EnvParams, state: SwarmState, key: jax.Array) -> jax.Array:
-    """New unit directions [N, 3] of one swarm's members under ``policy`` (JAX)."""
+    """New unit directions [N, 3] of one swarm's members under ``policy`` (JAX).
+
+    With the step kernel (``params.step_kernel``) a policy that has a kernel
+    form (``with_kernel()``: a trained network's) runs in it too."""
     approach = approaches.get(policy.approach)
+    if params.step_kernel and hasattr(policy, "with_kernel"):
+        policy = policy.with_kernel()
     return approach.steer(params, state, policy.act(approach.observe(params, state), key))
 
 

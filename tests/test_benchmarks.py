@@ -43,6 +43,9 @@ def test_step_cost_smoke(tmp_path):
         kernel = [r for r in result["approaches"] if r["code"] == "this tree + step kernel"]
         assert [r["approach"] for r in kernel] == ["boids"] and kernel[0]["ratio_to_xla_step"] > 0
     assert any(r["neighbours"].startswith("list") for r in result["drones"])
+    # the swarm-size ratio of the baseline too, timed in the same round-robin
+    assert {r["drones"] for r in result["drones"] if r["code"] != "this tree"} == {30, 200}
+    assert result["targets"]["drones 200: ratio / baseline's ratio <= 1 (same run)"] > 0
     assert result["pybullet"][0]["ns_per_drone_update"] > 0 and result["ratios"]
 
 

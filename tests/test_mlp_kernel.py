@@ -136,6 +136,41 @@ def test_leading_dimensions_and_vmapped_networks_equal_one_at_a_time():
     assert mlp_kernel.mlp(jax.tree_util.tree_map(lambda a: a[0], params), x[0]).shape == (4, 5, 7, 6)
 
 
+@pytest.mark.parametrize("widths", WIDTHS)
+def test_inference_is_the_training_forward_bit_for_bit(widths):
+    """The inference call (no residuals) gives the training forward's numbers
+    exactly, and so brax's MLP to float32 rounding."""
+    module, params = brax_mlp(widths)
+    x = jax.random.normal(jax.random.PRNGKey(3), (4, 37, widths[0]))
+    got = jax.jit(mlp_kernel.infer)(params, x)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(jax.jit(mlp_kernel.mlp)(params, x)))
+    np.testing.assert_allclose(np.asarray(got), np.asarray(module.apply(params, x)), rtol=1e-5, atol=1e-5)
+
+
+def test_inference_vmapped_over_environments_seeds_or_both_equals_one_at_a_time():
+    """One network over vmapped environments (its parameters not copied), one
+    network per seed, a seed's network over a shared input, and a vmap of a
+    vmap: each output row equals the call on that batch alone, bit for bit."""
+    module, _ = brax_mlp((13, 64, 64, 6))
+    keys = jax.random.split(jax.random.PRNGKey(0), 3)
+    seeds = jax.vmap(lambda k: module.init(k, jnp.zeros((1, 13))))(keys)
+    one = jax.tree_util.tree_map(lambda a: a[0], seeds)
+    x = jax.random.normal(jax.random.PRNGKey(1), (3, 5, 30, 13))
+    alone = jax.jit(mlp_kernel.infer)
+    envs = jax.jit(jax.vmap(lambda xi: mlp_kernel.infer(one, xi)))(x[0])
+    per_seed = jax.jit(jax.vmap(mlp_kernel.infer))(seeds, x[:, 0])
+    shared_x = jax.jit(jax.vmap(lambda p: mlp_kernel.infer(p, x[0, 0])))(seeds)
+    nested = jax.jit(jax.vmap(lambda p, xs: jax.vmap(lambda xi: mlp_kernel.infer(p, xi))(xs)))(seeds, x)
+    pick = lambda s: jax.tree_util.tree_map(lambda a: a[s], seeds)  # noqa: E731
+    for e in range(5):
+        np.testing.assert_array_equal(np.asarray(envs[e]), np.asarray(alone(one, x[0, e])))
+    for s in range(3):
+        np.testing.assert_array_equal(np.asarray(per_seed[s]), np.asarray(alone(pick(s), x[s, 0])))
+        np.testing.assert_array_equal(np.asarray(shared_x[s]), np.asarray(alone(pick(s), x[0, 0])))
+        for e in range(5):
+            np.testing.assert_array_equal(np.asarray(nested[s, e]), np.asarray(alone(pick(s), x[s, e])))
+
+
 def test_input_is_a_constant_and_bad_widths_are_named():
     module, params = brax_mlp((5, 16, 4))
     x = jnp.ones((3, 5))
@@ -209,15 +244,16 @@ def test_the_program_calls_the_kernel_only_when_asked():
         params = build_env_params(cfg)
         state = jax.jit(train.init)(jax.random.PRNGKey(0), params)
         texts[flag] = jax.jit(lambda s: train.iterations(s, params, 1)).lower(state).as_text()
-    assert mlp_kernel.BACKWARD not in texts[False] and mlp_kernel.FORWARD not in texts[False]
-    assert mlp_kernel.BACKWARD in texts[True] and mlp_kernel.FORWARD in texts[True]
+    for target in (mlp_kernel.FORWARD, mlp_kernel.BACKWARD, mlp_kernel.INFER):  # INFER: the rollouts' policy
+        assert target not in texts[False] and target in texts[True], target
     # widths the kernel does not take: brax's networks
     cfg = PPOConfig(**dict(TINY, policy_hidden_layer_sizes=(12, 12), value_hidden_layer_sizes=(12, 12)),
                     sgd_kernel=True)
     train = make_train(cfg)
     params = build_env_params(cfg)
     state = jax.jit(train.init)(jax.random.PRNGKey(0), params)
-    assert mlp_kernel.FORWARD not in jax.jit(lambda s: train.iterations(s, params, 1)).lower(state).as_text()
+    text = jax.jit(lambda s: train.iterations(s, params, 1)).lower(state).as_text()
+    assert mlp_kernel.FORWARD not in text and mlp_kernel.INFER not in text
 
 
 def test_entropy_given_noise_is_braxs_entropy():

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 import jaxflock
-from jaxflock import approaches, dynamics, step_kernel
+from jaxflock import approaches, dynamics, policies, step_kernel
+from jaxflock.learning import mlp_kernel
 
 # CI machines have a compiler: there a missing kernel is a failure, not a skip
 pytestmark = pytest.mark.skipif(not step_kernel.available() and not os.environ.get("CI"),
@@ -300,13 +301,31 @@ def test_nearest_features_by_hand():
     assert not np.asarray(obstacles).any()  # no obstacles in this scene
 
 
-def test_vector1_observation_uses_the_kernel_only_when_asked():
+def test_vector1_observation_and_its_policy_use_the_kernels_only_when_asked():
     policy = jaxflock.load_policy("vector1_small")
     texts = {}
     for flag in (False, True):
         env = jaxflock.FlockEnv(jaxflock.Scene.reference(750), "test", num_envs=2, step_kernel=flag)
         texts[flag] = env._chunk_fn(2).lower(env.params, env.reset(), policy, jax.random.PRNGKey(0), 2).as_text()
-    assert step_kernel.NEAREST_TARGET not in texts[False] and step_kernel.NEAREST_TARGET in texts[True]
+    for target in (step_kernel.NEAREST_TARGET, mlp_kernel.INFER):
+        assert target not in texts[False] and target in texts[True], target
+
+
+@pytest.mark.parametrize("name", ["vector2_small", "weights_big", "yawpitch_combi"])
+def test_a_trained_policy_by_the_kernel_steers_as_by_brax(name):
+    """With the step kernel a trained network's inference runs in the SGD
+    kernel's forward: the same directions to float32 rounding, mid-flight
+    through 750 obstacles (the policy's own observations)."""
+    policy = jaxflock.load_policy(name)
+    env = jaxflock.FlockEnv(jaxflock.Scene.reference(750), "test", num_envs=3, step_kernel=True)
+    state = env.reset(start_step=3000)
+    key = jax.random.PRNGKey(0)
+    step = jax.jit(jax.vmap(policies.member_directions, in_axes=(None, None, 0, None)))
+    by_kernel = step(policy, env.params, state, key)
+    by_brax = step(policy, env.params.replace(step_kernel=False), state, key)
+    assert mlp_kernel.INFER in step.lower(policy, env.params, state, key).as_text()
+    assert mlp_kernel.INFER not in step.lower(policy, env.params.replace(step_kernel=False), state, key).as_text()
+    np.testing.assert_allclose(np.asarray(by_kernel), np.asarray(by_brax), atol=2e-5)
 
 
 def test_several_devices_use_the_jax_step_with_one_line():

@@ -1,5 +1,6 @@
 // A multilayer perceptron with SiLU hidden layers (brax's PPO networks), forward
-// and backward over many rows, as two XLA FFI CPU kernels
+// and backward over many rows, as XLA FFI CPU kernels (forward with residuals for
+// training, forward alone for inference, backward)
 // (jaxflock/learning/mlp_kernel.py builds and registers them, and states the contract).
 //
 // Layers l = 0 .. L-1 map width d[l] to d[l+1]; every hidden width is a multiple of 16
@@ -231,11 +232,13 @@ struct Prepared {  // one network's parameters, padded
   }
 };
 
-// Forward of rows [lo, hi) of one network: y [rows][d_L], residuals [rows][net.residual].
+// Forward of rows [lo, hi) of one network: y [rows][d_L], residuals [rows][net.residual]
+// (none where res is null: inference).
 void forward_rows(const Net& net, const Prepared& p, const float* x, float* y, float* res, int64_t lo, int64_t hi) {
   const int64_t widest = *std::max_element(net.dp.begin(), net.dp.end());
   std::vector<float> z(kTile * widest), a(kTile * widest);
   const bool aligned = reinterpret_cast<uintptr_t>(res) % 64 == 0;  // rows are multiples of 32 floats
+  const bool keep = res != nullptr;
   for (int64_t t0 = lo; t0 < hi; t0 += kTile) {
     const int64_t rows = std::min(kTile, hi - t0);
     const float* in = x + t0 * net.d[0];
@@ -251,12 +254,13 @@ void forward_rows(const Net& net, const Prepared& p, const float* x, float* y, f
       }
       const int64_t off = net.residual_at(l + 1);
       for (int64_t t = 0; t < rows; ++t) {
-        float* r = res + (t0 + t) * net.residual + off;
+        float* r = keep ? res + (t0 + t) * net.residual + off : nullptr;
         for (int64_t v = 0; v < width; v += kLane) {
           const v16 zv = load(z.data() + t * width + v);
           const v16 s = 1.0f / (1.0f + exp16(-zv));
           const v16 h = zv * s;
           store(a.data() + t * width + v, h);
+          if (!keep) continue;
           if (aligned) {
             store_streaming(r + v, h);
             store_streaming(r + width + v, s);
@@ -317,7 +321,8 @@ void backward_rows(const Net& net, const Prepared& p, const float* x, const floa
 }
 
 
-// Forward of `batch` networks of `rows` rows each (arrays consecutive per network).
+// Forward of `batch` networks of `rows` rows each (arrays consecutive per network);
+// res null: no residuals (inference).
 void forward(ffi::ThreadPool* pool, const Net& net, int64_t batch, int64_t rows, const float* x, const float* params,
              float* y, float* res) {
   std::vector<Prepared> prep(batch);
@@ -327,7 +332,7 @@ void forward(ffi::ThreadPool* pool, const Net& net, int64_t batch, int64_t rows,
     for (int64_t i = lo; i < hi; ++i) {
       const int64_t g = i / tiles, t0 = (i % tiles) * kTile;
       forward_rows(net, prep[g], x + g * rows * net.d[0], y + g * rows * net.d[net.layers],
-                   res + g * rows * net.residual, t0, std::min(rows, t0 + kTile));
+                   res ? res + g * rows * net.residual : nullptr, t0, std::min(rows, t0 + kTile));
     }
   });
 }
@@ -403,6 +408,48 @@ ffi::Error ForwardImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffe
   return ffi::Error::Success();
 }
 
+// Inference under vmap with size-1 dimensions for what is not batched (expand_dims):
+// the output's leading dimensions are those of x's and the parameters' broadcast. One
+// network for every row (a policy stepping many environments) is one call over all the
+// rows; otherwise each batch of rows meets its own network (vmapped seeds).
+ffi::Error InferImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> params,
+                     ffi::Span<const int64_t> dims, ffi::ResultBuffer<ffi::F32> y) {
+  Net net;
+  const auto xd = x.dimensions(), pd = params.dimensions(), yd = y->dimensions();
+  if (!net.init(dims) || xd.size() < 2 || yd.size() != xd.size() || pd.size() + 1 != xd.size() ||
+      xd.back() != net.d[0] || pd.back() != net.params || yd.back() != net.d[net.layers] ||
+      yd[yd.size() - 2] != xd[xd.size() - 2]) {
+    return ffi::Error::InvalidArgument("mlp_infer: the arrays do not fit the layer widths");
+  }
+  const size_t lead = xd.size() - 2;
+  const int64_t rows = xd[lead];
+  int64_t batch = 1, networks = 1;
+  for (size_t i = 0; i < lead; ++i) {
+    if ((xd[i] != 1 && xd[i] != yd[i]) || (pd[i] != 1 && pd[i] != yd[i]))
+      return ffi::Error::InvalidArgument("mlp_infer: batch dimensions that do not broadcast");
+    batch *= yd[i];
+    networks *= pd[i];
+  }
+  if (networks == 1) {  // x's rows and the output's line up: x is not broadcast where params are not
+    forward(&pool, net, 1, batch * rows, x.typed_data(), params.typed_data(), y->typed_data(), nullptr);
+    return ffi::Error::Success();
+  }
+  for (int64_t b = 0; b < batch; ++b) {  // row-major multi-index of b, read into x's and the parameters' offsets
+    int64_t rest = b, xo = 0, po = 0, xs = 1, ps = 1;
+    for (size_t i = lead; i-- > 0;) {
+      const int64_t at = rest % yd[i];
+      rest /= yd[i];
+      if (xd[i] != 1) xo += at * xs;
+      if (pd[i] != 1) po += at * ps;
+      xs *= xd[i];
+      ps *= pd[i];
+    }
+    forward(&pool, net, 1, rows, x.typed_data() + xo * rows * net.d[0], params.typed_data() + po * net.params,
+            y->typed_data() + b * rows * net.d[net.layers], nullptr);
+  }
+  return ffi::Error::Success();
+}
+
 ffi::Error BackwardImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> params,
                         ffi::Buffer<ffi::F32> res, ffi::Buffer<ffi::F32> dy, ffi::Span<const int64_t> dims,
                         ffi::ResultBuffer<ffi::F32> grad) {
@@ -429,6 +476,13 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxflockMlpForward, ForwardImpl,
                                   .Arg<F32>().Arg<F32>()                     // x, params
                                   .Attr<ffi::Span<const int64_t>>("dims")
                                   .Ret<F32>().Ret<F32>());                   // y, residuals
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxflockMlpInfer, InferImpl,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<F32>().Arg<F32>()                     // x, params
+                                  .Attr<ffi::Span<const int64_t>>("dims")
+                                  .Ret<F32>());                              // y
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxflockMlpBackward, BackwardImpl,
                               ffi::Ffi::Bind()

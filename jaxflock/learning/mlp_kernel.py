@@ -22,6 +22,14 @@ opt-in (``PPOConfig.sgd_kernel``, ``jaxflock train --sgd-kernel``; with it the
 entropy's normal draws are also made ahead of the minibatch loop, see
 ``ppo.entropy_given_noise``); the shipped models were trained without it.
 
+A third call runs the forward alone (no residuals) for a trained policy's
+inference: in the JAX environment's step when it runs the CPU step kernel
+(``NetworkPolicy.with_kernel``, asked for by
+:func:`jaxflock.policies.member_directions`), and in PPO's rollouts with
+``sgd_kernel``. One network over many environments is one call over all their
+rows (vmapped with ``expand_dims``: the parameters are not copied per
+environment); each row's numbers do not depend on how many rows there are.
+
 Used where it applies: float32, one CPU device (XLA cannot split a custom
 call over a mesh), hidden widths that are multiples of 16 (up to 256);
 anywhere else, and without a C++ compiler, the networks are brax's.
@@ -40,6 +48,7 @@ import numpy as np
 from .. import native
 
 FORWARD = "jaxflock_mlp_forward"
+INFER = "jaxflock_mlp_infer"
 BACKWARD = "jaxflock_mlp_backward"
 SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "mlp_kernel.cc")
 FLAGS = native.COMMON_FLAGS + ("-ffp-contract=fast",)  # fused multiply-adds in the products
@@ -49,8 +58,8 @@ MAX_WIDTH = 256
 
 def available() -> bool:
     """Whether the kernel is built and registered (once per process)."""
-    return native.load(SOURCE, FLAGS, ((FORWARD, "JaxflockMlpForward"), (BACKWARD, "JaxflockMlpBackward")), WHAT,
-                       "brax's networks")
+    return native.load(SOURCE, FLAGS, ((FORWARD, "JaxflockMlpForward"), (INFER, "JaxflockMlpInfer"),
+                                       (BACKWARD, "JaxflockMlpBackward")), WHAT, "brax's networks")
 
 
 def layer_widths(params) -> tuple[int, ...]:
@@ -126,3 +135,20 @@ def mlp(params, x: jax.Array) -> jax.Array:
     y = _mlp_rows(_flatten(params).astype(jnp.float32), rows, widths)
     return y.reshape(lead + (widths[-1],))
 
+
+
+def infer(params, x: jax.Array) -> jax.Array:
+    """The forward pass alone (no residuals, not differentiable), for a policy's
+    inference in the step: brax's MLP of ``params`` at ``x`` [..., d_in] -> [..., d_out].
+    Each row's numbers are those of :func:`mlp`'s forward, bit for bit, whatever the
+    number of rows."""
+    widths = layer_widths(params)
+    if x.shape[-1] != widths[0]:
+        raise ValueError(f"the network takes {widths[0]} inputs, the observation has {x.shape[-1]}")
+    lead = x.shape[:-1]
+    rows = jax.lax.stop_gradient(x).reshape(math.prod(lead), widths[0])
+    out = jax.ShapeDtypeStruct((rows.shape[0], widths[-1]), jnp.float32)
+    flat = jax.lax.stop_gradient(_flatten(params).astype(jnp.float32))
+    # expand_dims: under vmap over environments the one network is not copied per environment
+    y = jax.ffi.ffi_call(INFER, out, vmap_method="expand_dims")(rows, flat, dims=np.asarray(widths, np.int64))
+    return y.reshape(lead + (widths[-1],))

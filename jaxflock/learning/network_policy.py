@@ -8,6 +8,9 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from brax.training.acme import running_statistics
+
+from . import mlp_kernel
 from .networks import make_networks, to_action_box
 
 
@@ -17,7 +20,11 @@ class NetworkPolicy:
 
     ``act(obs, key)`` returns actions in the approach's box: the mode of the
     tanh-Gaussian when ``deterministic`` (the default, for evaluation), a
-    sample otherwise.
+    sample otherwise. With ``kernel`` the network runs by the CPU kernel's
+    inference call where it applies (:func:`mlp_kernel.infer`; the JAX
+    environment asks for it with its step kernel, see
+    :func:`jaxflock.policies.member_directions`): the same function to float32
+    rounding, not bit for bit.
     """
 
     normalizer: Any
@@ -26,11 +33,22 @@ class NetworkPolicy:
     policy_hidden: tuple = struct.field(pytree_node=False, default=(64, 64))
     value_hidden: tuple = struct.field(pytree_node=False, default=(64, 64))
     deterministic: bool = struct.field(pytree_node=False, default=True)
+    kernel: bool = struct.field(pytree_node=False, default=False)
+
+    def with_kernel(self) -> "NetworkPolicy":
+        """This policy with its network by the CPU kernel where it applies."""
+        return self.replace(kernel=True)
+
+    def logits(self, obs: jax.Array) -> jax.Array:
+        nets = make_networks(self.approach, tuple(self.policy_hidden), tuple(self.value_hidden))
+        if self.kernel and mlp_kernel.applies(self.policy_params, obs):
+            return mlp_kernel.infer(self.policy_params, running_statistics.normalize(obs, self.normalizer))
+        return nets.policy_network.apply(self.normalizer, self.policy_params, obs)
 
     def act(self, obs: jax.Array, key: jax.Array) -> jax.Array:
         nets = make_networks(self.approach, tuple(self.policy_hidden), tuple(self.value_hidden))
         dist = nets.parametric_action_distribution
-        logits = nets.policy_network.apply(self.normalizer, self.policy_params, obs)
+        logits = self.logits(obs)
         if self.deterministic:
             u = dist.mode(logits)
         else:

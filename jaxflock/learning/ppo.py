@@ -300,7 +300,10 @@ def make_train(cfg: PPOConfig):
 
     # ------------------------------------------------------------- rollout
     def policy_sample(params, normalizer, obs, key):
-        logits = nets.policy_network.apply(normalizer, params.policy, obs)
+        if cfg.sgd_kernel and mlp_kernel.applies(params.policy, obs):  # the kernel's forward in the rollouts too
+            logits = mlp_kernel.infer(params.policy, running_statistics.normalize(obs, normalizer))
+        else:
+            logits = nets.policy_network.apply(normalizer, params.policy, obs)
         raw = dist.sample_no_postprocessing(logits, key)
         return raw, dist.log_prob(logits, raw), to_action_box(cfg.approach, dist.postprocess(raw))
 
