@@ -10,10 +10,12 @@ wall time.
 
     python benchmarks/profile_step.py                       # boids, 256 envs, 750 obstacles
     python benchmarks/profile_step.py --approach vector1    # with a 2x64 policy
+    JAXFLOCK_STEP_KERNEL=1 python benchmarks/profile_step.py --approach vector2   # the step kernel's program
     python benchmarks/profile_step.py --train vector2       # one PPO iteration, 64 envs
     python benchmarks/profile_step.py --smoke               # seconds; checks the script runs
 
-Writes benchmarks/results/profile_<what>.json.
+Writes benchmarks/results/profile_<what>.json (``profile_step_<approach>_step_kernel.json``
+for the step kernel's program).
 """
 
 from __future__ import annotations
@@ -95,7 +97,8 @@ def step_target(approach: str, envs: int, obstacles: int, steps: int):
     compiled = env._chunk_fn(steps).lower(env.params, state, policy, key, steps).compile()
     run = functools.partial(compiled, env.params, state, policy, key, steps)
     return run, compiled.as_text(), {"what": "rollout chunk", "approach": approach, "envs": envs,
-                                     "obstacles": obstacles, "steps_per_call": steps, "drones": 30}
+                                     "obstacles": obstacles, "steps_per_call": steps, "drones": 30,
+                                     "step_kernel": bool(env.params.step_kernel)}
 
 
 def train_target(approach: str, envs: int, sgd_kernel: bool = False):
@@ -136,7 +139,8 @@ def main(argv=None) -> int:
     else:
         run, hlo, info = step_target(args.approach, 8 if args.smoke else args.envs or 256, args.obstacles,
                                      5 if args.smoke else 39)
-        calls, name = 2 if args.smoke else 5, f"step_{args.approach}"
+        # JAXFLOCK_STEP_KERNEL=1 profiles the step kernel's program, into its own file
+        calls, name = 2 if args.smoke else 5, f"step_{args.approach}" + ("_step_kernel" if info["step_kernel"] else "")
     import jax
 
     jax.block_until_ready(run())  # warm-up, finished before the trace starts

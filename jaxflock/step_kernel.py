@@ -22,7 +22,10 @@ built from ``step_kernel.cc`` with the machine's C++ compiler on first use
 (into ``~/.cache/jaxflock``, keyed by source, build flags, jaxlib and CPU) and
 used only where it applies: float32, all-pairs swarms, a process with one CPU
 device (XLA would run a custom call whole on every device of a mesh). Anywhere
-else, and without a compiler, the step uses the JAX code.
+else, and without a compiler, the step uses the JAX code. With it a trained
+policy's network runs in the SGD kernel's forward too
+(:func:`jaxflock.learning.mlp_kernel.infer`, see
+:func:`jaxflock.policies.member_directions`).
 """
 
 from __future__ import annotations
