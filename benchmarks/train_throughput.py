@@ -16,7 +16,9 @@ training loop) times the N - 1 members each step moves.
 Every approach is timed as the recipes train it and, right after in the same
 run, with the CPU kernels (``JAXFLOCK_STEP_KERNEL=1 jaxflock train
 --sgd-kernel``: the step kernel in the rollouts, the SGD kernel for the
-networks' forward and backward), where they build.
+networks' forward and backward), where they build. With ``--full`` it also
+reads ``jaxflock train``'s own figure for vector2 at 64 envs, both ways, each
+beside the benchmark's figure timed again just before it.
 
 Writes benchmarks/results/train_throughput.json.
 """
@@ -222,13 +224,16 @@ def main(argv=None) -> int:
                       file=sys.stderr)
     if args.full:
         for kernels in (False, True) if with_kernels else (False,):
+            # the benchmark's figure again right before the CLI's: minutes apart, a shared machine drifts by
+            # more than the 15 % being checked (a run measured the CLI at 1.37x the figure of 20 minutes before)
+            beside = time_trainer("vector2", 64, iterations, hidden=(64, 64), kernels=kernels)["drone_steps_per_s"]
             cli = time_cli("vector2", 64, kernels=kernels)
-            bench = next(r for r in rows if r["approach"] == "vector2" and r["envs"] == 64 and r["kernels"] == kernels)
-            cli["ratio_to_benchmark"] = cli["drone_steps_per_s"] / bench["drone_steps_per_s"]
+            cli["benchmark_beside"] = beside
+            cli["ratio_to_benchmark"] = cli["drone_steps_per_s"] / beside
             rows.append(cli)
             print(f"vector2   envs   64{' kernels' if kernels else '        '} {cli['drone_steps_per_s']:12,.0f} "
-                  f"drone-steps/s (jaxflock train's own figure, {cli['ratio_to_benchmark']:.2f}x the benchmark's)",
-                  file=sys.stderr)
+                  f"drone-steps/s (jaxflock train's own figure, {cli['ratio_to_benchmark']:.2f}x the benchmark's "
+                  f"{beside:,.0f} timed just before)", file=sys.stderr)
     if not args.smoke:
         row = time_brax_central(64, 300_000 if args.full else 120_000)
         rows.append(row)
