@@ -44,6 +44,7 @@ import os
 import jax
 import jax.numpy as jnp
 import numpy as np
+from brax.training.acme import running_statistics
 
 from .. import native
 
@@ -123,18 +124,21 @@ def _mlp_rows_bwd(widths, saved, dy):
 _mlp_rows.defvjp(_mlp_rows_fwd, _mlp_rows_bwd)
 
 
-def mlp(params, x: jax.Array) -> jax.Array:
-    """brax's MLP (SiLU hidden layers, linear output) of ``params`` at ``x``
-    [..., d_in] -> [..., d_out], differentiable in ``params`` only: ``x`` is
-    treated as a constant (in PPO it is the normalised observation)."""
+def _as_rows(params, x: jax.Array):
+    """(widths, x as [rows, d_in] held constant, the output's shape)."""
     widths = layer_widths(params)
     if x.shape[-1] != widths[0]:
         raise ValueError(f"the network takes {widths[0]} inputs, the observation has {x.shape[-1]}")
     lead = x.shape[:-1]
-    rows = jax.lax.stop_gradient(x).reshape(math.prod(lead), widths[0])
-    y = _mlp_rows(_flatten(params).astype(jnp.float32), rows, widths)
-    return y.reshape(lead + (widths[-1],))
+    return widths, jax.lax.stop_gradient(x).reshape(math.prod(lead), widths[0]), lead + (widths[-1],)
 
+
+def mlp(params, x: jax.Array) -> jax.Array:
+    """brax's MLP (SiLU hidden layers, linear output) of ``params`` at ``x``
+    [..., d_in] -> [..., d_out], differentiable in ``params`` only: ``x`` is
+    treated as a constant (in PPO it is the normalised observation)."""
+    widths, rows, shape = _as_rows(params, x)
+    return _mlp_rows(_flatten(params).astype(jnp.float32), rows, widths).reshape(shape)
 
 
 def infer(params, x: jax.Array) -> jax.Array:
@@ -142,13 +146,20 @@ def infer(params, x: jax.Array) -> jax.Array:
     inference in the step: brax's MLP of ``params`` at ``x`` [..., d_in] -> [..., d_out].
     Each row's numbers are those of :func:`mlp`'s forward, bit for bit, whatever the
     number of rows."""
-    widths = layer_widths(params)
-    if x.shape[-1] != widths[0]:
-        raise ValueError(f"the network takes {widths[0]} inputs, the observation has {x.shape[-1]}")
-    lead = x.shape[:-1]
-    rows = jax.lax.stop_gradient(x).reshape(math.prod(lead), widths[0])
+    widths, rows, shape = _as_rows(params, x)
     out = jax.ShapeDtypeStruct((rows.shape[0], widths[-1]), jnp.float32)
     flat = jax.lax.stop_gradient(_flatten(params).astype(jnp.float32))
     # expand_dims: under vmap over environments the one network is not copied per environment
     y = jax.ffi.ffi_call(INFER, out, vmap_method="expand_dims")(rows, flat, dims=np.asarray(widths, np.int64))
-    return y.reshape(lead + (widths[-1],))
+    return y.reshape(shape)
+
+
+def apply(network, normalizer, params, obs: jax.Array, differentiable: bool = True) -> jax.Array:
+    """brax's ``network.apply(normalizer, params, obs)`` (a policy or value
+    network of ``make_networks``: normalise, then the MLP), by the kernel where it
+    applies (:func:`mlp`, or :func:`infer` where no gradient is taken), by brax's
+    network elsewhere; the output shaped as brax's (the value network's squeezed)."""
+    if not applies(params, obs):
+        return network.apply(normalizer, params, obs)
+    out = (mlp if differentiable else infer)(params, running_statistics.normalize(obs, normalizer))
+    return out.reshape(jax.eval_shape(network.apply, normalizer, params, obs).shape)

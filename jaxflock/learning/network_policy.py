@@ -8,8 +8,6 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from brax.training.acme import running_statistics
-
 from . import mlp_kernel
 from .networks import make_networks, to_action_box
 
@@ -40,14 +38,14 @@ class NetworkPolicy:
         return self.replace(kernel=True)
 
     def logits(self, obs: jax.Array) -> jax.Array:
-        nets = make_networks(self.approach, tuple(self.policy_hidden), tuple(self.value_hidden))
-        if self.kernel and mlp_kernel.applies(self.policy_params, obs):
-            return mlp_kernel.infer(self.policy_params, running_statistics.normalize(obs, self.normalizer))
-        return nets.policy_network.apply(self.normalizer, self.policy_params, obs)
+        network = make_networks(self.approach, tuple(self.policy_hidden), tuple(self.value_hidden)).policy_network
+        if self.kernel:
+            return mlp_kernel.apply(network, self.normalizer, self.policy_params, obs, differentiable=False)
+        return network.apply(self.normalizer, self.policy_params, obs)
 
     def act(self, obs: jax.Array, key: jax.Array) -> jax.Array:
-        nets = make_networks(self.approach, tuple(self.policy_hidden), tuple(self.value_hidden))
-        dist = nets.parametric_action_distribution
+        dist = make_networks(self.approach, tuple(self.policy_hidden),
+                             tuple(self.value_hidden)).parametric_action_distribution
         logits = self.logits(obs)
         if self.deterministic:
             u = dist.mode(logits)

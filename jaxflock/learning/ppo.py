@@ -299,11 +299,14 @@ def make_train(cfg: PPOConfig):
                           overflow=jnp.any(env_state.overflow))
 
     # ------------------------------------------------------------- rollout
+    def forward(network, normalizer, params, obs, differentiable=True):
+        """``network.apply``, by the SGD kernel where asked for and it applies."""
+        if not cfg.sgd_kernel:
+            return network.apply(normalizer, params, obs)
+        return mlp_kernel.apply(network, normalizer, params, obs, differentiable)
+
     def policy_sample(params, normalizer, obs, key):
-        if cfg.sgd_kernel and mlp_kernel.applies(params.policy, obs):  # the kernel's forward in the rollouts too
-            logits = mlp_kernel.infer(params.policy, running_statistics.normalize(obs, normalizer))
-        else:
-            logits = nets.policy_network.apply(normalizer, params.policy, obs)
+        logits = forward(nets.policy_network, normalizer, params.policy, obs, differentiable=False)
         raw = dist.sample_no_postprocessing(logits, key)
         return raw, dist.log_prob(logits, raw), to_action_box(cfg.approach, dist.postprocess(raw))
 
@@ -325,13 +328,6 @@ def make_train(cfg: PPOConfig):
         return env_state, data
 
     # ---------------------------------------------------------------- loss
-    def forward(network, normalizer, params, obs):
-        """``network.apply``, by the SGD kernel where asked for and it applies."""
-        if not (cfg.sgd_kernel and mlp_kernel.applies(params, obs)):
-            return network.apply(normalizer, params, obs)
-        out = mlp_kernel.mlp(params, running_statistics.normalize(obs, normalizer))
-        return out[..., 0] if network is nets.value_network else out  # brax squeezes the value
-
     # the entropy's normal draws made before the minibatch loop (see entropy_given_noise)
     draws_ahead = cfg.sgd_kernel and isinstance(dist, distribution.NormalTanhDistribution)
 
