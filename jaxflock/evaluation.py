@@ -251,6 +251,7 @@ class Evaluation:
     results: list[PolicyResult]
     baseline: str | None
     n_drones: int
+    step_kernel: bool = False
 
     def result(self, name: str) -> PolicyResult:
         for r in self.results:
@@ -284,7 +285,7 @@ class Evaluation:
                 "per_scene": r.per_scene,
             })
         return {"suite": self.suite.describe(), "scenes": self.suite.scenes, "n_drones": self.n_drones,
-                "baseline": self.baseline, "policies": policies}
+                "baseline": self.baseline, "step_kernel": self.step_kernel, "policies": policies}
 
     # ------------------------------------------------------------------ table
     def table(self) -> str:
@@ -351,7 +352,8 @@ def _per_scene(run, keys: list[int | None]) -> list[dict]:
 
 def evaluate(policies: Sequence[tuple[str, object]], suite: Suite | None = None, baseline: str | None = None,
              steps: int | None = None, seed: int = 0,
-             progress: Callable[[str, int, int, float], None] | None = None) -> Evaluation:
+             progress: Callable[[str, int, int, float], None] | None = None,
+             step_kernel: bool = False) -> Evaluation:
     """Run every policy on every scene of ``suite`` (one vmapped rollout each).
 
     Args:
@@ -361,6 +363,8 @@ def evaluate(policies: Sequence[tuple[str, object]], suite: Suite | None = None,
       steps: stop every rollout after this many steps (default: whole paths).
       seed: key of stochastic policies.
       progress: ``progress(name, done, total, seconds)`` after each chunk.
+      step_kernel: step with the CPU step kernel (:mod:`jaxflock.kernels`;
+        recorded in the result).
     """
     import jax
 
@@ -375,7 +379,7 @@ def evaluate(policies: Sequence[tuple[str, object]], suite: Suite | None = None,
     if baseline is not None and baseline not in names:
         raise ValueError(f"baseline {baseline!r} is not among the policies {names}")
     scenes, paths = suite.build()
-    env = FlockEnv(scenes, paths)
+    env = FlockEnv(scenes, paths, step_kernel=step_kernel)
     keys = suite.scene_keys()
     results = []
     for name, policy in policies:
@@ -389,28 +393,7 @@ def evaluate(policies: Sequence[tuple[str, object]], suite: Suite | None = None,
             name=name, per_scene=_per_scene(run, keys), alive=m["alive"].astype(np.float64), leader_distance=dist,
             update_ms=float(np.nanmean(ms)) if np.isfinite(ms).any() else None,
             seconds=time.perf_counter() - t0))
-    return Evaluation(suite, results, baseline, env.n_drones)
-
-
-# ====================================================================== plots
-def plot_evaluation(ev: Evaluation, out_dir: str) -> list[str]:
-    """Survivors over time, leader distance over time (mean over the random
-    scenes with its 95 % band, one line per policy) and survivors per scene."""
-    from .viz import plot_band_lines, plot_per_scene
-
-    s = ev.suite
-    lo = 1 if s.reference else 0
-    files = [os.path.join(out_dir, f) for f in ("survivors.png", "leader_distance.png", "survivors_per_scene.png")]
-    label = f"suite {s.name}, random-{s.scenes}, mean and 95 % band"
-    plot_band_lines({r.name: r.alive[:, lo:] for r in ev.results}, files[0], f"Drones alive ({label})",
-                    f"drones alive (of {ev.n_drones})", ylim=(0, ev.n_drones + 1))
-    plot_band_lines({r.name: r.leader_distance[:, lo:] for r in ev.results}, files[1],
-                    f"Mean leader distance ({label})", "units")
-    plot_per_scene({r.name: [x["alive_end"] for x in r.random(s)] for r in ev.results},
-                   {r.name: (r.per_scene[0]["alive_end"] if s.reference else None) for r in ev.results},
-                   files[2], f"Drones alive at the end per scene (suite {s.name}, random-{s.scenes})",
-                   f"drones alive at end (of {ev.n_drones})")
-    return files
+    return Evaluation(suite, results, baseline, env.n_drones, step_kernel)
 
 
 # ============================================== one rollout's summary (simulate)

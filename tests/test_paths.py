@@ -9,7 +9,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 import jaxflock
-from jaxflock import paths
+from jaxflock import autopilot, paths
 from jaxflock.paths import LeaderPath, PathError
 from jaxflock.scene import Scene
 
@@ -69,8 +69,8 @@ def test_autopilot_on_a_random_field_is_clear_by_brute_force():
     import jax
 
     scene = Scene.random(jax.random.PRNGKey(11), 700)
-    cfg = paths.AutopilotConfig(x_goal=250.0, clearance=1.5)
-    p = paths.autopilot(scene, "climb", config=cfg)
+    cfg = autopilot.AutopilotConfig(x_goal=250.0, clearance=1.5)
+    p = autopilot.autopilot(scene, "climb", config=cfg)
     traj = p.trajectory()
     assert traj[-1, 0] >= 250.0 and traj[-2, 0] < 250.0
     gaps = np.linalg.norm(traj[:, None, :] - scene.centres[None], axis=-1) - scene.radii[None]
@@ -96,7 +96,7 @@ def test_shipped_paths_clear_every_reference_centre_by_max_radius_plus_margin(sh
     centres = Scene.reference(1500).centres
     for name, p in shipped.items():
         d, _ = cKDTree(centres).query(p.trajectory())
-        assert d.min() >= 3.0 + paths.SHIPPED_MARGIN, (name, d.min())
+        assert d.min() >= 3.0 + autopilot.SHIPPED_MARGIN, (name, d.min())
 
 
 def test_shipped_paths_differ(shipped):
@@ -112,7 +112,7 @@ def test_shipped_paths_differ(shipped):
 
 
 def test_make_paths_reproduces_the_shipped_files(tmp_path, shipped):
-    paths.make_shipped_paths(str(tmp_path))
+    autopilot.make_shipped_paths(str(tmp_path))
     for name, p in shipped.items():
         q = LeaderPath.load(str(tmp_path / f"{name}.json"))
         np.testing.assert_array_equal(q.codes, p.codes)

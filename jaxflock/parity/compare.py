@@ -171,7 +171,8 @@ def run_bullet(bullet: BulletFlockEnv, policy, steps: int, key=None,
 
 
 def replay(scene, path, policy, steps: int | None = None, key=None, tolerance: float = 1e-3,
-           bullet: BulletFlockEnv | None = None, progress=None, on_step=None) -> ParityReport:
+           bullet: BulletFlockEnv | None = None, progress=None, on_step=None,
+           step_kernel: bool = False) -> ParityReport:
     """Run ``policy`` in both engines from the same start and compare.
 
     Args:
@@ -182,10 +183,11 @@ def replay(scene, path, policy, steps: int | None = None, key=None, tolerance: f
       bullet: an existing reference environment to reuse (it is reset).
       progress: ``progress(done, total, seconds)`` after each PyBullet step.
       on_step: ``on_step(t)`` after each PyBullet step (camera, video frames).
+      step_kernel: the JAX side with the CPU step kernel.
     """
     import jax
 
-    env = FlockEnv(scene, path)
+    env = FlockEnv(scene, path, step_kernel=step_kernel)
     start = env.reset()
     key = jax.random.PRNGKey(0) if key is None else key
     jax_run = run_jax(env, policy, steps, key)
@@ -267,7 +269,7 @@ class WindowReport:
 def replay_windows(scene, path, policy, window: int = 100, steps: int | None = None, key=None,
                    tolerance: float = 1e-6, bullet: BulletFlockEnv | None = None,
                    progress: Callable[[int, int, float], None] | None = None,
-                   on_step: Callable[[int], None] | None = None) -> WindowReport:
+                   on_step: Callable[[int], None] | None = None, step_kernel: bool = False) -> WindowReport:
     """Run ``policy`` through a whole episode in JAX; every ``window`` steps
     restart PyBullet from the JAX snapshot and compare the next window.
 
@@ -279,7 +281,7 @@ def replay_windows(scene, path, policy, window: int = 100, steps: int | None = N
 
     if isinstance(window, bool) or not isinstance(window, int) or window < 1:
         raise ValueError(f"window must be a positive integer, got {window!r}")
-    env = FlockEnv(scene, path)
+    env = FlockEnv(scene, path, step_kernel=step_kernel)
     state = env.reset()
     key = jax.random.PRNGKey(0) if key is None else key
     total = len(env.paths[0]) - int(state.t)
@@ -366,6 +368,16 @@ class StatisticalReport:
     def agree(self) -> bool:
         return all(p["verdict"] == "contains 0" for p in self.paired.values())
 
+    def values(self, metric: str, engine: str) -> list:
+        """``metric`` (``alive_end``, ``mean_leader_distance``, ``steps``) of
+        every scene in one engine (``jax`` or ``pybullet``), None where a
+        scene has no value."""
+        return [r[f"{metric}_{engine}"] for r in self.per_scene]
+
+    def mean(self, metric: str, engine: str) -> float:
+        """Mean of ``metric`` over the scenes with a value, in one engine."""
+        return float(np.mean([v for v in self.values(metric, engine) if v is not None]))
+
     def to_json(self) -> dict:
         return {"mode": "statistical", "suite": self.suite, "scenes": len(self.per_scene),
                 "precision_jax": self.precision, "paired_jax_minus_pybullet": self.paired, "agree": self.agree,
@@ -373,7 +385,8 @@ class StatisticalReport:
 
 
 def replay_statistical(suite, policy, steps: int | None = None, key=None,
-                       progress: Callable[[int, int, float], None] | None = None) -> StatisticalReport:
+                       progress: Callable[[int, int, float], None] | None = None,
+                       step_kernel: bool = False) -> StatisticalReport:
     """SPEC 6.2's statistical check: the random scenes of ``suite`` in JAX (one
     vmapped rollout, in the current precision: float32 is the speed path) and
     in PyBullet (each from its own float64 start); the paired differences
@@ -385,7 +398,7 @@ def replay_statistical(suite, policy, steps: int | None = None, key=None,
 
     rand = dataclasses.replace(suite, reference=False)
     key = jax.random.PRNGKey(0) if key is None else key
-    ev = evaluate([("policy", policy)], rand, steps=steps)
+    ev = evaluate([("policy", policy)], rand, steps=steps, step_kernel=step_kernel)
     jax_rows = ev.results[0].per_scene
     scenes, paths = rand.build()
     rows, t_start = [], time.perf_counter()

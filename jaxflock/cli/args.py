@@ -1,0 +1,155 @@
+"""What every command's parser shares: the one-line error, the argument
+types, the scene and policy argument groups, and the fix-up of option values
+that start with '-'.
+
+Imported by ``jaxflock.cli`` itself, so it imports nothing heavy at its top:
+the two types that check their value with the library (``positive``,
+``weight_list``) import it when they parse.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+class CliError(Exception):
+    """A user error: printed as one line, exit code 2."""
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse that reports a bad argument in one line (no usage dump)."""
+
+    def error(self, message):
+        self.exit(2, f"jaxflock: error: {message} (see {self.prog} --help)\n")
+
+
+# ----------------------------------------------------------- argument types
+def int_at_least(minimum: int, what: str):
+    def parse(text: str) -> int:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{what} must be an integer, got {text!r}") from None
+        if not value.is_integer():
+            raise argparse.ArgumentTypeError(f"{what} must be an integer, got {text!r}")
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"{what} must be >= {minimum}, got {text!r}")
+        return int(value)
+
+    return parse
+
+
+def positive(what: str):
+    def parse(text: str) -> float:
+        from ..scene import check_positive  # at parse time: keeps `import jaxflock.cli` light
+
+        try:
+            return check_positive(what, text)
+        except ValueError as err:
+            raise argparse.ArgumentTypeError(f"{err}") from None
+
+    return parse
+
+
+def weight_list(text: str) -> tuple[float, ...]:
+    from ..policies import check_weights  # at parse time: policies imports jax
+
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"weights must be 5 comma-separated numbers, got {text!r}") from None
+    try:
+        return tuple(check_weights(values))
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def drone_steps(text: str) -> int:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--steps must be a number of drone-steps like 2e6, got {text!r}") from None
+    if not (value >= 1 and value.is_integer()):
+        raise argparse.ArgumentTypeError(f"--steps must be a positive whole number, got {text!r}")
+    return int(value)
+
+
+def layer_sizes(text: str) -> tuple[int, ...]:
+    try:
+        sizes = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--hidden must be comma-separated sizes like 64,64, got {text!r}") from None
+    if not sizes or min(sizes) < 1:
+        raise argparse.ArgumentTypeError(f"--hidden sizes must be positive, got {text!r}")
+    return sizes
+
+
+def boids_option(text: str) -> int:
+    if text not in {"1", "2", "3", "4"}:
+        raise argparse.ArgumentTypeError(f"unknown boids option {text!r}: use 1, 2, 3 or 4")
+    return int(text)
+
+
+# ----------------------------------------------------------- argument groups
+def add_scene_args(p: argparse.ArgumentParser):
+    g = p.add_argument_group("scene")
+    g.add_argument("--obstacles", type=int_at_least(0, "--obstacles"), default=750,
+                   help="sphere obstacles in the field (default 750)")
+    g.add_argument("--drones", type=int_at_least(2, "--drones"), default=30, help="swarm size N, leader included (default 30)")
+    g.add_argument("--path", default="test", help="leader path: train_1, train_2, train_3, test, or a .json file (default test)")
+    g.add_argument("--envs", type=int_at_least(1, "--envs"), default=1,
+                   help="environments run at once; more than 1 uses random starts and fields (default 1)")
+    g.add_argument("--layout", choices=("reference", "random"), default=None,
+                   help="reference: the paper's layout; random: from --seed (default: reference for 1 env, random for more)")
+    g.add_argument("--seed", type=int_at_least(0, "--seed"), default=0, help="seed of random layouts and policies")
+    g.add_argument("--steps", type=int_at_least(1, "--steps"), default=None, help="stop after this many steps")
+    g.add_argument("--speed", type=positive("--speed"), default=None, help="units per step (default 0.1)")
+    g.add_argument("--radius", type=positive("--radius"), default=None, help="perception radius R (default 5.0)")
+    g.add_argument("--allow-unsafe-path", action="store_true",
+                   help="fly a path that starts under the floor or inside an obstacle, or leaves the world "
+                        "(refused by default)")
+
+
+STEP_KERNEL_HELP = ("step with jaxflock's CPU step kernel (faster on CPU; the same dynamics to float32 rounding, "
+                    "so another draw of a chaotic flock, not bit for bit; recorded in the outputs)")
+
+
+def add_kernel_args(p: argparse.ArgumentParser):
+    p.add_argument("--step-kernel", action="store_true", help=STEP_KERNEL_HELP)
+
+
+def add_policy_args(p: argparse.ArgumentParser):
+    g = p.add_argument_group("policy")
+    g.add_argument("--approach", default=None,
+                   help="boids (default), or with --policy the trained approach (checked against the checkpoint)")
+    g.add_argument("--option", type=boids_option, default=None, help="boids weight option 1-4 (SPEC 4; default 4)")
+    g.add_argument("--weights", type=weight_list, default=None,
+                   help="custom boids weights ali,coh,sep,lead,avo (e.g. 0.4,0.8,0.2,0.5,0.6)")
+    g.add_argument("--policy", default=None, help="a trained policy: a run directory or checkpoint")
+
+
+def attach_dash_values(parser: argparse.ArgumentParser, argv: list[str]) -> list[str]:
+    """``--weights -1,1,1,1,1`` -> ``--weights=-1,1,1,1,1``: argparse takes a
+    value that starts with '-' for an option and then reports "expected one
+    argument" without the value; attached, the value reaches its check."""
+    takes_value = set()
+    parsers = [parser]
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            parsers += list(action.choices.values())
+    for p in parsers:
+        for action in p._actions:
+            if action.option_strings and action.nargs is None and not isinstance(
+                    action, (argparse._StoreTrueAction, argparse._StoreFalseAction, argparse._HelpAction)):
+                takes_value.update(action.option_strings)
+    known = {o for p in parsers for a in p._actions for o in a.option_strings}
+    out, i = [], 0
+    while i < len(argv):
+        tok = argv[i]
+        if tok in takes_value and i + 1 < len(argv) and argv[i + 1].startswith("-") and argv[i + 1] not in known:
+            out.append(f"{tok}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(tok)
+        i += 1
+    return out

@@ -1,0 +1,96 @@
+"""``jaxflock simulate``: whole episodes, the paper's numbers, series and plots."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+import warnings
+
+import jax
+import numpy as np
+
+from ..env import FlockEnv
+from ..evaluation import PAPER_TABLE2, series_dict, summarise
+from ..outputs import check_output_dir, staged_output
+from ..paths import LeaderPath
+from ..runtime import machine_info, progress_printer
+from ..viz import plot_series
+from .common import REMOVAL_KINDS, build_scenes, fmt, resolve_policy
+
+SIMULATE_FILES = ("summary.json", "series.json", "alive.png", "update_time.png", "leader_distance.png")
+
+
+def run(args) -> int:
+    check_output_dir(args.out, SIMULATE_FILES)
+    path = LeaderPath.load(args.path)
+    policy, label = resolve_policy(args)
+    scenes, layout = build_scenes(args, path)
+    env = FlockEnv(scenes if args.envs > 1 else scenes[0], path, step_kernel=args.step_kernel)
+    progress = None if args.quiet else progress_printer()
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # empty means on steps without members are expected
+        rollout = env.rollout(policy, steps=args.steps, key=jax.random.PRNGKey(args.seed), chunk=args.chunk,
+                              progress=progress)
+        per_env = rollout.per_env()
+        series = series_dict(rollout, rollout.chunk)
+    base = {
+        "approach": args.approach,
+        "policy": label,
+        "weights": [round(float(w), 6) for w in np.asarray(policy.weights)] if args.approach == "boids" else None,
+        "policy_dir": args.policy,
+        "n_drones": env.n_drones,
+        "obstacles": args.obstacles,
+        "obstacles_kept": [s.n_obstacles for s in scenes],
+        "path": path.name,
+        "path_steps": len(path),
+        "envs": args.envs,
+        "layout": layout,
+        "seed": args.seed,
+        "step_kernel": args.step_kernel,
+        "wall_seconds": time.perf_counter() - t0,
+        "machine": machine_info(),
+    }
+    summary = summarise(per_env, base)
+    with staged_output(args.out) as tmp:
+        with open(os.path.join(tmp, "summary.json"), "w") as fh:
+            json.dump(summary, fh, indent=1)
+        with open(os.path.join(tmp, "series.json"), "w") as fh:
+            json.dump(series, fh)
+        if not args.no_plots:
+            plot_series(series, tmp, env.n_drones, label)
+    option = args.option if args.option is not None else (4 if args.weights is None else None)
+    paper = PAPER_TABLE2.get(option) if args.approach == "boids" and args.drones == 30 else None
+    print_table(summary, paper)
+    if args.envs == 1:
+        print("one scene is one draw of a chaotic flock: `jaxflock evaluate` gives means with 95 % intervals")
+    print(f"wrote {args.out}/summary.json, series.json" + ("" if args.no_plots else " and 3 plots"))
+    return 0
+
+
+def print_table(summary: dict, paper: tuple | None, stream=None):
+    stream = stream or sys.stdout
+    n = summary["n_drones"]
+    whole = 0 if summary["envs"] == 1 else 1
+    rows = [
+        ("drones alive at end", f"{fmt(summary['alive_end'], summary.get('alive_end_std'), whole)} / {n}",
+         f"{paper[0]} / 30" if paper else ""),
+        ("update time per drone (ms)", fmt(summary["update_ms"], summary.get("update_ms_std"), 5),
+         f"{paper[1]:.2f}" if paper else ""),
+        ("mean leader distance", fmt(summary["mean_leader_distance"], summary.get("mean_leader_distance_std")),
+         f"{paper[2]:.2f}" if paper else ""),
+        ("steps", fmt(summary["steps"], summary.get("steps_std"), 0), ""),
+        ("collisions floor/obstacle/drone",
+         "/".join(fmt(summary["collisions"][k], None, whole)
+                  for k in REMOVAL_KINDS), ""),
+    ]
+    head = (f"{summary['policy']} | path {summary['path']} | {summary['obstacles']} obstacles | "
+            f"{n} drones | {summary['envs']} env(s), {summary['layout']} layout")
+    w0 = max(len(r[0]) for r in rows)
+    w1 = max(max(len(r[1]) for r in rows), len("jaxflock"))
+    print(head, file=stream)
+    print(f"{'':<{w0}}  {'jaxflock':>{w1}}  {'paper (Table 2)' if paper else ''}", file=stream)
+    for a, b, c in rows:
+        print(f"{a:<{w0}}  {b:>{w1}}  {c}", file=stream)
