@@ -21,6 +21,8 @@ import importlib
 __version__ = "0.1.0"
 
 _EXPORTS = {
+    "Approach": "approaches",
+    "Feature": "approaches",
     "BOIDS_OPTIONS": "policies",
     "BoidsPolicy": "policies",
     "EnvParams": "dynamics",
@@ -35,9 +37,9 @@ _EXPORTS = {
     "Suite": "evaluation",
     "evaluate": "evaluation",
 }
-_SUBMODULES = {"approaches", "broadphase", "cli", "dynamics", "env", "evaluation", "learning", "metrics", "neighbours",
+_SUBMODULES = {"approaches", "autopilot", "broadphase", "cli", "dynamics", "env", "evaluation", "learning", "metrics", "neighbours",
                "outputs", "params", "parity", "paths", "perception", "policies", "principles", "runtime", "scene",
-               "step_kernel", "viz"}
+               "step_kernel", "kernels", "viz"}
 
 
 def __getattr__(name: str):
@@ -54,14 +56,24 @@ def __dir__():
     return sorted(set(globals()) | set(_EXPORTS) | _SUBMODULES)
 
 
-def load_policy(name_or_dir: str, approach: str | None = None, deterministic: bool = True):
+def load_policy(name_or_dir: str, approach=None, deterministic: bool = True, network_factory=None):
     """A trained policy: a shipped model's name (``"weights_small"``; the list:
     :func:`shipped_models`), an exported model directory or a ``jaxflock
     train`` run directory (its latest checkpoint). Works in ``FlockEnv`` and
-    in the PyBullet harness."""
+    in the PyBullet harness. A policy of your own approach needs its value
+    (``approach=``) unless it is registered; one of your own network factory
+    needs the factory (``network_factory=``)."""
     from .learning.shipped import load
 
-    return load(name_or_dir, approach=approach, deterministic=deterministic)
+    return load(name_or_dir, approach=approach, deterministic=deterministic, network_factory=network_factory)
+
+
+def register_approach(approach, replace: bool = False):
+    """Give an :class:`~jaxflock.approaches.Approach` value a command-line
+    handle (its name); see :func:`jaxflock.approaches.register_approach`."""
+    from .approaches import register_approach as register
+
+    return register(approach, replace=replace)
 
 
 def shipped_models() -> list[str]:
@@ -71,4 +83,4 @@ def shipped_models() -> list[str]:
     return names()
 
 
-__all__ = sorted(_EXPORTS) + ["load_policy", "shipped_models"]
+__all__ = sorted(_EXPORTS) + ["load_policy", "register_approach", "shipped_models"]

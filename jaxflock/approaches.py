@@ -1,10 +1,14 @@
 """How members are steered (SPEC 4 and 5): each approach's observation and how
 its action becomes a new direction.
 
-An :class:`Approach` pairs ``observe(params, state) -> obs`` with
-``steer(params, state, action) -> [N, 3] directions``. Observation layouts are
-declared once, as :class:`Feature` lists, and :func:`layout_table` renders
-them for the docs, so code and documentation cannot drift apart.
+An :class:`Approach` is a value: it pairs ``observe(params, state) -> obs``
+with ``steer(params, state, action) -> [N, 3] directions`` (and, optionally,
+an episode-end rule of its own). The environment, the trainer, the evaluator
+and the PyBullet replay all take the value; names are only the command line's
+handles, through one registry (:func:`register_approach`, :func:`get`).
+Observation layouts are declared once, as :class:`Feature` lists, and
+:func:`layout_table` renders them for the docs, so code and documentation
+cannot drift apart.
 
 Per-drone approaches give an observation row per drone ([N, obs]); rows of the
 leader and of removed drones are zero and are masked by the learner. The
@@ -19,8 +23,8 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from . import neighbours, step_kernel
-from .dynamics import EnvParams, SwarmState, heading
+from . import kernels, neighbours
+from .dynamics import EnvParams, SwarmState, heading, mean_leader_distance
 from .perception import pair_mask, safe_norm, sense, unit_or
 from .principles import AVOIDANCE, COHESION, LEADER, SEPARATION
 
@@ -36,7 +40,7 @@ class Feature:
     units: str
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, repr=False)
 class Approach:
     """One way of steering the members.
 
@@ -47,7 +51,11 @@ class Approach:
       action_low, action_high: the action box.
       observe: ``(params, state) -> [N, obs]`` (or ``[1, obs]``).
       steer: ``(params, state, action) -> [N, 3]`` unit directions.
-      per_drone: one observation/action per member, or one per swarm.
+      per_drone: one observation/action per member, or one per swarm (a
+        per-swarm approach trains through brax's own ``ppo.train``).
+      truncation: an episode-end rule of this approach for learning,
+        ``(params, state) -> bool`` (movement vector II's distance rule,
+        SPEC 5), or None; it adds to the run's truncation.
     """
 
     name: str
@@ -59,6 +67,32 @@ class Approach:
     observe: Callable[[EnvParams, SwarmState], jax.Array]
     steer: Callable[[EnvParams, SwarmState, jax.Array], jax.Array]
     per_drone: bool = True
+    truncation: Callable[[EnvParams, SwarmState], jax.Array] | None = None
+
+    def __post_init__(self):
+        if not isinstance(self.name, str) or not self.name.strip():
+            raise ValueError(f"an approach needs a non-empty name, got {self.name!r}")
+        if not all(isinstance(f, Feature) for f in self.features):
+            raise ValueError(f"approach {self.name!r}: features must be Feature values")
+        object.__setattr__(self, "features", tuple(self.features))
+        size = self.action_size
+        if isinstance(size, bool) or not isinstance(size, int) or size < 1:
+            raise ValueError(f"approach {self.name!r}: action_size must be a positive integer, got {size!r}")
+        lo, hi = self.action_low, self.action_high
+        if not (isinstance(lo, (int, float)) and isinstance(hi, (int, float)) and lo < hi):
+            raise ValueError(f"approach {self.name!r}: the action box needs action_low < action_high, "
+                             f"got [{lo!r}, {hi!r}]")
+        for what in ("observe", "steer"):
+            if not callable(getattr(self, what)):
+                raise ValueError(f"approach {self.name!r}: {what} must be a function")
+        if self.truncation is not None and not callable(self.truncation):
+            raise ValueError(f"approach {self.name!r}: truncation must be a function or None")
+
+    def __repr__(self) -> str:
+        return f"Approach({self.name!r}, obs {self.obs_size}, action {self.action_size})"
+
+    def __str__(self) -> str:
+        return self.name
 
     @property
     def obs_size(self) -> int:
@@ -85,7 +119,7 @@ def layout_table(approach: Approach) -> str:
 def observation_tables() -> str:
     """All observation layouts as markdown (what docs/observations.md holds)."""
     parts = []
-    for spec in APPROACHES.values():
+    for spec in (APPROACHES[name] for name in SHIPPED):
         if not spec.features:
             continue
         per = "per member" if spec.per_drone else "one per swarm"
@@ -171,11 +205,8 @@ def nearest_features(params: EnvParams, state: SwarmState):
     Returns:
       drones [N, 10, 4] and obstacles [N, 5, 4].
     """
-    if state.neighbours is None and params.step_kernel:  # the kernel where it applies, else the reference
-        return step_kernel.nearest_features(state.pos, state.alive, params.grid, params.centres, params.radii,
-                                            params.drone_radius, params.perception_radius, N_NEIGHBOURS,
-                                            N_OBSTACLES, reference=lambda: nearest_features_reference(params, state))
-    return nearest_features_reference(params, state)
+    return kernels.nearest_features(params, state, N_NEIGHBOURS, N_OBSTACLES,
+                                    reference=lambda: nearest_features_reference(params, state))
 
 
 def nearest_features_reference(params: EnvParams, state: SwarmState):
@@ -237,9 +268,13 @@ _PRINCIPLES = (
     _vec("obstacle_avoidance", "unit avoidance vector (0 if no obstacle within R)", "1"),
 )
 
-APPROACHES: dict[str, Approach] = {
-    a.name: a
-    for a in (
+def _far_from_leader(params, state):
+    """SPEC 5, movement vector II: the alive members' mean leader distance is above 50."""
+    mean, _ = mean_leader_distance(state)
+    return mean > 50.0
+
+
+BOIDS, WEIGHTS, CENTRAL, VECTOR1, VECTOR2, YAWPITCH = (
         Approach("boids", "fixed weights for all members (SPEC 4)", (), 5, 0.0, float("inf"),
                  lambda params, state: jnp.zeros((state.pos.shape[0], 0), state.pos.dtype), _steer_boids),
         Approach("weights", "decentralised: each member's policy picks its 5 weights",
@@ -261,15 +296,44 @@ APPROACHES: dict[str, Approach] = {
                     "units, 1"),
         ), 3, -1.0, 1.0, _obs_vector1, _steer_vector),
         Approach("vector2", "movement vector II: direction from the principle vectors",
-                 (_DIST_L,) + _PRINCIPLES[1:], 3, -1.0, 1.0, _obs_vector2, _steer_vector),
+                 (_DIST_L,) + _PRINCIPLES[1:], 3, -1.0, 1.0, _obs_vector2, _steer_vector,
+                 truncation=_far_from_leader),
         Approach("yawpitch", "yaw/pitch rates: each member turns like the leader (paper's future work)",
                  (_DIST_L,) + _PRINCIPLES[1:] + (_vec("direction", "own unit direction d_i", "1"),),
                  2, -1.0, 1.0, _obs_yawpitch, _steer_yawpitch),
-    )
-}
+)
+
+#: The names of the approaches jaxflock ships, in table order.
+SHIPPED = tuple(a.name for a in (BOIDS, WEIGHTS, CENTRAL, VECTOR1, VECTOR2, YAWPITCH))
+
+#: The registry: the command line's handles (name -> Approach). Add to it with
+#: :func:`register_approach`; code that has a value passes the value.
+APPROACHES: dict[str, Approach] = {a.name: a for a in (BOIDS, WEIGHTS, CENTRAL, VECTOR1, VECTOR2, YAWPITCH)}
 
 
-def get(name: str) -> Approach:
-    if name not in APPROACHES:
-        raise ValueError(f"unknown approach {name!r}: use one of {', '.join(APPROACHES)}")
-    return APPROACHES[name]
+def register_approach(approach: Approach, replace: bool = False) -> Approach:
+    """Give ``approach`` a command-line handle (its name); returns it.
+
+    A name already taken by another value is refused unless ``replace`` (the
+    shipped approaches never are: their names belong to the shipped models)."""
+    if not isinstance(approach, Approach):
+        raise ValueError(f"register_approach takes an Approach, got {type(approach).__name__}")
+    old = APPROACHES.get(approach.name)
+    if old is not None and old != approach:
+        if approach.name in SHIPPED:
+            raise ValueError(f"approach name {approach.name!r} belongs to a shipped approach; choose another name")
+        if not replace:
+            raise ValueError(f"approach name {approach.name!r} is taken by another approach; pass replace=True "
+                             "to point it at this one")
+    APPROACHES[approach.name] = approach
+    return approach
+
+
+def get(approach: "Approach | str") -> Approach:
+    """The approach of a value (itself) or of a registered name."""
+    if isinstance(approach, Approach):
+        return approach
+    if isinstance(approach, str) and approach in APPROACHES:
+        return APPROACHES[approach]
+    raise ValueError(f"unknown approach {approach!r}: use one of {', '.join(APPROACHES)} "
+                     "(or register your own with jaxflock.register_approach)")

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from . import neighbours, step_kernel
+from . import kernels, neighbours
 from .broadphase import ObstacleGrid
 from .neighbours import ListSpec, NeighbourList
 from .perception import Surroundings, pair_mask, sense
@@ -204,13 +204,10 @@ def member_terms(params: EnvParams, pos: jax.Array, vel: jax.Array, alive: jax.A
     moving drones, and the principle vectors [N, 5, 3] of the survivors.
 
     When ``params.step_kernel`` asks for it, for float32 all-pairs swarms on a
-    CPU device, :mod:`jaxflock.step_kernel` computes both in one call.
+    CPU device, the step kernel computes both in one call (:mod:`jaxflock.kernels`).
     """
-    if nl is None and params.step_kernel:  # the kernel where it applies, else the reference
-        return step_kernel.member_terms(pos, vel, alive, moving, params.grid, params.centres, params.radii,
-                                        params.drone_radius, params.perception_radius,
-                                        reference=lambda: member_terms_reference(params, pos, vel, alive, moving))
-    return member_terms_reference(params, pos, vel, alive, moving, nl)
+    return kernels.member_terms(params, pos, vel, alive, moving, nl,
+                                reference=lambda: member_terms_reference(params, pos, vel, alive, moving, nl))
 
 
 def member_terms_reference(params: EnvParams, pos, vel, alive, moving, nl=None):

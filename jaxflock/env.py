@@ -82,8 +82,8 @@ class FlockEnv:
         ``jaxflock.neighbours.LIST_ABOVE`` drones). Their capacity is sized
         on the start layout; ``rollout`` grows it when a swarm crowds.
       step_kernel: step with the CPU step kernel (:mod:`jaxflock.step_kernel`:
-        faster, the same in distribution, not bit for bit the JAX step);
-        default: ``JAXFLOCK_STEP_KERNEL=1`` in the environment.
+        faster, the same in distribution, not bit for bit the JAX step; off by
+        default, and recorded by every command that runs it).
 
     Example::
 
@@ -96,7 +96,7 @@ class FlockEnv:
     """
 
     def __init__(self, scene, path="test", cell_size: float = DEFAULT_CELL_SIZE, num_envs: int | None = None,
-                 neighbour_list: bool | None = None, step_kernel: bool | None = None):
+                 neighbour_list: bool | None = None, step_kernel: bool = False):
         if isinstance(scene, Scene):
             self.scenes = [scene]
             per_env_params = False

@@ -16,7 +16,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import broadphase, neighbours
-from . import step_kernel as step_kernel_module
 from .dynamics import EnvParams
 from .paths import LeaderPath
 from .scene import Scene
@@ -69,7 +68,7 @@ def build_params(
     cell_size: float = DEFAULT_CELL_SIZE,
     capacity: int | None = None,
     neighbour_list: bool | None = None,
-    step_kernel: bool | None = None,
+    step_kernel: bool = False,
 ) -> EnvParams:
     """Device parameters for one scene, or stacked [E, ...] for a list.
 
@@ -82,8 +81,7 @@ def build_params(
       neighbour_list: use neighbour lists instead of all pairs; default:
         above :data:`jaxflock.neighbours.LIST_ABOVE` drones.
       step_kernel: step with the CPU step kernel where it applies
-        (:mod:`jaxflock.step_kernel`); default: ``JAXFLOCK_STEP_KERNEL=1`` in
-        the environment.
+        (:mod:`jaxflock.kernels`); a recorded setting of the run.
     """
     single = isinstance(scenes, Scene)
     scene_list = [scenes] if single else list(scenes)
@@ -113,7 +111,9 @@ def build_params(
     n = scene_list[0].n_drones
     use_list = n > neighbours.LIST_ABOVE if neighbour_list is None else bool(neighbour_list)
     list_spec = size_neighbour_list(scene_list, path_list) if use_list else None
-    kernel = step_kernel_module.requested() if step_kernel is None else bool(step_kernel)
+    if not isinstance(step_kernel, (bool, np.bool_)):
+        raise ValueError(f"step_kernel must be True or False, got {step_kernel!r}")
+    kernel = bool(step_kernel)
     memo: dict = {}
     items = []
     for s, p, l in zip(scene_list, path_list, lists):

@@ -1,8 +1,8 @@
 """Policies: what picks each member's action at a step.
 
-A policy is a pytree with a static ``approach`` name (a key of
-:data:`jaxflock.approaches.APPROACHES`) and a method ``act(obs, key) ->
-action``: observations in the approach's layout ([N, obs], or [1, obs] for a
+A policy is a pytree with a static ``approach`` (an
+:class:`~jaxflock.approaches.Approach` value, or a registered name) and a
+method ``act(obs, key) -> action``: observations in the approach's layout ([N, obs], or [1, obs] for a
 centralised approach), actions in its box. Each simulator builds the
 observations from its own state and turns actions into directions itself
 (SPEC 3.4), so both take the same policy objects: the JAX environment through
@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from . import approaches
+from . import approaches, kernels
 from .dynamics import EnvParams, SwarmState
 from .principles import NAMES as PRINCIPLE_NAMES
 
@@ -33,7 +33,7 @@ BOIDS_OPTIONS = {
 
 
 class Policy(Protocol):
-    approach: str
+    approach: approaches.Approach | str
 
     def act(self, obs: jax.Array, key: jax.Array) -> jax.Array: ...
 
@@ -44,8 +44,7 @@ def member_directions(policy, params: EnvParams, state: SwarmState, key: jax.Arr
     With the step kernel (``params.step_kernel``) a policy that has a kernel
     form (``with_kernel()``: a trained network's) runs in it too."""
     approach = approaches.get(policy.approach)
-    if params.step_kernel and hasattr(policy, "with_kernel"):
-        policy = policy.with_kernel()
+    policy = kernels.policy_in_step(params, policy)
     return approach.steer(params, state, policy.act(approach.observe(params, state), key))
 
 
@@ -72,7 +71,7 @@ class BoidsPolicy:
     """
 
     weights: jax.Array
-    approach: str = struct.field(pytree_node=False, default="boids")
+    approach: approaches.Approach = struct.field(pytree_node=False, default=approaches.BOIDS)
 
     @classmethod
     def option(cls, k: int) -> "BoidsPolicy":

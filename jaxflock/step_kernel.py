@@ -15,15 +15,15 @@ vectorises its fused sums with reassociation and so takes another order, an
 ulp away. Trajectories with and without it therefore part after enough steps
 of a chaotic flock, so it is opt-in.
 
-It is asked for per environment (``FlockEnv(..., step_kernel=True)``, a static
-field of :class:`~jaxflock.dynamics.EnvParams`) or for the whole process with
-``JAXFLOCK_STEP_KERNEL=1`` (the default when parameters are built), and is
-built from ``step_kernel.cc`` with the machine's C++ compiler on first use
-(into ``~/.cache/jaxflock``, keyed by source, build flags, jaxlib and CPU) and
-used only where it applies: float32, all-pairs swarms, a process with one CPU
-device (XLA would run a custom call whole on every device of a mesh). Anywhere
-else, and without a compiler, the step uses the JAX code. With it a trained
-policy's network runs in the SGD kernel's forward too
+It is asked for per run (``FlockEnv(..., step_kernel=True)``, ``--step-kernel``: a
+static field of :class:`~jaxflock.dynamics.EnvParams`, so programs with and
+without it are compiled and cached apart; :mod:`jaxflock.kernels` makes the
+choice), and is built from ``step_kernel.cc`` with the machine's C++ compiler
+on first use (into ``~/.cache/jaxflock``, keyed by source, build flags, jaxlib
+and CPU) and used only where it applies: float32, all-pairs swarms, a process
+with one CPU device (XLA would run a custom call whole on every device of a
+mesh). Anywhere else, and without a compiler, the step uses the JAX code.
+With it a trained policy's network runs in the SGD kernel's forward too
 (:func:`jaxflock.learning.mlp_kernel.infer`, see
 :func:`jaxflock.policies.member_directions`).
 """
@@ -53,12 +53,6 @@ def available() -> bool:
     """Whether the kernel is built and registered (once per process)."""
     return native.load(SOURCE, FLAGS, ((TARGET, "JaxflockMemberTerms"), (NEAREST_TARGET, "JaxflockNearestFeatures")),
                        WHAT, "the JAX step")
-
-
-def requested() -> bool:
-    """Whether this process asks for the kernel by default (``JAXFLOCK_STEP_KERNEL=1``):
-    the default of ``build_params(..., step_kernel=None)`` and ``FlockEnv``."""
-    return os.environ.get("JAXFLOCK_STEP_KERNEL", "0") == "1"
 
 
 def applies(pos: jax.Array) -> bool:

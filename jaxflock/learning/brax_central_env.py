@@ -29,16 +29,18 @@ from .networks import to_action_box
 class CentralFlockEnv(Env):
     """Args:
       pool: stacked [P, ...] environment parameters (e.g. a training set's slots).
-      cfg: episode rules; ``cfg.approach`` must be "central".
+      cfg: episode rules; ``cfg.approach`` must be one per swarm (``per_drone``
+        false: the centralised approach, or a user's).
     """
 
     def __init__(self, pool: EnvParams, cfg: training_env.RLConfig | None = None):
-        self.cfg = cfg or training_env.RLConfig(approach="central")
-        if self.cfg.approach != "central":
-            raise ValueError(f"CentralFlockEnv is for approach 'central', got {self.cfg.approach!r}")
+        self.cfg = cfg or training_env.RLConfig(approach=approaches.CENTRAL)
+        if self.cfg.approach.per_drone:
+            raise ValueError(f"CentralFlockEnv is for an approach with one action per swarm, got "
+                             f"{self.cfg.approach.name!r} (per drone)")
         self.pool = pool
         self.pool_size = int(pool.starts.shape[0])
-        self.spec = approaches.get("central")
+        self.spec = self.cfg.approach
         # brax's EpisodeWrapper adds the time limit; SPEC truncation stays here
         self._truncation_cfg = dataclasses.replace(self.cfg, episode_length=0)
 
@@ -71,12 +73,12 @@ class CentralFlockEnv(Env):
     def step(self, state: State, action: jax.Array) -> State:
         params = state.info["params"]
         before = state.pipeline_state
-        weights = to_action_box("central", jnp.clip(action, -1.0, 1.0))[None, :]
+        weights = to_action_box(self.spec, jnp.clip(action, -1.0, 1.0))[None, :]
         after, kinds = dynamics.step(params, before, self.spec.steer(params, before, weights))
-        reward, valid = training_env.member_rewards(before, after, kinds)
+        reward, valid = training_env.member_rewards(before, after, kinds, params, self.cfg.reward)
         reward = jnp.sum(reward) / jnp.maximum(jnp.sum(valid), 1) * self.cfg.reward_scaling
         steps = state.info["steps"] + 1
-        done = after.done | training_env.truncation(after, steps, self._truncation_cfg)
+        done = after.done | training_env.truncation(after, steps, self._truncation_cfg, params)
         members = neighbours.alive_members(after.alive)
         n = after.pos.shape[0]
         metrics = dict(state.metrics, alive_fraction=jnp.sum(members) / (n - 1),

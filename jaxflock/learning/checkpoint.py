@@ -25,7 +25,7 @@ from brax.training.types import UInt64
 from .. import approaches
 from ..runtime import deferred_interrupt
 from .network_policy import NetworkPolicy
-from .networks import make_networks
+from .networks import MLPNetworks, make_networks
 
 CHECKPOINT_DIR = "checkpoints"
 
@@ -152,49 +152,84 @@ def load_config(directory: str) -> tuple[dict, int]:
     return config, step
 
 
-def _policy_target(config: dict):
-    spec = approaches.get(config["approach"])
-    nets = make_networks(spec.name, tuple(config["policy_hidden_layer_sizes"]),
-                         tuple(config["value_hidden_layer_sizes"]))
-    return {"normalizer": running_statistics.init_state(specs.Array((spec.obs_size,), jax.numpy.float32)),
-            "policy": nets.policy_network.init(jax.random.PRNGKey(0))}
-
-
-def check_compatible(config: dict, expect_approach: str | None = None, where: str = "checkpoint"):
-    """Raise a clear error for a checkpoint of another approach or observation size."""
+def resolve_approach(config: dict, approach=None, where: str = "checkpoint"):
+    """The approach a saved run was trained with, checked against ``approach``
+    (a value, a registered name, or None: the registry's value of the saved
+    name). One line names any mismatch."""
     name = config.get("approach")
-    if name not in approaches.APPROACHES:
-        raise ValueError(f"{where} is for unknown approach {name!r}")
-    spec = approaches.get(name)
-    if expect_approach is not None and expect_approach != name:
-        raise ValueError(f"{where} holds a {name!r} policy, not {expect_approach!r}")
+    if approach is None:
+        if name not in approaches.APPROACHES:
+            raise ValueError(f"{where} is for approach {name!r}, which is not registered: pass its Approach value "
+                             "(approach=...) or register it with jaxflock.register_approach")
+        spec = approaches.get(name)
+    else:
+        spec = approaches.get(approach)
+        if spec.name != name:
+            raise ValueError(f"{where} holds a {name!r} policy, not {spec.name!r}")
     if config.get("obs_size") != spec.obs_size or config.get("action_size") != spec.action_size:
         raise ValueError(f"{where} has observation size {config.get('obs_size')} and action size "
                          f"{config.get('action_size')}, but approach {name!r} now has {spec.obs_size} and "
                          f"{spec.action_size}: it was trained on another observation layout")
+    return spec
 
 
-def load_policy(directory: str, approach: str | None = None, deterministic: bool = True):
+def check_compatible(config: dict, expect_approach=None, where: str = "checkpoint"):
+    """Raise a clear error for a checkpoint of another approach or observation size."""
+    resolve_approach(config, expect_approach, where)
+
+
+def network_of(config: dict, network_factory=None, where: str = "checkpoint"):
+    """The network factory of a saved run: its hidden sizes' MLP, or the
+    user's factory a run recorded by name (which must then be given)."""
+    recorded = config.get("network")
+    if network_factory is not None:
+        return network_factory
+    if recorded is not None:
+        raise ValueError(f"{where} was trained with network factory {recorded!r}: pass it (network_factory=...)")
+    return MLPNetworks(tuple(config["policy_hidden_layer_sizes"]), tuple(config["value_hidden_layer_sizes"]))
+
+
+def _policy_target(config: dict, spec=None, network=None):
+    spec = spec or approaches.get(config["approach"])
+    nets = make_networks(spec, network or network_of(config))
+    return {"normalizer": running_statistics.init_state(specs.Array((spec.obs_size,), jax.numpy.float32)),
+            "policy": nets.policy_network.init(jax.random.PRNGKey(0))}
+
+
+def policy_of(config: dict, restored: dict, spec, network, deterministic: bool) -> NetworkPolicy:
+    """A :class:`NetworkPolicy` from a saved configuration and its restored arrays."""
+    return NetworkPolicy(normalizer=restored["normalizer"], policy_params=restored["policy"], approach=spec,
+                         policy_hidden=tuple(config["policy_hidden_layer_sizes"]),
+                         value_hidden=tuple(config["value_hidden_layer_sizes"]), deterministic=deterministic,
+                         network=network)
+
+
+def load_policy(directory: str, approach=None, deterministic: bool = True, network_factory=None):
     """The trained policy of a run directory (its latest checkpoint).
 
     Returns a :class:`~jaxflock.learning.policy.NetworkPolicy`, usable in
     ``FlockEnv.rollout`` and in the PyBullet harness.
+
+    Args:
+      approach: the Approach value it steers (needed for one that is not
+        registered), or a name to check; default: the saved name's.
+      network_factory: the factory it was trained with, if not jaxflock's MLP.
 
     Raises:
       ValueError: no checkpoint there, or one of another approach (when
         ``approach`` is given) or of another observation size.
     """
     config, step = load_config(directory)
-    check_compatible(config, approach, where=f"checkpoint {directory!r}")
+    where = f"checkpoint {directory!r}"
+    spec = resolve_approach(config, approach, where=where)
     try:
-        target = _policy_target(config)
+        network = network_of(config, network_factory, where)
+        target = _policy_target(config, spec, network)
     except (KeyError, TypeError, ValueError) as err:
         raise CheckpointError(f"checkpoint {directory!r} has an unusable configuration ({_first_line(err)})") from None
     restored, _ = _restore(directory, "policy", ocp.args.StandardRestore(target))
     _check_shapes(restored, target, os.path.join(checkpoint_dir(directory), str(step), "policy"))
-    return NetworkPolicy(normalizer=restored["normalizer"], policy_params=restored["policy"],
-                         approach=config["approach"], policy_hidden=tuple(config["policy_hidden_layer_sizes"]),
-                         value_hidden=tuple(config["value_hidden_layer_sizes"]), deterministic=deterministic)
+    return policy_of(config, restored, spec, network, deterministic)
 
 
 def _check_shapes(restored, target, where: str) -> None:

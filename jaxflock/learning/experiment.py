@@ -52,9 +52,9 @@ class Experiment:
                 continue
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{self._where()}: selection.{field} must be a positive integer, got {v!r}")
-        if self.ppo.approach == "central" and self.candidates != 1:
-            raise ValueError(f"{self._where()}: 'central' trains through brax's ppo.train, which cannot resume: "
-                             "set selection.candidates = 1")
+        if self.ppo.trainer == "brax" and self.candidates != 1:
+            raise ValueError(f"{self._where()}: {self.ppo.approach.name!r} trains through brax's ppo.train, which "
+                             "cannot resume: set selection.candidates = 1")
         if not self.name or os.sep in self.name or self.name.startswith("."):
             raise ValueError(f"{self._where()}: name {self.name!r} must be a plain file name")
 
@@ -164,7 +164,7 @@ def run_experiment(exp: Experiment, runs_root: str, models_dir: str, results_dir
         cand = os.path.join(cand_root, str(end))
         if not shipped.is_model_dir(cand):
             cfg = dataclasses.replace(exp.ppo, num_timesteps=end)
-            resume = cfg.approach != "central" and checkpoint.has_checkpoint(run_dir)
+            resume = cfg.trainer == "jaxflock" and checkpoint.has_checkpoint(run_dir)
             if resume and checkpoint.load_config(run_dir)[1] > cfg.num_iterations:
                 raise ValueError(f"{run_dir!r} has trained past {end:,} drone-steps, a candidate of experiment "
                                  f"{exp.name!r}: remove it (train_all.py --retrain) to train it again")
@@ -233,4 +233,4 @@ def _read_json(path: str):
 
 
 def _trainer(cfg: PPOConfig) -> str:
-    return "brax" if cfg.approach == "central" else "jaxflock"
+    return cfg.trainer

@@ -1,37 +1,113 @@
-"""The policy and value networks of every learning approach (brax's PPO
-networks), and the map from the policy's tanh output to the approach's box."""
+"""The policy and value networks of the learning approaches, as values, and
+the map from the policy's tanh output to an approach's action box.
+
+A **network factory** is brax's ``network_factory(observation_size,
+action_size, preprocess_observations_fn=...) -> PPONetworks`` (for example
+``functools.partial(brax.training.agents.ppo.networks.make_ppo_networks,
+policy_hidden_layer_sizes=(128, 128))``). jaxflock's default is
+:class:`MLPNetworks`, a frozen value (hidden sizes, activation), so networks
+are cached by what they are, never by an approach's name: two factories that
+are equal build one set of networks, a changed one builds new ones.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
-from typing import Any
+from typing import Any, Callable
 
 import jax
 from brax.training.acme import running_statistics
 from brax.training.agents.ppo import networks as ppo_networks
-from flax import struct
+from flax import linen, struct
 
 from .. import approaches
 
+#: Activations an :class:`MLPNetworks` may name (None: brax's default, SiLU).
+ACTIVATIONS = {"silu": None, "relu": linen.relu, "tanh": linen.tanh, "elu": linen.elu}
+
+
+@dataclasses.dataclass(frozen=True)
+class MLPNetworks:
+    """brax's PPO networks: a tanh-Gaussian policy MLP and a value MLP,
+    observations normalised by brax's running statistics.
+
+    Attributes:
+      policy_hidden, value_hidden: hidden layer widths.
+      activation: a key of :data:`ACTIVATIONS`.
+    """
+
+    policy_hidden: tuple[int, ...] = (64, 64)
+    value_hidden: tuple[int, ...] = (64, 64)
+    activation: str = "silu"
+
+    def __post_init__(self):
+        for what in ("policy_hidden", "value_hidden"):
+            sizes = getattr(self, what)
+            if isinstance(sizes, (str, bytes)) or not hasattr(sizes, "__iter__"):
+                raise ValueError(f"{what} must be a list of positive integers, got {sizes!r}")
+            sizes = tuple(sizes)
+            if not sizes or any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in sizes):
+                raise ValueError(f"{what} must be a non-empty list of positive integers, got {list(sizes)!r}")
+            object.__setattr__(self, what, sizes)
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"unknown activation {self.activation!r}: use one of {', '.join(ACTIVATIONS)}")
+
+    @property
+    def name(self) -> str:
+        return "mlp"
+
+    def __call__(self, observation_size: int, action_size: int,
+                 preprocess_observations_fn=running_statistics.normalize):
+        extra = {} if ACTIVATIONS[self.activation] is None else {"activation": ACTIVATIONS[self.activation]}
+        return ppo_networks.make_ppo_networks(
+            observation_size, action_size, preprocess_observations_fn=preprocess_observations_fn,
+            policy_hidden_layer_sizes=self.policy_hidden, value_hidden_layer_sizes=self.value_hidden, **extra)
+
 
 @functools.lru_cache(maxsize=None)
-def make_networks(approach: str, policy_hidden: tuple[int, ...], value_hidden: tuple[int, ...]):
-    """brax PPO networks for an approach's observation and action sizes
-    (observations normalised by brax's running statistics)."""
+def _build(factory: Callable, obs_size: int, action_size: int):
+    return factory(obs_size, action_size, preprocess_observations_fn=running_statistics.normalize)
+
+
+def make_networks(approach, factory: Callable | tuple[int, ...] = MLPNetworks(),
+                  value_hidden: tuple[int, ...] | None = None):
+    """brax PPO networks for an approach's observation and action sizes.
+
+    Args:
+      approach: an :class:`~jaxflock.approaches.Approach` (or a registered name).
+      factory: a network factory (default :class:`MLPNetworks`); for the old
+        call ``make_networks(approach, policy_hidden, value_hidden)`` the two
+        size tuples.
+    """
+    if value_hidden is not None:
+        factory = MLPNetworks(tuple(factory), tuple(value_hidden))
     spec = approaches.get(approach)
-    return ppo_networks.make_ppo_networks(
-        spec.obs_size, spec.action_size,
-        preprocess_observations_fn=running_statistics.normalize,
-        policy_hidden_layer_sizes=policy_hidden,
-        value_hidden_layer_sizes=value_hidden,
-    )
+    return _build(factory, spec.obs_size, spec.action_size)
 
 
-def to_action_box(approach: str, u: jax.Array) -> jax.Array:
+def to_action_box(approach, u: jax.Array) -> jax.Array:
     """Map tanh outputs in [-1, 1] to the approach's action box."""
     spec = approaches.get(approach)
     lo, hi = spec.action_low, spec.action_high
     return lo + (u + 1.0) * 0.5 * (hi - lo)
+
+
+def kernel_fits(factory: Callable) -> bool:
+    """Whether networks of ``factory`` are the kind the SGD kernel computes
+    (brax's MLP with SiLU between layers)."""
+    return isinstance(factory, MLPNetworks) and factory.activation == "silu"
+
+
+def factory_name(factory: Callable) -> str:
+    """How a run records a network factory other than :class:`MLPNetworks`."""
+    name = getattr(factory, "name", None) or getattr(factory, "__name__", None)
+    if isinstance(factory, functools.partial):
+        name = name or getattr(factory.func, "__name__", None)
+    if not isinstance(name, str) or not name or name == "<lambda>":
+        raise ValueError(f"a network factory needs a name to be recorded (a def, or a 'name' attribute), "
+                         f"got {factory!r}")
+    return name
 
 
 @struct.dataclass

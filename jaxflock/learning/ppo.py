@@ -1,18 +1,20 @@
 """PPO for per-drone shared policies, as one pure function of a key.
 
-``make_train(cfg)`` returns ``train(key, env_params) -> (train_state,
-metrics)``: the whole run (initialisation, a warm-up, then
-``cfg.num_iterations`` iterations under ``lax.scan``) as a pure function,
-jittable whole and vmappable over keys (many seeds in one program), in the
-shape of purejaxrl's ``make_train`` with brax's names. One iteration is
+``make_train(cfg)`` returns a :class:`Trainer` whose ``train(key,
+env_params) -> (train_state, metrics)`` is the whole run (initialisation, a
+warm-up, then ``cfg.num_iterations`` iterations under ``lax.scan``) as a pure
+function, jittable whole and vmappable over keys (many seeds in one program),
+in the shape of purejaxrl's ``make_train`` with brax's names. The approach,
+reward, truncation and network factory are values of the config (or given to
+``make_train`` as keywords). One iteration is
 ``batch_size * num_minibatches // num_envs`` unrolls of ``unroll_length``
 steps (``lax.scan`` over the vmapped environments), then
 ``num_updates_per_batch`` epochs of SGD over ``num_minibatches``
-minibatches. The pieces are exposed for the host loop: ``train.init(key,
-env_params)`` and ``train.iterations(state, env_params, n)`` (n iterations
-under one scan). :func:`fit` runs them K iterations per host call, checks
-the sticky neighbour-list overflow flag once per K and hands every K
-iterations to a callback (logging, checkpoints).
+minibatches. The pieces are exposed for the host loop: ``Trainer.init(key,
+env_params)`` and ``Trainer.iterations(state, env_params, n)`` (n iterations
+under one scan). :func:`jaxflock.learning.loop.fit` runs them K iterations
+per host call, checks the sticky neighbour-list overflow flag once per K and
+hands every K iterations to a callback (logging, checkpoints).
 
 What brax has is reused: its networks and running statistics
 (:mod:`jaxflock.learning.networks`). The masked GAE and loss are
@@ -26,11 +28,11 @@ value and entropy losses, out of the advantage normalisation, and out of the
 observation statistics. A drone's removal terminates its own trajectory, so
 no value flows back across it.
 
-Devices: environments are sharded over all devices with ``jax.sharding``
-(``num_envs`` must divide by the device count), the devices of every process
-in a multi-process run (:mod:`jaxflock.learning.distributed`); the program is
-the one-device program, partitioned by XLA, so results match one device to
-float rounding.
+Devices: the host loop (:mod:`jaxflock.learning.loop`) shards environments
+over all devices with ``jax.sharding`` (``num_envs`` must divide by the device
+count), the devices of every process in a multi-process run
+(:mod:`jaxflock.learning.distributed`); the program is the one-device
+program, partitioned by XLA, so results match one device to float rounding.
 
 ``num_timesteps`` counts member drone-steps (environment steps times N - 1).
 """
@@ -39,9 +41,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
-import time
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -50,119 +50,16 @@ import optax
 from brax.training import distribution
 from brax.training.acme import running_statistics, specs
 from flax import struct
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from .. import approaches, neighbours
+from .. import kernels, neighbours
 from ..dynamics import EnvParams
-from ..env import NeighbourOverflowError
 from ..params import float_dtype
-from ..scene import MAX_TRAINING_SEED
-from . import distributed, mlp_kernel, training_env
+from . import training_env
+from .config import PPOConfig
 from .losses import masked_gae, ppo_loss
 from .network_policy import NetworkPolicy
-from .networks import NetworkParams, make_networks, to_action_box
-from .training_sets import TRAINING_SETS, build_slot_params, plan_slots
-
-TRAINER_APPROACHES = ("weights", "vector1", "vector2", "yawpitch")
-
-
-@dataclasses.dataclass(frozen=True)
-class PPOConfig:
-    """Everything a training run depends on (frozen; saved with checkpoints).
-
-    PPO hyperparameters are named as in ``brax.training.agents.ppo.train``.
-    """
-
-    approach: str = "vector2"
-    training_set: str = "small"
-    num_timesteps: int = 2_000_000
-    num_envs: int = 32
-    unroll_length: int = 20
-    batch_size: int = 32
-    num_minibatches: int = 4
-    num_updates_per_batch: int = 2
-    learning_rate: float = 1e-3
-    entropy_cost: float = 1e-3
-    discounting: float = 0.97
-    gae_lambda: float = 0.95
-    clipping_epsilon: float = 0.2
-    vf_loss_coefficient: float = 0.5
-    max_grad_norm: float | None = 1.0
-    normalize_observations: bool = True
-    normalize_advantage: bool = True
-    reward_scaling: float = 0.01
-    episode_length: int = 1000
-    policy_hidden_layer_sizes: tuple[int, ...] = (64, 64)
-    value_hidden_layer_sizes: tuple[int, ...] = (64, 64)
-    random_starts: bool = True
-    random_fields: bool = False
-    n_drones: int = 30
-    seed: int = 0
-    # the networks' forward and backward in SGD by the CPU kernel (mlp_kernel):
-    # the same function to rounding, so another draw of the same recipe
-    sgd_kernel: bool = False
-
-    def __post_init__(self):
-        object.__setattr__(self, "policy_hidden_layer_sizes", tuple(int(v) for v in self.policy_hidden_layer_sizes))
-        object.__setattr__(self, "value_hidden_layer_sizes", tuple(int(v) for v in self.value_hidden_layer_sizes))
-        if self.approach not in TRAINER_APPROACHES + ("central",):
-            raise ValueError(f"unknown approach {self.approach!r} to train: use one of "
-                             f"{', '.join(TRAINER_APPROACHES + ('central',))}")
-        if self.training_set not in TRAINING_SETS:
-            raise ValueError(f"unknown training set {self.training_set!r}: use one of {', '.join(TRAINING_SETS)}")
-        for name in ("num_envs", "unroll_length", "batch_size", "num_minibatches", "num_updates_per_batch",
-                     "num_timesteps"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name} must be a positive integer, got {v!r}")
-        if (self.batch_size * self.num_minibatches) % self.num_envs:
-            raise ValueError(f"batch_size * num_minibatches ({self.batch_size} * {self.num_minibatches} = "
-                             f"{self.batch_size * self.num_minibatches}) must be divisible by num_envs "
-                             f"({self.num_envs})")
-        for name in ("learning_rate", "discounting", "gae_lambda", "clipping_epsilon", "reward_scaling"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a positive number, got {v!r}")
-        if not isinstance(self.sgd_kernel, bool):
-            raise ValueError(f"sgd_kernel must be true or false, got {self.sgd_kernel!r}")
-        if self.n_drones < 2:
-            raise ValueError(f"n_drones must be >= 2, got {self.n_drones}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= MAX_TRAINING_SEED:
-            # suites draw their scenes from PRNGKey(10000 + k) and up: training keys stay clear of them
-            raise ValueError(f"seed must be an integer in 0..{MAX_TRAINING_SEED} (larger keys belong to the "
-                             f"evaluation suites), got {self.seed!r}")
-
-    @property
-    def unrolls_per_iteration(self) -> int:
-        return self.batch_size * self.num_minibatches // self.num_envs
-
-    @property
-    def drone_steps_per_iteration(self) -> int:
-        return self.unrolls_per_iteration * self.unroll_length * self.num_envs * (self.n_drones - 1)
-
-    @property
-    def num_iterations(self) -> int:
-        return max(1, -(-self.num_timesteps // self.drone_steps_per_iteration))
-
-    def rl_config(self) -> training_env.RLConfig:
-        return training_env.RLConfig(approach=self.approach, random_starts=self.random_starts,
-                               episode_length=self.episode_length, reward_scaling=self.reward_scaling)
-
-    def to_json(self) -> dict:
-        data = dataclasses.asdict(self)
-        if not self.sgd_kernel:
-            # written only when on: every config saved before the field existed stays equal
-            del data["sgd_kernel"]
-        return data
-
-    @classmethod
-    def from_json(cls, data: dict) -> "PPOConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"unknown config keys {sorted(unknown)}")
-        return cls(**data)
-
+from .networks import NetworkParams, kernel_fits, make_networks, to_action_box
+from .training_sets import build_slot_params, plan_slots
 
 @struct.dataclass
 class TrainState:
@@ -207,15 +104,28 @@ def _optimizer(cfg: PPOConfig):
 
 
 def check_trainable(cfg: PPOConfig) -> None:
-    if cfg.approach not in TRAINER_APPROACHES:
-        raise ValueError(f"approach {cfg.approach!r} trains through brax.training.agents.ppo.train "
-                         "(jaxflock.learning.run.train_central), not this trainer")
+    if cfg.trainer != "jaxflock":
+        raise ValueError(f"approach {cfg.approach.name!r} has one action per swarm: it trains through "
+                         "brax.training.agents.ppo.train (jaxflock.learning.run.train_central), not this trainer")
 
 
 def build_env_params(cfg: PPOConfig) -> EnvParams:
     """The stacked [E, ...] environments of ``cfg``'s training set and seed."""
     plan = plan_slots(cfg.training_set, cfg.num_envs, cfg.seed, cfg.random_fields)
-    return build_slot_params(plan, cfg.n_drones)
+    return build_slot_params(plan, cfg.n_drones, step_kernel=cfg.step_kernel)
+
+
+class Trainer(NamedTuple):
+    """A training run of ``cfg`` as pure functions (see :func:`make_train`)."""
+
+    init: Callable  # (key, env_params) -> TrainState
+    iteration: Callable  # (state, env_params) -> (state, metrics)
+    iterations: Callable  # (state, env_params, n) -> (state, metrics [n]); n static
+    train: Callable  # (key, env_params) -> (state, metrics [num_iterations])
+    networks: Any  # brax PPONetworks
+    cfg: PPOConfig
+    loss: Callable  # (params, normalizer, batch, key, noise=None) -> (loss, aux)
+    unroll: Callable  # (params, normalizer, env_params, env_state, key) -> (env_state, data)
 
 
 def entropy_given_noise(dist, logits: jax.Array, noise: jax.Array) -> jax.Array:
@@ -231,21 +141,28 @@ def entropy_given_noise(dist, logits: jax.Array, noise: jax.Array) -> jax.Array:
     return jnp.sum(normal.entropy() + tanh_jacobian, axis=-1)
 
 
-def make_train(cfg: PPOConfig):
+def make_train(cfg: PPOConfig, **values) -> Trainer:
     """The training run of ``cfg`` as pure functions of a key and the environments.
 
-    Returns ``train(key, env_params) -> (state, metrics)`` (metrics: a dict of
-    [num_iterations] arrays), with attributes ``init(key, env_params) ->
+    Args:
+      cfg: the run's configuration.
+      **values: ``approach=``, ``reward=``, ``truncation=``, ``network_factory=``
+        (or any other field): ``cfg`` with these replaced.
+
+    Returns a :class:`Trainer`: ``train(key, env_params) -> (state, metrics)``
+    (metrics: a dict of [num_iterations] arrays), ``init(key, env_params) ->
     TrainState``, ``iteration(state, env_params) -> (state, metrics)`` and
     ``iterations(state, env_params, n) -> (state, metrics)`` (``n`` static),
     ``networks`` and ``cfg``. Nothing is closed over but ``cfg``: parameters
     enter as arguments, so ``jax.vmap`` over keys and parameters trains seeds
     side by side.
     """
+    cfg = dataclasses.replace(cfg, **values) if values else cfg
     check_trainable(cfg)
     rl_cfg = cfg.rl_config()
-    spec = approaches.get(cfg.approach)
-    nets = make_networks(cfg.approach, cfg.policy_hidden_layer_sizes, cfg.value_hidden_layer_sizes)
+    spec = cfg.approach
+    nets = make_networks(spec, cfg.networks)
+    use_kernel = cfg.sgd_kernel and kernel_fits(cfg.networks)
     dist = nets.parametric_action_distribution
     optimizer = _optimizer(cfg)
     env_step = jax.vmap(functools.partial(training_env.step, cfg=rl_cfg))
@@ -301,14 +218,13 @@ def make_train(cfg: PPOConfig):
     # ------------------------------------------------------------- rollout
     def forward(network, normalizer, params, obs, differentiable=True):
         """``network.apply``, by the SGD kernel where asked for and it applies."""
-        if not cfg.sgd_kernel:
-            return network.apply(normalizer, params, obs)
-        return mlp_kernel.apply(network, normalizer, params, obs, differentiable)
+        return kernels.network_apply(network, normalizer, params, obs, enabled=use_kernel,
+                                     differentiable=differentiable)
 
     def policy_sample(params, normalizer, obs, key):
         logits = forward(nets.policy_network, normalizer, params.policy, obs, differentiable=False)
         raw = dist.sample_no_postprocessing(logits, key)
-        return raw, dist.log_prob(logits, raw), to_action_box(cfg.approach, dist.postprocess(raw))
+        return raw, dist.log_prob(logits, raw), to_action_box(spec, dist.postprocess(raw))
 
     def unroll(params, normalizer, env_params, env_state, key):
         """``unroll_length`` steps of every environment: data [T, E, N, ...]."""
@@ -329,7 +245,7 @@ def make_train(cfg: PPOConfig):
 
     # ---------------------------------------------------------------- loss
     # the entropy's normal draws made before the minibatch loop (see entropy_given_noise)
-    draws_ahead = cfg.sgd_kernel and isinstance(dist, distribution.NormalTanhDistribution)
+    draws_ahead = use_kernel and isinstance(dist, distribution.NormalTanhDistribution)
 
     def loss(params, normalizer, mb: Batch, key, noise=None):
         # noise: the entropy's normal draws made ahead (the SGD kernel's mode); None: brax's own draw
@@ -424,114 +340,15 @@ def make_train(cfg: PPOConfig):
     def train(key, env_params: EnvParams):
         return iterations(init(key, env_params), env_params, cfg.num_iterations)
 
-    train.init = init
-    train.iteration = iteration
-    train.iterations = iterations
-    train.networks = nets
-    train.cfg = cfg
-    train.loss = loss
-    train.unroll = unroll
-    return train
-
-
-# =================================================================== host loop
-def device_mesh(devices=None) -> Mesh:
-    """A 1-D mesh ``env`` over ``devices`` (default: every device of every process)."""
-    return Mesh(np.asarray(list(devices) if devices is not None else jax.devices()), ("env",))
-
-
-def place(tree, mesh: Mesh, env_axis: int | None):
-    """Shard ``tree``'s arrays along ``env_axis`` over the mesh (None, or
-    arrays with fewer axes: replicated)."""
-    def put(x):
-        x = jnp.asarray(x)
-        parts = [None] * x.ndim
-        if env_axis is not None and x.ndim > env_axis:
-            parts[env_axis] = "env"
-        sharding = NamedSharding(mesh, PartitionSpec(*parts))
-        if x.sharding == sharding:
-            return x
-        if not sharding.is_fully_addressable:  # other processes' devices: each process holds the whole value
-            return distributed.global_array(distributed.to_host(x), sharding)
-        return jax.device_put(x, sharding)
-
-    return jax.tree_util.tree_map(put, tree)
-
-
-def place_state(state: TrainState, mesh: Mesh, seeds: bool = False) -> TrainState:
-    """Environment state sharded over the mesh, everything else replicated."""
-    lead = 1 if seeds else 0
-    env_state = place(state.env_state, mesh, lead)
-    rest = place(state.replace(env_state=None), mesh, None)
-    return rest.replace(env_state=env_state)
-
-
-def init_state(train, keys, env_params, mesh: Mesh, seeds: bool = False) -> TrainState:
-    """``train.init`` under jit (vmapped over seeds), placed on the mesh."""
-    fn = jax.vmap(train.init) if seeds else train.init
-    return place_state(jax.jit(fn)(keys, env_params), mesh, seeds)
-
-
-def fit(train, state: TrainState, env_params: EnvParams, chunk: int = 10, mesh: Mesh | None = None,
-        seeds: bool = False, on_chunk: Callable[[TrainState, dict, float, int], None] | None = None) -> TrainState:
-    """Run ``train``'s iterations from ``state`` to ``cfg.num_iterations``.
-
-    ``chunk`` iterations run per host call, in one compiled ``lax.scan``;
-    chunks are aligned to multiples of ``chunk`` (so a resumed run runs the
-    same programs as an uninterrupted one). After each chunk the sticky
-    overflow flag is checked and ``on_chunk(state, metrics, seconds, n)`` is
-    called with the chunk's metrics ([n] arrays, [S, n] with ``seeds``) and
-    its wall time, compile excluded.
-    """
-    cfg = train.cfg
-    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
-        raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
-    mesh = mesh or device_mesh()
-    state = place_state(state, mesh, seeds)
-    env_params = place(env_params, mesh, 1 if seeds else 0)
-    it = iteration_of(state)
-    compiled: dict[int, Any] = {}
-    while it < cfg.num_iterations:
-        n = min(chunk - it % chunk, cfg.num_iterations - it)
-        if n not in compiled:  # compiled ahead of the timing
-            fn = functools.partial(train.iterations, n=n)
-            fn = jax.vmap(fn) if seeds else fn
-            compiled[n] = jax.jit(fn, donate_argnums=(0,)).lower(state, env_params).compile()
-        t0 = time.perf_counter()
-        state, metrics = compiled[n](state, env_params)
-        metrics = distributed.to_host(metrics)
-        seconds = time.perf_counter() - t0
-        if bool(np.any(distributed.to_host(state.overflow))):
-            raise NeighbourOverflowError(
-                "a training swarm outgrew its neighbour list; use fewer drones or build the environment "
-                "parameters with a larger list_spec")
-        it += n
-        if on_chunk is not None:
-            on_chunk(state, metrics, seconds, n)
-    return state
-
-
-def iteration_of(state: TrainState) -> int:
-    """Iterations trained so far (of the first seed), on every process."""
-    return int(np.asarray(distributed.to_host(state.iteration)).reshape(-1)[0])
-
-
-def drone_steps(cfg: PPOConfig, state: TrainState) -> int:
-    """Member drone-steps trained so far (a Python int: it cannot wrap)."""
-    return iteration_of(state) * cfg.drone_steps_per_iteration
-
-
-def seed_state(state: TrainState, k: int) -> TrainState:
-    """Seed k of a state trained with seeds side by side."""
-    return jax.tree_util.tree_map(lambda x: x[k], state)
-
-
-def stack_states(states: list[TrainState]) -> TrainState:
-    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
+    return Trainer(init=init, iteration=iteration, iterations=iterations, train=train, networks=nets, cfg=cfg,
+                   loss=loss, unroll=unroll)
 
 
 def policy_from_state(cfg: PPOConfig, state: TrainState, deterministic: bool = True) -> NetworkPolicy:
     """The trained policy (a :class:`~jaxflock.learning.network_policy.NetworkPolicy`)."""
     return NetworkPolicy(normalizer=jax.device_get(state.normalizer), policy_params=jax.device_get(state.params.policy),
                          approach=cfg.approach, policy_hidden=cfg.policy_hidden_layer_sizes,
-                         value_hidden=cfg.value_hidden_layer_sizes, deterministic=deterministic)
+                         value_hidden=cfg.value_hidden_layer_sizes, deterministic=deterministic,
+                         network=cfg.networks)
+
+

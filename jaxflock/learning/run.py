@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import functools
 import math
 import os
 import shutil
@@ -16,13 +15,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import approaches
 from ..outputs import atomic_file, atomic_path, check_output_dir, write_json
 from ..runtime import GracefulInterrupt, deferred_interrupt
 from ..scene import MAX_TRAINING_SEED
 from . import checkpoint, distributed
-from .ppo import (PPOConfig, build_env_params, device_mesh, drone_steps, fit, init_state, iteration_of, make_train,
-                  policy_from_state, seed_state, stack_states)
+from .config import PPOConfig
+from .loop import device_mesh, drone_steps, fit, init_state, iteration_of, seed_state, stack_states
+from .ppo import build_env_params, make_train, policy_from_state
 
 METRICS_FILE = "metrics.csv"
 CURVE_FILE = "learning_curve.png"
@@ -130,7 +129,7 @@ def plot_learning_curve(metrics_csv: str, out_png: str, title: str = ""):
 
 
 def config_json(cfg: PPOConfig, trainer: str = "jaxflock") -> dict:
-    spec = approaches.get(cfg.approach)
+    spec = cfg.approach
     return dict(cfg.to_json(), trainer=trainer, obs_size=spec.obs_size, action_size=spec.action_size)
 
 
@@ -157,20 +156,22 @@ def train(cfg: PPOConfig, out: str, resume: bool = False, checkpoint_every: int 
 
 
 def _train(cfg, out, resume, checkpoint_every, quiet, stream, min_interval, overwrite, interrupt, seeds=1) -> dict:
-    if cfg.approach == "central" and resume:
-        raise ValueError("--resume is not available for 'central': it trains through brax's own ppo.train, "
-                         "which restarts from scratch; train it again with more --steps")
+    central = cfg.trainer == "brax"
+    if central and resume:
+        raise ValueError(f"--resume is not available for {cfg.approach.name!r}: it trains through brax's own "
+                         "ppo.train, which restarts from scratch; train it again with more --steps")
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
         raise ValueError(f"seeds must be a positive integer, got {seeds!r}")
-    if seeds > 1 and cfg.approach == "central":
-        raise ValueError("--seeds is not available for 'central' (brax's ppo.train trains one seed per call)")
+    if seeds > 1 and central:
+        raise ValueError(f"--seeds is not available for {cfg.approach.name!r} (brax's ppo.train trains one seed "
+                         "per call)")
     if cfg.seed + seeds - 1 > MAX_TRAINING_SEED:
         raise ValueError(f"seeds {cfg.seed}..{cfg.seed + seeds - 1} reach past {MAX_TRAINING_SEED} "
                          "(larger keys belong to the evaluation suites)")
     processes = jax.process_count()
-    if processes > 1 and (cfg.approach == "central" or seeds > 1):
+    if processes > 1 and (central or seeds > 1):
         raise ValueError(f"a {processes}-process run trains one seed of a decentralised approach; "
-                         f"{'central trains through brax ppo.train' if cfg.approach == 'central' else '--seeds'} "
+                         f"{'central trains through brax ppo.train' if central else '--seeds'} "
                          "runs in one process")
     primary = distributed.is_primary()
     cfgs = [dataclasses.replace(cfg, seed=cfg.seed + k) for k in range(seeds)]
@@ -197,7 +198,7 @@ def _train(cfg, out, resume, checkpoint_every, quiet, stream, min_interval, over
     if resume:
         for c, d in zip(cfgs, dirs):
             check_resumable(c, d)
-    if cfg.approach == "central":
+    if central:
         return train_central(cfg, out, quiet=quiet, stream=stream, interrupt=interrupt)
     train_fn = make_train(cfg)
     mesh = device_mesh()
@@ -271,25 +272,28 @@ def _train(cfg, out, resume, checkpoint_every, quiet, stream, min_interval, over
                 mgr.close()
     for c, d in zip(cfgs, dirs) if primary else ():
         plot_learning_curve(os.path.join(d, METRICS_FILE), os.path.join(d, CURVE_FILE),
-                            f"{c.approach}, set {c.training_set}, seed {c.seed}")
+                            f"{c.approach.name}, set {c.training_set}, seed {c.seed}")
     if combined is not None:
-        combined.plot(os.path.join(out, CURVE_FILE), f"{cfg.approach}, set {cfg.training_set}, {seeds} seeds")
+        combined.plot(os.path.join(out, CURVE_FILE), f"{cfg.approach.name}, set {cfg.training_set}, {seeds} seeds")
     return {"out": out, "runs": dirs, "iterations": iteration_of(state), "processes": processes,
             "drone_steps": drone_steps(cfg, state) * seeds, "seconds": time.perf_counter() - t_start}
 
 
 def check_resumable(cfg: PPOConfig, run_dir: str) -> None:
+    """Refuse, in one line, to resume ``run_dir`` with a configuration other
+    than its own (``num_timesteps`` may grow)."""
     saved, _ = checkpoint.load_config(run_dir)
     mine = config_json(cfg)
     # a field missing on either side is at its default (PPOConfig.to_json leaves some out when off)
     defaults = {f.name: f.default for f in dataclasses.fields(PPOConfig)}
-    diff = {}
-    for k in (set(mine) | set(saved)) - {"num_timesteps"}:
+    defaults.update(reward="spec5", truncation="spec5")
+    diff = []
+    for k in sorted((set(mine) | set(saved)) - {"num_timesteps"}):
         old, new = saved.get(k, defaults.get(k)), mine.get(k, defaults.get(k))
         if old != new and not (isinstance(new, tuple) and list(new) == old):
-            diff[k] = (old, new)
+            diff.append(f"{k} was {old!r}, now {new!r}")
     if diff:
-        raise ValueError(f"cannot resume {run_dir!r} with a different configuration: {diff}")
+        raise ValueError(f"cannot resume {run_dir!r} with a different configuration: {'; '.join(diff)}")
 
 
 class SeedTable:
@@ -326,18 +330,15 @@ class SeedTable:
 def train_central(cfg: PPOConfig, out: str, quiet: bool = False, stream=None,
                   interrupt: GracefulInterrupt | None = None) -> dict:
     """The centralised approach through ``brax.training.agents.ppo.train``."""
-    from brax.training.agents.ppo import networks as ppo_networks
     from brax.training.agents.ppo import train as brax_ppo
 
     from .brax_central_env import CentralFlockEnv
-    from .training_env import RLConfig
     from .training_sets import build_slot_params, plan_slots
 
     stream = stream or sys.stderr
     plan = plan_slots(cfg.training_set, max(cfg.num_envs, 21), cfg.seed, cfg.random_fields)
-    pool = build_slot_params(plan, cfg.n_drones)
-    env = CentralFlockEnv(pool, RLConfig(approach="central", random_starts=cfg.random_starts,
-                                         episode_length=cfg.episode_length, reward_scaling=cfg.reward_scaling))
+    pool = build_slot_params(plan, cfg.n_drones, step_kernel=cfg.step_kernel)
+    env = CentralFlockEnv(pool, cfg.rl_config())
     members = cfg.n_drones - 1
     env_steps = max(1, cfg.num_timesteps // members)  # --steps counts member drone-steps, as for the others
     log = MetricsLog(os.path.join(out, METRICS_FILE), resume=False)
@@ -359,9 +360,7 @@ def train_central(cfg: PPOConfig, out: str, quiet: bool = False, stream=None,
         if interrupt is not None:
             interrupt.check()
 
-    network_factory = functools.partial(ppo_networks.make_ppo_networks,
-                                        policy_hidden_layer_sizes=cfg.policy_hidden_layer_sizes,
-                                        value_hidden_layer_sizes=cfg.value_hidden_layer_sizes)
+    network_factory = cfg.networks
     _, params, _ = brax_ppo.train(
         env, num_timesteps=env_steps, episode_length=cfg.episode_length, num_envs=cfg.num_envs,
         unroll_length=cfg.unroll_length, batch_size=cfg.batch_size, num_minibatches=cfg.num_minibatches,
@@ -375,5 +374,5 @@ def train_central(cfg: PPOConfig, out: str, quiet: bool = False, stream=None,
     write_json(os.path.join(out, "config.json"), config)
     checkpoint.save(out, env_steps, config, jax.device_get(normalizer), jax.device_get(policy_params))
     plot_learning_curve(os.path.join(out, METRICS_FILE), os.path.join(out, CURVE_FILE),
-                        f"central (brax ppo.train), set {cfg.training_set}")
+                        f"{cfg.approach.name} (brax ppo.train), set {cfg.training_set}")
     return {"out": out, "drone_steps": env_steps * members, "seconds": time.perf_counter() - t0}

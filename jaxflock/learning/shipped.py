@@ -75,12 +75,13 @@ def read_meta(path: str) -> dict:
     return data
 
 
-def load_model_dir(path: str, approach: str | None = None, deterministic: bool = True) -> NetworkPolicy:
+def load_model_dir(path: str, approach=None, deterministic: bool = True, network_factory=None) -> NetworkPolicy:
     """The policy of an exported model directory (``model.json`` + ``policy.npz``)."""
     config = read_meta(path)["config"]
-    checkpoint.check_compatible(config, approach, where=f"model {path!r}")
+    spec = checkpoint.resolve_approach(config, approach, where=f"model {path!r}")
     try:
-        target = checkpoint._policy_target(config)
+        network = checkpoint.network_of(config, network_factory, where=f"model {path!r}")
+        target = checkpoint._policy_target(config, spec, network)
     except (KeyError, TypeError, ValueError) as err:
         raise checkpoint.CheckpointError(f"model {path!r} has an unusable configuration ({err})") from None
     where = os.path.join(path, PARAMS_FILE)
@@ -99,15 +100,17 @@ def load_model_dir(path: str, approach: str | None = None, deterministic: bool =
                                              f"(array {name} missing or of another shape)")
         values.append(jax.numpy.asarray(stored[name]))
     restored = jax.tree_util.tree_unflatten(treedef, values)
-    return NetworkPolicy(normalizer=restored["normalizer"], policy_params=restored["policy"],
-                         approach=config["approach"], policy_hidden=tuple(config["policy_hidden_layer_sizes"]),
-                         value_hidden=tuple(config["value_hidden_layer_sizes"]), deterministic=deterministic)
+    return checkpoint.policy_of(config, restored, spec, network, deterministic)
 
 
-def load(spec: str, approach: str | None = None, deterministic: bool = True,
-         models_dir: str = MODELS_DIR) -> NetworkPolicy:
+def load(spec: str, approach=None, deterministic: bool = True, models_dir: str = MODELS_DIR,
+         network_factory=None) -> NetworkPolicy:
     """A trained policy: a shipped model's name (``weights_small``), an
     exported model directory, or a ``jaxflock train`` run directory.
+
+    ``approach`` (an Approach value, or a name to check) is needed for a policy
+    of an approach that is not registered, ``network_factory`` for one trained
+    with a factory other than jaxflock's MLP.
 
     Raises:
       ValueError: naming ``spec`` when it is none of these.
@@ -115,10 +118,11 @@ def load(spec: str, approach: str | None = None, deterministic: bool = True,
     text = str(spec)
     if os.path.isdir(text):
         if is_model_dir(text):
-            return load_model_dir(text, approach, deterministic)
-        return checkpoint.load_policy(text, approach=approach, deterministic=deterministic)
+            return load_model_dir(text, approach, deterministic, network_factory)
+        return checkpoint.load_policy(text, approach=approach, deterministic=deterministic,
+                                      network_factory=network_factory)
     if is_model_dir(os.path.join(models_dir, text)) and os.sep not in text:
-        return load_model_dir(os.path.join(models_dir, text), approach, deterministic)
+        return load_model_dir(os.path.join(models_dir, text), approach, deterministic, network_factory)
     names = shipped_models(models_dir)
     known = f"shipped models: {', '.join(names)}" if names else "no models are shipped in this install"
     raise ValueError(f"no trained policy {text!r}: not a run directory, a model directory or a shipped model "

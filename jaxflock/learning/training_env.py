@@ -12,8 +12,9 @@ once per iteration, so episodes restart from fresh random starts).
 Per-drone signals (shape [N]; the leader's row is never valid):
 
 - ``valid``: the member was alive before the step, so the transition is real.
-- ``reward``: -500 hit an obstacle or the floor, -1000 hit a drone, else
-  ``20 - |p_L - p_i|``; 0 where not valid. Multiplied by ``reward_scaling``.
+- ``reward``: the run's reward function (:mod:`jaxflock.learning.rewards`;
+  SPEC 5's by default: -500 hit an obstacle or the floor, -1000 hit a drone,
+  else ``20 - |p_L - p_i|``); 0 where not valid. Multiplied by ``reward_scaling``.
 - ``member_done``: the member's own trajectory ended (it was removed, or the
   episode terminated).
 """
@@ -21,6 +22,7 @@ Per-drone signals (shape [N]; the leader's row is never valid):
 from __future__ import annotations
 
 import dataclasses
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -28,6 +30,7 @@ from flax import struct
 
 from .. import approaches, dynamics, neighbours
 from ..dynamics import EnvParams, SwarmState
+from . import rewards
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,7 +38,8 @@ class RLConfig:
     """Episode rules of the learning environment.
 
     Attributes:
-      approach: a key of :data:`jaxflock.approaches.APPROACHES` (not boids).
+      approach: the :class:`~jaxflock.approaches.Approach` learned (a value, or
+        a registered name); not boids.
       random_starts: start each episode at a random step of the path, with
         the members at random offsets around the leader (SPEC 6's "random
         start points along the path"); else at the path start in the
@@ -44,18 +48,26 @@ class RLConfig:
       episode_length: truncate episodes after this many steps (0: no limit).
       start_box: member offsets from the leader for random starts, per axis.
       reward_scaling: factor on every reward (brax's name).
+      reward: ``(before, after, kinds, params) -> [N]`` (SPEC 5's by default).
+      truncation: ``(params, state) -> bool`` (SPEC 5's by default); the
+        approach's own rule and the time limit are added to it.
     """
 
-    approach: str = "vector2"
+    approach: approaches.Approach | str = "vector2"
     random_starts: bool = True
     min_remaining: int = 500
     episode_length: int = 1000
     start_box: tuple[float, float, float] = (10.0, 10.0, 2.5)
     reward_scaling: float = 1.0
+    reward: Callable = rewards.spec5_reward
+    truncation: Callable = rewards.spec5_truncation
 
     def __post_init__(self):
         spec = approaches.get(self.approach)
-        if spec.name == "boids":
+        object.__setattr__(self, "approach", spec)
+        object.__setattr__(self, "reward", rewards.resolve(self.reward, "reward"))
+        object.__setattr__(self, "truncation", rewards.resolve(self.truncation, "truncation"))
+        if spec == approaches.BOIDS:
             raise ValueError("boids has fixed weights and nothing to learn: pick weights, central, vector1, "
                              "vector2 or yawpitch")
 
@@ -106,7 +118,7 @@ def start_state(params: EnvParams, key: jax.Array, cfg: RLConfig) -> SwarmState:
 
 def reset(params: EnvParams, key: jax.Array, cfg: RLConfig) -> RLState:
     key, k_now, k_next = jax.random.split(key, 3)
-    spec = approaches.get(cfg.approach)
+    spec = cfg.approach
     swarm = start_state(params, k_now, cfg)
     start = start_state(params, k_next, cfg)
     n = swarm.pos.shape[0]
@@ -137,26 +149,24 @@ def refresh_start(params: EnvParams, state: RLState, cfg: RLConfig) -> RLState:
     """Draw a new prepared start for the next episode."""
     key, k_next = jax.random.split(state.key)
     start = start_state(params, k_next, cfg)
-    return state.replace(key=key, start=start, start_obs=approaches.get(cfg.approach).observe(params, start))
+    return state.replace(key=key, start=start, start_obs=cfg.approach.observe(params, start))
 
 
-def member_rewards(before: SwarmState, after: SwarmState, kinds: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """SPEC 5 rewards [N] and the valid mask [N] of one step."""
+def member_rewards(before: SwarmState, after: SwarmState, kinds: jax.Array, params: EnvParams | None = None,
+                   reward=rewards.spec5_reward) -> tuple[jax.Array, jax.Array]:
+    """Rewards [N] of ``reward`` (SPEC 5's by default), 0 where not valid, and the valid mask [N] of one step."""
     valid = neighbours.alive_members(before.alive)
-    dist = jnp.sqrt(jnp.sum((after.pos - after.pos[0]) ** 2, axis=-1))
-    r = jnp.where(kinds == dynamics.DRONE, -1000.0,
-                  jnp.where((kinds == dynamics.OBSTACLE) | (kinds == dynamics.FLOOR), -500.0, 20.0 - dist))
+    r = reward(before, after, kinds, params)
     return jnp.where(valid, r, 0.0).astype(before.pos.dtype), valid
 
 
-def truncation(swarm: SwarmState, steps: jax.Array, cfg: RLConfig) -> jax.Array:
-    """SPEC 5: fewer than half the drones alive; for movement vector II also a
-    mean leader distance of the alive members above 50; and the time limit."""
-    n = swarm.pos.shape[0]
-    out = jnp.sum(swarm.alive) < n / 2
-    if cfg.approach == "vector2":
-        mean, _ = dynamics.mean_leader_distance(swarm)
-        out = out | (mean > 50.0)
+def truncation(swarm: SwarmState, steps: jax.Array, cfg: RLConfig, params: EnvParams | None = None) -> jax.Array:
+    """The run's truncation (SPEC 5's: fewer than half the drones alive), the
+    approach's own rule (movement vector II: a mean leader distance of the
+    alive members above 50) and the time limit."""
+    out = cfg.truncation(params, swarm)
+    if cfg.approach.truncation is not None:
+        out = out | cfg.approach.truncation(params, swarm)
     if cfg.episode_length:
         out = out | (steps >= cfg.episode_length)
     return out
@@ -168,14 +178,14 @@ def step(params: EnvParams, state: RLState, action: jax.Array, cfg: RLConfig) ->
     Args:
       action: [N, A] per-drone actions in the approach's box ([1, A] central).
     """
-    spec = approaches.get(cfg.approach)
+    spec = cfg.approach
     before = state.swarm
     after, kinds = dynamics.step(params, before, spec.steer(params, before, action))
-    reward, valid = member_rewards(before, after, kinds)
+    reward, valid = member_rewards(before, after, kinds, params, cfg.reward)
     reward = reward * cfg.reward_scaling
     steps = state.steps + 1
     terminated = after.done
-    truncated = truncation(after, steps, cfg) & ~terminated
+    truncated = truncation(after, steps, cfg, params) & ~terminated
     done = terminated | truncated
     member_done = valid & ((kinds != dynamics.NONE) | terminated)
     swarm = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), state.start, after)

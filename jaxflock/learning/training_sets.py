@@ -53,8 +53,10 @@ def plan_slots(set_name: str, num_envs: int, seed: int, random_fields: bool = Fa
     return SlotPlan(tuple(pairs[k][0] for k in order), tuple(pairs[k][1] for k in order), random_fields, seed)
 
 
-def build_slot_params(plan: SlotPlan, n_drones: int = 30, cell_size: float | None = None) -> EnvParams:
-    """Stacked [E, ...] parameters for the slots of a plan."""
+def build_slot_params(plan: SlotPlan, n_drones: int = 30, cell_size: float | None = None,
+                      step_kernel: bool = False) -> EnvParams:
+    """Stacked [E, ...] parameters for the slots of a plan (stepped by the CPU
+    step kernel where it applies, if ``step_kernel``)."""
     loaded = {name: LeaderPath.load(name) for name in set(plan.paths)}
     scenes = []
     if plan.random_fields:
@@ -68,4 +70,4 @@ def build_slot_params(plan: SlotPlan, n_drones: int = 30, cell_size: float | Non
                 cache[m] = Scene.reference(m, n_drones=n_drones)
             scenes.append(cache[m])
     kwargs = {} if cell_size is None else {"cell_size": cell_size}
-    return build_params(scenes, [loaded[p] for p in plan.paths], **kwargs)
+    return build_params(scenes, [loaded[p] for p in plan.paths], step_kernel=step_kernel, **kwargs)

@@ -21,9 +21,11 @@ its maths: it never calls the JAX step, geometry or observation functions.
   the world (``removeBody``).
 
 Everything here is float64 numpy (PyBullet is built in double precision).
-Policies are the JAX policy objects: this module builds their observations
-from PyBullet state (layouts from :mod:`jaxflock.approaches`) and turns their
-actions into directions by SPEC 3.4, in its own code.
+Policies are the JAX policy objects: the shipped approaches' observations are
+built from PyBullet state and their actions turned into directions by SPEC
+3.4 in this package's own numpy code; any other approach is replayed through
+its own ``observe`` and ``steer`` on a snapshot of PyBullet's state
+(:mod:`jaxflock.parity.bullet_approaches`).
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ import pybullet
 from pybullet_utils import bullet_client
 
 from .. import approaches as approach_defs
+from . import bullet_approaches
 from ..runtime import quiet_native_stdout
 from ..paths import LeaderPath
 from ..scene import Scene
@@ -260,63 +263,15 @@ class BulletFlockEnv:
         return {"pos": pos, "dir": dirs, "alive": alive, "principles": principles,
                 "neighbours": neighbours, "obstacles": obstacles}
 
-    def observation(self, approach: str, per: dict | None = None) -> np.ndarray:
-        """Observation of ``approach`` in the layout of :mod:`jaxflock.approaches`."""
-        per = per or self.perceive()
-        spec = approach_defs.get(approach)
-        pos, alive, p = per["pos"], per["alive"], per["principles"]
-        member = alive & (np.arange(self.n) > 0)
-        off = pos[0] - pos
-        dist = np.linalg.norm(off, axis=1, keepdims=True)
-        if approach == "central":
-            n_m = max(int(member.sum()), 1)
-            near = np.linalg.norm(p[:, 4], axis=1) > 0
-            features = {
-                "alive_fraction": [member.sum() / (self.n - 1)],
-                "mean_leader_distance": [dist[member].sum() / n_m],
-                "mean_principles": (p[member].sum(axis=0) / n_m).reshape(-1),
-                "near_obstacle_fraction": [near[member].sum() / n_m],
-            }
-            return np.concatenate([np.asarray(features[f.name], float) for f in spec.features])[None, :]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            unit = np.where(dist > 0, off / np.where(dist > 0, dist, 1.0), 0.0)
-        features = {
-            "leader_distance": dist,
-            "alignment": p[:, 0], "cohesion": p[:, 1], "separation": p[:, 2],
-            "leader_following": p[:, 3], "obstacle_avoidance": p[:, 4],
-            "leader_unit": unit, "velocity": self.world.speed * per["dir"], "direction": per["dir"],
-            "neighbours": per["neighbours"].reshape(self.n, -1), "obstacles": per["obstacles"].reshape(self.n, -1),
-        }
-        obs = np.concatenate([np.asarray(features[f.name], float).reshape(self.n, f.size) for f in spec.features],
-                             axis=1) if spec.features else np.zeros((self.n, 0))
-        return np.where(member[:, None], obs, 0.0)
+    def observation(self, approach, per: dict | None = None) -> np.ndarray:
+        """Observation of ``approach`` (a value or a registered name) from
+        PyBullet's state (:mod:`jaxflock.parity.bullet_approaches`)."""
+        return bullet_approaches.observe(self, approach, per or self.perceive())
 
     # --------------------------------------------------------------- steering
-    def _member_directions(self, approach: str, action: np.ndarray, per: dict) -> np.ndarray:
+    def _member_directions(self, approach, action: np.ndarray, per: dict) -> np.ndarray:
         """SPEC 3.4 for every alive member (rows of others untouched)."""
-        dirs = per["dir"].copy()
-        action = np.asarray(action, dtype=np.float64)
-        lo, hi = approach_defs.WEIGHT_LOW, approach_defs.WEIGHT_HIGH
-        for i in range(1, self.n):
-            if not per["alive"][i]:
-                continue
-            d = per["dir"][i]
-            if approach in ("boids", "weights", "central"):
-                w = action[0] if approach == "central" else action[i]
-                if approach != "boids":
-                    w = np.clip(w, lo, hi)
-                u = sum(w[k] * per["principles"][i, k] for k in range(5))
-                dirs[i] = _unit_or(d + u, d)
-            elif approach in ("vector1", "vector2"):
-                dirs[i] = _unit_or(np.clip(action[i], -1.0, 1.0), d)
-            elif approach == "yawpitch":
-                a = np.clip(action[i], -1.0, 1.0)
-                yaw = math.atan2(d[1], d[0]) + a[0] * self.world.turn_rate
-                pitch = math.atan2(d[2], math.hypot(d[0], d[1])) + a[1] * self.world.turn_rate
-                dirs[i] = [math.cos(pitch) * math.cos(yaw), math.cos(pitch) * math.sin(yaw), math.sin(pitch)]
-            else:
-                raise ValueError(f"unknown approach {approach!r}")
-        return dirs
+        return bullet_approaches.steer(self, approach, action, per)
 
     def _leader_direction(self, code: int | None = None) -> np.ndarray:
         code = int(self.path.codes[self.t]) if code is None else int(code)

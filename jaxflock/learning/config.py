@@ -1,0 +1,175 @@
+"""The configuration of a training run: a frozen, validated value.
+
+:class:`PPOConfig` holds every setting a run's result depends on. The
+approach, the reward, the truncation and the network factory are values
+(a user builds them in a notebook and puts them here); the command line and
+the TOML recipes give registered names instead, which are resolved here. What
+is saved (``config.json``, checkpoints, model files) are the names and the
+observation and action sizes, so a saved run says what it was trained with.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable
+
+from .. import approaches
+from ..scene import MAX_TRAINING_SEED
+from . import rewards, training_env
+from .networks import MLPNetworks, factory_name
+from .training_sets import TRAINING_SETS
+
+#: Fields written to config.json only when not at their default, so every
+#: configuration saved before they existed stays equal to itself.
+_WRITTEN_WHEN_SET = {"sgd_kernel": False, "step_kernel": False, "reward": "spec5", "truncation": "spec5"}
+_POSITIVE_INTS = ("num_envs", "unroll_length", "batch_size", "num_minibatches", "num_updates_per_batch",
+                  "num_timesteps")
+_POSITIVE_NUMBERS = ("learning_rate", "discounting", "gae_lambda", "clipping_epsilon", "reward_scaling")
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """Everything a training run depends on (frozen; saved with checkpoints).
+
+    PPO hyperparameters are named as in ``brax.training.agents.ppo.train``.
+
+    Attributes (beyond brax's):
+      approach: the :class:`~jaxflock.approaches.Approach` to learn (a value,
+        or a registered name, stored as its value).
+      reward, truncation: functions of :mod:`jaxflock.learning.rewards` (values
+        or registered names; SPEC 5's by default).
+      network_factory: brax's ``network_factory(obs_size, action_size, ...)``;
+        None: :class:`~jaxflock.learning.networks.MLPNetworks` of the two
+        hidden-size fields.
+      step_kernel, sgd_kernel: the CPU kernels (:mod:`jaxflock.kernels`): the
+        same functions to float32 rounding, so another draw of the same recipe.
+    """
+
+    approach: approaches.Approach | str = "vector2"
+    training_set: str = "small"
+    num_timesteps: int = 2_000_000
+    num_envs: int = 32
+    unroll_length: int = 20
+    batch_size: int = 32
+    num_minibatches: int = 4
+    num_updates_per_batch: int = 2
+    learning_rate: float = 1e-3
+    entropy_cost: float = 1e-3
+    discounting: float = 0.97
+    gae_lambda: float = 0.95
+    clipping_epsilon: float = 0.2
+    vf_loss_coefficient: float = 0.5
+    max_grad_norm: float | None = 1.0
+    normalize_observations: bool = True
+    normalize_advantage: bool = True
+    reward_scaling: float = 0.01
+    episode_length: int = 1000
+    policy_hidden_layer_sizes: tuple[int, ...] = (64, 64)
+    value_hidden_layer_sizes: tuple[int, ...] = (64, 64)
+    random_starts: bool = True
+    random_fields: bool = False
+    n_drones: int = 30
+    seed: int = 0
+    sgd_kernel: bool = False
+    step_kernel: bool = False
+    reward: Callable | str = "spec5"
+    truncation: Callable | str = "spec5"
+    network_factory: Callable | None = None
+
+    def __post_init__(self):
+        spec = approaches.get(self.approach)
+        object.__setattr__(self, "approach", spec)
+        if spec == approaches.BOIDS:
+            raise ValueError("boids has fixed weights and nothing to learn: pick another approach")
+        object.__setattr__(self, "reward", rewards.resolve(self.reward, "reward"))
+        object.__setattr__(self, "truncation", rewards.resolve(self.truncation, "truncation"))
+        if self.network_factory is not None and not callable(self.network_factory):
+            raise ValueError(f"network_factory must be a function, got {self.network_factory!r}")
+        for name in ("policy_hidden_layer_sizes", "value_hidden_layer_sizes"):
+            object.__setattr__(self, name, _layer_sizes(name, getattr(self, name)))
+        if self.training_set not in TRAINING_SETS:
+            raise ValueError(f"unknown training set {self.training_set!r}: use one of {', '.join(TRAINING_SETS)}")
+        for name in _POSITIVE_INTS:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if (self.batch_size * self.num_minibatches) % self.num_envs:
+            raise ValueError(f"batch_size * num_minibatches ({self.batch_size} * {self.num_minibatches} = "
+                             f"{self.batch_size * self.num_minibatches}) must be divisible by num_envs "
+                             f"({self.num_envs})")
+        for name in _POSITIVE_NUMBERS:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        for name in ("sgd_kernel", "step_kernel", "normalize_observations", "normalize_advantage",
+                     "random_starts", "random_fields"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        if isinstance(self.n_drones, bool) or not isinstance(self.n_drones, int) or self.n_drones < 2:
+            raise ValueError(f"n_drones must be an integer >= 2, got {self.n_drones!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= MAX_TRAINING_SEED:
+            # suites draw their scenes from PRNGKey(10000 + k) and up: training keys stay clear of them
+            raise ValueError(f"seed must be an integer in 0..{MAX_TRAINING_SEED} (larger keys belong to the "
+                             f"evaluation suites), got {self.seed!r}")
+
+    @property
+    def trainer(self) -> str:
+        """"jaxflock" (per-drone, :func:`~jaxflock.learning.ppo.make_train`) or
+        "brax" (one action per swarm, through brax's own ``ppo.train``)."""
+        return "jaxflock" if self.approach.per_drone else "brax"
+
+    @property
+    def networks(self) -> Callable:
+        """The network factory of the run."""
+        if self.network_factory is not None:
+            return self.network_factory
+        return MLPNetworks(self.policy_hidden_layer_sizes, self.value_hidden_layer_sizes)
+
+    @property
+    def unrolls_per_iteration(self) -> int:
+        return self.batch_size * self.num_minibatches // self.num_envs
+
+    @property
+    def drone_steps_per_iteration(self) -> int:
+        return self.unrolls_per_iteration * self.unroll_length * self.num_envs * (self.n_drones - 1)
+
+    @property
+    def num_iterations(self) -> int:
+        return max(1, -(-self.num_timesteps // self.drone_steps_per_iteration))
+
+    def rl_config(self) -> training_env.RLConfig:
+        return training_env.RLConfig(approach=self.approach, random_starts=self.random_starts,
+                                     episode_length=self.episode_length, reward_scaling=self.reward_scaling,
+                                     reward=self.reward, truncation=self.truncation)
+
+    def to_json(self) -> dict:
+        """The recorded form: names for the values, every other field as it is."""
+        data = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        data["approach"] = self.approach.name
+        data["reward"] = rewards.name_of(self.reward, "reward")
+        data["truncation"] = rewards.name_of(self.truncation, "truncation")
+        del data["network_factory"]
+        if self.network_factory is not None:
+            data["network"] = factory_name(self.network_factory)
+        for name, default in _WRITTEN_WHEN_SET.items():
+            if data[name] == default:
+                del data[name]
+        return data
+
+    @classmethod
+    def from_json(cls, data: dict) -> "PPOConfig":
+        known = {f.name for f in dataclasses.fields(cls)} - {"network_factory"}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown config keys {sorted(unknown)}")
+        return cls(**data)
+
+
+def _layer_sizes(name: str, value) -> tuple[int, ...]:
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__"):
+        raise ValueError(f"{name} must be a list of positive integers, got {value!r}")
+    sizes = tuple(value)
+    if not sizes or any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in sizes):
+        raise ValueError(f"{name} must be a non-empty list of positive integers, got {list(sizes)!r}")
+    return sizes
