@@ -10,7 +10,7 @@ wall time.
 
     python benchmarks/profile_step.py                       # boids, 256 envs, 750 obstacles
     python benchmarks/profile_step.py --approach vector1    # with a 2x64 policy
-    JAXFLOCK_STEP_KERNEL=1 python benchmarks/profile_step.py --approach vector2   # the step kernel's program
+    python benchmarks/profile_step.py --approach vector2 --step-kernel   # the step kernel's program
     python benchmarks/profile_step.py --train vector2       # one PPO iteration, 64 envs
     python benchmarks/profile_step.py --smoke               # seconds; checks the script runs
 
@@ -84,13 +84,13 @@ def profile(run, calls: int, hlo_text: str, top: int) -> dict:
     return {"wall_ms_per_call": wall * 1e3, "summed_ms_per_call": sum(total.values()) / 1e3 / calls, "top": rows}
 
 
-def step_target(approach: str, envs: int, obstacles: int, steps: int):
+def step_target(approach: str, envs: int, obstacles: int, steps: int, step_kernel: bool = False):
     import jax
 
     import jaxflock
     from step_cost import network_policy
 
-    env = jaxflock.FlockEnv(jaxflock.Scene.reference(obstacles), "test", num_envs=envs)
+    env = jaxflock.FlockEnv(jaxflock.Scene.reference(obstacles), "test", num_envs=envs, step_kernel=step_kernel)
     state = env.reset(start_step=3000)
     policy = jaxflock.BoidsPolicy.option(4) if approach == "boids" else network_policy(approach)
     key = jax.random.PRNGKey(0)
@@ -101,19 +101,21 @@ def step_target(approach: str, envs: int, obstacles: int, steps: int):
                                      "step_kernel": bool(env.params.step_kernel)}
 
 
-def train_target(approach: str, envs: int, sgd_kernel: bool = False):
+def train_target(approach: str, envs: int, sgd_kernel: bool = False, step_kernel: bool = False):
     import jax
 
     from jaxflock.learning.ppo import PPOConfig, build_env_params, make_train
 
-    cfg = PPOConfig(approach=approach, num_envs=envs, batch_size=envs, num_minibatches=4, sgd_kernel=sgd_kernel)
+    cfg = PPOConfig(approach=approach, num_envs=envs, batch_size=envs, num_minibatches=4, sgd_kernel=sgd_kernel,
+                    step_kernel=step_kernel)
     train = make_train(cfg)
     params = build_env_params(cfg)
     state = jax.jit(train.init)(jax.random.PRNGKey(0), params)
     compiled = jax.jit(functools.partial(train.iterations, n=1)).lower(state, params).compile()
     return (functools.partial(compiled, state, params), compiled.as_text(),
             {"what": "training iteration", "approach": approach, "envs": envs,
-             "drone_steps_per_call": cfg.drone_steps_per_iteration, "sgd_kernel": sgd_kernel})
+             "drone_steps_per_call": cfg.drone_steps_per_iteration, "sgd_kernel": sgd_kernel,
+             "step_kernel": step_kernel})
 
 
 def main(argv=None) -> int:
@@ -121,6 +123,7 @@ def main(argv=None) -> int:
     parser.add_argument("--approach", default="boids", help="boids (default) or a learned approach with a 2x64 policy")
     parser.add_argument("--train", metavar="APPROACH", default=None, help="profile one PPO iteration instead")
     parser.add_argument("--sgd-kernel", action="store_true", help="with --train: SGD through the CPU kernel")
+    parser.add_argument("--step-kernel", action="store_true", help="step with the CPU step kernel")
     parser.add_argument("--envs", type=int, default=None, help="environments (default 256; 64 with --train)")
     parser.add_argument("--obstacles", type=int, default=750)
     parser.add_argument("--top", type=int, default=25, help="fusions listed")
@@ -133,13 +136,14 @@ def main(argv=None) -> int:
     quiet_cache_warnings()
     enable_compilation_cache()
     if args.train:
-        run, hlo, info = train_target(args.train, 8 if args.smoke else args.envs or 64, args.sgd_kernel)
+        run, hlo, info = train_target(args.train, 8 if args.smoke else args.envs or 64, args.sgd_kernel,
+                                      args.step_kernel)
         calls = 1 if args.smoke else 3
         name = f"train_{args.train}" + ("_sgd_kernel" if args.sgd_kernel else "")
     else:
         run, hlo, info = step_target(args.approach, 8 if args.smoke else args.envs or 256, args.obstacles,
-                                     5 if args.smoke else 39)
-        # JAXFLOCK_STEP_KERNEL=1 profiles the step kernel's program, into its own file
+                                     5 if args.smoke else 39, args.step_kernel)
+        # --step-kernel profiles the step kernel's program, into its own file
         calls, name = 2 if args.smoke else 5, f"step_{args.approach}" + ("_step_kernel" if info["step_kernel"] else "")
     import jax
 

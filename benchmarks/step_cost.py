@@ -179,7 +179,7 @@ def make_runner(scene, envs: int, policy=None, approach: str = "boids", start_st
                 neighbour_list=None, steps: int | None = None, pkg=None, step_kernel: bool = False):
     """(time one call, info) for a compiled rollout of ``envs`` copies of ``scene``
     (with ``pkg``, another copy of the package: scene and policy from it too;
-    ``step_kernel`` explicit, so ``JAXFLOCK_STEP_KERNEL`` in the environment changes no row)."""
+    ``step_kernel`` explicit)."""
     import jax
 
     jaxflock = pkg or __import__("jaxflock")

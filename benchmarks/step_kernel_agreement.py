@@ -3,11 +3,13 @@
 Its sums are in partner order and XLA's are reassociated, so a long episode
 with it is another draw of the chaotic flock, not the same trajectory. This
 script evaluates policies on the test suite (the reference layout and
-random-32, the full path) once with ``JAXFLOCK_STEP_KERNEL=1`` and once
-without, each in its own process (the flag is the default of every FlockEnv),
-and reports per policy and metric the paired difference kernel - default on
-the same scenes with its 95 % Student t interval (SPEC 6.1's paired
-comparison), and how many scenes came out identical.
+random-32, the full path) once with the step kernel (``jaxflock evaluate
+--step-kernel``) and once without, in one process, and reports per policy and
+metric the paired difference kernel - default on the same scenes with its
+95 % Student t interval (SPEC 6.1's paired comparison), and how many scenes
+came out identical. It also records whether the kernel's custom call is in
+the compiled step of the kernel runs (so a silent fallback cannot pass for
+agreement).
 
     python benchmarks/step_kernel_agreement.py                 # boids:4 and vector2_small
     python benchmarks/step_kernel_agreement.py --smoke         # 2 scenes, 200 steps
@@ -18,29 +20,39 @@ Writes benchmarks/results/step_kernel_agreement.json.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
-import subprocess
 import sys
-import tempfile
 
 import numpy as np
 
 from jaxflock.outputs import write_json
+from jaxflock.runtime import machine_info
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 METRICS = ("alive_end", "mean_leader_distance")
 
 
-def evaluate(policies, kernel: bool, out: str, extra: list[str]) -> dict:
-    env = dict(os.environ, JAXFLOCK_STEP_KERNEL="1" if kernel else "0")
-    cmd = [sys.executable, "-m", "jaxflock", "evaluate", *policies, "--out", out, "--no-plots", "--quiet", *extra]
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
-    if proc.returncode:
-        raise SystemExit(f"step_kernel_agreement: {' '.join(cmd)} failed:\n{proc.stderr[-2000:]}")
-    with open(os.path.join(out, "evaluation.json")) as fh:
-        return json.load(fh)
+def evaluate(policies, kernel: bool, scenes: int, steps: int | None) -> dict:
+    """``jaxflock evaluate`` of ``policies`` on the test suite, in this process."""
+    from jaxflock import evaluation
+
+    suite = evaluation.Suite.named("test", scenes=scenes)
+    parsed = [(name, evaluation.parse_policy(name)) for name in policies]
+    return evaluation.evaluate(parsed, suite, steps=steps, step_kernel=kernel).to_json()
+
+
+def kernel_in_program(policy_name: str) -> bool:
+    """Whether the step kernel's custom call is in a kernel run's compiled step."""
+    import jax
+
+    import jaxflock
+    from jaxflock import evaluation, step_kernel
+
+    env = jaxflock.FlockEnv(jaxflock.Scene.reference(750), "test", num_envs=2, step_kernel=True)
+    state, policy = env.reset(), evaluation.parse_policy(policy_name)
+    text = env._chunk_fn(2).lower(env.params, state, policy, jax.random.PRNGKey(0), 2).compile().as_text()
+    return step_kernel.TARGET in text
 
 
 def paired(default: list[float], kernel: list[float]) -> dict:
@@ -54,21 +66,12 @@ def paired(default: list[float], kernel: list[float]) -> dict:
             "interval_contains_zero": bool(d.mean() - half <= 0 <= d.mean() + half)}
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("policies", nargs="*", default=["boids:4", "vector2_small"])
-    parser.add_argument("--smoke", action="store_true", help="2 scenes, 200 steps: checks that the script works")
-    parser.add_argument("--out", default=os.path.join(HERE, "results", "step_kernel_agreement.json"))
-    args = parser.parse_args(argv)
-    from jaxflock import step_kernel
-
-    if not step_kernel.available():
-        raise SystemExit("step_kernel_agreement: the CPU step kernel does not build here")
-    extra = ["--scenes", "2", "--steps", "200"] if args.smoke else []
-    with tempfile.TemporaryDirectory() as tmp:
-        runs = {k: evaluate(args.policies, k == "kernel", os.path.join(tmp, k), extra) for k in ("default", "kernel")}
-    result = {"benchmark": "step_kernel_agreement", "suite": runs["default"]["suite"],
-              "machine": runs["default"]["machine"], "policies": []}
+def compare(policies, scenes: int = 32, steps: int | None = None) -> dict:
+    """Both runs and their paired differences (the JSON this script writes)."""
+    runs = {k: evaluate(policies, k == "kernel", scenes, steps) for k in ("default", "kernel")}
+    result = {"benchmark": "step_kernel_agreement", "suite": runs["default"]["suite"], "steps_limit": steps,
+              "machine": machine_info(), "step_kernel": {k: runs[k]["step_kernel"] for k in runs},
+              "kernel_in_program": {name: kernel_in_program(name) for name in policies}, "policies": []}
     for mine, theirs in zip(runs["default"]["policies"], runs["kernel"]["policies"]):
         row = {"policy": mine["name"]}
         for metric in METRICS:
@@ -83,6 +86,20 @@ def main(argv=None) -> int:
                   f"paired {diff['mean']:+.2f} [{diff['ci95'][0]:+.2f}, {diff['ci95'][1]:+.2f}]  "
                   f"identical {diff['identical_scenes']}/{diff['scenes']}")
         result["policies"].append(row)
+    return result
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("policies", nargs="*", default=["boids:4", "vector2_small"])
+    parser.add_argument("--smoke", action="store_true", help="2 scenes, 200 steps: checks that the script works")
+    parser.add_argument("--out", default=os.path.join(HERE, "results", "step_kernel_agreement.json"))
+    args = parser.parse_args(argv)
+    from jaxflock import step_kernel
+
+    if not step_kernel.available():
+        raise SystemExit("step_kernel_agreement: the CPU step kernel does not build here")
+    result = compare(args.policies, *((2, 200) if args.smoke else (32, None)))
     write_json(args.out, result)
     print(f"wrote {args.out}")
     return 0

@@ -14,7 +14,7 @@ training loop) times the N - 1 members each step moves.
     python benchmarks/train_throughput.py --smoke    # seconds; checks the script runs
 
 Every approach is timed as the recipes train it and, right after in the same
-run, with the CPU kernels (``JAXFLOCK_STEP_KERNEL=1 jaxflock train
+run, with the CPU kernels (``jaxflock train --step-kernel
 --sgd-kernel``: the step kernel in the rollouts, the SGD kernel for the
 networks' forward and backward), where they build. With ``--full`` it also
 reads ``jaxflock train``'s own figure for vector2 at 64 envs, both ways, each
@@ -41,8 +41,8 @@ def time_trainer(approach: str, envs: int, iterations: int, hidden=(64, 64), chu
                  **overrides) -> dict:
     """Median time of one iteration, run as the CLI runs them: ``chunk``
     iterations under one compiled ``lax.scan`` per host call. ``kernels``: with
-    the CPU step kernel and the SGD kernel (``JAXFLOCK_STEP_KERNEL=1 jaxflock
-    train --sgd-kernel``)."""
+    the CPU step kernel and the SGD kernel (``jaxflock train --step-kernel
+    --sgd-kernel``)."""
     import functools
 
     import jax
@@ -51,9 +51,9 @@ def time_trainer(approach: str, envs: int, iterations: int, hidden=(64, 64), chu
 
     cfg = PPOConfig(approach=approach, num_envs=envs, batch_size=envs, num_minibatches=4,
                     policy_hidden_layer_sizes=hidden, value_hidden_layer_sizes=hidden,
-                    **dict(overrides, sgd_kernel=kernels))
+                    **dict(overrides, sgd_kernel=kernels, step_kernel=kernels))
     train = make_train(cfg)
-    params = build_env_params(cfg).replace(step_kernel=kernels)
+    params = build_env_params(cfg)
     state = jax.jit(train.init)(jax.random.PRNGKey(0), params)
     t0 = time.perf_counter()
     run = jax.jit(functools.partial(train.iterations, n=chunk), donate_argnums=(0,)).lower(state, params).compile()
@@ -133,8 +133,8 @@ def time_cli(approach: str, envs: int, chunks: int = 4, chunk: int = 10, kernels
     cmd = [sys.executable, "-m", "jaxflock", "train", "--approach", approach, "--envs", str(envs),
            "--batch-size", str(envs), "--num-minibatches", "4", "--hidden", "64,64",
            "--steps", str(cfg.drone_steps_per_iteration * chunk * chunks), "--checkpoint-every", str(chunk),
-           "--out", os.path.join(out, "run")] + (["--sgd-kernel"] if kernels else [])
-    env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3", JAXFLOCK_STEP_KERNEL="1" if kernels else "0")
+           "--out", os.path.join(out, "run")] + (["--sgd-kernel", "--step-kernel"] if kernels else [])
+    env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3")
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if proc.returncode:
         raise RuntimeError(f"jaxflock train failed: {proc.stderr[-2000:]}")

@@ -71,15 +71,53 @@ def test_profile_step_smoke(tmp_path):
     assert any("fusion" in r["name"] and r.get("shape", "").startswith(("f32[8,30", "pred[8,30")) for r in top)
 
 
-def test_step_kernel_agreement_smoke(tmp_path):
+def _agreement_module():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("step_kernel_agreement",
+                                                  os.path.join(ROOT, "benchmarks", "step_kernel_agreement.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _agrees_over_a_short_flight(result) -> bool:
+    """Over 200 steps the kernel flies the same flock as the JAX step, to rounding
+    (measured: identical on every scene): the same survivors on every scene and
+    the paired leader-distance interval within +-1e-3."""
+    for row in result["policies"]:
+        alive, dist = row["alive_end"]["kernel_minus_default"], row["mean_leader_distance"]["kernel_minus_default"]
+        if alive["identical_scenes"] != alive["scenes"] or max(abs(v) for v in dist["ci95"]) > 1e-3:
+            return False
+    return True
+
+
+def test_step_kernel_agreement_smoke(tmp_path, monkeypatch):
     from jaxflock import step_kernel
 
     if not step_kernel.available() and not os.environ.get("CI"):
         pytest.skip("no C++ compiler on this machine")
     result = run_script("step_kernel_agreement.py", tmp_path / "agreement.json")
     assert [row["policy"] for row in result["policies"]] == ["boids:4", "vector2_small"]
+    # the kernel really ran: recorded as asked for, and its custom call is in the compiled step
+    assert result["step_kernel"] == {"default": False, "kernel": True}
+    assert all(result["kernel_in_program"].values())
     for row in result["policies"]:
         for metric in ("alive_end", "mean_leader_distance"):
             diff = row[metric]["kernel_minus_default"]
-            assert diff["scenes"] == 2 and diff["ci95"][0] <= diff["mean"] <= diff["ci95"][1]
+            assert diff["scenes"] == 2
             assert abs(row[metric]["kernel_mean"] - row[metric]["default_mean"] - diff["mean"]) < 1e-9
+    assert _agrees_over_a_short_flight(result)
+
+    # and the same check fails for a wrong kernel: principle vectors 10 % too long
+    module = _agreement_module()
+    real = step_kernel._kernel
+
+    def perturbed(*args, **kwargs):
+        kinds, principles = real(*args, **kwargs)
+        return kinds, principles * 1.1
+
+    monkeypatch.setattr(step_kernel, "_kernel", perturbed)
+    wrong = module.compare(["boids:4"], scenes=2, steps=200)
+    assert all(wrong["kernel_in_program"].values())
+    assert not _agrees_over_a_short_flight(wrong)

@@ -12,7 +12,8 @@ pytestmark = pytest.mark.slow
 SCRIPT = textwrap.dedent("""
     import dataclasses, json, sys
     import jax, numpy as np
-    from jaxflock.learning.ppo import PPOConfig, build_env_params, device_mesh, fit, init_state, make_train
+    from jaxflock.learning.loop import device_mesh, fit, init_state
+    from jaxflock.learning.ppo import PPOConfig, build_env_params, make_train
     assert len(jax.devices()) == 2, jax.devices()
     cfg = PPOConfig(approach="vector2", num_envs=8, batch_size=8, num_minibatches=2, unroll_length=10,
                     episode_length=200, policy_hidden_layer_sizes=(16, 16), value_hidden_layer_sizes=(16, 16))

@@ -79,7 +79,7 @@ def test_every_shipped_model_has_an_experiment_file():
     for name in shipped.MODEL_NAMES:
         exp = load_experiment(os.path.join(EXPERIMENTS, f"{name}.toml"))
         approach, training_set = name.rsplit("_", 1)
-        assert (exp.name, exp.ppo.approach, exp.ppo.training_set) == (name, approach, training_set)
+        assert (exp.name, exp.ppo.approach.name, exp.ppo.training_set) == (name, approach, training_set)
 
 
 def test_segments_end_on_checkpoint_boundaries():
@@ -196,7 +196,7 @@ def test_all_fifteen_models_ship_small_and_load_by_name():
         pol = jaxflock.load_policy(name)
         meta = shipped.read_meta(os.path.join(shipped.MODELS_DIR, name))
         approach, training_set = name.rsplit("_", 1)
-        assert pol.approach == approach and meta["config"]["training_set"] == training_set
+        assert pol.approach.name == approach and meta["config"]["training_set"] == training_set
         assert meta["selected_by"].startswith("validation suite")
         assert meta["drone_steps"] in [c["drone_steps"] for c in
                                         json.load(open(os.path.join(EXPERIMENTS, "results", f"{name}.json")))

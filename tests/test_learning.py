@@ -32,7 +32,7 @@ def tiny(approach="vector2", iterations=2, **kw):
 
 def run_pure(cfg):
     """The whole run as one jitted pure function of the seed's key."""
-    return jax.jit(make_train(cfg))(jax.random.PRNGKey(cfg.seed), build_env_params(cfg))
+    return jax.jit(make_train(cfg).train)(jax.random.PRNGKey(cfg.seed), build_env_params(cfg))
 
 
 def init_pure(cfg):
@@ -188,8 +188,10 @@ def test_masked_gradient_differs_when_valid_data_changes(rollout_batch):
 def test_bad_configs_are_named():
     with pytest.raises(ValueError, match=r"batch_size \* num_minibatches \(6 \* 1 = 6\) must be divisible by num_envs"):
         PPOConfig(num_envs=4, batch_size=6, num_minibatches=1)
-    with pytest.raises(ValueError, match="unknown approach 'boids'"):
+    with pytest.raises(ValueError, match="boids has fixed weights and nothing to learn"):
         PPOConfig(approach="boids")
+    with pytest.raises(ValueError, match="unknown approach 'teleport'"):
+        PPOConfig(approach="teleport")
     with pytest.raises(ValueError, match="unknown training set 'medium'"):
         PPOConfig(training_set="medium")
     with pytest.raises(ValueError, match="learning_rate"):
@@ -375,4 +377,4 @@ def test_seeds_side_by_side_equal_single_seed_runs(tmp_path, capsys):
         for a, b in zip(jax.tree_util.tree_leaves(many.params), jax.tree_util.tree_leaves(one.params)):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-6)
     loaded = checkpoint.load_policy(str(tmp_path / "many" / "seed_6"))
-    assert loaded.approach == "weights"
+    assert loaded.approach.name == "weights"

@@ -2,6 +2,7 @@
 plain numpy loop in the stated order, the JAX reference, the hand-built
 situations of the dynamics tests, and whole rollouts."""
 
+import functools
 import inspect
 import os
 import subprocess
@@ -15,6 +16,7 @@ import pytest
 import jaxflock
 from jaxflock import approaches, dynamics, policies, step_kernel
 from jaxflock.learning import mlp_kernel
+from jaxflock.params import build_params
 
 # CI machines have a compiler: there a missing kernel is a failure, not a skip
 pytestmark = pytest.mark.skipif(not step_kernel.available() and not os.environ.get("CI"),
@@ -172,7 +174,8 @@ def test_the_hand_built_step_situations_hold_with_the_kernel(monkeypatch):
     """Every hand-computed case of tests/test_dynamics.py, stepped by the kernel."""
     import test_dynamics
 
-    monkeypatch.setenv("JAXFLOCK_STEP_KERNEL", "1")  # the default of the parameters setup() builds
+    # the parameters setup() builds ask for the kernel
+    monkeypatch.setattr(test_dynamics, "build_params", functools.partial(build_params, step_kernel=True))
     cases = [f for name, f in vars(test_dynamics).items()
              if name.startswith("test_") and callable(f) and not inspect.signature(f).parameters]
     assert len(cases) >= 8
@@ -209,8 +212,7 @@ def test_a_rollout_with_the_kernel_flies_like_one_without():
     np.testing.assert_allclose(with_kernel.metrics["leader_distance"], without.metrics["leader_distance"], atol=1e-4)
 
 
-def test_the_kernel_is_in_the_compiled_step_only_when_asked(monkeypatch):
-    monkeypatch.delenv("JAXFLOCK_STEP_KERNEL", raising=False)
+def test_the_kernel_is_in_the_compiled_step_only_when_asked():
     texts = {}
     for flag in (False, True):
         env = jaxflock.FlockEnv(jaxflock.Scene.reference(0), "test", num_envs=2, step_kernel=flag)
@@ -225,11 +227,12 @@ def test_the_kernel_is_in_the_compiled_step_only_when_asked(monkeypatch):
         assert (step_kernel.TARGET in step.lower(env.params, state, state.dir).as_text()) == flag
 
 
-def test_the_environment_variable_is_the_default(monkeypatch):
-    for value, expect in (("1", True), ("0", False)):
-        monkeypatch.setenv("JAXFLOCK_STEP_KERNEL", value)
-        assert jaxflock.FlockEnv(jaxflock.Scene.reference(0), "test").params.step_kernel is expect
-    assert jaxflock.FlockEnv(jaxflock.Scene.reference(0), "test", step_kernel=False).params.step_kernel is False
+def test_the_kernel_is_off_unless_asked_for_and_no_environment_variable_turns_it_on(monkeypatch):
+    monkeypatch.setenv("JAXFLOCK_STEP_KERNEL", "1")  # the variable earlier versions read: now without effect
+    assert jaxflock.FlockEnv(jaxflock.Scene.reference(0), "test").params.step_kernel is False
+    assert jaxflock.FlockEnv(jaxflock.Scene.reference(0), "test", step_kernel=True).params.step_kernel is True
+    with pytest.raises(ValueError, match="step_kernel must be True or False, got 'yes'"):
+        jaxflock.FlockEnv(jaxflock.Scene.reference(0), "test", step_kernel="yes")
 
 
 def test_float64_positions_do_not_use_the_kernel():
@@ -242,10 +245,10 @@ def test_a_missing_compiler_falls_back_to_the_jax_step(tmp_path):
         "import jaxflock\n"
         "from jaxflock import step_kernel\n"
         "assert not step_kernel.available()\n"
-        "env = jaxflock.FlockEnv(jaxflock.Scene.reference(750), 'test', num_envs=2)\n"
+        "env = jaxflock.FlockEnv(jaxflock.Scene.reference(750), 'test', num_envs=2, step_kernel=True)\n"
         "run = env.rollout(jaxflock.BoidsPolicy.option(4), steps=50, state=env.reset(start_step=3000))\n"
         "print(run.metrics['alive'][-1].tolist())\n")
-    env = dict(os.environ, JAXFLOCK_STEP_KERNEL="1", CXX=str(tmp_path / "no-such-compiler"),
+    env = dict(os.environ, CXX=str(tmp_path / "no-such-compiler"),
                XDG_CACHE_HOME=str(tmp_path / "cache"), TF_CPP_MIN_LOG_LEVEL="3")
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -333,12 +336,12 @@ def test_several_devices_use_the_jax_step_with_one_line():
     script = (
         "import jax, jaxflock\n"
         "from jaxflock import step_kernel\n"
-        "env = jaxflock.FlockEnv(jaxflock.Scene.reference(0), 'test', num_envs=2)\n"
+        "env = jaxflock.FlockEnv(jaxflock.Scene.reference(0), 'test', num_envs=2, step_kernel=True)\n"
         "state = env.reset()\n"
         "text = env._chunk_fn(2).lower(env.params, state, jaxflock.BoidsPolicy.option(4), jax.random.PRNGKey(0), 2)"
         ".as_text()\n"
         "print(jax.device_count(), step_kernel.TARGET in text)\n")
-    env = dict(os.environ, JAXFLOCK_STEP_KERNEL="1", XLA_FLAGS="--xla_force_host_platform_device_count=2",
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
                TF_CPP_MIN_LOG_LEVEL="3")
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
