@@ -46,8 +46,10 @@ def fusion_table(hlo_text: str) -> dict[str, dict]:
         m = re.match(r"\s*(?:ROOT )?%([\w.\-]+) = (\S+) ", line)
         if m:
             source = re.search(r'op_name="([^"]*)"', line)
-            out[m.group(1)] = {"shape": m.group(2).split("{")[0],
-                               "source": "/".join(source.group(1).split("/")[-2:]) if source else ""}
+            out[m.group(1)] = {
+                "shape": m.group(2).split("{")[0],
+                "source": "/".join(source.group(1).split("/")[-2:]) if source else "",
+            }
     return out
 
 
@@ -74,21 +76,28 @@ def profile(run, calls: int, hlo_text: str, top: int) -> dict:
     total, count = collections.Counter(), collections.Counter()
     for e in events:
         name = e.get("name", "")
-        if e.get("ph") == "X" and not name.startswith(("$", "end: ")) and "Thunk" not in name and "Pjit" not in name \
-                and "PjRt" not in name:
+        if (
+            e.get("ph") == "X"
+            and not name.startswith(("$", "end: "))
+            and "Thunk" not in name
+            and "Pjit" not in name
+            and "PjRt" not in name
+        ):
             total[name] += e["dur"]
             count[name] += 1
     shapes = fusion_table(hlo_text)
-    rows = [{"name": k, "ms_per_call": v / 1e3 / calls, "count_per_call": count[k] / calls, **shapes.get(k, {})}
-            for k, v in total.most_common(top)]
+    rows = [
+        {"name": k, "ms_per_call": v / 1e3 / calls, "count_per_call": count[k] / calls, **shapes.get(k, {})}
+        for k, v in total.most_common(top)
+    ]
     return {"wall_ms_per_call": wall * 1e3, "summed_ms_per_call": sum(total.values()) / 1e3 / calls, "top": rows}
 
 
 def step_target(approach: str, envs: int, obstacles: int, steps: int, step_kernel: bool = False):
     import jax
+    from step_cost import network_policy
 
     import jaxflock
-    from step_cost import network_policy
 
     env = jaxflock.FlockEnv(jaxflock.Scene.reference(obstacles), "test", num_envs=envs, step_kernel=step_kernel)
     state = env.reset(start_step=3000)
@@ -96,9 +105,19 @@ def step_target(approach: str, envs: int, obstacles: int, steps: int, step_kerne
     key = jax.random.PRNGKey(0)
     compiled = env._chunk_fn(steps).lower(env.params, state, policy, key, steps).compile()
     run = functools.partial(compiled, env.params, state, policy, key, steps)
-    return run, compiled.as_text(), {"what": "rollout chunk", "approach": approach, "envs": envs,
-                                     "obstacles": obstacles, "steps_per_call": steps, "drones": 30,
-                                     "step_kernel": bool(env.params.step_kernel)}
+    return (
+        run,
+        compiled.as_text(),
+        {
+            "what": "rollout chunk",
+            "approach": approach,
+            "envs": envs,
+            "obstacles": obstacles,
+            "steps_per_call": steps,
+            "drones": 30,
+            "step_kernel": bool(env.params.step_kernel),
+        },
+    )
 
 
 def train_target(approach: str, envs: int, sgd_kernel: bool = False, step_kernel: bool = False):
@@ -106,16 +125,30 @@ def train_target(approach: str, envs: int, sgd_kernel: bool = False, step_kernel
 
     from jaxflock.learning.ppo import PPOConfig, build_env_params, make_train
 
-    cfg = PPOConfig(approach=approach, num_envs=envs, batch_size=envs, num_minibatches=4, sgd_kernel=sgd_kernel,
-                    step_kernel=step_kernel)
+    cfg = PPOConfig(
+        approach=approach,
+        num_envs=envs,
+        batch_size=envs,
+        num_minibatches=4,
+        sgd_kernel=sgd_kernel,
+        step_kernel=step_kernel,
+    )
     train = make_train(cfg)
     params = build_env_params(cfg)
     state = jax.jit(train.init)(jax.random.PRNGKey(0), params)
     compiled = jax.jit(functools.partial(train.iterations, n=1)).lower(state, params).compile()
-    return (functools.partial(compiled, state, params), compiled.as_text(),
-            {"what": "training iteration", "approach": approach, "envs": envs,
-             "drone_steps_per_call": cfg.drone_steps_per_iteration, "sgd_kernel": sgd_kernel,
-             "step_kernel": step_kernel})
+    return (
+        functools.partial(compiled, state, params),
+        compiled.as_text(),
+        {
+            "what": "training iteration",
+            "approach": approach,
+            "envs": envs,
+            "drone_steps_per_call": cfg.drone_steps_per_iteration,
+            "sgd_kernel": sgd_kernel,
+            "step_kernel": step_kernel,
+        },
+    )
 
 
 def main(argv=None) -> int:
@@ -136,25 +169,42 @@ def main(argv=None) -> int:
     quiet_cache_warnings()
     enable_compilation_cache()
     if args.train:
-        run, hlo, info = train_target(args.train, 8 if args.smoke else args.envs or 64, args.sgd_kernel,
-                                      args.step_kernel)
+        run, hlo, info = train_target(
+            args.train, 8 if args.smoke else args.envs or 64, args.sgd_kernel, args.step_kernel
+        )
         calls = 1 if args.smoke else 3
         name = f"train_{args.train}" + ("_sgd_kernel" if args.sgd_kernel else "")
     else:
-        run, hlo, info = step_target(args.approach, 8 if args.smoke else args.envs or 256, args.obstacles,
-                                     5 if args.smoke else 39, args.step_kernel)
+        run, hlo, info = step_target(
+            args.approach,
+            8 if args.smoke else args.envs or 256,
+            args.obstacles,
+            5 if args.smoke else 39,
+            args.step_kernel,
+        )
         # --step-kernel profiles the step kernel's program, into its own file
         calls, name = 2 if args.smoke else 5, f"step_{args.approach}" + ("_step_kernel" if info["step_kernel"] else "")
     import jax
 
     jax.block_until_ready(run())  # warm-up, finished before the trace starts
-    result = {"benchmark": "profile_step", **info, "machine": machine_info(), "calls": calls,
-              **profile(run, calls, hlo, args.top)}
-    print(f"{info['what']}, {info['approach']}, {info['envs']} envs: {result['wall_ms_per_call']:.1f} ms per call "
-          f"(fusions summed over threads: {result['summed_ms_per_call']:.1f} ms)", file=sys.stderr)
+    result = {
+        "benchmark": "profile_step",
+        **info,
+        "machine": machine_info(),
+        "calls": calls,
+        **profile(run, calls, hlo, args.top),
+    }
+    print(
+        f"{info['what']}, {info['approach']}, {info['envs']} envs: {result['wall_ms_per_call']:.1f} ms per call "
+        f"(fusions summed over threads: {result['summed_ms_per_call']:.1f} ms)",
+        file=sys.stderr,
+    )
     for r in result["top"]:
-        print(f"{r['ms_per_call']:9.2f} ms {r['count_per_call']:6.0f}x  {r['name'][:36]:36s} "
-              f"{r.get('shape', '')[:28]:28s} {r.get('source', '')[:40]}", file=sys.stderr)
+        print(
+            f"{r['ms_per_call']:9.2f} ms {r['count_per_call']:6.0f}x  {r['name'][:36]:36s} "
+            f"{r.get('shape', '')[:28]:28s} {r.get('source', '')[:40]}",
+            file=sys.stderr,
+        )
     out = args.out or os.path.join(HERE, "results", f"profile_{name}.json")
     os.makedirs(os.path.dirname(out), exist_ok=True)
     write_json(out, result)

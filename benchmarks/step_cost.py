@@ -72,8 +72,11 @@ def policy_flops(policy, drones: int, approach: str) -> int:
 
     if not hasattr(policy, "policy_params"):
         return 0
-    kernels = [x for path, x in jax.tree_util.tree_leaves_with_path(policy.policy_params)
-               if "kernel" in jax.tree_util.keystr(path)]
+    kernels = [
+        x
+        for path, x in jax.tree_util.tree_leaves_with_path(policy.policy_params)
+        if "kernel" in jax.tree_util.keystr(path)
+    ]
     per_pass = sum(2 * k.shape[0] * k.shape[1] for k in kernels)
     return int(per_pass // drones if approach == "central" else per_pass)
 
@@ -84,8 +87,12 @@ def kernel_runners(scene, envs: int, names) -> list:
 
     if not step_kernel.available():
         return []
-    runners = [make_runner(scene, envs, step_kernel=True) if a == "boids" else
-               make_runner(scene, envs, network_policy(a), approach=a, step_kernel=True) for a in names]
+    runners = [
+        make_runner(scene, envs, step_kernel=True)
+        if a == "boids"
+        else make_runner(scene, envs, network_policy(a), approach=a, step_kernel=True)
+        for a in names
+    ]
     for _, info in runners:
         info["code"] = "this tree + step kernel"
     return runners
@@ -108,8 +115,13 @@ def calibration_runners(envs: int, drones: int) -> list:
             jax.block_until_ready(run(x, *consts))
             return time.perf_counter() - t0
 
-        return once, {"approach": "ceiling", "kernel": name, "iterations": iterations,
-                      "flops": flops * iterations, "bytes": nbytes * iterations}
+        return once, {
+            "approach": "ceiling",
+            "kernel": name,
+            "iterations": iterations,
+            "flops": flops * iterations,
+            "bytes": nbytes * iterations,
+        }
 
     a, b = jnp.float32(0.999), jnp.float32(0.001)
     # 4 MB, 64 dependent multiply-adds per element in one fusion: what XLA's loop emitter
@@ -125,10 +137,22 @@ def calibration_runners(envs: int, drones: int) -> list:
     stream_n = max(1 << 14, rows * USEFUL_BYTES // 8)  # the step's working set, read once and written once
     return [
         runner("fma", fma, jnp.linspace(0, 1, fma_n, dtype=jnp.float32), (a, b), 10, flops=2 * fma_reps * fma_n),
-        runner("matmul", lambda x, w: jnp.tanh(x @ w), jnp.ones((rows, 64), jnp.float32),
-               (jnp.full((64, 64), 0.01, jnp.float32),), max(10, 300_000 // rows), flops=2 * rows * 64 * 64),
-        runner("stream", lambda x, a, b: x * a + b, jnp.ones(stream_n, jnp.float32), (a, b),
-               max(10, (20 << 20) // stream_n), nbytes=8 * stream_n),
+        runner(
+            "matmul",
+            lambda x, w: jnp.tanh(x @ w),
+            jnp.ones((rows, 64), jnp.float32),
+            (jnp.full((64, 64), 0.01, jnp.float32),),
+            max(10, 300_000 // rows),
+            flops=2 * rows * 64 * 64,
+        ),
+        runner(
+            "stream",
+            lambda x, a, b: x * a + b,
+            jnp.ones(stream_n, jnp.float32),
+            (a, b),
+            max(10, (20 << 20) // stream_n),
+            nbytes=8 * stream_n,
+        ),
     ]
 
 
@@ -161,22 +185,35 @@ def network_policy(approach: str, hidden=(64, 64), pkg=None):
     import importlib
 
     import jax
+    from brax.training.acme import running_statistics, specs
 
     import jaxflock.learning  # noqa: F401  (first: it keeps brax's import chatter quiet)
-    from brax.training.acme import running_statistics, specs
 
     name = (pkg or jaxflock).__name__
     NetworkPolicy = importlib.import_module(f"{name}.learning.network_policy").NetworkPolicy
     make_networks = importlib.import_module(f"{name}.learning.networks").make_networks
     nets = make_networks(approach, tuple(hidden), tuple(hidden))
     spec = importlib.import_module(f"{name}.approaches").get(approach)
-    return NetworkPolicy(running_statistics.init_state(specs.Array((spec.obs_size,), jax.numpy.float32)),
-                         nets.policy_network.init(jax.random.PRNGKey(0)), approach=approach,
-                         policy_hidden=tuple(hidden), value_hidden=tuple(hidden))
+    return NetworkPolicy(
+        running_statistics.init_state(specs.Array((spec.obs_size,), jax.numpy.float32)),
+        nets.policy_network.init(jax.random.PRNGKey(0)),
+        approach=approach,
+        policy_hidden=tuple(hidden),
+        value_hidden=tuple(hidden),
+    )
 
 
-def make_runner(scene, envs: int, policy=None, approach: str = "boids", start_step: int = 3000,
-                neighbour_list=None, steps: int | None = None, pkg=None, step_kernel: bool = False):
+def make_runner(
+    scene,
+    envs: int,
+    policy=None,
+    approach: str = "boids",
+    start_step: int = 3000,
+    neighbour_list=None,
+    steps: int | None = None,
+    pkg=None,
+    step_kernel: bool = False,
+):
     """(time one call, info) for a compiled rollout of ``envs`` copies of ``scene``
     (with ``pkg``, another copy of the package: scene and policy from it too;
     ``step_kernel`` explicit)."""
@@ -184,8 +221,7 @@ def make_runner(scene, envs: int, policy=None, approach: str = "boids", start_st
 
     jaxflock = pkg or __import__("jaxflock")
     kernel = {} if pkg is not None else {"step_kernel": step_kernel}  # older packages have no such option
-    env = jaxflock.FlockEnv(scene, "test", num_envs=envs if envs > 1 else None, neighbour_list=neighbour_list,
-                            **kernel)
+    env = jaxflock.FlockEnv(scene, "test", num_envs=envs if envs > 1 else None, neighbour_list=neighbour_list, **kernel)
     n = scene.n_drones
     steps = steps or int(min(2000, max(10, TARGET_UPDATES // (envs * n))))
     state0 = env.refresh_neighbours(env.reset(start_step=start_step))
@@ -202,10 +238,18 @@ def make_runner(scene, envs: int, policy=None, approach: str = "boids", start_st
         return time.perf_counter() - t0
 
     spec = env.params.list_spec
-    info = {"approach": approach, "envs": envs, "drones": n, "obstacles": scene.n_obstacles,
-            "neighbours": "all pairs" if spec is None else f"list (capacity {spec.capacity})",
-            "steps_per_call": steps, "compile_s": compile_s, "grid_capacity": env.params.grid.capacity,
-            "policy_flops": policy_flops(policy, n, approach), "code": "this tree" if pkg is None else f"baseline {pkg.COMMIT[:8]}"}
+    info = {
+        "approach": approach,
+        "envs": envs,
+        "drones": n,
+        "obstacles": scene.n_obstacles,
+        "neighbours": "all pairs" if spec is None else f"list (capacity {spec.capacity})",
+        "steps_per_call": steps,
+        "compile_s": compile_s,
+        "grid_capacity": env.params.grid.capacity,
+        "policy_flops": policy_flops(policy, n, approach),
+        "code": "this tree" if pkg is None else f"baseline {pkg.COMMIT[:8]}",
+    }
     return once, info
 
 
@@ -251,10 +295,18 @@ def time_pybullet(scene, steps: int, repeats: int, start_step: int = 3000) -> di
             per_update.append(1e9 * seconds / updates)
     finally:
         bullet.close()
-    return {"approach": "boids", "engine": "pybullet", "envs": 1, "drones": scene.n_drones,
-            "obstacles": scene.n_obstacles, "steps_per_repeat": steps, "repeats": repeats,
-            "ns_per_drone_update": statistics.median(per_update), "min_ns": min(per_update),
-            "max_ns": max(per_update)}
+    return {
+        "approach": "boids",
+        "engine": "pybullet",
+        "envs": 1,
+        "drones": scene.n_drones,
+        "obstacles": scene.n_obstacles,
+        "steps_per_repeat": steps,
+        "repeats": repeats,
+        "ns_per_drone_update": statistics.median(per_update),
+        "min_ns": min(per_update),
+        "max_ns": max(per_update),
+    }
 
 
 MEMORY_SCRIPT = """
@@ -283,12 +335,13 @@ print(json.dumps({"envs": envs, "drones": 30, "obstacles": 1500,
 
 def measure_memory(envs: int = 1024) -> dict:
     env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3")
-    proc = subprocess.run([sys.executable, "-c", MEMORY_SCRIPT, str(envs)], capture_output=True, text=True, env=env,
-                          timeout=1800)
+    proc = subprocess.run(
+        [sys.executable, "-c", MEMORY_SCRIPT, str(envs)], capture_output=True, text=True, env=env, timeout=1800
+    )
     if proc.returncode:
         raise RuntimeError(proc.stderr[-2000:])
     row = json.loads(proc.stdout.strip().splitlines()[-1])
-    row["fits_2_gib"] = row["peak_rss_bytes"] < 2 * 1024 ** 3
+    row["fits_2_gib"] = row["peak_rss_bytes"] < 2 * 1024**3
     return row
 
 
@@ -306,8 +359,11 @@ def plot(result: dict, path: str):
     for r in result["approaches"]:
         if r["approach"] != "boids" and r["code"] == "this tree":
             a.scatter([r["envs"]], [r["ns_per_drone_update"]], marker="x")
-            a.annotate(f"{r['approach']} ({r['fraction_of_ceiling']:.0%} of ceiling)",
-                       (r["envs"], r["ns_per_drone_update"]), fontsize=7)
+            a.annotate(
+                f"{r['approach']} ({r['fraction_of_ceiling']:.0%} of ceiling)",
+                (r["envs"], r["ns_per_drone_update"]),
+                fontsize=7,
+            )
     a.axhline(100, color="gray", linestyle=":", label="100 ns target (boids)")
     a.set_xscale("log")
     a.set_yscale("log")
@@ -316,8 +372,10 @@ def plot(result: dict, path: str):
     a.set_title("30 drones: boids (lines), learned approaches at 750 obstacles (x)")
     a.legend(fontsize=7)
     for mode in ("all pairs", "list"):
-        sel = sorted((r for r in result["drones"] if r["neighbours"].startswith(mode) and r["code"] == "this tree"),
-                     key=lambda r: r["drones"])
+        sel = sorted(
+            (r for r in result["drones"] if r["neighbours"].startswith(mode) and r["code"] == "this tree"),
+            key=lambda r: r["drones"],
+        )
         if sel:
             b.plot([r["drones"] for r in sel], [r["ns_per_drone_update"] for r in sel], marker="o", label=mode)
     b.set_xscale("log")
@@ -340,9 +398,13 @@ def main(argv=None) -> int:
     mode.add_argument("--full", action="store_true", help="the whole table")
     mode.add_argument("--smoke", action="store_true", help="tiny sizes: checks that the script works")
     parser.add_argument("--repeats", type=int, default=None, help="timed calls per configuration")
-    parser.add_argument("--baseline", metavar="REV", default=None,
-                        help=f"also time commit REV's package in the same round-robin (default with --full: "
-                             f"{SPEED_BASELINE}, the commit before the speed work; 'none' to skip)")
+    parser.add_argument(
+        "--baseline",
+        metavar="REV",
+        default=None,
+        help=f"also time commit REV's package in the same round-robin (default with --full: "
+        f"{SPEED_BASELINE}, the commit before the speed work; 'none' to skip)",
+    )
     parser.add_argument("--out", default=os.path.join(HERE, "results", "step_cost.json"))
     args = parser.parse_args(argv)
 
@@ -360,8 +422,12 @@ def main(argv=None) -> int:
         envs_list, drones_list, approach_envs, repeats = (1, 64, 256), (30, 300, 1000), (256,), 5
     repeats = args.repeats or repeats
     log = lambda text: print(text, file=sys.stderr, flush=True)  # noqa: E731
-    result = {"benchmark": "step_cost", "mode": "full" if args.full else "smoke" if args.smoke else "quick",
-              "machine": machine_info(), "method": __doc__.split("\n\n")[1].replace("\n", " ")}
+    result = {
+        "benchmark": "step_cost",
+        "mode": "full" if args.full else "smoke" if args.smoke else "quick",
+        "machine": machine_info(),
+        "method": __doc__.split("\n\n")[1].replace("\n", " "),
+    }
 
     # 1. boids against envs and obstacles (obstacle counts of one env count round-robin)
     obstacle_counts = (0, 750) if args.smoke else (0, 750, 1500)
@@ -371,7 +437,9 @@ def main(argv=None) -> int:
         batch = time_interleaved([make_runner(scenes[m], envs) for m in obstacle_counts], repeats)
         rows += batch
         for r in batch:
-            log(f"boids     envs {envs:5d} obstacles {r['obstacles']:5d} {r['ns_per_drone_update']:9.1f} ns (K={r['grid_capacity']})")
+            log(
+                f"boids     envs {envs:5d} obstacles {r['obstacles']:5d} {r['ns_per_drone_update']:9.1f} ns (K={r['grid_capacity']})"
+            )
     result["envs_obstacles"] = rows
 
     # 2. every approach with its policy's inference, against boids at the same envs, beside the
@@ -383,12 +451,16 @@ def main(argv=None) -> int:
     against = ("boids",) if args.smoke else ("boids",) + names
     for envs in approach_envs:
         runners = [make_runner(scenes[750], envs)] + [
-            make_runner(scenes[750], envs, network_policy(a), approach=a) for a in names]
+            make_runner(scenes[750], envs, network_policy(a), approach=a) for a in names
+        ]
         if baseline is not None:
             old_scene = baseline.Scene.reference(750)
-            runners += [make_runner(old_scene, envs, pkg=baseline) if a == "boids" else
-                        make_runner(old_scene, envs, network_policy(a, pkg=baseline), approach=a, pkg=baseline)
-                        for a in against]
+            runners += [
+                make_runner(old_scene, envs, pkg=baseline)
+                if a == "boids"
+                else make_runner(old_scene, envs, network_policy(a, pkg=baseline), approach=a, pkg=baseline)
+                for a in against
+            ]
         runners += kernel_runners(scenes[750], envs, against)
         runners += calibration_runners(envs, 30)
         batch = time_interleaved(runners, repeats)
@@ -407,17 +479,23 @@ def main(argv=None) -> int:
             if r["code"].startswith("baseline"):
                 for own in (mine, kernel):
                     if r["approach"] in own:
-                        own[r["approach"]]["ratio_to_baseline"] = (own[r["approach"]]["ns_per_drone_update"]
-                                                                   / r["ns_per_drone_update"])
+                        own[r["approach"]]["ratio_to_baseline"] = (
+                            own[r["approach"]]["ns_per_drone_update"] / r["ns_per_drone_update"]
+                        )
         for r in batch:
             if r["approach"] != "ceiling":
-                log(f"{r['approach']:9s} envs {envs:5d} obstacles   750 {r['ns_per_drone_update']:9.1f} ns "
-                    f"({r['fraction_of_ceiling']:.1%} of ceiling, {r['ratio_to_boids']:.2f}x boids; {r['code']})")
+                log(
+                    f"{r['approach']:9s} envs {envs:5d} obstacles   750 {r['ns_per_drone_update']:9.1f} ns "
+                    f"({r['fraction_of_ceiling']:.1%} of ceiling, {r['ratio_to_boids']:.2f}x boids; {r['code']})"
+                )
         approach_rows += batch
     result["approaches"] = [r for r in approach_rows if r["approach"] != "ceiling"]
     result["ceiling"] = [r for r in approach_rows if r["approach"] == "ceiling"]
-    result["useful_work_per_drone_update"] = {"flops": USEFUL_FLOPS, "bytes": USEFUL_BYTES,
-                                              "policy": "plus 2 flops per multiply-add of the policy network"}
+    result["useful_work_per_drone_update"] = {
+        "flops": USEFUL_FLOPS,
+        "bytes": USEFUL_BYTES,
+        "policy": "plus 2 flops per multiply-add of the policy network",
+    }
     if baseline is not None:
         result["baseline_commit"] = baseline.COMMIT
 
@@ -431,16 +509,19 @@ def main(argv=None) -> int:
             runners.append(make_runner(scene, 1, neighbour_list=use_list, start_step=0))
     if baseline is not None:  # the swarm-size ratio of the baseline, in the same round-robin
         for n in (min(drones_list), max(drones_list)):
-            runners.append(make_runner(baseline.Scene.large_swarm(n, 750), 1, neighbour_list=n > 150, start_step=0,
-                                       pkg=baseline))
+            runners.append(
+                make_runner(baseline.Scene.large_swarm(n, 750), 1, neighbour_list=n > 150, start_step=0, pkg=baseline)
+            )
     drone_rows = time_interleaved(runners, repeats)
     for r in drone_rows:
         log(f"boids     drones {r['drones']:5d} {r['neighbours']:22s} {r['ns_per_drone_update']:9.1f} ns ({r['code']})")
     result["drones"] = drone_rows
 
     # 4. the PyBullet reference
-    bullet_rows = [time_pybullet(scenes[m], steps=10 if args.smoke else 30, repeats=min(repeats, 3))
-                   for m in ((750,) if args.smoke else (0, 750))]
+    bullet_rows = [
+        time_pybullet(scenes[m], steps=10 if args.smoke else 30, repeats=min(repeats, 3))
+        for m in ((750,) if args.smoke else (0, 750))
+    ]
     for r in bullet_rows:
         log(f"pybullet  obstacles {r['obstacles']:5d} {r['ns_per_drone_update']:9.1f} ns")
     result["pybullet"] = bullet_rows
@@ -448,34 +529,48 @@ def main(argv=None) -> int:
     # 5. memory
     if args.full:
         result["memory"] = measure_memory(1024)
-        log(f"memory 1024 envs x 30 drones x 1500 obstacles: peak RSS {result['memory']['peak_rss_bytes'] / 2**20:.0f} MiB")
+        log(
+            f"memory 1024 envs x 30 drones x 1500 obstacles: peak RSS {result['memory']['peak_rss_bytes'] / 2**20:.0f} MiB"
+        )
 
     # ratios, each from one round-robin group
     ns = lambda rows, **kw: next(r["ns_per_drone_update"] for r in rows if all(r[k] == v for k, v in kw.items()))  # noqa: E731
     ratios = {}
     for envs in envs_list:
-        ratios[f"envs={envs}: ns({max(obstacle_counts)} obstacles) / ns(0 obstacles)"] = (
-            ns(rows, envs=envs, obstacles=max(obstacle_counts)) / ns(rows, envs=envs, obstacles=0))
+        ratios[f"envs={envs}: ns({max(obstacle_counts)} obstacles) / ns(0 obstacles)"] = ns(
+            rows, envs=envs, obstacles=max(obstacle_counts)
+        ) / ns(rows, envs=envs, obstacles=0)
     for b in bullet_rows:
         for envs in (1, max(envs_list)):
-            ratios[f"obstacles={b['obstacles']}: pybullet / jax(envs={envs})"] = (
-                b["ns_per_drone_update"] / ns(rows, envs=envs, obstacles=b["obstacles"]))
+            ratios[f"obstacles={b['obstacles']}: pybullet / jax(envs={envs})"] = b["ns_per_drone_update"] / ns(
+                rows, envs=envs, obstacles=b["obstacles"]
+            )
     big = max(drones_list)
-    auto = lambda n, code="this tree": next(r for r in drone_rows if r["drones"] == n and r["code"] == code  # noqa: E731
-                                            and r["neighbours"].startswith("list" if n > 150 else "all pairs"))
+
+    def auto(n, code="this tree"):
+        return next(
+            r
+            for r in drone_rows
+            if r["drones"] == n and r["code"] == code and r["neighbours"].startswith("list" if n > 150 else "all pairs")
+        )
+
     ratios[f"drones={big} / drones=30 (automatic neighbour search, 1 env)"] = (
-        auto(big)["ns_per_drone_update"] / auto(30)["ns_per_drone_update"])
+        auto(big)["ns_per_drone_update"] / auto(30)["ns_per_drone_update"]
+    )
     if baseline is not None:
         old_code = f"baseline {baseline.COMMIT[:8]}"
         ratios[f"drones={big} / drones=30 (automatic neighbour search, 1 env), baseline"] = (
-            auto(big, old_code)["ns_per_drone_update"] / auto(30, old_code)["ns_per_drone_update"])
+            auto(big, old_code)["ns_per_drone_update"] / auto(30, old_code)["ns_per_drone_update"]
+        )
     result["ratios"] = ratios
     targets = {}
     for code, label in (("this tree", ""), ("this tree + step kernel", " (step kernel)")):
         at = [r for r in approach_rows if r.get("code") == code and r["envs"] >= 256]
         row = lambda name: next((r for r in at if r["approach"] == name), None)  # noqa: E731
         if row("boids"):
-            targets[f"boids{label} <= 100 ns (30 drones, 750 obstacles, 256 envs)"] = row("boids")["ns_per_drone_update"]
+            targets[f"boids{label} <= 100 ns (30 drones, 750 obstacles, 256 envs)"] = row("boids")[
+                "ns_per_drone_update"
+            ]
             if "ratio_to_baseline" in row("boids"):
                 targets[f"boids{label}: this tree / baseline <= 0.5 (same run)"] = row("boids")["ratio_to_baseline"]
         if row("vector2"):
@@ -485,15 +580,19 @@ def main(argv=None) -> int:
         for name in names:  # "2x or more for every learned approach with its policy"
             if row(name) and "ratio_to_baseline" in row(name):
                 targets[f"{name}{label} with policy: this tree / baseline <= 0.5"] = row(name)["ratio_to_baseline"]
-    targets[f"drones {big}: <= 1.85x the cost at 30"] = ratios[f"drones={big} / drones=30 (automatic neighbour search, 1 env)"]
+    targets[f"drones {big}: <= 1.85x the cost at 30"] = ratios[
+        f"drones={big} / drones=30 (automatic neighbour search, 1 env)"
+    ]
     if baseline is not None:  # "no worse than today": against the baseline's own ratio in this run
         targets[f"drones {big}: ratio / baseline's ratio <= 1 (same run)"] = (
             ratios[f"drones={big} / drones=30 (automatic neighbour search, 1 env)"]
-            / ratios[f"drones={big} / drones=30 (automatic neighbour search, 1 env), baseline"])
+            / ratios[f"drones={big} / drones=30 (automatic neighbour search, 1 env), baseline"]
+        )
     for envs in envs_list:
         if envs >= 256:
             targets[f"envs={envs}: 1500 / 0 obstacles <= 1.38"] = ratios[
-                f"envs={envs}: ns({max(obstacle_counts)} obstacles) / ns(0 obstacles)"]
+                f"envs={envs}: ns({max(obstacle_counts)} obstacles) / ns(0 obstacles)"
+            ]
     result["targets"] = targets
     for k, v in list(ratios.items()) + list(targets.items()):
         log(f"{k}: {v:.2f}")

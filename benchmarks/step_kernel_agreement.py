@@ -61,30 +61,45 @@ def paired(default: list[float], kernel: list[float]) -> dict:
     d = np.asarray(kernel, float) - np.asarray(default, float)
     n = len(d)
     half = float(stats.t.ppf(0.975, n - 1) * d.std(ddof=1) / math.sqrt(n)) if n > 1 else float("nan")
-    return {"mean": float(d.mean()), "ci95": [float(d.mean() - half), float(d.mean() + half)],
-            "identical_scenes": int(np.sum(d == 0)), "scenes": n,
-            "interval_contains_zero": bool(d.mean() - half <= 0 <= d.mean() + half)}
+    return {
+        "mean": float(d.mean()),
+        "ci95": [float(d.mean() - half), float(d.mean() + half)],
+        "identical_scenes": int(np.sum(d == 0)),
+        "scenes": n,
+        "interval_contains_zero": bool(d.mean() - half <= 0 <= d.mean() + half),
+    }
 
 
 def compare(policies, scenes: int = 32, steps: int | None = None) -> dict:
     """Both runs and their paired differences (the JSON this script writes)."""
     runs = {k: evaluate(policies, k == "kernel", scenes, steps) for k in ("default", "kernel")}
-    result = {"benchmark": "step_kernel_agreement", "suite": runs["default"]["suite"], "steps_limit": steps,
-              "machine": machine_info(), "step_kernel": {k: runs[k]["step_kernel"] for k in runs},
-              "kernel_in_program": {name: kernel_in_program(name) for name in policies}, "policies": []}
+    result = {
+        "benchmark": "step_kernel_agreement",
+        "suite": runs["default"]["suite"],
+        "steps_limit": steps,
+        "machine": machine_info(),
+        "step_kernel": {k: runs[k]["step_kernel"] for k in runs},
+        "kernel_in_program": {name: kernel_in_program(name) for name in policies},
+        "policies": [],
+    }
     for mine, theirs in zip(runs["default"]["policies"], runs["kernel"]["policies"]):
         row = {"policy": mine["name"]}
         for metric in METRICS:
             # the random scenes only: the reference scene is one more draw, shown on its own
             a = [s[metric] for s in mine["per_scene"] if s["scene"] != "reference"]
             b = [s[metric] for s in theirs["per_scene"] if s["scene"] != "reference"]
-            row[metric] = {"default_mean": float(np.mean(a)), "kernel_mean": float(np.mean(b)),
-                           "kernel_minus_default": paired(a, b),
-                           "reference_scene": [mine["reference"][metric], theirs["reference"][metric]]}
+            row[metric] = {
+                "default_mean": float(np.mean(a)),
+                "kernel_mean": float(np.mean(b)),
+                "kernel_minus_default": paired(a, b),
+                "reference_scene": [mine["reference"][metric], theirs["reference"][metric]],
+            }
             diff = row[metric]["kernel_minus_default"]
-            print(f"{mine['name']:16s} {metric:22s} default {np.mean(a):7.2f}  kernel {np.mean(b):7.2f}  "
-                  f"paired {diff['mean']:+.2f} [{diff['ci95'][0]:+.2f}, {diff['ci95'][1]:+.2f}]  "
-                  f"identical {diff['identical_scenes']}/{diff['scenes']}")
+            print(
+                f"{mine['name']:16s} {metric:22s} default {np.mean(a):7.2f}  kernel {np.mean(b):7.2f}  "
+                f"paired {diff['mean']:+.2f} [{diff['ci95'][0]:+.2f}, {diff['ci95'][1]:+.2f}]  "
+                f"identical {diff['identical_scenes']}/{diff['scenes']}"
+            )
         result["policies"].append(row)
     return result
 

@@ -4,7 +4,7 @@ exactly as the committed results say: each policy's per-scene results
 scene and random-32, the whole path) against ``docs/results/results.json``,
 bit for bit (the same machine kind: XLA's CPU code is deterministic there).
 
-    python experiments/check_test_suite.py                  # all 19 policies (about 7 minutes)
+    python experiments/check_test_suite.py                  # all 19 policies (about 3 minutes)
     python experiments/check_test_suite.py boids:2 vector1_small
 
 Exits 1 and names the first differing scene of each policy that differs.
@@ -28,8 +28,9 @@ def main(argv=None) -> int:
     parser.add_argument("--results", default=RESULTS)
     args = parser.parse_args(argv)
     from jaxflock.evaluation import Suite, evaluate, parse_policy
-    from jaxflock.runtime import enable_compilation_cache
+    from jaxflock.runtime import enable_compilation_cache, quiet_cache_warnings
 
+    quiet_cache_warnings()
     enable_compilation_cache()
     with open(args.results) as fh:
         committed = json.load(fh)
@@ -47,13 +48,19 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         got = evaluate([(name, parse_policy(name))], suite, steps=committed["steps_limit"]).results[0].per_scene
         same = json.loads(json.dumps(got)) == expected[name]
-        first = next((i for i, (a, b) in enumerate(zip(json.loads(json.dumps(got)), expected[name])) if a != b),
-                     None)
-        print(f"{name:16s} {len(got):3d} scenes  {'identical' if same else 'DIFFERS'}"
-              + ("" if same else f" (first at scene {expected[name][first]['scene'] if first is not None else '?'}:"
-                                 f" {got[first] if first is not None else ''} vs "
-                                 f"{expected[name][first] if first is not None else ''})")
-              + f"  {time.perf_counter() - t0:.0f}s", flush=True)
+        first = next((i for i, (a, b) in enumerate(zip(json.loads(json.dumps(got)), expected[name])) if a != b), None)
+        print(
+            f"{name:16s} {len(got):3d} scenes  {'identical' if same else 'DIFFERS'}"
+            + (
+                ""
+                if same
+                else f" (first at scene {expected[name][first]['scene'] if first is not None else '?'}:"
+                f" {got[first] if first is not None else ''} vs "
+                f"{expected[name][first] if first is not None else ''})"
+            )
+            + f"  {time.perf_counter() - t0:.0f}s",
+            flush=True,
+        )
         bad += not same
     print(f"{len(names) - bad} of {len(names)} policies identical to {os.path.relpath(args.results, ROOT)}")
     return 1 if bad else 0

@@ -60,11 +60,12 @@ def run_all(args) -> dict:
     import jax
 
     from jaxflock.env import FlockEnv
-    from jaxflock.evaluation import Suite, evaluate, paired, parse_policy, series_dict
+    from jaxflock.evaluation import Suite, evaluate, paired, parse_policy
     from jaxflock.learning.experiment import selection_score
-    from jaxflock.learning.shipped import load, read_meta, shipped_models, MODELS_DIR
+    from jaxflock.learning.shipped import MODELS_DIR, load, read_meta, shipped_models
     from jaxflock.runtime import machine_info
     from jaxflock.scene import Scene
+    from jaxflock.summary import series_dict
 
     t_all = time.perf_counter()
     steps = args.steps
@@ -75,15 +76,24 @@ def run_all(args) -> dict:
     for name in models:
         rec_file = os.path.join(args.records, f"{name}.json")
         records[name] = json.load(open(rec_file)) if os.path.exists(rec_file) else None
-    out = {"machine": machine_info(), "scenes": args.scenes, "sweep_scenes": args.sweep_scenes,
-           "steps_limit": steps, "models": {}}
+    out = {
+        "machine": machine_info(),
+        "scenes": args.scenes,
+        "sweep_scenes": args.sweep_scenes,
+        "steps_limit": steps,
+        "models": {},
+    }
     for name in models:
         meta = read_meta(os.path.join(MODELS_DIR, name))
         rec = records[name] or {}
-        out["models"][name] = {"approach": meta["config"]["approach"], "set": meta["config"]["training_set"],
-                               "drone_steps": meta.get("drone_steps"), "validation": meta.get("validation"),
-                               "train_seconds": rec.get("train_seconds"),
-                               "candidates": (rec.get("validation") or {}).get("candidates")}
+        out["models"][name] = {
+            "approach": meta["config"]["approach"],
+            "set": meta["config"]["training_set"],
+            "drone_steps": meta.get("drone_steps"),
+            "validation": meta.get("validation"),
+            "train_seconds": rec.get("train_seconds"),
+            "candidates": (rec.get("validation") or {}).get("candidates"),
+        }
 
     # 1. the best boids option, on the validation suite
     log("validation suite: boids options 1-4")
@@ -92,9 +102,11 @@ def run_all(args) -> dict:
     out["boids_validation"] = {}
     for r in val.results:
         s = r.random_summary(val.suite)
-        out["boids_validation"][r.name] = {"alive_end": s["alive_end"], "mean_leader_distance": s["mean_leader_distance"],
-                                           "score": selection_score(s["alive_end"]["mean"],
-                                                                    s["mean_leader_distance"]["mean"])}
+        out["boids_validation"][r.name] = {
+            "alive_end": s["alive_end"],
+            "mean_leader_distance": s["mean_leader_distance"],
+            "score": selection_score(s["alive_end"]["mean"], s["mean_leader_distance"]["mean"]),
+        }
     best_boids = max(out["boids_validation"], key=lambda n: out["boids_validation"][n]["score"])
     most_alive = max(out["boids_validation"], key=lambda n: out["boids_validation"][n]["alive_end"]["mean"])
     out["best_boids"], out["most_surviving_boids"] = best_boids, most_alive
@@ -104,16 +116,17 @@ def run_all(args) -> dict:
     suite = Suite.named("test", scenes=args.scenes)
     policies = boids + [(n, load(n)) for n in models]
     log(f"test suite: {len(policies)} policies x {suite.scenes + 1} scenes")
-    ev = evaluate(policies, suite, baseline=best_boids, steps=steps,
-                  progress=None if args.quiet else _progress())
+    ev = evaluate(policies, suite, baseline=best_boids, steps=steps, progress=None if args.quiet else _progress())
     out["test"] = ev.to_json()
     if most_alive != best_boids:
         other = {}
         base = ev.result(most_alive).random(suite)
         for r in ev.results:
             if r.name != most_alive:
-                other[r.name] = {m: paired([x[m] for x in r.random(suite)], [x[m] for x in base])
-                                 for m in ("alive_end", "mean_leader_distance")}
+                other[r.name] = {
+                    m: paired([x[m] for x in r.random(suite)], [x[m] for x in base])
+                    for m in ("alive_end", "mean_leader_distance")
+                }
         out["paired_vs_most_surviving_boids"] = other
 
     # 3. the best model of each approach (validation score), through 0-1500 obstacles
@@ -132,14 +145,22 @@ def run_all(args) -> dict:
     counts = SWEEP_COUNTS if not args.quick else (0, 1500)
     for count in counts:
         log(f"obstacle sweep: {count} obstacles, {len(chosen)} policies x {args.sweep_scenes} scenes")
-        sw = evaluate([(n, by_name[n]) for n in chosen],
-                      Suite(name="test", paths=("test",), obstacles=count, scenes=args.sweep_scenes, reference=False),
-                      baseline=best_boids, steps=steps)
+        sw = evaluate(
+            [(n, by_name[n]) for n in chosen],
+            Suite(name="test", paths=("test",), obstacles=count, scenes=args.sweep_scenes, reference=False),
+            baseline=best_boids,
+            steps=steps,
+        )
         for r in sw.results:
             s = r.random_summary(sw.suite)
-            sweep[r.name].append({"obstacles": count, "alive_end": s["alive_end"],
-                                  "mean_leader_distance": s["mean_leader_distance"],
-                                  "paired_vs_baseline": sw.paired_vs_baseline(r.name)})
+            sweep[r.name].append(
+                {
+                    "obstacles": count,
+                    "alive_end": s["alive_end"],
+                    "mean_leader_distance": s["mean_leader_distance"],
+                    "paired_vs_baseline": sw.paired_vs_baseline(r.name),
+                }
+            )
     out["sweep"] = {"counts": list(counts), "policies": sweep}
 
     # 4. the paper's figures: one reference run each (update time timed per chunk)
@@ -168,13 +189,25 @@ def _progress():
         if done >= total and last.get(name) != done:
             last[name] = done
             log(f"  {name}: {total} steps in {seconds:.0f} s")
+
     return cb
 
 
 def replay(name: str, steps: int | None) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
-        cmd = [sys.executable, "-m", "jaxflock", "replay", "--policy", name, "--resync", "100", "--quiet",
-               "--out", os.path.join(tmp, "r")]
+        cmd = [
+            sys.executable,
+            "-m",
+            "jaxflock",
+            "replay",
+            "--policy",
+            name,
+            "--resync",
+            "100",
+            "--quiet",
+            "--out",
+            os.path.join(tmp, "r"),
+        ]
         if steps:
             cmd += ["--steps", str(steps)]
         t0 = time.perf_counter()
@@ -183,9 +216,15 @@ def replay(name: str, steps: int | None) -> dict:
         if not os.path.exists(report_file):
             return {"error": (proc.stderr or proc.stdout).strip().splitlines()[-1:], "agree": False}
         rep = json.load(open(report_file))
-    return {"agree": bool(rep.get("agree")), "windows": rep.get("windows"), "windows_agree": rep.get("windows_agree"),
-            "steps": rep.get("steps"), "max_window_position_error": rep.get("max_window_position_error"),
-            "events": rep.get("events"), "seconds": time.perf_counter() - t0}
+    return {
+        "agree": bool(rep.get("agree")),
+        "windows": rep.get("windows"),
+        "windows_agree": rep.get("windows_agree"),
+        "steps": rep.get("steps"),
+        "max_window_position_error": rep.get("max_window_position_error"),
+        "events": rep.get("events"),
+        "seconds": time.perf_counter() - t0,
+    }
 
 
 # ===================================================================== figures
@@ -198,18 +237,27 @@ def make_figures(res: dict, series: dict, fig_dir: str):
 
     os.makedirs(fig_dir, exist_ok=True)
     sw = res["sweep"]
-    plot_obstacle_sweep(sw["counts"], {n: [r["alive_end"] for r in rows] for n, rows in sw["policies"].items()},
-                        os.path.join(fig_dir, "survivors_vs_obstacles.png"),
-                        f"Drones alive at the end vs obstacles (path test, random-{res['sweep_scenes']}, 95 % CI)",
-                        "drones alive (of 30)", ylim=(0, 31))
-    plot_obstacle_sweep(sw["counts"], {n: [r["mean_leader_distance"] for r in rows]
-                                       for n, rows in sw["policies"].items()},
-                        os.path.join(fig_dir, "leader_distance_vs_obstacles.png"),
-                        f"Mean leader distance vs obstacles (path test, random-{res['sweep_scenes']}, 95 % CI)",
-                        "units")
-    plot_paper_panels({n: series[n] for n in res["figure_series_names"]}, 30,
-                      os.path.join(fig_dir, "paper_figures_4_7.png"),
-                      "Reference test scene (750 obstacles): best boids option and the best model of each approach")
+    plot_obstacle_sweep(
+        sw["counts"],
+        {n: [r["alive_end"] for r in rows] for n, rows in sw["policies"].items()},
+        os.path.join(fig_dir, "survivors_vs_obstacles.png"),
+        f"Drones alive at the end vs obstacles (path test, random-{res['sweep_scenes']}, 95 % CI)",
+        "drones alive (of 30)",
+        ylim=(0, 31),
+    )
+    plot_obstacle_sweep(
+        sw["counts"],
+        {n: [r["mean_leader_distance"] for r in rows] for n, rows in sw["policies"].items()},
+        os.path.join(fig_dir, "leader_distance_vs_obstacles.png"),
+        f"Mean leader distance vs obstacles (path test, random-{res['sweep_scenes']}, 95 % CI)",
+        "units",
+    )
+    plot_paper_panels(
+        {n: series[n] for n in res["figure_series_names"]},
+        30,
+        os.path.join(fig_dir, "paper_figures_4_7.png"),
+        "Reference test scene (750 obstacles): best boids option and the best model of each approach",
+    )
     curves = {}
     for name, m in res["models"].items():
         f = os.path.join(HERE, "results", f"{name}_metrics.csv")
@@ -221,10 +269,16 @@ def make_figures(res: dict, series: dict, fig_dir: str):
             continue
         x = np.array([float(r["drone_steps"]) for r in rows])
         curves.setdefault(m["approach"], {})[m["set"]] = (
-            x, np.array([float(r["mean_reward"]) for r in rows]), np.array([float(r["alive_fraction"]) for r in rows]))
+            x,
+            np.array([float(r["mean_reward"]) for r in rows]),
+            np.array([float(r["alive_fraction"]) for r in rows]),
+        )
     if curves:
-        plot_training_grid(curves, os.path.join(fig_dir, "learning_curves.png"),
-                           "Learning curves (mean reward per member step; alive fraction dashed), seed 0")
+        plot_training_grid(
+            curves,
+            os.path.join(fig_dir, "learning_curves.png"),
+            "Learning curves (mean reward per member step; alive fraction dashed), seed 0",
+        )
     seeds_file = os.path.join(HERE, "results", "seeds", "metrics.csv")
     if os.path.exists(seeds_file):
         from jaxflock.viz import plot_seed_curves
@@ -236,8 +290,13 @@ def make_figures(res: dict, series: dict, fig_dir: str):
         reward = np.array([[float(r[f"mean_reward_seed{s}"]) for s in seeds] for r in rows])
         alive = np.array([[float(r[f"alive_fraction_seed{s}"]) for s in seeds] for r in rows])
         meta = json.load(open(os.path.join(HERE, "results", "seeds", "about.json")))
-        plot_seed_curves(x, reward, alive, os.path.join(fig_dir, "learning_curve_seeds.png"),
-                         f"{meta['experiment']}: {len(seeds)} seeds, mean and spread")
+        plot_seed_curves(
+            x,
+            reward,
+            alive,
+            os.path.join(fig_dir, "learning_curve_seeds.png"),
+            f"{meta['experiment']}: {len(seeds)} seeds, mean and spread",
+        )
 
 
 # ======================================================================== page
@@ -270,8 +329,10 @@ def _parity_cell(res: dict, name: str) -> str:
     if rep.get("error"):
         return "failed: " + " ".join(rep["error"])
     word = "agree" if rep["agree"] else "DISAGREE"
-    return (f"{word}: {rep['windows_agree']}/{rep['windows']} windows ({rep['steps']} steps), "
-            f"max error {rep['max_window_position_error']:.1e}")
+    return (
+        f"{word}: {rep['windows_agree']}/{rep['windows']} windows ({rep['steps']} steps), "
+        f"max error {rep['max_window_position_error']:.1e}"
+    )
 
 
 def write_page(res: dict, path: str, fig_rel: str):
@@ -283,13 +344,14 @@ def write_page(res: dict, path: str, fig_rel: str):
         "Generated by `python experiments/make_results.py` from the shipped models (`jaxflock/data/models`,",
         "trained by `python experiments/train_all.py` from `experiments/<name>.toml`); do not edit by hand.",
         f"Machine: {res['machine'].get('cpu', '?')}, {res['machine'].get('cores', '?')} cores; generation took "
-        f"{res['seconds'] / 60:.0f} min." + (f" Episodes cut at {res['steps_limit']} steps." if res["steps_limit"] else ""),
+        f"{res['seconds'] / 60:.0f} min."
+        + (f" Episodes cut at {res['steps_limit']} steps." if res["steps_limit"] else ""),
         "",
         "How to read it: every cell is `reference` (the paper's scene: its starts and 750 obstacles on path",
         f"`test`) and the mean over random-{k} with its 95 % Student t interval (SPEC 6.1; scene k from",
         "`PRNGKey(10000 + k)`). Paired differences are per-scene differences on the same random scenes;",
-        "\"beats\" means the interval lies above zero on the good side (more survivors, smaller leader",
-        "distance), \"loses\" on the bad side, \"ties\" otherwise.",
+        '"beats" means the interval lies above zero on the good side (more survivors, smaller leader',
+        'distance), "loses" on the bad side, "ties" otherwise.',
         "",
         "Model selection never looked at the test suite: each model is the policy after one of the equal",
         "segments of its training (listed at the end; central, trained by brax in one go, has one), chosen",
@@ -297,8 +359,11 @@ def write_page(res: dict, path: str, fig_rel: str):
         "`PRNGKey(20000 + k)`) by the score *mean survivors - max(0, mean leader distance - 8)*; the best",
         "boids option and the best model of each approach were chosen by the same score on the same suite.",
         f"The test suite ran once, for the final table. Best boids option by that rule: **{best_boids}**"
-        + (f" (most survivors on validation: {res['most_surviving_boids']}, compared below too)."
-           if res["most_surviving_boids"] != best_boids else "."),
+        + (
+            f" (most survivors on validation: {res['most_surviving_boids']}, compared below too)."
+            if res["most_surviving_boids"] != best_boids
+            else "."
+        ),
         "",
     ]
     # headline
@@ -320,29 +385,37 @@ def write_page(res: dict, path: str, fig_rel: str):
         "",
     ]
     # Table 2
-    lines += ["## Boids options (paper Table 2)", "",
-              "| option | alive, reference | alive, random | paper alive | leader distance, reference | "
-              "leader distance, random | paper distance | validation score |",
-              "|---|---|---|---|---|---|---|---|"]
+    lines += [
+        "## Boids options (paper Table 2)",
+        "",
+        "| option | alive, reference | alive, random | paper alive | leader distance, reference | "
+        "leader distance, random | paper distance | validation score |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for n in ("boids:1", "boids:2", "boids:3", "boids:4"):
         p = _policy(res, n)
         paper = p.get("paper_table2") or {}
-        lines.append(f"| {n}{' (best)' if n == best_boids else ''} | {p['reference']['alive_end']} | "
-                     f"{_ci(p['random']['alive_end'])} | {paper.get('alive_end', '-')} | "
-                     f"{p['reference']['mean_leader_distance']:.2f} | {_ci(p['random']['mean_leader_distance'], 2)} | "
-                     f"{paper.get('mean_leader_distance', '-')} | {res['boids_validation'][n]['score']:.2f} |")
+        lines.append(
+            f"| {n}{' (best)' if n == best_boids else ''} | {p['reference']['alive_end']} | "
+            f"{_ci(p['random']['alive_end'])} | {paper.get('alive_end', '-')} | "
+            f"{p['reference']['mean_leader_distance']:.2f} | {_ci(p['random']['mean_leader_distance'], 2)} | "
+            f"{paper.get('mean_leader_distance', '-')} | {res['boids_validation'][n]['score']:.2f} |"
+        )
     lines.append("")
     # one table per approach
     for approach, title in APPROACH_TITLES.items():
         names = [n for n, m in res["models"].items() if m["approach"] == approach]
         if not names:
             continue
-        lines += [f"## {title}", "",
-                  "| model | alive, reference | alive, random | paper alive | leader distance, reference | "
-                  "leader distance, random | paper distance | survivors vs " + best_boids + ", paired | "
-                  "leader distance vs " + best_boids + ", paired | PyBullet (reference scene, windows of 100) | "
-                  "trained (drone-steps, chosen / total; time) | validation score |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        lines += [
+            f"## {title}",
+            "",
+            "| model | alive, reference | alive, random | paper alive | leader distance, reference | "
+            "leader distance, random | paper distance | survivors vs " + best_boids + ", paired | "
+            "leader distance vs " + best_boids + ", paired | PyBullet (reference scene, windows of 100) | "
+            "trained (drone-steps, chosen / total; time) | validation score |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        ]
         for n in names:
             p, m = _policy(res, n), res["models"][n]
             pv = p["paired_vs_baseline"]
@@ -357,48 +430,76 @@ def write_page(res: dict, path: str, fig_rel: str):
                 f"{_ci(pv['mean_leader_distance'], 2)} **{_verdict(pv['mean_leader_distance'], False)}** | "
                 f"{_parity_cell(res, n)} | {m['drone_steps']:,} / {total:,}; "
                 f"{'-' if secs is None else f'{secs / 60:.1f} min'} | "
-                f"{(m['validation'] or {}).get('score', float('nan')):.2f} |")
+                f"{(m['validation'] or {}).get('score', float('nan')):.2f} |"
+            )
         lines.append("")
     if res.get("paired_vs_most_surviving_boids"):
         ms = res["most_surviving_boids"]
-        lines += [f"## Against {ms} (the boids option with most survivors on validation)", "",
-                  f"| model | survivors vs {ms}, paired | leader distance vs {ms}, paired |", "|---|---|---|"]
+        lines += [
+            f"## Against {ms} (the boids option with most survivors on validation)",
+            "",
+            f"| model | survivors vs {ms}, paired | leader distance vs {ms}, paired |",
+            "|---|---|---|",
+        ]
         for n, d in res["paired_vs_most_surviving_boids"].items():
             if n.startswith("boids"):
                 continue
-            lines.append(f"| {n} | {_ci(d['alive_end'])} **{_verdict(d['alive_end'], True)}** | "
-                         f"{_ci(d['mean_leader_distance'], 2)} **{_verdict(d['mean_leader_distance'], False)}** |")
+            lines.append(
+                f"| {n} | {_ci(d['alive_end'])} **{_verdict(d['alive_end'], True)}** | "
+                f"{_ci(d['mean_leader_distance'], 2)} **{_verdict(d['mean_leader_distance'], False)}** |"
+            )
         lines.append("")
     # sweep
     sw = res["sweep"]
-    lines += [f"## Survivors against obstacle count (path test, random-{res['sweep_scenes']}, "
-              "keys `PRNGKey(10000 + k)`)", "",
-              "| policy | " + " | ".join(str(c) for c in sw["counts"]) + " |",
-              "|---|" + "---|" * len(sw["counts"])]
+    lines += [
+        f"## Survivors against obstacle count (path test, random-{res['sweep_scenes']}, keys `PRNGKey(10000 + k)`)",
+        "",
+        "| policy | " + " | ".join(str(c) for c in sw["counts"]) + " |",
+        "|---|" + "---|" * len(sw["counts"]),
+    ]
     for n, rows in sw["policies"].items():
         lines.append(f"| {n} | " + " | ".join(_ci(r["alive_end"]) for r in rows) + " |")
-    lines += ["", f"![survivors against obstacles]({fig_rel}/survivors_vs_obstacles.png)",
-              f"![leader distance against obstacles]({fig_rel}/leader_distance_vs_obstacles.png)", "",
-              "## The paper's Figures 4-7 (reference test scene)", "",
-              "Alive / collided per step, per-drone update time (Gaussian filter, sigma = 20) and mean leader",
-              "distance, for the best boids option and the best model of each approach:", "",
-              f"![Figures 4-7]({fig_rel}/paper_figures_4_7.png)", "",
-              "## Learning curves", "",
-              f"![learning curves]({fig_rel}/learning_curves.png)", ""]
+    lines += [
+        "",
+        f"![survivors against obstacles]({fig_rel}/survivors_vs_obstacles.png)",
+        f"![leader distance against obstacles]({fig_rel}/leader_distance_vs_obstacles.png)",
+        "",
+        "## The paper's Figures 4-7 (reference test scene)",
+        "",
+        "Alive / collided per step, per-drone update time (Gaussian filter, sigma = 20) and mean leader",
+        "distance, for the best boids option and the best model of each approach:",
+        "",
+        f"![Figures 4-7]({fig_rel}/paper_figures_4_7.png)",
+        "",
+        "## Learning curves",
+        "",
+        f"![learning curves]({fig_rel}/learning_curves.png)",
+        "",
+    ]
     if os.path.exists(os.path.join(os.path.dirname(path), fig_rel, "learning_curve_seeds.png")):
         lines += [f"![learning curves of several seeds]({fig_rel}/learning_curve_seeds.png)", ""]
     if res["pybullet"]:
         steps = sorted({r.get("steps") for r in res["pybullet"].values() if r.get("steps")})
-        lines += ["PyBullet column: `jaxflock replay --policy NAME --resync 100"
-                  + (f" --steps {steps[-1]}`" if steps else "`")
-                  + " on the reference test scene (JAX float64; PyBullet restarted from the JAX state every 100 "
-                  "steps; a window agrees when both remove the same drones at the same steps and every position "
-                  "stays within 1e-6, SPEC 6.2).", ""]
-    lines += ["## Candidates on the validation suite", "",
-              "| model | " + " | ".join(["candidate (drone-steps): alive, leader distance, score"]) + " |", "|---|---|"]
+        lines += [
+            "PyBullet column: `jaxflock replay --policy NAME --resync 100"
+            + (f" --steps {steps[-1]}`" if steps else "`")
+            + " on the reference test scene (JAX float64; PyBullet restarted from the JAX state every 100 "
+            "steps; a window agrees when both remove the same drones at the same steps and every position "
+            "stays within 1e-6, SPEC 6.2).",
+            "",
+        ]
+    lines += [
+        "## Candidates on the validation suite",
+        "",
+        "| model | " + " | ".join(["candidate (drone-steps): alive, leader distance, score"]) + " |",
+        "|---|---|",
+    ]
     for n, m in res["models"].items():
-        cells = "; ".join(f"{c['drone_steps']:,}: {c['alive_end']['mean']:.1f}, "
-                          f"{c['mean_leader_distance']['mean']:.1f}, {c['score']:.1f}" for c in m.get("candidates") or [])
+        cells = "; ".join(
+            f"{c['drone_steps']:,}: {c['alive_end']['mean']:.1f}, "
+            f"{c['mean_leader_distance']['mean']:.1f}, {c['score']:.1f}"
+            for c in m.get("candidates") or []
+        )
         lines.append(f"| {n} | {cells or '-'} |")
     lines += ["", "What was tried, and what happened: [experiments/NOTES.md](../experiments/NOTES.md).", ""]
     with open(path, "w") as fh:
@@ -412,8 +513,9 @@ def main(argv=None) -> int:
     p.add_argument("--validation-scenes", type=int, default=16, help="scenes to choose the best boids option")
     p.add_argument("--sweep-scenes", type=int, default=8, help="random scenes per obstacle count (default 8)")
     p.add_argument("--steps", type=int, default=None, help="cut every episode at this many steps")
-    p.add_argument("--replay-steps", type=int, default=2000,
-                   help="PyBullet steps per model (default 2000; 0 = the whole episode)")
+    p.add_argument(
+        "--replay-steps", type=int, default=2000, help="PyBullet steps per model (default 2000; 0 = the whole episode)"
+    )
     p.add_argument("--no-replay", action="store_true", help="skip PyBullet")
     p.add_argument("--quick", action="store_true", help="smoke run: 2 scenes, 300 steps, no PyBullet, to a temp dir")
     p.add_argument("--records", default=os.path.join(HERE, "results"))

@@ -65,8 +65,11 @@ def main(argv=None) -> int:
             continue
         t0 = time.perf_counter()
         out = run_experiment(exp, args.runs, args.models, args.results, quiet=args.quiet)
-        print(f"[{exp.name}] {out['drone_steps']:,} drone-steps, {out['train_seconds']:.0f} s training, "
-              f"{time.perf_counter() - t0:.0f} s in all", flush=True)
+        print(
+            f"[{exp.name}] {out['drone_steps']:,} drone-steps, {out['train_seconds']:.0f} s training, "
+            f"{time.perf_counter() - t0:.0f} s in all",
+            flush=True,
+        )
     print(f"all done in {time.perf_counter() - t_all:.0f} s", flush=True)
     return 0
 
@@ -86,11 +89,13 @@ def spread(args) -> int:
     out = os.path.join(args.results, "seeds")
     os.makedirs(out, exist_ok=True)
     shutil.copyfile(os.path.join(run_dir, "metrics.csv"), os.path.join(out, "metrics.csv"))
-    about = {"experiment": exp.name, "seeds": list(range(cfg.seed, cfg.seed + args.seeds)),
-             "drone_steps_per_seed": cfg.num_iterations * cfg.drone_steps_per_iteration,
-             "seconds": time.perf_counter() - t0,
-             "command": f"python experiments/train_all.py --spread {exp.name} --seeds {args.seeds} "
-                        f"--steps {args.steps:g}"}
+    about = {
+        "experiment": exp.name,
+        "seeds": list(range(cfg.seed, cfg.seed + args.seeds)),
+        "drone_steps_per_seed": cfg.num_iterations * cfg.drone_steps_per_iteration,
+        "seconds": time.perf_counter() - t0,
+        "command": f"python experiments/train_all.py --spread {exp.name} --seeds {args.seeds} --steps {args.steps:g}",
+    }
     with open(os.path.join(out, "about.json"), "w") as fh:
         json.dump(about, fh, indent=1)
     print(f"[{exp.name}] {args.seeds} seeds in {about['seconds']:.0f} s; wrote {out}/metrics.csv", flush=True)

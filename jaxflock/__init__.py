@@ -37,9 +37,33 @@ _EXPORTS = {
     "Suite": "evaluation",
     "evaluate": "evaluation",
 }
-_SUBMODULES = {"approaches", "autopilot", "broadphase", "cli", "dynamics", "env", "evaluation", "learning", "metrics", "neighbours",
-               "outputs", "params", "parity", "paths", "perception", "policies", "principles", "runtime", "scene",
-               "step_kernel", "kernels", "viz"}
+_SUBMODULES = {
+    "approaches",
+    "autopilot",
+    "broadphase",
+    "cli",
+    "dynamics",
+    "env",
+    "evaluation",
+    "evaluation_plots",
+    "learning",
+    "metrics",
+    "neighbours",
+    "outputs",
+    "params",
+    "parity",
+    "paths",
+    "perception",
+    "policies",
+    "principles",
+    "runtime",
+    "scene",
+    "statistics",
+    "kernels",
+    "step_kernel",
+    "summary",
+    "viz",
+}
 
 
 def __getattr__(name: str):

@@ -80,8 +80,9 @@ class Approach:
             raise ValueError(f"approach {self.name!r}: action_size must be a positive integer, got {size!r}")
         lo, hi = self.action_low, self.action_high
         if not (isinstance(lo, (int, float)) and isinstance(hi, (int, float)) and lo < hi):
-            raise ValueError(f"approach {self.name!r}: the action box needs action_low < action_high, "
-                             f"got [{lo!r}, {hi!r}]")
+            raise ValueError(
+                f"approach {self.name!r}: the action box needs action_low < action_high, got [{lo!r}, {hi!r}]"
+            )
         for what in ("observe", "steer"):
             if not callable(getattr(self, what)):
                 raise ValueError(f"approach {self.name!r}: {what} must be a function")
@@ -123,9 +124,10 @@ def observation_tables() -> str:
         if not spec.features:
             continue
         per = "per member" if spec.per_drone else "one per swarm"
-        parts.append(f"### `{spec.name}`: {spec.description}\n\nobservation {spec.obs_size} values ({per}); "
-                     f"action {spec.action_size} values in [{spec.action_low:g}, {spec.action_high:g}]\n\n"
-                     + layout_table(spec))
+        parts.append(
+            f"### `{spec.name}`: {spec.description}\n\nobservation {spec.obs_size} values ({per}); "
+            f"action {spec.action_size} values in [{spec.action_low:g}, {spec.action_high:g}]\n\n" + layout_table(spec)
+        )
     return "\n\n".join(parts) + "\n"
 
 
@@ -191,7 +193,9 @@ def _obs_weights(params, state):
 def _obs_vector2(params, state):
     _, dist = _leader_offset(state)
     p = state.principles
-    return _masked(state, jnp.concatenate([dist, p[:, COHESION], p[:, SEPARATION], p[:, LEADER], p[:, AVOIDANCE]], axis=1))
+    return _masked(
+        state, jnp.concatenate([dist, p[:, COHESION], p[:, SEPARATION], p[:, LEADER], p[:, AVOIDANCE]], axis=1)
+    )
 
 
 def _obs_yawpitch(params, state):
@@ -205,8 +209,9 @@ def nearest_features(params: EnvParams, state: SwarmState):
     Returns:
       drones [N, 10, 4] and obstacles [N, 5, 4].
     """
-    return kernels.nearest_features(params, state, N_NEIGHBOURS, N_OBSTACLES,
-                                    reference=lambda: nearest_features_reference(params, state))
+    return kernels.nearest_features(
+        params, state, N_NEIGHBOURS, N_OBSTACLES, reference=lambda: nearest_features_reference(params, state)
+    )
 
 
 def nearest_features_reference(params: EnvParams, state: SwarmState):
@@ -246,12 +251,14 @@ def _obs_central(params, state):
     _, dist = _leader_offset(state)
     mean = lambda x: jnp.sum(x * mf.reshape((-1,) + (1,) * (x.ndim - 1)), axis=0) / n_m  # noqa: E731
     near_obstacle = safe_norm(state.principles[:, AVOIDANCE]) > 0
-    row = jnp.concatenate([
-        jnp.sum(mf)[None] / (state.pos.shape[0] - 1),
-        mean(dist),
-        mean(state.principles).reshape(-1),
-        mean(near_obstacle.astype(state.pos.dtype)[:, None]),
-    ])
+    row = jnp.concatenate(
+        [
+            jnp.sum(mf)[None] / (state.pos.shape[0] - 1),
+            mean(dist),
+            mean(state.principles).reshape(-1),
+            mean(near_obstacle.astype(state.pos.dtype)[:, None]),
+        ]
+    )
     return row[None, :]
 
 
@@ -268,6 +275,7 @@ _PRINCIPLES = (
     _vec("obstacle_avoidance", "unit avoidance vector (0 if no obstacle within R)", "1"),
 )
 
+
 def _far_from_leader(params, state):
     """SPEC 5, movement vector II: the alive members' mean leader distance is above 50."""
     mean, _ = mean_leader_distance(state)
@@ -275,32 +283,89 @@ def _far_from_leader(params, state):
 
 
 BOIDS, WEIGHTS, CENTRAL, VECTOR1, VECTOR2, YAWPITCH = (
-        Approach("boids", "fixed weights for all members (SPEC 4)", (), 5, 0.0, float("inf"),
-                 lambda params, state: jnp.zeros((state.pos.shape[0], 0), state.pos.dtype), _steer_boids),
-        Approach("weights", "decentralised: each member's policy picks its 5 weights",
-                 (_DIST_L,) + _PRINCIPLES, 5, WEIGHT_LOW, WEIGHT_HIGH, _obs_weights, _steer_weights),
-        Approach("central", "centralised: one policy picks 5 weights for the whole swarm", (
+    Approach(
+        "boids",
+        "fixed weights for all members (SPEC 4)",
+        (),
+        5,
+        0.0,
+        float("inf"),
+        lambda params, state: jnp.zeros((state.pos.shape[0], 0), state.pos.dtype),
+        _steer_boids,
+    ),
+    Approach(
+        "weights",
+        "decentralised: each member's policy picks its 5 weights",
+        (_DIST_L,) + _PRINCIPLES,
+        5,
+        WEIGHT_LOW,
+        WEIGHT_HIGH,
+        _obs_weights,
+        _steer_weights,
+    ),
+    Approach(
+        "central",
+        "centralised: one policy picks 5 weights for the whole swarm",
+        (
             Feature("alive_fraction", 1, "members alive / (N - 1)", "1"),
             Feature("mean_leader_distance", 1, "mean |p_L - p_i| over alive members", "units"),
             Feature("mean_principles", 15, "mean of [ali, coh, sep, lead, avo] over alive members", "as above"),
             Feature("near_obstacle_fraction", 1, "fraction of alive members with an obstacle centre within R", "1"),
-        ), 5, WEIGHT_LOW, WEIGHT_HIGH, _obs_central, _steer_central, per_drone=False),
-        Approach("vector1", "movement vector I: direction from raw neighbour and obstacle features", (
+        ),
+        5,
+        WEIGHT_LOW,
+        WEIGHT_HIGH,
+        _obs_central,
+        _steer_central,
+        per_drone=False,
+    ),
+    Approach(
+        "vector1",
+        "movement vector I: direction from raw neighbour and obstacle features",
+        (
             _DIST_L,
             _vec("leader_unit", "unit(p_L - p_i)", "1"),
             _vec("velocity", "own velocity v_i", "units/step"),
-            Feature("neighbours", 4 * N_NEIGHBOURS,
-                    "10 nearest drones within R, nearest first: (distance, unit(p_j - p_i)), zero-padded", "units, 1"),
-            Feature("obstacles", 4 * N_OBSTACLES,
-                    "5 nearest obstacle centres within R, nearest first: (distance, unit(c_k - p_i)), zero-padded",
-                    "units, 1"),
-        ), 3, -1.0, 1.0, _obs_vector1, _steer_vector),
-        Approach("vector2", "movement vector II: direction from the principle vectors",
-                 (_DIST_L,) + _PRINCIPLES[1:], 3, -1.0, 1.0, _obs_vector2, _steer_vector,
-                 truncation=_far_from_leader),
-        Approach("yawpitch", "yaw/pitch rates: each member turns like the leader (paper's future work)",
-                 (_DIST_L,) + _PRINCIPLES[1:] + (_vec("direction", "own unit direction d_i", "1"),),
-                 2, -1.0, 1.0, _obs_yawpitch, _steer_yawpitch),
+            Feature(
+                "neighbours",
+                4 * N_NEIGHBOURS,
+                "10 nearest drones within R, nearest first: (distance, unit(p_j - p_i)), zero-padded",
+                "units, 1",
+            ),
+            Feature(
+                "obstacles",
+                4 * N_OBSTACLES,
+                "5 nearest obstacle centres within R, nearest first: (distance, unit(c_k - p_i)), zero-padded",
+                "units, 1",
+            ),
+        ),
+        3,
+        -1.0,
+        1.0,
+        _obs_vector1,
+        _steer_vector,
+    ),
+    Approach(
+        "vector2",
+        "movement vector II: direction from the principle vectors",
+        (_DIST_L,) + _PRINCIPLES[1:],
+        3,
+        -1.0,
+        1.0,
+        _obs_vector2,
+        _steer_vector,
+        truncation=_far_from_leader,
+    ),
+    Approach(
+        "yawpitch",
+        "yaw/pitch rates: each member turns like the leader (paper's future work)",
+        (_DIST_L,) + _PRINCIPLES[1:] + (_vec("direction", "own unit direction d_i", "1"),),
+        2,
+        -1.0,
+        1.0,
+        _obs_yawpitch,
+        _steer_yawpitch,
+    ),
 )
 
 #: The names of the approaches jaxflock ships, in table order.
@@ -323,8 +388,10 @@ def register_approach(approach: Approach, replace: bool = False) -> Approach:
         if approach.name in SHIPPED:
             raise ValueError(f"approach name {approach.name!r} belongs to a shipped approach; choose another name")
         if not replace:
-            raise ValueError(f"approach name {approach.name!r} is taken by another approach; pass replace=True "
-                             "to point it at this one")
+            raise ValueError(
+                f"approach name {approach.name!r} is taken by another approach; pass replace=True "
+                "to point it at this one"
+            )
     APPROACHES[approach.name] = approach
     return approach
 
@@ -335,5 +402,7 @@ def get(approach: "Approach | str") -> Approach:
         return approach
     if isinstance(approach, str) and approach in APPROACHES:
         return APPROACHES[approach]
-    raise ValueError(f"unknown approach {approach!r}: use one of {', '.join(APPROACHES)} "
-                     "(or register your own with jaxflock.register_approach)")
+    raise ValueError(
+        f"unknown approach {approach!r}: use one of {', '.join(APPROACHES)} "
+        "(or register your own with jaxflock.register_approach)"
+    )

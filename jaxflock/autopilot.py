@@ -19,8 +19,17 @@ from typing import Callable
 
 import numpy as np
 
-from .paths import (CODE_NONE, CODE_PITCH_DOWN, CODE_PITCH_UP, CODE_TURNS, CODE_YAW_LEFT, CODE_YAW_RIGHT, TWO_PI,
-                    LeaderPath, direction)
+from .paths import (
+    CODE_NONE,
+    CODE_PITCH_DOWN,
+    CODE_PITCH_UP,
+    CODE_TURNS,
+    CODE_YAW_LEFT,
+    CODE_YAW_RIGHT,
+    TWO_PI,
+    LeaderPath,
+    direction,
+)
 from .scene import Scene, WorldConfig
 
 
@@ -42,16 +51,30 @@ def _smoothstep(u):
 STYLES: dict[str, Style] = {
     s.name: s
     for s in (
-        Style("weave", "weaves left and right at low altitude",
-              lambda x: 20.0 * np.sin(2 * np.pi * (x - 30.0) / 260.0), lambda x: 13.0 + 0 * x),
-        Style("climb", "climbs steadily from low to high altitude",
-              lambda x: 6.0 + 0 * x, lambda x: 9.0 + 23.0 * _smoothstep((x - 40.0) / 480.0)),
-        Style("dive", "climbs high early, then dives to low altitude",
-              lambda x: -10.0 + 0 * x,
-              lambda x: 9.0 + 22.0 * _smoothstep((x - 10.0) / 190.0) - 24.0 * _smoothstep((x - 300.0) / 220.0)),
-        Style("corkscrew", "spirals around the field's axis",
-              lambda x: 16.0 * np.cos(2 * np.pi * (x - 30.0) / 300.0),
-              lambda x: 20.0 + 10.0 * np.sin(2 * np.pi * (x - 30.0) / 300.0)),
+        Style(
+            "weave",
+            "weaves left and right at low altitude",
+            lambda x: 20.0 * np.sin(2 * np.pi * (x - 30.0) / 260.0),
+            lambda x: 13.0 + 0 * x,
+        ),
+        Style(
+            "climb",
+            "climbs steadily from low to high altitude",
+            lambda x: 6.0 + 0 * x,
+            lambda x: 9.0 + 23.0 * _smoothstep((x - 40.0) / 480.0),
+        ),
+        Style(
+            "dive",
+            "climbs high early, then dives to low altitude",
+            lambda x: -10.0 + 0 * x,
+            lambda x: 9.0 + 22.0 * _smoothstep((x - 10.0) / 190.0) - 24.0 * _smoothstep((x - 300.0) / 220.0),
+        ),
+        Style(
+            "corkscrew",
+            "spirals around the field's axis",
+            lambda x: 16.0 * np.cos(2 * np.pi * (x - 30.0) / 300.0),
+            lambda x: 20.0 + 10.0 * np.sin(2 * np.pi * (x - 30.0) / 300.0),
+        ),
     )
 }
 
@@ -120,20 +143,33 @@ def autopilot(
         bad = gaps < cfg.clearance
         in_corridor = _in_corridor(traj, cfg)
         if not bad.any() and in_corridor:
-            return LeaderPath(codes, start, 0.0, 0.0, name=name or style.name,
-                              description=f"autopilot '{style.name}': {style.description}")
+            return LeaderPath(
+                codes,
+                start,
+                0.0,
+                0.0,
+                name=name or style.name,
+                description=f"autopilot '{style.name}': {style.description}",
+            )
         inflate[bad] += 1.5
         if not in_corridor:
-            cfg = dataclasses.replace(cfg, y_range=(cfg.y_range[0] + 1, cfg.y_range[1] - 1),
-                                      z_range=(cfg.z_range[0] + 1, cfg.z_range[1] - 1))
+            cfg = dataclasses.replace(
+                cfg, y_range=(cfg.y_range[0] + 1, cfg.y_range[1] - 1), z_range=(cfg.z_range[0] + 1, cfg.z_range[1] - 1)
+            )
     raise RuntimeError(f"autopilot found no clear path in style {style.name!r} after {cfg.max_repairs} repairs")
 
 
 def _in_corridor(traj: np.ndarray, cfg: AutopilotConfig) -> bool:
     field = traj[:, 0] >= 30.0
     y, z = traj[field, 1], traj[field, 2]
-    return bool(np.all((y >= cfg.y_range[0] - 2) & (y <= cfg.y_range[1] + 2)
-                       & (z >= cfg.z_range[0] - 2) & (z <= cfg.z_range[1] + 2)))
+    return bool(
+        np.all(
+            (y >= cfg.y_range[0] - 2)
+            & (y <= cfg.y_range[1] + 2)
+            & (z >= cfg.z_range[0] - 2)
+            & (z <= cfg.z_range[1] + 2)
+        )
+    )
 
 
 def _surface_gaps(scene: Scene, traj: np.ndarray) -> np.ndarray:
@@ -164,8 +200,10 @@ def _plan_corridor(scene, style, start, cfg, inflate) -> np.ndarray:
     back = np.zeros((len(xs),) + yy.shape, dtype=np.int8)
     for i in range(1, len(xs)):
         x = xs[i]
-        local = (cfg.style_weight * ((yy - style.y(x)) ** 2 + (zz - style.z(x)) ** 2)
-                 + cfg.proximity_weight * np.maximum(0.0, need + 4.0 - gap[i]) ** 2)
+        local = (
+            cfg.style_weight * ((yy - style.y(x)) ** 2 + (zz - style.z(x)) ** 2)
+            + cfg.proximity_weight * np.maximum(0.0, need + 4.0 - gap[i]) ** 2
+        )
         local = np.where(gap[i] < need, big, local)
         cands = np.stack([_shift(cost, a, b, big) + cfg.bend_weight * (abs(a) + abs(b)) for a, b in moves])
         back[i] = np.argmin(cands, axis=0)
@@ -212,8 +250,14 @@ def _gap_field(scene, xs, ys, zs, inflate, cap: float) -> np.ndarray:
         k0, k1 = np.searchsorted(zs, [c[2] - reach, c[2] + reach])
         if i0 >= i1 or j0 >= j1 or k0 >= k1:
             continue
-        d = np.sqrt((xs[i0:i1, None, None] - c[0]) ** 2 + (ys[None, j0:j1, None] - c[1]) ** 2
-                    + (zs[None, None, k0:k1] - c[2]) ** 2) - r
+        d = (
+            np.sqrt(
+                (xs[i0:i1, None, None] - c[0]) ** 2
+                + (ys[None, j0:j1, None] - c[1]) ** 2
+                + (zs[None, None, k0:k1] - c[2]) ** 2
+            )
+            - r
+        )
         # a voxel stands for the stretch of path between slices: be conservative by half a slice
         d = d - 0.5 * dx
         np.minimum(gap[i0:i1, j0:j1, k0:k1], d, out=gap[i0:i1, j0:j1, k0:k1])
@@ -266,8 +310,9 @@ def shipped_clearance_scene() -> Scene:
     """The 1500-obstacle reference field with every radius set to the largest,
     3.0: a path clear of it is clear of every reference field of 0-1500."""
     ref = Scene.reference(1500)
-    return dataclasses.replace(ref, radii=np.full(ref.n_obstacles, ref.world.obstacle_radius_range[1]),
-                               name="reference-1500-max-radius")
+    return dataclasses.replace(
+        ref, radii=np.full(ref.n_obstacles, ref.world.obstacle_radius_range[1]), name="reference-1500-max-radius"
+    )
 
 
 def make_shipped_paths(out_dir: str | None = None) -> list[str]:

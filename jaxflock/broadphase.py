@@ -57,7 +57,7 @@ class GridSpec:
             raise ValueError(f"cell_size must be a positive number, got {cell_size!r}")
         lo = np.asarray(lo, dtype=np.float64) - reach
         hi = np.asarray(hi, dtype=np.float64) + reach
-        dims = tuple(max(1, int(math.ceil((h - l) / cell_size))) for l, h in zip(lo, hi))
+        dims = tuple(max(1, int(math.ceil((h - low) / cell_size))) for low, h in zip(lo, hi))
         return cls(tuple(float(v) for v in lo), float(cell_size), dims, float(reach))  # type: ignore[arg-type]
 
     @property

@@ -198,16 +198,29 @@ def collisions(params: EnvParams, sur: Surroundings, pos: jax.Array, alive: jax.
     return jnp.where(alive, kind, NONE).astype(jnp.int8)
 
 
-def member_terms(params: EnvParams, pos: jax.Array, vel: jax.Array, alive: jax.Array, moving: jax.Array,
-                 nl: NeighbourList | None = None) -> tuple[jax.Array, jax.Array]:
+def member_terms(
+    params: EnvParams,
+    pos: jax.Array,
+    vel: jax.Array,
+    alive: jax.Array,
+    moving: jax.Array,
+    nl: NeighbourList | None = None,
+) -> tuple[jax.Array, jax.Array]:
     """Steps (3) and (4) at the new positions: removal kinds [N] int8 of the
     moving drones, and the principle vectors [N, 5, 3] of the survivors.
 
     When ``params.step_kernel`` asks for it, for float32 all-pairs swarms on a
     CPU device, the step kernel computes both in one call (:mod:`jaxflock.kernels`).
     """
-    return kernels.member_terms(params, pos, vel, alive, moving, nl,
-                                reference=lambda: member_terms_reference(params, pos, vel, alive, moving, nl))
+    return kernels.member_terms(
+        params,
+        pos,
+        vel,
+        alive,
+        moving,
+        nl,
+        reference=lambda: member_terms_reference(params, pos, vel, alive, moving, nl),
+    )
 
 
 def member_terms_reference(params: EnvParams, pos, vel, alive, moving, nl=None):

@@ -29,6 +29,7 @@ from .paths import LeaderPath
 from .policies import member_directions
 from .scene import Scene
 
+
 class ResourceError(ValueError):
     """A run that will not fit in this machine's memory (the message names the estimate)."""
 
@@ -46,8 +47,9 @@ def estimate_memory(envs: int, drones: int, obstacles: int, scenes: int | None =
     one per environment)."""
     scenes = envs if scenes is None else scenes
     partners = min(drones, 64) if drones > neighbours.LIST_ABOVE else drones
-    return int(_BASE_BYTES + scenes * obstacles * _BYTES_PER_OBSTACLE
-               + envs * drones * (partners * _BYTES_PER_PAIR + 4096))
+    return int(
+        _BASE_BYTES + scenes * obstacles * _BYTES_PER_OBSTACLE + envs * drones * (partners * _BYTES_PER_PAIR + 4096)
+    )
 
 
 def check_fits(envs: int, drones: int, obstacles: int, scenes: int | None = None) -> None:
@@ -59,8 +61,10 @@ def check_fits(envs: int, drones: int, obstacles: int, scenes: int | None = None
     have = available_memory()
     if have is not None and need > have:
         count = lambda v: f"{v:,}" if v < 10**15 else f"{float(v):.3g}"  # noqa: E731
-        raise ResourceError(f"{count(envs)} env(s) x {count(drones)} drones x {count(obstacles)} obstacles need about "
-                            f"{format_bytes(need)} of memory; this machine has {format_bytes(have)} available")
+        raise ResourceError(
+            f"{count(envs)} env(s) x {count(drones)} drones x {count(obstacles)} obstacles need about "
+            f"{format_bytes(need)} of memory; this machine has {format_bytes(have)} available"
+        )
 
 
 class NeighbourOverflowError(RuntimeError):
@@ -95,8 +99,15 @@ class FlockEnv:
         run.per_env()[0]["alive_end"]
     """
 
-    def __init__(self, scene, path="test", cell_size: float = DEFAULT_CELL_SIZE, num_envs: int | None = None,
-                 neighbour_list: bool | None = None, step_kernel: bool = False):
+    def __init__(
+        self,
+        scene,
+        path="test",
+        cell_size: float = DEFAULT_CELL_SIZE,
+        num_envs: int | None = None,
+        neighbour_list: bool | None = None,
+        step_kernel: bool = False,
+    ):
         if isinstance(scene, Scene):
             self.scenes = [scene]
             per_env_params = False
@@ -111,9 +122,13 @@ class FlockEnv:
             self.paths = [LeaderPath.load(p) for p in path]
         else:
             self.paths = [LeaderPath.load(path)]
-        self.params = build_params(self.scenes if per_env_params else scene,
-                                   self.paths[0] if len(self.paths) == 1 else self.paths, cell_size,
-                                   neighbour_list=neighbour_list, step_kernel=step_kernel)
+        self.params = build_params(
+            self.scenes if per_env_params else scene,
+            self.paths[0] if len(self.paths) == 1 else self.paths,
+            cell_size,
+            neighbour_list=neighbour_list,
+            step_kernel=step_kernel,
+        )
         self.num_envs = len(self.scenes) if per_env_params else num_envs
         #: 0 when every environment has its own params, None when they share one scene
         self.params_axis = 0 if per_env_params else None
@@ -204,14 +219,17 @@ class FlockEnv:
             raise NeighbourOverflowError(
                 f"a drone had {int(np.max(np.asarray(nl.max_count)))} neighbours (capacity "
                 f"{self.params.list_spec.capacity}) or {int(np.max(np.asarray(nl.max_candidates)))} candidates "
-                f"(budget {self.params.list_spec.budget}); use rollout(), which resizes")
+                f"(budget {self.params.list_spec.budget}); use rollout(), which resizes"
+            )
 
     def _grow_neighbour_list(self, state: SwarmState):
         nl = state.neighbours
         old = self.params.list_spec
         new = old.resized(int(np.max(np.asarray(nl.max_count))), int(np.max(np.asarray(nl.max_candidates))))
-        sys.stderr.write(f"jaxflock: neighbour list capacity {old.capacity} (candidates {old.budget}) too small, "
-                         f"resized to {new.capacity} ({new.budget}) and reran the chunk\n")
+        sys.stderr.write(
+            f"jaxflock: neighbour list capacity {old.capacity} (candidates {old.budget}) too small, "
+            f"resized to {new.capacity} ({new.budget}) and reran the chunk\n"
+        )
         self.params = self.params.replace(list_spec=new)
         self._compiled.clear()
 
@@ -219,9 +237,11 @@ class FlockEnv:
         """``state`` with its neighbour list rebuilt under the current sizes."""
         if self.params.list_spec is None:
             return state
+
         def rebuilt(p, s):
-            return dynamics.make_state(p, s.pos, s.dir, s.alive, s.yaw, s.pitch, s.t, s.removed_at,
-                                       s.removal_kind).replace(done=s.done)
+            return dynamics.make_state(
+                p, s.pos, s.dir, s.alive, s.yaw, s.pitch, s.t, s.removed_at, s.removal_kind
+            ).replace(done=s.done)
 
         # list sizes are static: the cache is cleared when they change (_grow_neighbour_list)
         return self._cached("refresh", lambda: jax.jit(self._vmap(rebuilt, 1)))(self.params, state)
@@ -235,7 +255,8 @@ class FlockEnv:
         fn = self._cached(("chunk", length, type(policy), record), lambda: self._chunk_fn(length, record))
         compiled = self._cached(
             ("compiled", length, type(policy), jax.tree_util.tree_structure(policy), state.pos.shape, record),
-            lambda: fn.lower(self.params, state, policy, key, 0).compile())
+            lambda: fn.lower(self.params, state, policy, key, 0).compile(),
+        )
         return lambda s, k, n_valid=length: compiled(self.params, s, policy, k, n_valid)
 
     def rollout(
@@ -297,8 +318,10 @@ class FlockEnv:
                 progress(min(done_steps, total), total, elapsed)
             if bool(np.all(np.asarray(state.done))):
                 break
-        stacked = {f.name: np.concatenate([getattr(r, f.name) for r in records])[:total]
-                   for f in dataclasses.fields(StepMetrics)}
+        stacked = {
+            f.name: np.concatenate([getattr(r, f.name) for r in records])[:total]
+            for f in dataclasses.fields(StepMetrics)
+        }
         if record_positions:
             stacked["pos"] = np.concatenate([t[0] for t in tracks])[:total]
             stacked["alive_mask"] = np.concatenate([t[1] for t in tracks])[:total]

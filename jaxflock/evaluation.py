@@ -27,7 +27,6 @@ vmapped rollout over all of them (:class:`jaxflock.env.FlockEnv`).
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 import time
 from typing import Callable, Sequence
@@ -38,6 +37,7 @@ from .dynamics import KIND_NAMES
 from .paths import TRAIN_PATHS, LeaderPath
 from .policies import BOIDS_OPTIONS, BoidsPolicy, check_weights
 from .scene import MAX_TRAINING_SEED, SUITE_KEY_BASE, Scene, check_count  # noqa: F401 (re-exported)
+from .statistics import mean_ci, paired, verdict  # noqa: F401 (the suite's statistics, used and re-exported)
 
 #: Key streams of the suites: random scene k is drawn from PRNGKey(base + k).
 KEY_BASE = SUITE_KEY_BASE
@@ -84,8 +84,14 @@ class Suite:
             raise ValueError("a suite needs at least one path")
 
     @classmethod
-    def named(cls, name: str = "test", path=None, obstacles: int | None = None,
-              scenes: int = DEFAULT_SCENES, n_drones: int = 30) -> "Suite":
+    def named(
+        cls,
+        name: str = "test",
+        path=None,
+        obstacles: int | None = None,
+        scenes: int = DEFAULT_SCENES,
+        n_drones: int = 30,
+    ) -> "Suite":
         """The ``test`` or ``validation`` suite, optionally on another path
         (a name, file or :class:`LeaderPath`) or obstacle count."""
         if name not in KEY_BASE:
@@ -93,8 +99,14 @@ class Suite:
         paths = ("test",) if name == "test" else tuple(TRAIN_PATHS)
         if path is not None:
             paths = (LeaderPath.load(path),)
-        return cls(name=name, paths=paths, obstacles=750 if obstacles is None else obstacles, scenes=scenes,
-                   reference=name == "test", n_drones=n_drones)
+        return cls(
+            name=name,
+            paths=paths,
+            obstacles=750 if obstacles is None else obstacles,
+            scenes=scenes,
+            reference=name == "test",
+            n_drones=n_drones,
+        )
 
     @property
     def key_base(self) -> int:
@@ -115,8 +127,14 @@ class Suite:
             paths.append(loaded[0])
         for k in range(self.scenes):
             path = loaded[k % len(loaded)]
-            scenes.append(Scene.random(jax.random.PRNGKey(self.key_base + k), self.obstacles,
-                                       n_drones=self.n_drones, clear_path=path.trajectory()))
+            scenes.append(
+                Scene.random(
+                    jax.random.PRNGKey(self.key_base + k),
+                    self.obstacles,
+                    n_drones=self.n_drones,
+                    clear_path=path.trajectory(),
+                )
+            )
             paths.append(path)
         return scenes, paths
 
@@ -167,8 +185,10 @@ def parse_policy(spec: str, approach: str | None = None):
     except ValueError as err:
         if os.path.isdir(text):
             raise ValueError(f"policy {text!r} is not a training run: {err}") from None
-        raise ValueError(f"unknown policy {text!r}: use boids:1..boids:4, weights:a,b,c,d,e, a shipped model's "
-                         f"name or a training run directory ({err})") from None
+        raise ValueError(
+            f"unknown policy {text!r}: use boids:1..boids:4, weights:a,b,c,d,e, a shipped model's "
+            f"name or a training run directory ({err})"
+        ) from None
 
 
 def paper_figures(name: str) -> tuple | None:
@@ -177,41 +197,6 @@ def paper_figures(name: str) -> tuple | None:
     if kind == "boids" and rest.isdigit():
         return PAPER_TABLE2.get(int(rest))
     return None
-
-
-# ================================================================= statistics
-def mean_ci(values: Sequence[float], level: float = 0.95) -> dict:
-    """Mean with its Student t interval; ``ci_*`` are None for fewer than 2 values."""
-    from scipy import stats
-
-    x = np.asarray([v for v in values if v is not None], dtype=np.float64)
-    n = int(x.size)
-    if n == 0:
-        return {"mean": None, "ci_low": None, "ci_high": None, "n": 0}
-    mean = float(x.mean())
-    if n < 2:
-        return {"mean": mean, "ci_low": None, "ci_high": None, "n": n}
-    half = float(stats.t.ppf(0.5 + level / 2, n - 1) * x.std(ddof=1) / math.sqrt(n))
-    return {"mean": mean, "ci_low": mean - half, "ci_high": mean + half, "n": n}
-
-
-def verdict(ci: dict) -> str:
-    """``above`` / ``below`` when the interval excludes zero on that side, else ``contains 0``."""
-    if ci["ci_low"] is None:
-        return "n/a"
-    if ci["ci_low"] > 0:
-        return "above 0"
-    if ci["ci_high"] < 0:
-        return "below 0"
-    return "contains 0"
-
-
-def paired(a: Sequence, b: Sequence) -> dict:
-    """Mean and interval of the per-scene differences a - b (scenes where both exist)."""
-    diffs = [x - y for x, y in zip(a, b) if x is not None and y is not None]
-    out = mean_ci(diffs)
-    out["verdict"] = verdict(out)
-    return out
 
 
 # ================================================================ evaluation
@@ -272,20 +257,32 @@ class Evaluation:
         policies = []
         for r in self.results:
             ref = r.reference(self.suite)
-            policies.append({
-                "name": r.name,
-                "reference": None if ref is None else {k: ref[k] for k in
-                                                       ("alive_end", "mean_leader_distance", "steps", "collisions")},
-                "random": r.random_summary(self.suite),
-                "paired_vs_baseline": self.paired_vs_baseline(r.name),
-                "paper_table2": (dict(zip(("alive_end", "update_ms", "mean_leader_distance"), paper_figures(r.name)))
-                                 if paper_figures(r.name) else None),
-                "update_ms_per_drone": r.update_ms,
-                "seconds": r.seconds,
-                "per_scene": r.per_scene,
-            })
-        return {"suite": self.suite.describe(), "scenes": self.suite.scenes, "n_drones": self.n_drones,
-                "baseline": self.baseline, "step_kernel": self.step_kernel, "policies": policies}
+            policies.append(
+                {
+                    "name": r.name,
+                    "reference": None
+                    if ref is None
+                    else {k: ref[k] for k in ("alive_end", "mean_leader_distance", "steps", "collisions")},
+                    "random": r.random_summary(self.suite),
+                    "paired_vs_baseline": self.paired_vs_baseline(r.name),
+                    "paper_table2": (
+                        dict(zip(("alive_end", "update_ms", "mean_leader_distance"), paper_figures(r.name)))
+                        if paper_figures(r.name)
+                        else None
+                    ),
+                    "update_ms_per_drone": r.update_ms,
+                    "seconds": r.seconds,
+                    "per_scene": r.per_scene,
+                }
+            )
+        return {
+            "suite": self.suite.describe(),
+            "scenes": self.suite.scenes,
+            "n_drones": self.n_drones,
+            "baseline": self.baseline,
+            "step_kernel": self.step_kernel,
+            "policies": policies,
+        }
 
     # ------------------------------------------------------------------ table
     def table(self) -> str:
@@ -306,14 +303,20 @@ class Evaluation:
         def ref_text(v, digits):
             return "-" if v is None else f"{v:.{digits}f}"
 
-        labels = {"alive_end": f"alive at end (of {self.n_drones})", "mean_leader_distance": "mean leader distance",
-                  "steps": "steps flown"}
+        labels = {
+            "alive_end": f"alive at end (of {self.n_drones})",
+            "mean_leader_distance": "mean leader distance",
+            "steps": "steps flown",
+        }
         digits = {"alive_end": 1, "mean_leader_distance": 2, "steps": 0}
         for m in METRICS:
             if s.reference:
-                rows.append((f"{labels[m]}, reference",
-                             [ref_text(r.per_scene[0][m], 0 if m != "mean_leader_distance" else 2)
-                              for r in self.results]))
+                rows.append(
+                    (
+                        f"{labels[m]}, reference",
+                        [ref_text(r.per_scene[0][m], 0 if m != "mean_leader_distance" else 2) for r in self.results],
+                    )
+                )
             rows.append((f"{labels[m]}, {rand}", [ci_text(x[m], digits[m]) for x in summaries]))
         for kind in REMOVAL_KINDS:
             rows.append((f"removed by {kind}, {rand}", [ci_text(x["collisions"][kind], 1) for x in summaries]))
@@ -332,9 +335,11 @@ class Evaluation:
         w0 = max(len(r[0]) for r in rows)
         widths = [max(len(n), *(len(r[1][i]) for r in rows)) for i, n in enumerate(names)]
         paths = ",".join(s.describe()["paths"])
-        head = (f"suite {s.name}: path {paths}, {s.obstacles} obstacles, {self.n_drones} drones, "
-                f"{'reference + ' if s.reference else ''}{rand} (keys PRNGKey({s.key_base} + k)); "
-                f"[95 % CI, Student t]")
+        head = (
+            f"suite {s.name}: path {paths}, {s.obstacles} obstacles, {self.n_drones} drones, "
+            f"{'reference + ' if s.reference else ''}{rand} (keys PRNGKey({s.key_base} + k)); "
+            f"[95 % CI, Student t]"
+        )
         lines = [head, "  ".join([" " * w0] + [n.rjust(w) for n, w in zip(names, widths)])]
         for label, cells in rows:
             lines.append("  ".join([label.ljust(w0)] + [c.rjust(w) for c, w in zip(cells, widths)]))
@@ -344,16 +349,27 @@ class Evaluation:
 def _per_scene(run, keys: list[int | None]) -> list[dict]:
     out = []
     for key, e in zip(keys, run.per_env()):
-        out.append({"scene": "reference" if key is None else key, "alive_end": e["alive_end"],
-                    "mean_leader_distance": e["mean_leader_distance"], "steps": e["steps"],
-                    "collisions": e["collisions"]})
+        out.append(
+            {
+                "scene": "reference" if key is None else key,
+                "alive_end": e["alive_end"],
+                "mean_leader_distance": e["mean_leader_distance"],
+                "steps": e["steps"],
+                "collisions": e["collisions"],
+            }
+        )
     return out
 
 
-def evaluate(policies: Sequence[tuple[str, object]], suite: Suite | None = None, baseline: str | None = None,
-             steps: int | None = None, seed: int = 0,
-             progress: Callable[[str, int, int, float], None] | None = None,
-             step_kernel: bool = False) -> Evaluation:
+def evaluate(
+    policies: Sequence[tuple[str, object]],
+    suite: Suite | None = None,
+    baseline: str | None = None,
+    steps: int | None = None,
+    seed: int = 0,
+    progress: Callable[[str, int, int, float], None] | None = None,
+    step_kernel: bool = False,
+) -> Evaluation:
     """Run every policy on every scene of ``suite`` (one vmapped rollout each).
 
     Args:
@@ -389,59 +405,14 @@ def evaluate(policies: Sequence[tuple[str, object]], suite: Suite | None = None,
         m = run.metrics
         dist = np.where(m["members_alive"] > 0, m["leader_distance"], np.nan).astype(np.float64)
         ms = run.update_ms_per_step()
-        results.append(PolicyResult(
-            name=name, per_scene=_per_scene(run, keys), alive=m["alive"].astype(np.float64), leader_distance=dist,
-            update_ms=float(np.nanmean(ms)) if np.isfinite(ms).any() else None,
-            seconds=time.perf_counter() - t0))
+        results.append(
+            PolicyResult(
+                name=name,
+                per_scene=_per_scene(run, keys),
+                alive=m["alive"].astype(np.float64),
+                leader_distance=dist,
+                update_ms=float(np.nanmean(ms)) if np.isfinite(ms).any() else None,
+                seconds=time.perf_counter() - t0,
+            )
+        )
     return Evaluation(suite, results, baseline, env.n_drones, step_kernel)
-
-
-# ============================================== one rollout's summary (simulate)
-def _stats(values):
-    vals = [v for v in values if v is not None]
-    if not vals:
-        return None, None
-    return float(np.mean(vals)), float(np.std(vals))
-
-
-def summarise(per_env: list[dict], base: dict) -> dict:
-    """``base`` plus the paper's numbers of a rollout: one environment's values,
-    or the mean and standard deviation over several (``per_env`` kept)."""
-    out = dict(base)
-    for key in ("steps", "alive_end", "update_ms", "mean_leader_distance"):
-        mean, std = _stats([e[key] for e in per_env])
-        out[key] = mean if len(per_env) > 1 else per_env[0][key]
-        if len(per_env) > 1:
-            out[key + "_std"] = std
-    out["collisions"] = {k: float(np.mean([e["collisions"][k] for e in per_env])) if len(per_env) > 1
-                         else per_env[0]["collisions"][k] for k in per_env[0]["collisions"]}
-    if len(per_env) > 1:
-        out["per_env"] = per_env
-    return out
-
-
-def series_dict(run, chunk: int) -> dict:
-    """Per-step series of a rollout for ``series.json`` and the SPEC 6 plots."""
-    m = {k: (v if run.batched else v[:, None, ...]) for k, v in run.metrics.items()}
-    steps = np.arange(1, m["alive"].shape[0] + 1)
-    collided = np.cumsum(m["removed"][..., 1:].sum(axis=-1) * m["active"], axis=0)
-    dist = np.where(m["members_alive"] > 0, m["leader_distance"], np.nan)
-    ms = run.update_ms_per_step()
-
-    def rows(a):  # [S, E] -> per env lists, NaN -> None
-        return [[None if not np.isfinite(v) else float(v) for v in a[:, e]] for e in range(a.shape[1])]
-
-    return {
-        "timing": (f"timed per chunk of {chunk} steps around one jitted lax.scan (compile excluded); "
-                   "update_ms at a step = chunk wall time / chunk steps / drones updated at that step, "
-                   "summed over environments"),
-        "step": steps.tolist(),
-        "alive": np.nanmean(m["alive"], axis=1).tolist(),
-        "collided": np.nanmean(collided, axis=1).tolist(),
-        "removed_by_kind": {k: m["removed"][..., i].sum(axis=1).tolist() for i, k in enumerate(KIND_NAMES) if i},
-        "leader_distance": [None if not np.isfinite(v) else float(v)
-                            for v in (np.nanmean(dist, axis=1) if np.isfinite(dist).any() else dist[:, 0])],
-        "update_ms": [None if not np.isfinite(v) else float(v) for v in ms],
-        "per_env": {"alive": rows(m["alive"].astype(float)), "collided": rows(collided.astype(float)),
-                    "leader_distance": rows(dist)},
-    }

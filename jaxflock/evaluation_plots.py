@@ -21,12 +21,21 @@ def plot_evaluation(ev: Evaluation, out_dir: str) -> list[str]:
     lo = 1 if s.reference else 0
     files = [os.path.join(out_dir, f) for f in EVALUATION_PLOTS]
     label = f"suite {s.name}, random-{s.scenes}, mean and 95 % band"
-    plot_band_lines({r.name: r.alive[:, lo:] for r in ev.results}, files[0], f"Drones alive ({label})",
-                    f"drones alive (of {ev.n_drones})", ylim=(0, ev.n_drones + 1))
-    plot_band_lines({r.name: r.leader_distance[:, lo:] for r in ev.results}, files[1],
-                    f"Mean leader distance ({label})", "units")
-    plot_per_scene({r.name: [x["alive_end"] for x in r.random(s)] for r in ev.results},
-                   {r.name: (r.per_scene[0]["alive_end"] if s.reference else None) for r in ev.results},
-                   files[2], f"Drones alive at the end per scene (suite {s.name}, random-{s.scenes})",
-                   f"drones alive at end (of {ev.n_drones})")
+    plot_band_lines(
+        {r.name: r.alive[:, lo:] for r in ev.results},
+        files[0],
+        f"Drones alive ({label})",
+        f"drones alive (of {ev.n_drones})",
+        ylim=(0, ev.n_drones + 1),
+    )
+    plot_band_lines(
+        {r.name: r.leader_distance[:, lo:] for r in ev.results}, files[1], f"Mean leader distance ({label})", "units"
+    )
+    plot_per_scene(
+        {r.name: [x["alive_end"] for x in r.random(s)] for r in ev.results},
+        {r.name: (r.per_scene[0]["alive_end"] if s.reference else None) for r in ev.results},
+        files[2],
+        f"Drones alive at the end per scene (suite {s.name}, random-{s.scenes})",
+        f"drones alive at end (of {ev.n_drones})",
+    )
     return files

@@ -39,8 +39,18 @@ def member_terms(params, pos, vel, alive, moving, nl, reference: Callable):
     neighbour list ``nl``)."""
     if nl is not None or not params.step_kernel:
         return reference()
-    return step_kernel.member_terms(pos, vel, alive, moving, params.grid, params.centres, params.radii,
-                                    params.drone_radius, params.perception_radius, reference=reference)
+    return step_kernel.member_terms(
+        pos,
+        vel,
+        alive,
+        moving,
+        params.grid,
+        params.centres,
+        params.radii,
+        params.drone_radius,
+        params.perception_radius,
+        reference=reference,
+    )
 
 
 def nearest_features(params, state, k_drones: int, k_obstacles: int, reference: Callable):
@@ -48,9 +58,18 @@ def nearest_features(params, state, k_drones: int, k_obstacles: int, reference: 
     ``reference()``, or the step kernel's (equal bit for bit) where asked for."""
     if state.neighbours is not None or not params.step_kernel:
         return reference()
-    return step_kernel.nearest_features(state.pos, state.alive, params.grid, params.centres, params.radii,
-                                        params.drone_radius, params.perception_radius, k_drones, k_obstacles,
-                                        reference=reference)
+    return step_kernel.nearest_features(
+        state.pos,
+        state.alive,
+        params.grid,
+        params.centres,
+        params.radii,
+        params.drone_radius,
+        params.perception_radius,
+        k_drones,
+        k_obstacles,
+        reference=reference,
+    )
 
 
 def network_apply(network, normalizer, net_params, obs: jax.Array, enabled: bool, differentiable: bool = True):
@@ -64,8 +83,10 @@ def network_apply(network, normalizer, net_params, obs: jax.Array, enabled: bool
     if not mlp_kernel.applies(net_params, obs):
         return network.apply(normalizer, net_params, obs)
     return jax.lax.platform_dependent(
-        obs, cpu=lambda o: mlp_kernel.apply(network, normalizer, net_params, o, differentiable),
-        default=lambda o: network.apply(normalizer, net_params, o))
+        obs,
+        cpu=lambda o: mlp_kernel.apply(network, normalizer, net_params, o, differentiable),
+        default=lambda o: network.apply(normalizer, net_params, o),
+    )
 
 
 def policy_in_step(params, policy):

@@ -97,11 +97,13 @@ class Rollout:
             dist = m["leader_distance"][:, e][with_members]
             removed = m["removed"][:, e][active].sum(axis=0)
             alive_end = int(m["alive"][:, e][active][-1]) if steps else self.n_drones
-            out.append({
-                "steps": steps,
-                "alive_end": alive_end,
-                "update_ms": float(np.nanmean(ms[active])) if steps else None,
-                "mean_leader_distance": float(dist.mean()) if dist.size else None,
-                "collisions": {name: int(removed[k]) for k, name in enumerate(dynamics.KIND_NAMES) if k},
-            })
+            out.append(
+                {
+                    "steps": steps,
+                    "alive_end": alive_end,
+                    "update_ms": float(np.nanmean(ms[active])) if steps else None,
+                    "mean_leader_distance": float(dist.mean()) if dist.size else None,
+                    "collisions": {name: int(removed[k]) for k, name in enumerate(dynamics.KIND_NAMES) if k},
+                }
+            )
         return out

@@ -24,8 +24,16 @@ import jax
 
 # headers the kernels include, hashed into every kernel's name so that a change rebuilds
 HEADERS = (os.path.join(os.path.dirname(os.path.abspath(__file__)), "kernel_parallel.h"),)
-COMMON_FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-fno-math-errno", "-fno-trapping-math",
-                "-std=c++17", "-shared", "-fPIC")
+COMMON_FLAGS = (
+    "-O3",
+    "-march=native",
+    "-mprefer-vector-width=512",
+    "-fno-math-errno",
+    "-fno-trapping-math",
+    "-std=c++17",
+    "-shared",
+    "-fPIC",
+)
 
 
 def _cpu_flags() -> str:
@@ -47,8 +55,13 @@ def library_path(source: str, flags: tuple[str, ...]) -> str:
     for name in (source, *HEADERS):
         with open(name, "rb") as fh:
             text += fh.read()
-    key = hashlib.sha256(text + " ".join(flags).encode() + jaxlib.__version__.encode()
-                         + platform.machine().encode() + _cpu_flags().encode()).hexdigest()[:16]
+    key = hashlib.sha256(
+        text
+        + " ".join(flags).encode()
+        + jaxlib.__version__.encode()
+        + platform.machine().encode()
+        + _cpu_flags().encode()
+    ).hexdigest()[:16]
     cache = os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "jaxflock")
     name = os.path.splitext(os.path.basename(source))[0]
     return os.path.join(cache, f"{name}_{key}.so")
@@ -65,8 +78,7 @@ def _build(source: str, flags: tuple[str, ...], path: str) -> None:
 
 
 @functools.lru_cache(maxsize=None)
-def load(source: str, flags: tuple[str, ...], targets: tuple[tuple[str, str], ...], what: str,
-         instead: str) -> bool:
+def load(source: str, flags: tuple[str, ...], targets: tuple[tuple[str, str], ...], what: str, instead: str) -> bool:
     """Build (if needed) and load ``source``, registering each (FFI target,
     exported symbol) of ``targets`` for CPU; once per process. False, with one
     line on stderr naming ``what``, the reason and what is used ``instead``,
@@ -92,6 +104,5 @@ def one_device(what: str, instead: str) -> bool:
     gather every environment onto each device and compute them all there."""
     count = jax.device_count()
     if count > 1:
-        sys.stderr.write(f"jaxflock: the {what} runs on one device, this process has {count}; "
-                         f"using {instead}\n")
+        sys.stderr.write(f"jaxflock: the {what} runs on one device, this process has {count}; using {instead}\n")
     return count == 1

@@ -106,8 +106,9 @@ class ListSpec:
     rebuild_every: int
 
     @classmethod
-    def for_swarm(cls, n_drones: int, radius: float, speed: float, capacity: int = 64, budget: int = 256,
-                  rebuild_every: int = 5) -> "ListSpec":
+    def for_swarm(
+        cls, n_drones: int, radius: float, speed: float, capacity: int = 64, budget: int = 256, rebuild_every: int = 5
+    ) -> "ListSpec":
         skin = 2.0 * speed * rebuild_every
         side = max(3, int(math.ceil((2.0 * n_drones) ** (1.0 / 3.0))))
         return cls(int(capacity), int(budget), (side, side, side), float(radius + skin), int(rebuild_every))
@@ -115,8 +116,7 @@ class ListSpec:
     def resized(self, needed: int, budget_needed: int) -> "ListSpec":
         """Sizes with 25% headroom over what was needed (multiples of 8)."""
         grow = lambda have, need: have if need <= have else int(math.ceil(need * 1.25 / 8.0)) * 8  # noqa: E731
-        return dataclasses.replace(self, capacity=grow(self.capacity, needed),
-                                   budget=grow(self.budget, budget_needed))
+        return dataclasses.replace(self, capacity=grow(self.capacity, needed), budget=grow(self.budget, budget_needed))
 
     def bucket_of(self, cell):
         """Hash bucket of integer cell coordinates [..., 3] (numpy or jax)."""
@@ -178,24 +178,36 @@ def build_list(pos: jax.Array, alive: jax.Array, spec: ListSpec, t) -> Neighbour
     cand = order[jnp.clip(source, 0, n - 1)]
     offset = pos[cand] - pos[:, None, :]
     d2 = jnp.sum(offset * offset, axis=-1)
-    close = ((slot[None, :] < total[:, None]) & (cand != jnp.arange(n)[:, None])
-             & (d2 < spec.cutoff * spec.cutoff) & alive[:, None])
+    close = (
+        (slot[None, :] < total[:, None])
+        & (cand != jnp.arange(n)[:, None])
+        & (d2 < spec.cutoff * spec.cutoff)
+        & alive[:, None]
+    )
     running = jnp.cumsum(close, axis=1, dtype=jnp.int32)
     kth = jax.vmap(lambda row: jnp.searchsorted(row, jnp.arange(1, spec.capacity + 1, dtype=jnp.int32)))(running)
     partner = jnp.where(kth < spec.budget, jnp.take_along_axis(cand, jnp.clip(kth, 0, spec.budget - 1), 1), n)
     max_count = jnp.max(running[:, -1]).astype(jnp.int32)
     max_candidates = jnp.max(jnp.where(alive, total, 0)).astype(jnp.int32)
     overflow = (max_count > spec.capacity) | (max_candidates > spec.budget)
-    return NeighbourList(partner=partner.astype(jnp.int32), built_at=jnp.asarray(t, jnp.int32),
-                         max_count=max_count, max_candidates=max_candidates, overflow=overflow)
+    return NeighbourList(
+        partner=partner.astype(jnp.int32),
+        built_at=jnp.asarray(t, jnp.int32),
+        max_count=max_count,
+        max_candidates=max_candidates,
+        overflow=overflow,
+    )
 
 
 def refresh_list(nl: NeighbourList, pos: jax.Array, alive: jax.Array, spec: ListSpec, t) -> NeighbourList:
     """Rebuild when ``rebuild_every`` steps have passed since the last build."""
     due = (jnp.asarray(t, jnp.int32) - nl.built_at) >= spec.rebuild_every
     new = jax.lax.cond(due, lambda: build_list(pos, alive, spec, t), lambda: nl)
-    return new.replace(overflow=new.overflow | nl.overflow, max_count=jnp.maximum(new.max_count, nl.max_count),
-                       max_candidates=jnp.maximum(new.max_candidates, nl.max_candidates))
+    return new.replace(
+        overflow=new.overflow | nl.overflow,
+        max_count=jnp.maximum(new.max_count, nl.max_count),
+        max_candidates=jnp.maximum(new.max_candidates, nl.max_candidates),
+    )
 
 
 def list_pairs(pos: jax.Array, nl: NeighbourList) -> tuple[jax.Array, jax.Array]:

@@ -184,4 +184,3 @@ def write_json(path: str, obj, indent: int | None = 1) -> None:
 
     with atomic_file(path) as fh:
         json.dump(obj, fh, indent=indent)
-

@@ -29,11 +29,11 @@ def float_dtype():
     return jnp.zeros(()).dtype if jax.config.jax_enable_x64 else jnp.float32
 
 
-
 def _grid_spec(scenes: Sequence[Scene], cell_size: float) -> broadphase.GridSpec:
-    reach = max(max(s.world.perception_radius,
-                    (float(s.radii.max()) if s.n_obstacles else 0.0) + s.world.drone_radius)
-                for s in scenes)
+    reach = max(
+        max(s.world.perception_radius, (float(s.radii.max()) if s.n_obstacles else 0.0) + s.world.drone_radius)
+        for s in scenes
+    )
     lo = np.min([[b[0] for b in s.world.field_box] for s in scenes], axis=0)
     hi = np.max([[b[1] for b in s.world.field_box] for s in scenes], axis=0)
     for s in scenes:
@@ -48,8 +48,7 @@ def size_neighbour_list(scenes: Sequence[Scene], paths: Sequence[LeaderPath]) ->
     from scipy.spatial import cKDTree
 
     world = scenes[0].world
-    spec = neighbours.ListSpec.for_swarm(scenes[0].n_drones, world.perception_radius, world.speed,
-                                         capacity=8, budget=8)
+    spec = neighbours.ListSpec.for_swarm(scenes[0].n_drones, world.perception_radius, world.speed, capacity=8, budget=8)
     most, most_candidates = 1, 1
     for scene, path in zip(scenes, paths):
         pos = scene.starts + (path.start - scene.starts[0])
@@ -102,7 +101,7 @@ def build_params(
     unique = {id(s): s for s in scene_list}  # a scene repeated in a batch is gridded once
     grids = {key: broadphase.cell_lists(spec, s.centres)[0] for key, s in unique.items()}
     lists = [grids[id(s)] for s in scene_list]
-    k = max(l.shape[1] for l in lists)
+    k = max(cells.shape[1] for cells in lists)
     if capacity is not None:
         k = max(k, int(capacity))
     m_max = max(s.n_obstacles for s in scene_list)
@@ -116,11 +115,12 @@ def build_params(
     kernel = bool(step_kernel)
     memo: dict = {}
     items = []
-    for s, p, l in zip(scene_list, path_list, lists):
+    for s, p, cells in zip(scene_list, path_list, lists):
         key = (id(s), id(p))
         if key not in memo:
-            memo[key] = _one_params(s, p, spec, l, k, m_max, t_max, dtype).replace(list_spec=list_spec,
-                                                                                   step_kernel=kernel)
+            memo[key] = _one_params(s, p, spec, cells, k, m_max, t_max, dtype).replace(
+                list_spec=list_spec, step_kernel=kernel
+            )
         items.append(memo[key])
     if single:
         return items[0]

@@ -134,9 +134,9 @@ class LeaderPath:
             raise PathError(f"{where}: format is {fmt!r}, expected {FORMAT!r}")
         start = data.get("start")
         if not isinstance(start, dict) or "position" not in start:
-            raise PathError(f"{where} has no start pose (expected \"start\": {{\"position\": [x, y, z]}})")
+            raise PathError(f'{where} has no start pose (expected "start": {{"position": [x, y, z]}})')
         if "codes" not in data:
-            raise PathError(f"{where} has no \"codes\"")
+            raise PathError(f'{where} has no "codes"')
         try:
             return cls(
                 codes=parse_codes(data["codes"], where=f"{where}: codes"),
@@ -181,7 +181,7 @@ class LeaderPath:
             raise PathError(f"path file {text!r} is not valid JSON: nested too deeply") from None
         path = cls.from_json(data, where=text)
         if len(path) == 0:
-            raise PathError(f"path file {text!r} has no steps (its \"codes\" are empty)")
+            raise PathError(f'path file {text!r} has no steps (its "codes" are empty)')
         return path
 
     # ----------------------------------------------------------- kinematics
@@ -251,19 +251,25 @@ def check_path_safety(path: LeaderPath, scene: Scene) -> None:
     where = f"path {path.name!r}"
     p0 = traj[0]
     if p0[2] < rd:
-        raise PathError(f"{where} starts under the floor: step 0 at ({p0[0]:.3f}, {p0[1]:.3f}, {p0[2]:.3f}), "
-                        f"z < drone radius {rd:g}")
+        raise PathError(
+            f"{where} starts under the floor: step 0 at ({p0[0]:.3f}, {p0[1]:.3f}, {p0[2]:.3f}), "
+            f"z < drone radius {rd:g}"
+        )
     if scene.n_obstacles:
         gap = np.linalg.norm(scene.centres - p0, axis=1) - scene.radii - rd
         k = int(np.argmin(gap))
         if gap[k] < 0:
             c = scene.centres[k]
-            raise PathError(f"{where} starts inside obstacle {k} of scene {scene.name!r}: step 0 at "
-                            f"({p0[0]:.3f}, {p0[1]:.3f}, {p0[2]:.3f}), obstacle centre ({c[0]:.3f}, {c[1]:.3f}, "
-                            f"{c[2]:.3f}), radius {scene.radii[k]:.3f}")
+            raise PathError(
+                f"{where} starts inside obstacle {k} of scene {scene.name!r}: step 0 at "
+                f"({p0[0]:.3f}, {p0[1]:.3f}, {p0[2]:.3f}), obstacle centre ({c[0]:.3f}, {c[1]:.3f}, "
+                f"{c[2]:.3f}), radius {scene.radii[k]:.3f}"
+            )
     below = np.flatnonzero(traj[:, 2] < rd)
     if below.size:
         t = int(below[0])
         p = traj[t]
-        raise PathError(f"{where} leaves the world: at step {t} the leader is under the floor at "
-                        f"({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f})")
+        raise PathError(
+            f"{where} leaves the world: at step {t} the leader is under the floor at "
+            f"({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f})"
+        )

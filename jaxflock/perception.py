@@ -53,8 +53,13 @@ def partner_values(sur: Surroundings, values: jax.Array) -> jax.Array:
     return values[jnp.clip(sur.partner, 0, values.shape[0] - 1)]
 
 
-def sense(pos: jax.Array, grid: broadphase.ObstacleGrid, centres: jax.Array, radii: jax.Array,
-          neighbour_list: neighbours.NeighbourList | None = None) -> Surroundings:
+def sense(
+    pos: jax.Array,
+    grid: broadphase.ObstacleGrid,
+    centres: jax.Array,
+    radii: jax.Array,
+    neighbour_list: neighbours.NeighbourList | None = None,
+) -> Surroundings:
     """Surroundings of every drone.
 
     Args:

@@ -62,8 +62,11 @@ def enable_compilation_cache(path: str | None = None) -> str:
     """
     import jax
 
-    path = path or os.environ.get("JAXFLOCK_CACHE_DIR") or os.path.join(
-        os.path.expanduser("~"), ".cache", "jaxflock", "xla")
+    path = (
+        path
+        or os.environ.get("JAXFLOCK_CACHE_DIR")
+        or os.path.join(os.path.expanduser("~"), ".cache", "jaxflock", "xla")
+    )
     os.makedirs(path, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", path)
     # cache everything that took noticeable time to compile, however small

@@ -93,9 +93,7 @@ class WorldConfig:
         object.__setattr__(self, "field_box", _check_box("field_box", self.field_box))
         lo, hi = (float(v) for v in self.obstacle_radius_range)
         if not (0.0 < lo <= hi) or not math.isfinite(hi):
-            raise ValueError(
-                f"obstacle_radius_range must satisfy 0 < low <= high, got {self.obstacle_radius_range!r}"
-            )
+            raise ValueError(f"obstacle_radius_range must satisfy 0 < low <= high, got {self.obstacle_radius_range!r}")
         object.__setattr__(self, "obstacle_radius_range", (lo, hi))
 
 

@@ -51,8 +51,13 @@ WHAT = "CPU step kernel"
 
 def available() -> bool:
     """Whether the kernel is built and registered (once per process)."""
-    return native.load(SOURCE, FLAGS, ((TARGET, "JaxflockMemberTerms"), (NEAREST_TARGET, "JaxflockNearestFeatures")),
-                       WHAT, "the JAX step")
+    return native.load(
+        SOURCE,
+        FLAGS,
+        ((TARGET, "JaxflockMemberTerms"), (NEAREST_TARGET, "JaxflockNearestFeatures")),
+        WHAT,
+        "the JAX step",
+    )
 
 
 def applies(pos: jax.Array) -> bool:
@@ -64,8 +69,18 @@ def _field(pos, grid, centres, radii, drone_radius, perception_radius) -> tuple[
     """Both kernels' obstacle-field arguments and the grid's dimensions as attributes."""
     f32 = functools.partial(jnp.asarray, dtype=pos.dtype)
     nx, ny, nz = grid.dims
-    return ((grid.cells.astype(jnp.int32), f32(centres), f32(radii), f32(grid.origin), f32(grid.inv_cell),
-             f32(drone_radius), f32(perception_radius)), {"nx": nx, "ny": ny, "nz": nz})
+    return (
+        (
+            grid.cells.astype(jnp.int32),
+            f32(centres),
+            f32(radii),
+            f32(grid.origin),
+            f32(grid.inv_cell),
+            f32(drone_radius),
+            f32(perception_radius),
+        ),
+        {"nx": nx, "ny": ny, "nz": nz},
+    )
 
 
 def _call(target: str, out, *args, **attrs):
@@ -105,8 +120,9 @@ def _nearest_kernel(pos, alive, grid, centres, radii, drone_radius, perception_r
     return _call(NEAREST_TARGET, out, pos, alive, *field, **attrs)
 
 
-def nearest_features(pos, alive, grid, centres, radii, drone_radius, perception_radius, k_drones, k_obstacles,
-                     reference):
+def nearest_features(
+    pos, alive, grid, centres, radii, drone_radius, perception_radius, k_drones, k_obstacles, reference
+):
     """Movement vector I's (distance, unit direction) of the ``k_drones`` nearest
     drones [N, k_drones, 4] and ``k_obstacles`` nearest obstacle centres
     [N, k_obstacles, 4] within R, by the kernel on CPU devices and by

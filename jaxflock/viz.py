@@ -104,8 +104,12 @@ def plot_learning_curve(drone_steps, mean_reward, alive_fraction, path: str, tit
     fig, ax = plt.subplots(figsize=(7, 4))
     ax.plot(drone_steps, mean_reward, color="tab:blue", alpha=0.35, linewidth=0.8)
     if len(mean_reward) > 5:
-        ax.plot(drone_steps, smooth(mean_reward, max(2.0, len(mean_reward) / 20)), color="tab:blue",
-                label="mean reward per member step")
+        ax.plot(
+            drone_steps,
+            smooth(mean_reward, max(2.0, len(mean_reward) / 20)),
+            color="tab:blue",
+            label="mean reward per member step",
+        )
     else:
         ax.lines[-1].set_label("mean reward per member step")
     twin = ax.twinx()
@@ -167,8 +171,15 @@ def plot_per_scene(values: dict, reference: dict, path: str, title: str, ylabel:
     for k, d in enumerate(data, start=1):
         ax.scatter(k + jitter.uniform(-0.15, 0.15, d.size), d, s=14, color="tab:blue", alpha=0.7, zorder=3)
         if reference.get(names[k - 1]) is not None:
-            ax.scatter([k], [reference[names[k - 1]]], marker="D", s=40, color="tab:red", zorder=4,
-                       label="reference layout" if k == 1 else None)
+            ax.scatter(
+                [k],
+                [reference[names[k - 1]]],
+                marker="D",
+                s=40,
+                color="tab:red",
+                zorder=4,
+                label="reference layout" if k == 1 else None,
+            )
     ax.set_xticks(range(1, len(names) + 1), names, rotation=20 if len(names) > 4 else 0)
     ax.set_title(title)
     ax.set_ylabel(ylabel)
@@ -185,16 +196,25 @@ def plot_seed_curves(drone_steps, reward, alive, path: str, title: str = ""):
     with the band between the lowest and highest seed, for the mean reward
     and the alive fraction ([I, S] arrays)."""
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
-    for ax, values, name, color in ((a, reward, "mean reward per member step", "tab:blue"),
-                                    (b, alive, "alive fraction of members", "tab:red")):
+    for ax, values, name, color in (
+        (a, reward, "mean reward per member step", "tab:blue"),
+        (b, alive, "alive fraction of members", "tab:red"),
+    ):
         values = np.asarray(values, dtype=np.float64)
         sigma = max(1.0, len(values) / 40)
         smoothed = np.stack([smooth(values[:, k], sigma) for k in range(values.shape[1])], axis=1)
         for k in range(values.shape[1]):
             ax.plot(drone_steps, smoothed[:, k], color=color, alpha=0.25, linewidth=0.7)
         ax.plot(drone_steps, smoothed.mean(axis=1), color=color, label=f"mean of {values.shape[1]} seeds")
-        ax.fill_between(drone_steps, smoothed.min(axis=1), smoothed.max(axis=1), color=color, alpha=0.15,
-                        linewidth=0, label="lowest to highest seed")
+        ax.fill_between(
+            drone_steps,
+            smoothed.min(axis=1),
+            smoothed.max(axis=1),
+            color=color,
+            alpha=0.15,
+            linewidth=0,
+            label="lowest to highest seed",
+        )
         ax.set_xlabel("drone-steps per seed")
         ax.set_ylabel(name)
         ax.grid(alpha=0.3)
@@ -230,8 +250,14 @@ def plot_paper_panels(series: dict, n_drones: int, path: str, title: str = ""):
         axes[row, 2].set_ylabel("leader distance")
         for ax in axes[row]:
             ax.grid(alpha=0.3)
-    for ax, head in zip(axes[0], ("alive / collided", f"update time (Gaussian sigma={SIGMA:g})",
-                                  f"mean leader distance (Gaussian sigma={SIGMA:g})")):
+    for ax, head in zip(
+        axes[0],
+        (
+            "alive / collided",
+            f"update time (Gaussian sigma={SIGMA:g})",
+            f"mean leader distance (Gaussian sigma={SIGMA:g})",
+        ),
+    ):
         ax.set_title(head)
     for ax in axes[-1]:
         ax.set_xlabel("step")
@@ -277,8 +303,9 @@ def plot_training_grid(curves: dict, path: str, title: str = ""):
         twin = ax.twinx()
         for k, (label, (x, reward, alive)) in enumerate(curves[name].items()):
             color = f"C{k % 10}"
-            ax.plot(x, smooth(reward, max(2.0, len(reward) / 20)) if len(reward) > 5 else reward, color=color,
-                    label=label)
+            ax.plot(
+                x, smooth(reward, max(2.0, len(reward) / 20)) if len(reward) > 5 else reward, color=color, label=label
+            )
             twin.plot(x, alive, color=color, linestyle="--", alpha=0.6)
         twin.set_ylim(0, 1.05)
         twin.set_ylabel("alive fraction (dashed)")
@@ -287,7 +314,7 @@ def plot_training_grid(curves: dict, path: str, title: str = ""):
         ax.set_ylabel("mean reward (solid)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="lower right")
-    for ax in list(axes.flat)[len(names):]:
+    for ax in list(axes.flat)[len(names) :]:
         ax.set_visible(False)
     if title:
         fig.suptitle(title)

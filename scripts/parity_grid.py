@@ -30,7 +30,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--window", type=int, default=100)
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "..", "docs", "parity", "resync_grid.json"))
+    ap.add_argument(
+        "--out", default=os.path.join(os.path.dirname(__file__), "..", "docs", "parity", "resync_grid.json")
+    )
     args = ap.parse_args(argv)
     enable_compilation_cache()
     options, paths, counts, steps = (1, 2, 3, 4), SHIPPED, (750, 1500), None
@@ -43,15 +45,29 @@ def main(argv=None) -> int:
             for k in options:
                 t0 = time.perf_counter()
                 r = replay_windows(scene, path, BoidsPolicy.option(k), window=args.window, steps=steps).to_json()
-                row = {"option": k, "path": path, "obstacles": m, "steps": r["steps"], "windows": r["windows"],
-                       "windows_agree": r["windows_agree"], "events": r["events"],
-                       "max_window_position_error": r["max_window_position_error"], "agree": r["agree"],
-                       "alive_end": r["alive_end_jax"], "seconds": time.perf_counter() - t0}
+                row = {
+                    "option": k,
+                    "path": path,
+                    "obstacles": m,
+                    "steps": r["steps"],
+                    "windows": r["windows"],
+                    "windows_agree": r["windows_agree"],
+                    "events": r["events"],
+                    "max_window_position_error": r["max_window_position_error"],
+                    "agree": r["agree"],
+                    "alive_end": r["alive_end_jax"],
+                    "seconds": time.perf_counter() - t0,
+                }
                 rows.append(row)
                 print(json.dumps(row), file=sys.stderr, flush=True)
-    result = {"window": args.window, "precision": "float64", "tolerance": 1e-6,
-              "command": "jaxflock replay --resync {window} --option K --path P --obstacles M",
-              "rows": rows, "machine": machine_info()}
+    result = {
+        "window": args.window,
+        "precision": "float64",
+        "tolerance": 1e-6,
+        "command": "jaxflock replay --resync {window} --option K --path P --obstacles M",
+        "rows": rows,
+        "machine": machine_info(),
+    }
     tmp = args.out + ".tmp"
     with open(tmp, "w") as fh:
         json.dump(result, fh, indent=1)
@@ -59,8 +75,10 @@ def main(argv=None) -> int:
     print("| obstacles | path | option | steps | windows agreeing | removal events | max error in a window |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['obstacles']} | {r['path']} | {r['option']} | {r['steps']} | {r['windows_agree']} / {r['windows']}"
-              f" | {r['events']} | {r['max_window_position_error']:.1e} |")
+        print(
+            f"| {r['obstacles']} | {r['path']} | {r['option']} | {r['steps']} | {r['windows_agree']} / {r['windows']}"
+            f" | {r['events']} | {r['max_window_position_error']:.1e} |"
+        )
     return 0 if all(r["agree"] for r in rows) else 1
 
 

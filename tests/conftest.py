@@ -8,7 +8,9 @@ import pytest
 from jaxflock.runtime import enable_compilation_cache
 
 # Compiled programs are reused across test runs (and across CI steps).
-enable_compilation_cache(os.environ.get("JAXFLOCK_CACHE_DIR") or os.path.join(os.path.dirname(__file__), "..", ".jax_cache"))
+enable_compilation_cache(
+    os.environ.get("JAXFLOCK_CACHE_DIR") or os.path.join(os.path.dirname(__file__), "..", ".jax_cache")
+)
 
 
 @pytest.fixture

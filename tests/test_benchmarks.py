@@ -14,8 +14,13 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def run_script(name, out, *extra):
     env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3")
-    proc = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", name), "--smoke", "--out", str(out), *extra],
-                          capture_output=True, text=True, env=env, timeout=900)
+    proc = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "benchmarks", name), "--smoke", "--out", str(out), *extra],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=900,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     return json.loads(out.read_text())
 
@@ -28,7 +33,10 @@ def test_step_cost_smoke(tmp_path):
         assert {"approach", "envs", "drones", "obstacles", "ns_per_drone_update"} <= set(row)
         assert row["ns_per_drone_update"] > 0
     assert {(r["approach"], r["code"] == "this tree") for r in result["approaches"]} == {
-        ("boids", True), ("vector2", True), ("boids", False)}
+        ("boids", True),
+        ("vector2", True),
+        ("boids", False),
+    }
     assert len(result["baseline_commit"]) == 40
     assert {r["kernel"] for r in result["ceiling"]} == {"fma", "matmul", "stream"}
     assert all(r["rate"] > 0 for r in result["ceiling"])
@@ -74,8 +82,9 @@ def test_profile_step_smoke(tmp_path):
 def _agreement_module():
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("step_kernel_agreement",
-                                                  os.path.join(ROOT, "benchmarks", "step_kernel_agreement.py"))
+    spec = importlib.util.spec_from_file_location(
+        "step_kernel_agreement", os.path.join(ROOT, "benchmarks", "step_kernel_agreement.py")
+    )
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module

@@ -3,8 +3,8 @@
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from helpers import brute_nearest_obstacles, brute_obstacle_hits, near_threshold
+
 from jaxflock import broadphase, dynamics
 from jaxflock.approaches import nearest_features
 from jaxflock.params import build_params
@@ -83,7 +83,7 @@ def test_avoidance_collisions_and_nearest_match_brute_force(seed, m):
     hits = brute_obstacle_hits(p32, scene.centres, scene.radii, RD)
     obstacle_flag = kinds == dynamics.OBSTACLE
     d_all = np.linalg.norm(p32[:, None, :] - scene.centres[None], axis=-1) if m else np.zeros((len(pts), 0))
-    ambiguous = (near_threshold(d_all - scene.radii[None], RD).any(axis=1) if m else np.zeros(len(pts), bool))
+    ambiguous = near_threshold(d_all - scene.radii[None], RD).any(axis=1) if m else np.zeros(len(pts), bool)
     ambiguous |= near_threshold(d_all, R).any(axis=1) if m else False
     # drone-drone hits among the query points take precedence; ignore those rows
     drone_rows = kinds == dynamics.DRONE

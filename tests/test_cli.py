@@ -22,8 +22,17 @@ def test_simulate_writes_summary_series_and_plots(tmp_path, capsys):
     code, out, err = run(capsys, "simulate", *SMALL, "--option", "3", "--out", str(tmp_path))
     assert code == 0, err
     summary = json.loads((tmp_path / "summary.json").read_text())
-    for key in ("approach", "n_drones", "obstacles", "path", "steps", "alive_end", "update_ms",
-                "mean_leader_distance", "collisions"):
+    for key in (
+        "approach",
+        "n_drones",
+        "obstacles",
+        "path",
+        "steps",
+        "alive_end",
+        "update_ms",
+        "mean_leader_distance",
+        "collisions",
+    ):
         assert key in summary, key
     assert summary["n_drones"] == 8 and summary["obstacles"] == 250 and summary["steps"] <= 300
     assert set(summary["collisions"]) == {"floor", "obstacle", "drone"}
@@ -50,8 +59,22 @@ def test_custom_weights_and_path_file(tmp_path, capsys):
 
     f = tmp_path / "p.json"
     LeaderPath([4] * 50 + [0] * 50, [0, 0, 8], name="mine").save(f)
-    code, out, err = run(capsys, "simulate", "--obstacles", "0", "--drones", "4", "--path", str(f), "--quiet",
-                         "--weights", "0.4,0.8,0.2,0.5,0.6", "--out", str(tmp_path / "o"), "--no-plots")
+    code, out, err = run(
+        capsys,
+        "simulate",
+        "--obstacles",
+        "0",
+        "--drones",
+        "4",
+        "--path",
+        str(f),
+        "--quiet",
+        "--weights",
+        "0.4,0.8,0.2,0.5,0.6",
+        "--out",
+        str(tmp_path / "o"),
+        "--no-plots",
+    )
     assert code == 0, err
     summary = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert summary["path"] == "mine" and summary["steps"] == 100 and summary["weights"] == [0.4, 0.8, 0.2, 0.5, 0.6]
@@ -65,26 +88,29 @@ def _bad_path_files(tmp_path):
     return str(code7), str(nostart)
 
 
-@pytest.mark.parametrize("args,needle", [
-    (["--obstacles", "-5"], "'-5'"),
-    (["--obstacles", "2.5"], "'2.5'"),
-    (["--option", "7"], "'7'"),
-    (["--approach", "foo"], "'foo'"),
-    (["--path", "nope"], "'nope'"),
-    (["--drones", "1"], "'1'"),
-    (["--weights", "nan,1,1,1,1"], "nan"),
-    (["--weights", "0.4,-0.8,0.2,0.5,0.6"], "-0.8"),
-    (["--speed", "0"], "speed"),
-    (["--radius", "-2"], "radius"),
-    (["--envs", "0"], "'0'"),
-])
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["--obstacles", "-5"], "'-5'"),
+        (["--obstacles", "2.5"], "'2.5'"),
+        (["--option", "7"], "'7'"),
+        (["--approach", "foo"], "'foo'"),
+        (["--path", "nope"], "'nope'"),
+        (["--drones", "1"], "'1'"),
+        (["--weights", "nan,1,1,1,1"], "nan"),
+        (["--weights", "0.4,-0.8,0.2,0.5,0.6"], "-0.8"),
+        (["--speed", "0"], "speed"),
+        (["--radius", "-2"], "radius"),
+        (["--envs", "0"], "'0'"),
+    ],
+)
 def test_bad_input_is_one_line_naming_the_value(tmp_path, capsys, args, needle):
     code, out, err = run(capsys, "simulate", *args, "--out", str(tmp_path), "--quiet")
     assert code == 2
-    lines = [l for l in err.strip().splitlines() if l.strip()]
+    lines = [line for line in err.strip().splitlines() if line.strip()]
     assert "Traceback" not in err
     assert needle in lines[-1], err
-    assert len([l for l in lines if "error" in l]) == 1
+    assert len([line for line in lines if "error" in line]) == 1
 
 
 def test_bad_path_files_are_named(tmp_path, capsys):
@@ -97,13 +123,37 @@ def test_bad_path_files_are_named(tmp_path, capsys):
 
 def test_python_dash_m_entry_point(tmp_path):
     env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3")
-    proc = subprocess.run([sys.executable, "-m", "jaxflock", "simulate", "--obstacles", "0", "--drones", "3",
-                           "--steps", "50", "--no-plots", "--quiet", "--out", str(tmp_path)],
-                          capture_output=True, text=True, env=env, timeout=300)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "jaxflock",
+            "simulate",
+            "--obstacles",
+            "0",
+            "--drones",
+            "3",
+            "--steps",
+            "50",
+            "--no-plots",
+            "--quiet",
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr
     assert (tmp_path / "summary.json").exists()
-    bad = subprocess.run([sys.executable, "-m", "jaxflock", "simulate", "--option", "9"],
-                         capture_output=True, text=True, env=env, timeout=300)
+    bad = subprocess.run(
+        [sys.executable, "-m", "jaxflock", "simulate", "--option", "9"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
     assert bad.returncode == 2 and "'9'" in bad.stderr
 
 
@@ -113,8 +163,17 @@ EVAL_SMALL = ["--obstacles", "250", "--drones", "8", "--steps", "200", "--scenes
 
 def test_evaluate_writes_the_json_keys_and_plots(tmp_path, capsys):
     out = tmp_path / "ev"
-    code, stdout, err = run(capsys, "evaluate", "boids:1", "weights:0.4,0.8,0.2,0.5,0.6", "--baseline", "boids:4",
-                            *EVAL_SMALL, "--out", str(out))
+    code, stdout, err = run(
+        capsys,
+        "evaluate",
+        "boids:1",
+        "weights:0.4,0.8,0.2,0.5,0.6",
+        "--baseline",
+        "boids:4",
+        *EVAL_SMALL,
+        "--out",
+        str(out),
+    )
     assert code == 0, err
     result = json.loads((out / "evaluation.json").read_text())
     assert set(result) >= {"suite", "scenes", "policies"} and result["scenes"] == 3
@@ -139,13 +198,16 @@ def test_evaluate_writes_the_json_keys_and_plots(tmp_path, capsys):
     assert (out.stat().st_mode & 0o777) == 0o777 & ~mask  # the usual mode, not the staging dir's 0700
 
 
-@pytest.mark.parametrize("argv,needle", [
-    (["boids:9"], "'boids:9'"),
-    (["boids:1", "--scenes", "0"], "'0'"),
-    (["boids:1", "--baseline", "oops"], "'oops'"),
-    (["boids:1", "--suite", "train"], "'train'"),
-    (["not_a_run_dir_made_here"], "'not_a_run_dir_made_here'"),
-])
+@pytest.mark.parametrize(
+    "argv,needle",
+    [
+        (["boids:9"], "'boids:9'"),
+        (["boids:1", "--scenes", "0"], "'0'"),
+        (["boids:1", "--baseline", "oops"], "'oops'"),
+        (["boids:1", "--suite", "train"], "'train'"),
+        (["not_a_run_dir_made_here"], "'not_a_run_dir_made_here'"),
+    ],
+)
 def test_evaluate_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, argv, needle):
     out = tmp_path / "never"
     code, _, err = run(capsys, "evaluate", *argv, "--out", str(out), "--quiet")
@@ -168,15 +230,43 @@ def test_evaluate_refuses_a_directory_that_is_not_a_run_and_a_bad_path_file(tmp_
 
 # -------------------------------------------------------------- replay modes
 def test_replay_resync_and_statistical_from_the_cli(tmp_path, capsys):
-    code, stdout, err = run(capsys, "replay", "--option", "2", "--obstacles", "250", "--steps", "250",
-                            "--resync", "100", "--quiet", "--out", str(tmp_path / "w"))
+    code, stdout, err = run(
+        capsys,
+        "replay",
+        "--option",
+        "2",
+        "--obstacles",
+        "250",
+        "--steps",
+        "250",
+        "--resync",
+        "100",
+        "--quiet",
+        "--out",
+        str(tmp_path / "w"),
+    )
     assert code == 0, err
     rep = json.loads((tmp_path / "w" / "parity_report.json").read_text())
     assert rep["windows"] == 3 and rep["windows_agree"] == 3 and rep["precision"] == "float64"
     assert [w["steps"] for w in rep["per_window"]] == [100, 100, 50] and rep["tolerance"] == 1e-6
     assert "3 of 3 windows agree" in stdout
-    code, stdout, err = run(capsys, "replay", "--option", "4", "--drones", "8", "--obstacles", "250", "--steps", "150",
-                            "--scenes", "2", "--quiet", "--out", str(tmp_path / "s"))
+    code, stdout, err = run(
+        capsys,
+        "replay",
+        "--option",
+        "4",
+        "--drones",
+        "8",
+        "--obstacles",
+        "250",
+        "--steps",
+        "150",
+        "--scenes",
+        "2",
+        "--quiet",
+        "--out",
+        str(tmp_path / "s"),
+    )
     assert code in (0, 1), err
     rep = json.loads((tmp_path / "s" / "parity_report.json").read_text())
     assert rep["scenes"] == 2 and rep["precision_jax"] == "float32"
@@ -186,10 +276,10 @@ def test_replay_resync_and_statistical_from_the_cli(tmp_path, capsys):
     assert code == 2 and "not allowed with" in err
 
 
-@pytest.mark.parametrize("command", [None, "simulate", "evaluate", "replay", "record", "train", "models", "layouts",
-                                     "make-paths"])
+@pytest.mark.parametrize(
+    "command", [None, "simulate", "evaluate", "replay", "record", "train", "models", "layouts", "make-paths"]
+)
 def test_help_of_every_command_prints(capsys, command):
     code = cli.main(([command] if command else []) + ["--help"])
     out, err = capsys.readouterr()
     assert code == 0 and "usage:" in out and "Traceback" not in err
-

@@ -42,10 +42,18 @@ def steer(params, state, action):
 
 
 RESIDUAL = jaxflock.Approach(
-    NAME, "boids option 2 plus a learned residual in [-0.3, 0.3]",
-    (approaches.Feature("leader_distance", 1, "|p_L - p_i|", "units"),
-     approaches.Feature("principles", 15, "the five principle vectors", "as SPEC 3")),
-    3, -1.0, 1.0, observe, steer)
+    NAME,
+    "boids option 2 plus a learned residual in [-0.3, 0.3]",
+    (
+        approaches.Feature("leader_distance", 1, "|p_L - p_i|", "units"),
+        approaches.Feature("principles", 15, "the five principle vectors", "as SPEC 3"),
+    ),
+    3,
+    -1.0,
+    1.0,
+    observe,
+    steer,
+)
 
 
 def close_and_alive(before, after, kinds, params):
@@ -55,14 +63,28 @@ def close_and_alive(before, after, kinds, params):
 
 
 def small_net(observation_size, action_size, preprocess_observations_fn):
-    return ppo_networks.make_ppo_networks(observation_size, action_size,
-                                          preprocess_observations_fn=preprocess_observations_fn,
-                                          policy_hidden_layer_sizes=(32,), value_hidden_layer_sizes=(32,))
+    return ppo_networks.make_ppo_networks(
+        observation_size,
+        action_size,
+        preprocess_observations_fn=preprocess_observations_fn,
+        policy_hidden_layer_sizes=(32,),
+        value_hidden_layer_sizes=(32,),
+    )
 
 
 def tiny_config(**changes):
-    cfg = PPOConfig(approach=RESIDUAL, reward=close_and_alive, network_factory=small_net, n_drones=10,
-                    num_envs=4, batch_size=4, num_minibatches=2, unroll_length=10, episode_length=100, **changes)
+    cfg = PPOConfig(
+        approach=RESIDUAL,
+        reward=close_and_alive,
+        network_factory=small_net,
+        n_drones=10,
+        num_envs=4,
+        batch_size=4,
+        num_minibatches=2,
+        unroll_length=10,
+        episode_length=100,
+        **changes,
+    )
     return dataclasses.replace(cfg, num_timesteps=3 * cfg.drone_steps_per_iteration)
 
 
@@ -116,8 +138,9 @@ def test_the_learning_environment_pays_the_users_reward():
     after = np.linalg.norm(moved["spec5_reward"][1:] - moved["spec5_reward"][0], axis=1)
     assert np.all(after > 11.5)
     np.testing.assert_allclose(got["spec5_reward"][1:], 0.5 * (20 - after), rtol=1e-5)
-    np.testing.assert_allclose(got["close_and_alive"][1:] - got["spec5_reward"][1:], -0.5 * 0.5 * (after - 8),
-                               rtol=1e-5)
+    np.testing.assert_allclose(
+        got["close_and_alive"][1:] - got["spec5_reward"][1:], -0.5 * 0.5 * (after - 8), rtol=1e-5
+    )
     assert got["close_and_alive"][0] == got["spec5_reward"][0] == 0.0  # the leader's row is not valid
 
 
@@ -140,8 +163,9 @@ def test_the_trained_policy_evaluates_against_boids_paired(trained):
     _, out, _ = trained
     policy = jaxflock.load_policy(out, approach=RESIDUAL, network_factory=small_net)
     suite = jaxflock.Suite.named("validation", scenes=2, n_drones=10)
-    ev = jaxflock.evaluate([("boids:2", jaxflock.BoidsPolicy.option(2)), ("mine", policy)], suite,
-                           baseline="boids:2", steps=150)
+    ev = jaxflock.evaluate(
+        [("boids:2", jaxflock.BoidsPolicy.option(2)), ("mine", policy)], suite, baseline="boids:2", steps=150
+    )
     paired = ev.paired_vs_baseline("mine")
     assert paired["baseline"] == "boids:2" and len(ev.result("mine").per_scene) == 2
     assert all(np.isfinite(r["mean_leader_distance"]) for r in ev.result("mine").per_scene)
@@ -159,6 +183,18 @@ def test_the_trained_policy_replays_in_pybullet_windows(trained):
     scene = jaxflock.Scene.reference(750, n_drones=10)
     report = replay_windows(scene, "test", policy, window=50, steps=200, tolerance=1e-3)
     assert report.windows == 4 and int(sum(r["steps"] for r in report.rows)) == 200
+    assert report.agree, report.to_json()["first_disagreeing_window"]
+
+
+def test_in_float64_the_replay_of_a_users_approach_agrees_to_1e6(trained):
+    """SPEC 6.2's float64 tolerance, as for the shipped approaches (the steering's
+    result, a read-only view of a float64 JAX array, is copied before it is written)."""
+    _, out, _ = trained
+    policy = jaxflock.load_policy(out, approach=RESIDUAL, network_factory=small_net)
+    with jax.enable_x64(True):
+        scene = jaxflock.Scene.reference(750, n_drones=10)
+        report = replay_windows(scene, "test", policy, window=50, steps=150)
+    assert report.precision == "float64" and report.tolerance == 1e-6 and report.windows == 3
     assert report.agree, report.to_json()["first_disagreeing_window"]
 
 

@@ -13,8 +13,25 @@ import pytest
 from jaxflock.learning import distributed
 
 # 8 envs x 10 steps x 29 members x 2 unrolls = 4,640 drone-steps per iteration
-TRAIN = ["train", "--approach", "vector2", "--envs", "8", "--batch-size", "8", "--num-minibatches", "2",
-         "--unroll-length", "10", "--episode-length", "200", "--hidden", "16,16", "--checkpoint-every", "3"]
+TRAIN = [
+    "train",
+    "--approach",
+    "vector2",
+    "--envs",
+    "8",
+    "--batch-size",
+    "8",
+    "--num-minibatches",
+    "2",
+    "--unroll-length",
+    "10",
+    "--episode-length",
+    "200",
+    "--hidden",
+    "16,16",
+    "--checkpoint-every",
+    "3",
+]
 PER_ITERATION = 4640
 
 
@@ -26,14 +43,22 @@ def free_port() -> int:
 
 def env(**extra):
     """This environment without JAX's process variables or a cluster's (so --distributed finds none)."""
-    e = {k: v for k, v in os.environ.items() if k not in distributed.ENV_VARS and k != "XLA_FLAGS"
-         and not k.startswith(("SLURM_", "OMPI_", "PMI_"))}
+    e = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in distributed.ENV_VARS and k != "XLA_FLAGS" and not k.startswith(("SLURM_", "OMPI_", "PMI_"))
+    }
     return dict(e, TF_CPP_MIN_LOG_LEVEL="3", **extra)
 
 
 def cli(args, extra_env=None, timeout=600):
-    return subprocess.Popen([sys.executable, "-m", "jaxflock", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env(**(extra_env or {})))
+    return subprocess.Popen(
+        [sys.executable, "-m", "jaxflock", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env(**(extra_env or {})),
+    )
 
 
 def finish(procs, timeout=600):
@@ -57,11 +82,20 @@ def two_processes(out, iterations, resume=False, use_env=False):
     procs = []
     for pid in (0, 1):
         if use_env:  # JAX's own variables instead of flags
-            procs.append(cli(args, {"JAX_COORDINATOR_ADDRESS": f"localhost:{port}", "JAX_NUM_PROCESSES": "2",
-                                    "JAX_PROCESS_ID": str(pid)}))
+            procs.append(
+                cli(
+                    args,
+                    {
+                        "JAX_COORDINATOR_ADDRESS": f"localhost:{port}",
+                        "JAX_NUM_PROCESSES": "2",
+                        "JAX_PROCESS_ID": str(pid),
+                    },
+                )
+            )
         else:
-            procs.append(cli(args + ["--coordinator", f"localhost:{port}", "--num-processes", "2",
-                                     "--process-id", str(pid)]))
+            procs.append(
+                cli(args + ["--coordinator", f"localhost:{port}", "--num-processes", "2", "--process-id", str(pid)])
+            )
     return finish(procs)
 
 
@@ -115,15 +149,23 @@ def test_two_processes_train_like_one_process_with_two_devices(tmp_path):
     assert_same_training(tmp_path / "procs", tmp_path / "devices")
 
 
-@pytest.mark.parametrize("flags, message", [
-    (["--num-processes", "2"], "missing coordinator, process_id"),
-    (["--coordinator", "nohost", "--num-processes", "2", "--process-id", "0"], "coordinator must be HOST:PORT"),
-    (["--coordinator", "localhost:1", "--num-processes", "2", "--process-id", "2"], "process_id must be in 0..1"),
-    (["--distributed"], "--distributed found no cluster to join"),
-])
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--num-processes", "2"], "missing coordinator, process_id"),
+        (["--coordinator", "nohost", "--num-processes", "2", "--process-id", "0"], "coordinator must be HOST:PORT"),
+        (["--coordinator", "localhost:1", "--num-processes", "2", "--process-id", "2"], "process_id must be in 0..1"),
+        (["--distributed"], "--distributed found no cluster to join"),
+    ],
+)
 def test_bad_process_settings_are_one_line(tmp_path, flags, message):
-    proc = subprocess.run([sys.executable, "-m", "jaxflock", *TRAIN, "--steps", "4640", "--out", str(tmp_path / "r"),
-                           *flags], capture_output=True, text=True, env=env(), timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "jaxflock", *TRAIN, "--steps", "4640", "--out", str(tmp_path / "r"), *flags],
+        capture_output=True,
+        text=True,
+        env=env(),
+        timeout=120,
+    )
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0], proc.stderr
@@ -132,12 +174,14 @@ def test_bad_process_settings_are_one_line(tmp_path, flags, message):
 
 def test_environment_settings():
     assert not distributed.from_environment({}).requested
-    cfg = distributed.from_environment({"JAX_COORDINATOR_ADDRESS": "h:1234", "JAX_NUM_PROCESSES": "4",
-                                        "JAX_PROCESS_ID": "3"})
+    cfg = distributed.from_environment(
+        {"JAX_COORDINATOR_ADDRESS": "h:1234", "JAX_NUM_PROCESSES": "4", "JAX_PROCESS_ID": "3"}
+    )
     assert (cfg.coordinator, cfg.num_processes, cfg.process_id) == ("h:1234", 4, 3)
     with pytest.raises(distributed.DistributedError, match="JAX_NUM_PROCESSES must be an integer, got 'four'"):
-        distributed.from_environment({"JAX_COORDINATOR_ADDRESS": "h:1", "JAX_NUM_PROCESSES": "four",
-                                      "JAX_PROCESS_ID": "0"})
+        distributed.from_environment(
+            {"JAX_COORDINATOR_ADDRESS": "h:1", "JAX_NUM_PROCESSES": "four", "JAX_PROCESS_ID": "0"}
+        )
     with pytest.raises(distributed.DistributedError, match="missing process_id"):
         distributed.from_environment({"JAX_COORDINATOR_ADDRESS": "h:1", "JAX_NUM_PROCESSES": "2"})
     # one process asks for nothing to start

@@ -20,7 +20,9 @@ def setup(pos, dirs, codes=(0,) * 20, centres=np.zeros((0, 3)), radii=np.zeros(0
     scene = Scene(pos, np.asarray(centres, float).reshape(-1, 3), np.asarray(radii, float))
     params = build_params(scene, LeaderPath(list(codes), pos[0]))
     alive = np.ones(len(pos), bool) if alive is None else alive
-    state = dynamics.make_state(params, jnp.asarray(pos, jnp.float32), jnp.asarray(dirs, jnp.float32), alive, 0.0, 0.0, 0)
+    state = dynamics.make_state(
+        params, jnp.asarray(pos, jnp.float32), jnp.asarray(dirs, jnp.float32), alive, 0.0, 0.0, 0
+    )
     return params, state
 
 
@@ -57,8 +59,9 @@ def test_floor_obstacle_and_drone_collisions():
     centres = [[50 + 0.1 + 1.05, 0, 10]]
     params, state = setup(pos, dirs, centres=centres, radii=[1.0])
     new, kinds = step(params, state, state.dir)
-    np.testing.assert_array_equal(np.asarray(kinds), [0, dynamics.FLOOR, dynamics.OBSTACLE, dynamics.DRONE,
-                                                     dynamics.DRONE, 0])
+    np.testing.assert_array_equal(
+        np.asarray(kinds), [0, dynamics.FLOOR, dynamics.OBSTACLE, dynamics.DRONE, dynamics.DRONE, 0]
+    )
     np.testing.assert_array_equal(np.asarray(new.alive), [True, False, False, False, False, True])
     np.testing.assert_array_equal(np.asarray(new.removed_at), [-1, 0, 0, 0, 0, -1])
     assert not bool(new.done)

@@ -76,8 +76,9 @@ def test_single_envs_built_alone_match_the_batch_to_float_rounding():
                 np.testing.assert_array_equal(np.asarray(alone_kinds), np.asarray(kinds[e]))
                 # other shapes compile to other programs: equal up to a few float32 ulps
                 np.testing.assert_allclose(np.asarray(alone.pos), np.asarray(new.pos[e]), rtol=1e-6, atol=1e-5)
-                np.testing.assert_allclose(np.asarray(alone.principles), np.asarray(new.principles[e]),
-                                           rtol=1e-5, atol=1e-5)
+                np.testing.assert_allclose(
+                    np.asarray(alone.principles), np.asarray(new.principles[e]), rtol=1e-5, atol=1e-5
+                )
         state = new
 
 

@@ -2,7 +2,6 @@
 definition, batched suite runs against one-scene runs, the leader flying
 every shipped path to its end."""
 
-
 import jax
 import numpy as np
 import pytest
@@ -70,8 +69,12 @@ def test_batched_suite_equals_each_scene_run_alone():
 
 def test_paired_comparison_uses_the_same_scenes():
     suite = Suite.named("test", obstacles=250, scenes=3, n_drones=8)
-    ev = evaluation.evaluate([("boids:3", parse_policy("boids:3")), ("boids:4", parse_policy("boids:4"))], suite,
-                             baseline="boids:4", steps=200)
+    ev = evaluation.evaluate(
+        [("boids:3", parse_policy("boids:3")), ("boids:4", parse_policy("boids:4"))],
+        suite,
+        baseline="boids:4",
+        steps=200,
+    )
     p = ev.paired_vs_baseline("boids:3")
     a = [r["alive_end"] for r in ev.result("boids:3").random(suite)]
     b = [r["alive_end"] for r in ev.result("boids:4").random(suite)]
@@ -81,10 +84,16 @@ def test_paired_comparison_uses_the_same_scenes():
     assert "boids:3" in table and "paired vs boids:4" in table and "random-3" in table
 
 
-@pytest.mark.parametrize("spec,needle", [
-    ("boids:7", "'boids:7'"), ("boids", "'boids'"), ("weights:1,2", "'weights:1,2'"),
-    ("weights:1,nan,1,1,1", "nan"), ("nope", "'nope'"),
-])
+@pytest.mark.parametrize(
+    "spec,needle",
+    [
+        ("boids:7", "'boids:7'"),
+        ("boids", "'boids'"),
+        ("weights:1,2", "'weights:1,2'"),
+        ("weights:1,nan,1,1,1", "nan"),
+        ("nope", "'nope'"),
+    ],
+)
 def test_bad_policy_specs_name_the_value(spec, needle):
     with pytest.raises(ValueError, match=needle):
         parse_policy(spec)

@@ -53,16 +53,19 @@ def run(capsys, *argv):
 
 
 # ------------------------------------------------------------ experiment files
-@pytest.mark.parametrize("text, needle", [
-    ("[train]\napproach = 'weights'\nnum_envz = 4\n", "num_envz"),
-    ("[train]\napproach = 'weights'\n[selection]\ncandidatez = 2\n", "candidatez"),
-    ("[train]\napproach = 'weights'\nnum_envs = 0\n", "num_envs must be a positive integer"),
-    ("[train]\napproach = 'central'\n[selection]\ncandidates = 3\n", "candidates = 1"),
-    ("[train]\napproach = 'weights'\n[selection]\ncandidates = 0\n", "selection.candidates"),
-    ("[trian]\napproach = 'weights'\n", "trian"),
-    ("[train]\nlearning_rate = 1e-3\n", "at least 'approach'"),
-    ("[train\napproach = 'weights'\n", "not valid TOML"),
-])
+@pytest.mark.parametrize(
+    "text, needle",
+    [
+        ("[train]\napproach = 'weights'\nnum_envz = 4\n", "num_envz"),
+        ("[train]\napproach = 'weights'\n[selection]\ncandidatez = 2\n", "candidatez"),
+        ("[train]\napproach = 'weights'\nnum_envs = 0\n", "num_envs must be a positive integer"),
+        ("[train]\napproach = 'central'\n[selection]\ncandidates = 3\n", "candidates = 1"),
+        ("[train]\napproach = 'weights'\n[selection]\ncandidates = 0\n", "selection.candidates"),
+        ("[trian]\napproach = 'weights'\n", "trian"),
+        ("[train]\nlearning_rate = 1e-3\n", "at least 'approach'"),
+        ("[train\napproach = 'weights'\n", "not valid TOML"),
+    ],
+)
 def test_bad_experiment_files_name_the_file_and_the_key(tmp_path, text, needle):
     path = write(tmp_path, text)
     with pytest.raises(ValueError, match=needle) as err:
@@ -110,8 +113,11 @@ def test_a_model_reproduces_bit_for_bit_from_its_file_and_seed(tmp_path):
     assert exp.segment_steps() == [2 * PER_ITERATION, 4 * PER_ITERATION]
     records = []
     for k in (1, 2):
-        records.append(run_experiment(exp, str(tmp_path / f"runs{k}"), str(tmp_path / f"models{k}"),
-                                      str(tmp_path / f"results{k}"), quiet=True))
+        records.append(
+            run_experiment(
+                exp, str(tmp_path / f"runs{k}"), str(tmp_path / f"models{k}"), str(tmp_path / f"results{k}"), quiet=True
+            )
+        )
     a, b = _arrays(tmp_path / "models1" / "tiny"), _arrays(tmp_path / "models2" / "tiny")
     assert a.keys() == b.keys() and len(a) > 4
     for key in a:
@@ -128,9 +134,14 @@ def test_a_model_reproduces_bit_for_bit_from_its_file_and_seed(tmp_path):
     obs = jax.random.normal(jax.random.PRNGKey(1), (6, 16))
     np.testing.assert_array_equal(np.asarray(last.act(obs, None)), np.asarray(final.act(obs, None)))
     # and its evaluation reproduces too
-    ev = [jaxflock.evaluate([("m", shipped.load(str(tmp_path / f"models{k}" / "tiny")))],
-                            jaxflock.Suite.named("validation", scenes=2, n_drones=6), steps=40).to_json()
-          for k in (1, 2)]
+    ev = [
+        jaxflock.evaluate(
+            [("m", shipped.load(str(tmp_path / f"models{k}" / "tiny")))],
+            jaxflock.Suite.named("validation", scenes=2, n_drones=6),
+            steps=40,
+        ).to_json()
+        for k in (1, 2)
+    ]
     assert ev[0]["policies"][0]["per_scene"] == ev[1]["policies"][0]["per_scene"]
     saved = json.loads((tmp_path / "results1" / "tiny.json").read_text())
     assert saved["chosen"] == records[0]["chosen"]
@@ -143,16 +154,18 @@ def test_a_model_reproduces_bit_for_bit_from_its_file_and_seed(tmp_path):
 def test_a_run_directory_of_another_experiment_is_refused(tmp_path):
     exp = load_experiment(write(tmp_path, TINY_TOML.format(steps=PER_ITERATION)))
     run_experiment(exp, str(tmp_path / "runs"), str(tmp_path / "models"), None, quiet=True)
-    other = load_experiment(write(tmp_path, TINY_TOML.format(steps=PER_ITERATION).replace("seed = 3", "seed = 4"),
-                                  "other.toml"))
-    other = Experiment(name="tiny", ppo=other.ppo, candidates=2, validation_scenes=2, validation_steps=40,
-                       checkpoint_every=1)
+    other = load_experiment(
+        write(tmp_path, TINY_TOML.format(steps=PER_ITERATION).replace("seed = 3", "seed = 4"), "other.toml")
+    )
+    other = Experiment(
+        name="tiny", ppo=other.ppo, candidates=2, validation_scenes=2, validation_steps=40, checkpoint_every=1
+    )
     with pytest.raises(ValueError, match="another run"):
         run_experiment(other, str(tmp_path / "runs"), str(tmp_path / "models"), None, quiet=True)
 
 
 def test_train_takes_an_experiment_file_and_flags_override_it(tmp_path, capsys):
-    cfg_file = write(tmp_path, TINY_TOML.format(steps=10 ** 9))
+    cfg_file = write(tmp_path, TINY_TOML.format(steps=10**9))
     out = tmp_path / "run"
     code, _, err = run(capsys, "train", "--config", cfg_file, "--steps", PER_ITERATION, "--out", out, "--quiet")
     assert code == 0, err
@@ -189,28 +202,60 @@ def test_export_round_trip_and_corruption(tmp_path):
 def test_all_fifteen_models_ship_small_and_load_by_name():
     names = jaxflock.shipped_models()
     assert names == list(shipped.MODEL_NAMES)
-    total = sum(os.path.getsize(os.path.join(shipped.MODELS_DIR, n, f)) for n in names
-                for f in os.listdir(os.path.join(shipped.MODELS_DIR, n)))
-    assert total <= 10 * 2 ** 20
+    total = sum(
+        os.path.getsize(os.path.join(shipped.MODELS_DIR, n, f))
+        for n in names
+        for f in os.listdir(os.path.join(shipped.MODELS_DIR, n))
+    )
+    assert total <= 10 * 2**20
     for name in names:
         pol = jaxflock.load_policy(name)
         meta = shipped.read_meta(os.path.join(shipped.MODELS_DIR, name))
         approach, training_set = name.rsplit("_", 1)
         assert pol.approach.name == approach and meta["config"]["training_set"] == training_set
         assert meta["selected_by"].startswith("validation suite")
-        assert meta["drone_steps"] in [c["drone_steps"] for c in
-                                        json.load(open(os.path.join(EXPERIMENTS, "results", f"{name}.json")))
-                                        ["validation"]["candidates"]]
+        assert meta["drone_steps"] in [
+            c["drone_steps"]
+            for c in json.load(open(os.path.join(EXPERIMENTS, "results", f"{name}.json")))["validation"]["candidates"]
+        ]
 
 
 def test_shipped_models_run_from_the_command_line(tmp_path, capsys):
-    code, out, err = run(capsys, "simulate", "--policy", "vector1_small", "--obstacles", "100", "--steps", "30",
-                         "--quiet", "--no-plots", "--out", tmp_path / "sim")
+    code, out, err = run(
+        capsys,
+        "simulate",
+        "--policy",
+        "vector1_small",
+        "--obstacles",
+        "100",
+        "--steps",
+        "30",
+        "--quiet",
+        "--no-plots",
+        "--out",
+        tmp_path / "sim",
+    )
     assert code == 0, err
     summary = json.loads((tmp_path / "sim" / "summary.json").read_text())
     assert summary["steps"] == 30 and summary["approach"] == "vector1"
-    code, out, err = run(capsys, "evaluate", "weights_small", "boids:4", "--baseline", "boids:4", "--scenes", "2",
-                         "--steps", "30", "--obstacles", "100", "--quiet", "--no-plots", "--out", tmp_path / "ev")
+    code, out, err = run(
+        capsys,
+        "evaluate",
+        "weights_small",
+        "boids:4",
+        "--baseline",
+        "boids:4",
+        "--scenes",
+        "2",
+        "--steps",
+        "30",
+        "--obstacles",
+        "100",
+        "--quiet",
+        "--no-plots",
+        "--out",
+        tmp_path / "ev",
+    )
     assert code == 0, err
     ev = json.loads((tmp_path / "ev" / "evaluation.json").read_text())
     assert [p["name"] for p in ev["policies"]] == ["weights_small", "boids:4"]
@@ -222,8 +267,9 @@ def test_a_run_trained_past_a_new_candidate_is_refused(tmp_path):
     exp = load_experiment(write(tmp_path, TINY_TOML.format(steps=4 * PER_ITERATION)))
     run_experiment(exp, str(tmp_path / "runs"), str(tmp_path / "models"), None, quiet=True)
     # the same training with a candidate after iteration 1: the run is at iteration 4 already
-    finer = Experiment(name="tiny", ppo=exp.ppo, candidates=4, validation_scenes=2, validation_steps=40,
-                       checkpoint_every=1)
+    finer = Experiment(
+        name="tiny", ppo=exp.ppo, candidates=4, validation_scenes=2, validation_steps=40, checkpoint_every=1
+    )
     assert finer.segment_steps()[0] == PER_ITERATION
     with pytest.raises(ValueError, match="trained past"):
         run_experiment(finer, str(tmp_path / "runs"), str(tmp_path / "models"), None, quiet=True)
@@ -241,13 +287,18 @@ def test_results_page_script_runs_on_the_shipped_models(tmp_path):
     import sys
 
     page = tmp_path / "results.md"
-    proc = subprocess.run([sys.executable, os.path.join(EXPERIMENTS, "make_results.py"), "--quick", "--page",
-                           str(page), "--quiet"], capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, os.path.join(EXPERIMENTS, "make_results.py"), "--quick", "--page", str(page), "--quiet"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     text = page.read_text()
     res = json.loads((tmp_path / "results" / "results.json").read_text())
     assert [p["name"] for p in res["test"]["policies"]] == ["boids:1", "boids:2", "boids:3", "boids:4"] + list(
-        shipped.MODEL_NAMES)
+        shipped.MODEL_NAMES
+    )
     for name in shipped.MODEL_NAMES:  # one row per model in its approach's table
         assert f"| {name}" in text
     assert "## Headline" in text and res["best_model"] in text

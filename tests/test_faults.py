@@ -20,8 +20,24 @@ from jaxflock import cli
 from jaxflock.paths import LeaderPath
 
 ENV = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3")
-TINY_TRAIN = ["--approach", "weights", "--set", "small", "--envs", "4", "--batch-size", "4", "--num-minibatches",
-              "2", "--unroll-length", "5", "--episode-length", "100", "--hidden", "8,8"]
+TINY_TRAIN = [
+    "--approach",
+    "weights",
+    "--set",
+    "small",
+    "--envs",
+    "4",
+    "--batch-size",
+    "4",
+    "--num-minibatches",
+    "2",
+    "--unroll-length",
+    "5",
+    "--episode-length",
+    "100",
+    "--hidden",
+    "8,8",
+]
 DRONE_STEPS_PER_ITERATION = 2 * 5 * 4 * 29  # unrolls x unroll length x envs x members
 QUICK_SIM = ["--obstacles", "0", "--drones", "3", "--steps", "20", "--quiet", "--no-plots"]
 
@@ -33,7 +49,7 @@ def run(capsys, *argv):
 
 
 def assert_one_line(code, err, needle=None, exit_code=2):
-    lines = [l for l in err.strip().splitlines() if l.strip()]
+    lines = [line for line in err.strip().splitlines() if line.strip()]
     assert code == exit_code, err
     assert "Traceback" not in err, err
     assert len(lines) == 1 and lines[0].startswith("jaxflock: "), err
@@ -51,7 +67,10 @@ def read_only_dir(tmp_path):
     else an immutable directory (chattr +i), else (not root) chmod 555."""
     d = tmp_path / "ro"
     d.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=1m", "tmpfs", str(d)], capture_output=True).returncode == 0:
+    if (
+        subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=1m", "tmpfs", str(d)], capture_output=True).returncode
+        == 0
+    ):
         try:
             yield d, "Read-only"
         finally:
@@ -85,9 +104,11 @@ def test_out_is_an_existing_file(tmp_path, capsys):
 @pytest.mark.parametrize("command", ["simulate", "evaluate", "replay"])
 def test_out_that_cannot_be_written_is_refused_before_any_work(tmp_path, capsys, command):
     with read_only_dir(tmp_path) as (ro, _):
-        argv = {"simulate": ["simulate", *QUICK_SIM],
-                "evaluate": ["evaluate", "boids:4", "--scenes", "2", "--steps", "20", "--quiet"],
-                "replay": ["replay", "--obstacles", "0", "--drones", "3", "--steps", "20", "--quiet"]}[command]
+        argv = {
+            "simulate": ["simulate", *QUICK_SIM],
+            "evaluate": ["evaluate", "boids:4", "--scenes", "2", "--steps", "20", "--quiet"],
+            "replay": ["replay", "--obstacles", "0", "--drones", "3", "--steps", "20", "--quiet"],
+        }[command]
         t0 = time.perf_counter()
         code, _, err = run(capsys, *argv, "--out", ro / "sub" / "out")
         assert_one_line(code, err, "cannot be written")
@@ -125,8 +146,10 @@ def test_many_envs_and_drones_that_cannot_fit(tmp_path, capsys):
 @pytest.fixture(scope="module")
 def trained_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("faults") / "run"
-    assert cli.main(["train", *TINY_TRAIN, "--steps", "3000", "--checkpoint-every", "1", "--out", str(out),
-                     "--quiet"]) == 0
+    assert (
+        cli.main(["train", *TINY_TRAIN, "--steps", "3000", "--checkpoint-every", "1", "--out", str(out), "--quiet"])
+        == 0
+    )
     return out
 
 
@@ -151,8 +174,11 @@ def test_corrupted_checkpoint_is_one_line_naming_it(trained_run, tmp_path, capsy
     run_dir = _copy_run(trained_run, tmp_path)
     step = _latest_step_dir(run_dir)
     if victim == "data":
-        files = [p for p in (step / "policy").rglob("*") if p.is_file() and p.stat().st_size > 64
-                 and "METADATA" not in p.name and p.suffix != ".json"]
+        files = [
+            p
+            for p in (step / "policy").rglob("*")
+            if p.is_file() and p.stat().st_size > 64 and "METADATA" not in p.name and p.suffix != ".json"
+        ]
         assert files
         for f in files:
             _truncate(f, 0.3)
@@ -165,8 +191,10 @@ def test_corrupted_checkpoint_is_one_line_naming_it(trained_run, tmp_path, capsy
             _truncate(f)
     else:
         shutil.rmtree(step / "policy")
-    for argv in (["simulate", "--policy", run_dir, *QUICK_SIM, "--out", tmp_path / "sim"],
-                 ["evaluate", run_dir, "--scenes", "2", "--steps", "20", "--quiet", "--out", tmp_path / "ev"]):
+    for argv in (
+        ["simulate", "--policy", run_dir, *QUICK_SIM, "--out", tmp_path / "sim"],
+        ["evaluate", run_dir, "--scenes", "2", "--steps", "20", "--quiet", "--out", tmp_path / "ev"],
+    ):
         code, _, err = run(capsys, *argv)
         assert_one_line(code, err, "checkpoint")
         assert str(run_dir) in err
@@ -255,8 +283,20 @@ def _wait_for(condition, out, proc, timeout=120.0):
 @pytest.mark.parametrize("moment", [_compiling, _training, _saving], ids=["compiling", "training", "saving"])
 def test_sigint_anywhere_in_training_is_quiet_and_resumable(tmp_path, moment):
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "jaxflock", "train", *TINY_TRAIN, "--steps", "3e6", "--checkpoint-every", "1",
-           "--out", str(out), "--quiet"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "jaxflock",
+        "train",
+        *TINY_TRAIN,
+        "--steps",
+        "3e6",
+        "--checkpoint-every",
+        "1",
+        "--out",
+        str(out),
+        "--quiet",
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
     try:
         _wait_for(moment, out, proc)
@@ -270,8 +310,9 @@ def test_sigint_anywhere_in_training_is_quiet_and_resumable(tmp_path, moment):
     assert _metrics_iterations(out)[-1] == restored  # logged up to the last complete checkpoint
     more = str((restored + 2) * DRONE_STEPS_PER_ITERATION)  # two iterations past the checkpoint
     at = cmd.index("--steps") + 1
-    resumed = subprocess.run(cmd[:at] + [more] + cmd[at + 1:] + ["--resume"],
-                             capture_output=True, text=True, env=ENV, timeout=300)
+    resumed = subprocess.run(
+        cmd[:at] + [more] + cmd[at + 1 :] + ["--resume"], capture_output=True, text=True, env=ENV, timeout=300
+    )
     assert resumed.returncode == 0, resumed.stderr
     its = _metrics_iterations(out)
     assert its == list(range(1, restored + 3)), "metrics.csv must hold every iteration once"
@@ -288,8 +329,19 @@ def test_resume_cuts_metrics_back_to_the_checkpoint(trained_run, tmp_path, capsy
         for extra in (its[-1] + 1, its[-1] + 2):
             w.writerow([str(extra)] + last[1:])
     more = (its[-1] + 1) * DRONE_STEPS_PER_ITERATION
-    code, _, err = run(capsys, "train", *TINY_TRAIN, "--steps", more, "--checkpoint-every", "1", "--resume",
-                       "--out", run_dir, "--quiet")
+    code, _, err = run(
+        capsys,
+        "train",
+        *TINY_TRAIN,
+        "--steps",
+        more,
+        "--checkpoint-every",
+        "1",
+        "--resume",
+        "--out",
+        run_dir,
+        "--quiet",
+    )
     assert code == 0, err
     after = _metrics_iterations(run_dir)
     assert after == list(range(1, after[-1] + 1)) and after[-1] > its[-1]
@@ -325,8 +377,22 @@ def test_path_start_under_the_floor_or_inside_an_obstacle(tmp_path, capsys):
     c = Scene.reference(750).centres[0]
     inside = tmp_path / "inside.json"
     LeaderPath([0] * 10, c, name="inside").save(inside)
-    code, _, err = run(capsys, "simulate", "--obstacles", "750", "--drones", "3", "--steps", "5", "--quiet",
-                       "--no-plots", "--path", inside, "--out", tmp_path / "o")
+    code, _, err = run(
+        capsys,
+        "simulate",
+        "--obstacles",
+        "750",
+        "--drones",
+        "3",
+        "--steps",
+        "5",
+        "--quiet",
+        "--no-plots",
+        "--path",
+        inside,
+        "--out",
+        tmp_path / "o",
+    )
     assert_one_line(code, err, "starts inside obstacle 0")
     dive = tmp_path / "dive.json"
     LeaderPath([3] * 400, [0, 0, 8], name="dive").save(dive)
@@ -353,10 +419,17 @@ def _looks_like_a_path(data) -> bool:
 
 json_values = st.recursive(
     st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=8),
-    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(
-        st.sampled_from(["start", "codes", "position", "yaw", "pitch", "format", "name", "x"]) | st.text(max_size=5),
-        inner, max_size=4),
-    max_leaves=12)
+    lambda inner: (
+        st.lists(inner, max_size=4)
+        | st.dictionaries(
+            st.sampled_from(["start", "codes", "position", "yaw", "pitch", "format", "name", "x"])
+            | st.text(max_size=5),
+            inner,
+            max_size=4,
+        )
+    ),
+    max_leaves=12,
+)
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -377,8 +450,20 @@ def test_random_path_files_are_one_line_errors(tmp_path_factory, payload):
 
 
 OPTIONS = {
-    "simulate": ["--obstacles", "--drones", "--envs", "--steps", "--speed", "--radius", "--option", "--weights",
-                 "--seed", "--chunk", "--layout", "--approach"],
+    "simulate": [
+        "--obstacles",
+        "--drones",
+        "--envs",
+        "--steps",
+        "--speed",
+        "--radius",
+        "--option",
+        "--weights",
+        "--seed",
+        "--chunk",
+        "--layout",
+        "--approach",
+    ],
     "evaluate": ["--scenes", "--obstacles", "--drones", "--steps", "--suite", "--seed"],
     "train": ["--approach", "--set", "--steps", "--envs", "--seed", "--hidden", "--learning-rate"],
 }
@@ -389,11 +474,16 @@ OPTIONS = {
 def test_random_arguments_are_one_line_errors(tmp_path_factory, command, data):
     root = tmp_path_factory.mktemp("args")
     option = data.draw(st.sampled_from(OPTIONS[command]))
-    junk = st.text(alphabet=st.characters(blacklist_categories=("Cs",), blacklist_characters="\x00"), min_size=1,
-                   max_size=12)
+    junk = st.text(
+        alphabet=st.characters(blacklist_categories=("Cs",), blacklist_characters="\x00"), min_size=1, max_size=12
+    )
     # a value no option takes: letters glued to numbers, signs, commas, blanks or junk
-    value = data.draw(st.one_of(junk.filter(lambda t: not t.strip().lstrip("-").replace(".", "").isdigit()),
-                                st.sampled_from(["-1", "-1e9", "nan", "inf", "1e400", "0x10", "1,2", " ", "--"])))
+    value = data.draw(
+        st.one_of(
+            junk.filter(lambda t: not t.strip().lstrip("-").replace(".", "").isdigit()),
+            st.sampled_from(["-1", "-1e9", "nan", "inf", "1e400", "0x10", "1,2", " ", "--"]),
+        )
+    )
     argv = [command, option, value, "--out", str(root / "o")]
     if command == "evaluate":
         argv.insert(1, "boids:4")

@@ -16,11 +16,19 @@ from jaxflock import cli, step_kernel
 from jaxflock.learning import mlp_kernel
 from jaxflock.learning.network_policy import NetworkPolicy
 from jaxflock.learning.ppo import PPOConfig, build_env_params, make_train
-from jaxflock.learning.run import train
 
 TARGETS = (step_kernel.TARGET, step_kernel.NEAREST_TARGET, mlp_kernel.FORWARD, mlp_kernel.INFER, mlp_kernel.BACKWARD)
-TINY = dict(approach="vector1", num_envs=2, batch_size=2, num_minibatches=2, unroll_length=4, episode_length=50,
-            policy_hidden_layer_sizes=(16, 16), value_hidden_layer_sizes=(16, 16), num_timesteps=1)
+TINY = dict(
+    approach="vector1",
+    num_envs=2,
+    batch_size=2,
+    num_minibatches=2,
+    unroll_length=4,
+    episode_length=50,
+    policy_hidden_layer_sizes=(16, 16),
+    value_hidden_layer_sizes=(16, 16),
+    num_timesteps=1,
+)
 
 
 def kernels_built():
@@ -76,20 +84,57 @@ def run_cli(*argv):
 def test_simulate_and_evaluate_record_the_step_kernel(tmp_path, capsys):
     for flag, out in ((False, tmp_path / "off"), (True, tmp_path / "on")):
         extra = ["--step-kernel"] if flag else []
-        assert run_cli("simulate", "--obstacles", 0, "--steps", 20, "--quiet", "--no-plots", "--out", out / "sim",
-                       *extra) == 0
+        assert (
+            run_cli("simulate", "--obstacles", 0, "--steps", 20, "--quiet", "--no-plots", "--out", out / "sim", *extra)
+            == 0
+        )
         assert json.loads((out / "sim" / "summary.json").read_text())["step_kernel"] is flag
-        assert run_cli("evaluate", "boids:4", "--scenes", 2, "--steps", 20, "--obstacles", 0, "--quiet",
-                       "--no-plots", "--out", out / "ev", *extra) == 0
+        assert (
+            run_cli(
+                "evaluate",
+                "boids:4",
+                "--scenes",
+                2,
+                "--steps",
+                20,
+                "--obstacles",
+                0,
+                "--quiet",
+                "--no-plots",
+                "--out",
+                out / "ev",
+                *extra,
+            )
+            == 0
+        )
         assert json.loads((out / "ev" / "evaluation.json").read_text())["step_kernel"] is flag
     capsys.readouterr()
 
 
 def test_train_records_the_kernels_and_refuses_to_resume_with_others(tmp_path, capsys):
     out = tmp_path / "run"
-    base = ["train", "--approach", "vector2", "--set", "small", "--envs", "8", "--batch-size", "8",
-            "--num-minibatches", "2", "--unroll-length", "10", "--episode-length", "100", "--hidden", "16,16", "--quiet",
-            "--out", out]
+    base = [
+        "train",
+        "--approach",
+        "vector2",
+        "--set",
+        "small",
+        "--envs",
+        "8",
+        "--batch-size",
+        "8",
+        "--num-minibatches",
+        "2",
+        "--unroll-length",
+        "10",
+        "--episode-length",
+        "100",
+        "--hidden",
+        "16,16",
+        "--quiet",
+        "--out",
+        out,
+    ]
     assert run_cli(*base, "--steps", 2 * 8 * 2 * 10 * 29, "--step-kernel", "--checkpoint-every", 1) == 0
     saved = json.loads((out / "config.json").read_text())
     assert saved["step_kernel"] is True and "sgd_kernel" not in saved  # off: at its default
@@ -118,15 +163,20 @@ def test_the_kernel_setting_is_a_config_field_with_a_typed_check():
 def test_network_policies_of_other_activations_never_run_in_the_kernel():
     """The kernel computes SiLU networks; a tanh network keeps brax's apply."""
     kernels_built()
-    from jaxflock.learning.networks import MLPNetworks, make_networks
     from brax.training.acme import running_statistics, specs
+
+    from jaxflock.learning.networks import MLPNetworks, make_networks
 
     spec = jaxflock.approaches.get("vector2")
     net = MLPNetworks((16, 16), (16, 16), activation="tanh")
     nets = make_networks(spec, net)
-    policy = NetworkPolicy(running_statistics.init_state(specs.Array((spec.obs_size,), jax.numpy.float32)),
-                           nets.policy_network.init(jax.random.PRNGKey(0)), approach=spec, network=net,
-                           kernel=True)
+    policy = NetworkPolicy(
+        running_statistics.init_state(specs.Array((spec.obs_size,), jax.numpy.float32)),
+        nets.policy_network.init(jax.random.PRNGKey(0)),
+        approach=spec,
+        network=net,
+        kernel=True,
+    )
     obs = jax.numpy.zeros((30, spec.obs_size))
     text = jax.jit(policy.act).lower(obs, jax.random.PRNGKey(0)).as_text()
     assert mlp_kernel.INFER not in text

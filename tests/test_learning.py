@@ -21,8 +21,15 @@ from jaxflock.scene import Scene
 
 pytestmark = pytest.mark.slow
 
-TINY = dict(num_envs=8, batch_size=8, num_minibatches=2, unroll_length=10, episode_length=200,
-            policy_hidden_layer_sizes=(16, 16), value_hidden_layer_sizes=(16, 16))
+TINY = dict(
+    num_envs=8,
+    batch_size=8,
+    num_minibatches=2,
+    unroll_length=10,
+    episode_length=200,
+    policy_hidden_layer_sizes=(16, 16),
+    value_hidden_layer_sizes=(16, 16),
+)
 
 
 def tiny(approach="vector2", iterations=2, **kw):
@@ -113,7 +120,9 @@ def test_truncation_rules():
     assert not bool(training_env.truncation(s, jnp.int32(1), dataclasses.replace(cfg, approach="vector1")))
     assert bool(training_env.truncation(s, jnp.int32(100), dataclasses.replace(cfg, approach="vector1")))
     few = s.replace(alive=jnp.array([True, True, False, False, False, False]))
-    assert bool(training_env.truncation(few, jnp.int32(1), dataclasses.replace(cfg, approach="vector1")))  # 2 alive < 6/2
+    assert bool(
+        training_env.truncation(few, jnp.int32(1), dataclasses.replace(cfg, approach="vector1"))
+    )  # 2 alive < 6/2
 
 
 def test_auto_reset_and_random_starts():
@@ -136,12 +145,21 @@ def rollout_batch():
     trainer = make_train(cfg)
     params = build_env_params(cfg)
     state = jax.jit(trainer.init)(jax.random.PRNGKey(0), params)
-    env_state, data = jax.jit(trainer.unroll)(state.params, state.normalizer, params, state.env_state,
-                                              jax.random.PRNGKey(1))
+    env_state, data = jax.jit(trainer.unroll)(
+        state.params, state.normalizer, params, state.env_state, jax.random.PRNGKey(1)
+    )
     obs, raw, log_prob, reward, valid, term, trunc, done = data
     sw = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  [T, E, ...] -> [E, T, ...]
-    batch = Batch(obs=sw(obs), raw_action=sw(raw), log_prob=sw(log_prob), reward=sw(reward), valid=sw(valid),
-                  termination=sw(term), truncation=sw(trunc), next_obs=env_state.obs)
+    batch = Batch(
+        obs=sw(obs),
+        raw_action=sw(raw),
+        log_prob=sw(log_prob),
+        reward=sw(reward),
+        valid=sw(valid),
+        termination=sw(term),
+        truncation=sw(trunc),
+        next_obs=env_state.obs,
+    )
     return trainer, state, batch
 
 
@@ -160,8 +178,12 @@ def test_transitions_after_removal_change_no_gradient(rollout_batch):
         mask = inval.reshape(inval.shape + (1,) * (x.ndim - inval.ndim))
         return jnp.asarray(np.where(mask, noise, x))
 
-    garbage = batch.replace(obs=scramble(batch.obs, 100.0), raw_action=scramble(batch.raw_action, 5.0),
-                            log_prob=scramble(batch.log_prob, 50.0), reward=scramble(batch.reward, 1e3))
+    garbage = batch.replace(
+        obs=scramble(batch.obs, 100.0),
+        raw_action=scramble(batch.raw_action, 5.0),
+        log_prob=scramble(batch.log_prob, 50.0),
+        reward=scramble(batch.reward, 1e3),
+    )
     g1 = grad(state.params, garbage)
     for a, b in zip(jax.tree_util.tree_leaves(g0), jax.tree_util.tree_leaves(g1)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
@@ -180,7 +202,9 @@ def test_masked_gradient_differs_when_valid_data_changes(rollout_batch):
     grad = jax.jit(jax.grad(lambda p, b: trainer.loss(p, state.normalizer, b, jax.random.PRNGKey(2))[0]))
     g0 = grad(state.params, batch)
     g1 = grad(state.params, batch.replace(reward=batch.reward + 1.0 * batch.valid))
-    diff = max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree_util.tree_leaves(g0), jax.tree_util.tree_leaves(g1)))
+    diff = max(
+        float(jnp.abs(a - b).max()) for a, b in zip(jax.tree_util.tree_leaves(g0), jax.tree_util.tree_leaves(g1))
+    )
     assert diff > 1e-4
 
 
@@ -205,16 +229,28 @@ def test_same_seed_same_parameters_and_other_seed_differs():
     for seed in (0, 0, 1):
         runs.append(run_pure(tiny("weights", seed=seed))[0])
     leaves_equal(runs[0].params, runs[1].params)
-    assert not np.array_equal(np.asarray(jax.tree_util.tree_leaves(runs[0].params)[0]),
-                              np.asarray(jax.tree_util.tree_leaves(runs[2].params)[0]))
+    assert not np.array_equal(
+        np.asarray(jax.tree_util.tree_leaves(runs[0].params)[0]),
+        np.asarray(jax.tree_util.tree_leaves(runs[2].params)[0]),
+    )
 
 
 def test_mean_reward_rises_on_a_tiny_configuration():
     # 16 envs, 60 iterations of ~37k member drone-steps: the decentralised weights
     # policy learns to follow the leader more closely; measured +2.1 to +3.0 over seeds 0-3
-    cfg = PPOConfig(approach="weights", num_envs=16, batch_size=16, num_minibatches=4, unroll_length=20,
-                    episode_length=300, learning_rate=1e-3, policy_hidden_layer_sizes=(32, 32),
-                    value_hidden_layer_sizes=(32, 32), num_timesteps=37120 * 60, seed=0)
+    cfg = PPOConfig(
+        approach="weights",
+        num_envs=16,
+        batch_size=16,
+        num_minibatches=4,
+        unroll_length=20,
+        episode_length=300,
+        learning_rate=1e-3,
+        policy_hidden_layer_sizes=(32, 32),
+        value_hidden_layer_sizes=(32, 32),
+        num_timesteps=37120 * 60,
+        seed=0,
+    )
     _, metrics = run_pure(cfg)
     rewards = np.asarray(metrics["mean_reward"])
     assert len(rewards) == 60
@@ -229,8 +265,9 @@ def test_checkpoint_round_trip_is_exact(tmp_path):
     from jaxflock.learning.run import config_json
 
     pol = policy_from_state(cfg, state)
-    checkpoint.save(str(tmp_path), 2, config_json(cfg), pol.normalizer, pol.policy_params,
-                    train_state=jax.device_get(state))
+    checkpoint.save(
+        str(tmp_path), 2, config_json(cfg), pol.normalizer, pol.policy_params, train_state=jax.device_get(state)
+    )
     restored = checkpoint.restore_train_state(str(tmp_path), init_pure(cfg))
     leaves_equal(jax.device_get(state), restored)
     loaded = checkpoint.load_policy(str(tmp_path))
@@ -294,21 +331,75 @@ def test_wrong_checkpoint_errors(tmp_path):
 
 def test_train_and_simulate_cli(tmp_path, capsys):
     out = tmp_path / "run"
-    code = cli.main(["train", "--approach", "yawpitch", "--set", "small", "--steps", "1e4", "--envs", "8",
-                     "--batch-size", "8", "--num-minibatches", "2", "--unroll-length", "10", "--episode-length",
-                     "200", "--hidden", "16,16", "--out", str(out), "--quiet"])
+    code = cli.main(
+        [
+            "train",
+            "--approach",
+            "yawpitch",
+            "--set",
+            "small",
+            "--steps",
+            "1e4",
+            "--envs",
+            "8",
+            "--batch-size",
+            "8",
+            "--num-minibatches",
+            "2",
+            "--unroll-length",
+            "10",
+            "--episode-length",
+            "200",
+            "--hidden",
+            "16,16",
+            "--out",
+            str(out),
+            "--quiet",
+        ]
+    )
     assert code == 0, capsys.readouterr().err
     assert (out / "metrics.csv").exists() and (out / "learning_curve.png").exists()
     assert (out / "checkpoints").is_dir()
-    code = cli.main(["simulate", "--policy", str(out), "--obstacles", "0", "--steps", "50", "--quiet",
-                     "--no-plots", "--out", str(tmp_path / "sim")])
+    code = cli.main(
+        [
+            "simulate",
+            "--policy",
+            str(out),
+            "--obstacles",
+            "0",
+            "--steps",
+            "50",
+            "--quiet",
+            "--no-plots",
+            "--out",
+            str(tmp_path / "sim"),
+        ]
+    )
     assert code == 0
     summary = json.loads((tmp_path / "sim" / "summary.json").read_text())
     assert summary["approach"] == "yawpitch" and summary["steps"] == 50
     assert cli.main(["simulate", "--policy", str(out), "--approach", "vector2", "--out", str(tmp_path)]) == 2
     assert "holds a 'yawpitch' policy" in capsys.readouterr().err
-    assert cli.main(["train", "--approach", "vector2", "--set", "small", "--envs", "8", "--batch-size", "6",
-                     "--num-minibatches", "1", "--out", str(tmp_path / "bad")]) == 2
+    assert (
+        cli.main(
+            [
+                "train",
+                "--approach",
+                "vector2",
+                "--set",
+                "small",
+                "--envs",
+                "8",
+                "--batch-size",
+                "6",
+                "--num-minibatches",
+                "1",
+                "--out",
+                str(tmp_path / "bad"),
+            ]
+        )
+        == 2
+    )
     assert "must be divisible by num_envs" in capsys.readouterr().err
     assert cli.main(["train", "--approach", "teleport", "--out", str(tmp_path / "bad")]) == 2
     assert cli.main(["train", "--approach", "central", "--resume", "--out", str(out)]) == 2
@@ -319,20 +410,32 @@ def test_train_and_simulate_cli(tmp_path, capsys):
 
 # ------------------------------------------------------------- brax adapter
 def test_brax_adapter_runs_brax_ppo_train_unchanged(tmp_path):
-    import jaxflock.learning  # noqa: F401
     from brax.training.agents.ppo import networks as ppo_networks
     from brax.training.agents.ppo import train as brax_ppo
 
+    import jaxflock.learning  # noqa: F401
     from jaxflock.learning.brax_central_env import CentralFlockEnv
     from jaxflock.learning.network_policy import NetworkPolicy
 
     env = CentralFlockEnv(build_slot_params(plan_slots("small", 3, 0)))
     assert env.observation_size == approaches.get("central").obs_size and env.action_size == 5
     make_policy, params, metrics = brax_ppo.train(
-        env, num_timesteps=2000, episode_length=100, num_envs=8, batch_size=8, num_minibatches=2, unroll_length=5,
-        num_updates_per_batch=1, num_evals=2, num_eval_envs=2, seed=0, normalize_observations=True,
-        network_factory=functools.partial(ppo_networks.make_ppo_networks, policy_hidden_layer_sizes=(16, 16),
-                                          value_hidden_layer_sizes=(16, 16)))
+        env,
+        num_timesteps=2000,
+        episode_length=100,
+        num_envs=8,
+        batch_size=8,
+        num_minibatches=2,
+        unroll_length=5,
+        num_updates_per_batch=1,
+        num_evals=2,
+        num_eval_envs=2,
+        seed=0,
+        normalize_observations=True,
+        network_factory=functools.partial(
+            ppo_networks.make_ppo_networks, policy_hidden_layer_sizes=(16, 16), value_hidden_layer_sizes=(16, 16)
+        ),
+    )
     assert "eval/episode_reward" in metrics and np.isfinite(float(metrics["eval/episode_reward"]))
     policy = NetworkPolicy(params[0], params[1], approach="central", policy_hidden=(16, 16), value_hidden=(16, 16))
     run = jaxflock.FlockEnv(Scene.reference(0), "test").rollout(policy, steps=40)
@@ -361,10 +464,33 @@ def test_member_touching_the_leader_gets_minus_1000_and_the_episode_goes_on():
 def test_seeds_side_by_side_equal_single_seed_runs(tmp_path, capsys):
     # four seeds in one vmapped program; seed k equals a run of seed k alone (3 iterations)
     cfg = tiny("weights", iterations=3)
-    argv = ["train", "--approach", "weights", "--set", "small", "--envs", "8", "--batch-size", "8",
-            "--num-minibatches", "2", "--unroll-length", "10", "--episode-length", "200", "--hidden", "16,16",
-            "--steps", str(cfg.num_timesteps), "--checkpoint-every", "3", "--quiet"]
-    assert cli.main(argv + ["--seeds", "4", "--seed", "5", "--out", str(tmp_path / "many")]) == 0, capsys.readouterr().err
+    argv = [
+        "train",
+        "--approach",
+        "weights",
+        "--set",
+        "small",
+        "--envs",
+        "8",
+        "--batch-size",
+        "8",
+        "--num-minibatches",
+        "2",
+        "--unroll-length",
+        "10",
+        "--episode-length",
+        "200",
+        "--hidden",
+        "16,16",
+        "--steps",
+        str(cfg.num_timesteps),
+        "--checkpoint-every",
+        "3",
+        "--quiet",
+    ]
+    assert cli.main(argv + ["--seeds", "4", "--seed", "5", "--out", str(tmp_path / "many")]) == 0, (
+        capsys.readouterr().err
+    )
     header = open(tmp_path / "many" / "metrics.csv").readline().strip().split(",")
     assert {f"mean_reward_seed{s}" for s in (5, 6, 7, 8)} <= set(header)
     assert (tmp_path / "many" / "learning_curve.png").stat().st_size > 1000

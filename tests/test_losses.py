@@ -25,9 +25,15 @@ valid = np.array([[False, True, True], [False, True, True], [False, True, False]
 
 
 def gae():
-    return masked_gae(rewards=jnp.asarray(rewards), values=jnp.asarray(values),
-                      bootstrap_value=jnp.asarray(bootstrap), termination=jnp.asarray(termination),
-                      truncation=jnp.asarray(truncation), discount=G, gae_lambda=L)
+    return masked_gae(
+        rewards=jnp.asarray(rewards),
+        values=jnp.asarray(values),
+        bootstrap_value=jnp.asarray(bootstrap),
+        termination=jnp.asarray(termination),
+        truncation=jnp.asarray(truncation),
+        discount=G,
+        gae_lambda=L,
+    )
 
 
 def test_gae_by_hand():
@@ -53,13 +59,23 @@ def test_gae_agrees_with_brax_compute_gae():
 
     rng = np.random.default_rng(0)
     t, b = 7, 5
-    args = dict(rewards=rng.normal(size=(t, b)), values=rng.normal(size=(t, b)), bootstrap_value=rng.normal(size=b),
-                termination=(rng.random((t, b)) < 0.2).astype(float), truncation=(rng.random((t, b)) < 0.2).astype(float))
+    args = dict(
+        rewards=rng.normal(size=(t, b)),
+        values=rng.normal(size=(t, b)),
+        bootstrap_value=rng.normal(size=b),
+        termination=(rng.random((t, b)) < 0.2).astype(float),
+        truncation=(rng.random((t, b)) < 0.2).astype(float),
+    )
     ours = masked_gae(**{k: jnp.asarray(v, jnp.float32) for k, v in args.items()}, discount=0.9, gae_lambda=0.8)
-    theirs = compute_gae(truncation=jnp.asarray(args["truncation"], jnp.float32),
-                         termination=jnp.asarray(args["termination"], jnp.float32),
-                         rewards=jnp.asarray(args["rewards"], jnp.float32), values=jnp.asarray(args["values"], jnp.float32),
-                         bootstrap_value=jnp.asarray(args["bootstrap_value"], jnp.float32), lambda_=0.8, discount=0.9)
+    theirs = compute_gae(
+        truncation=jnp.asarray(args["truncation"], jnp.float32),
+        termination=jnp.asarray(args["termination"], jnp.float32),
+        rewards=jnp.asarray(args["rewards"], jnp.float32),
+        values=jnp.asarray(args["values"], jnp.float32),
+        bootstrap_value=jnp.asarray(args["bootstrap_value"], jnp.float32),
+        lambda_=0.8,
+        discount=0.9,
+    )
     for a, b_ in zip(ours, theirs):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b_), rtol=1e-6, atol=1e-6)
 
@@ -74,10 +90,19 @@ def test_masked_mean_ignores_masked_infinities():
 def loss(log_prob, normalize=False, **kw):
     targets, adv = gae()
     mask = valid & (truncation == 0)
-    args = dict(log_prob=jnp.asarray(log_prob), old_log_prob=jnp.zeros((3, 3)), advantages=adv,
-                values=jnp.asarray(values), value_targets=targets, entropy=jnp.asarray(np.full((3, 3), 0.7)),
-                mask=jnp.asarray(mask), clipping_epsilon=0.2, vf_loss_coefficient=0.5, entropy_cost=0.01,
-                normalize_advantage=normalize)
+    args = dict(
+        log_prob=jnp.asarray(log_prob),
+        old_log_prob=jnp.zeros((3, 3)),
+        advantages=adv,
+        values=jnp.asarray(values),
+        value_targets=targets,
+        entropy=jnp.asarray(np.full((3, 3), 0.7)),
+        mask=jnp.asarray(mask),
+        clipping_epsilon=0.2,
+        vf_loss_coefficient=0.5,
+        entropy_cost=0.01,
+        normalize_advantage=normalize,
+    )
     args.update(kw)
     return ppo_loss(**args)
 
@@ -105,7 +130,7 @@ def test_ppo_loss_by_hand():
 def test_advantage_normalisation_uses_only_the_mask():
     # normalised over the 4 samples: mean -5.75, variance ((5.75)^2 + 9.75^2 + 3.25^2 + 12.25^2) / 4
     mu = -5.75
-    sd = np.sqrt((5.75 ** 2 + 9.75 ** 2 + 3.25 ** 2 + 12.25 ** 2) / 4)
+    sd = np.sqrt((5.75**2 + 9.75**2 + 3.25**2 + 12.25**2) / 4)
     a = (np.array([0.0, 4.0, -9.0, -18.0]) - mu) / sd
     _, parts = loss(np.zeros((3, 3)), normalize=True)  # ratios 1: surrogate = advantage
     assert float(parts["policy_loss"]) == pytest.approx(-a.mean(), abs=1e-5)  # 0 up to rounding

@@ -17,8 +17,9 @@ from jaxflock.learning.networks import make_networks
 from jaxflock.learning.ppo import PPOConfig, build_env_params, entropy_given_noise, make_train
 
 # CI machines have a compiler: there a missing kernel is a failure, not a skip
-pytestmark = pytest.mark.skipif(not mlp_kernel.available() and not os.environ.get("CI"),
-                                reason="no C++ compiler on this machine")
+pytestmark = pytest.mark.skipif(
+    not mlp_kernel.available() and not os.environ.get("CI"), reason="no C++ compiler on this machine"
+)
 
 
 def brax_mlp(widths, seed=0):
@@ -28,8 +29,9 @@ def brax_mlp(widths, seed=0):
     module = networks.MLP(layer_sizes=list(widths[1:]), activation=jax.nn.silu)
     params = module.init(jax.random.PRNGKey(seed), jnp.zeros((1, widths[0])))
     # non-zero biases, so that a bias dropped or misplaced shows
-    params = jax.tree_util.tree_map(lambda p: p + 0.1 * jax.random.normal(jax.random.PRNGKey(seed + 1), p.shape),
-                                    params)
+    params = jax.tree_util.tree_map(
+        lambda p: p + 0.1 * jax.random.normal(jax.random.PRNGKey(seed + 1), p.shape), params
+    )
     return module, params
 
 
@@ -50,8 +52,10 @@ def numpy_forward_backward(params, x, dy):
     grads, magnitude = {}, {}
     for i in reversed(range(len(ws))):
         grads[f"hidden_{i}"] = {"kernel": acts[i].T @ delta, "bias": delta.sum(0)}
-        magnitude[f"hidden_{i}"] = {"kernel": np.max(np.abs(acts[i]).T @ np.abs(delta)),
-                                    "bias": np.max(np.abs(delta).sum(0))}
+        magnitude[f"hidden_{i}"] = {
+            "kernel": np.max(np.abs(acts[i]).T @ np.abs(delta)),
+            "bias": np.max(np.abs(delta).sum(0)),
+        }
         if i:
             s = 1.0 / (1.0 + np.exp(-zs[i - 1]))
             delta = (delta @ ws[i].T) * (s + zs[i - 1] * s * (1.0 - s))
@@ -182,8 +186,17 @@ def test_input_is_a_constant_and_bad_widths_are_named():
 
 
 # ------------------------------------------------------------------ in PPO
-TINY = dict(approach="vector2", num_envs=8, batch_size=8, num_minibatches=2, unroll_length=10, episode_length=200,
-            policy_hidden_layer_sizes=(16, 16), value_hidden_layer_sizes=(16, 16), num_timesteps=1)
+TINY = dict(
+    approach="vector2",
+    num_envs=8,
+    batch_size=8,
+    num_minibatches=2,
+    unroll_length=10,
+    episode_length=200,
+    policy_hidden_layer_sizes=(16, 16),
+    value_hidden_layer_sizes=(16, 16),
+    num_timesteps=1,
+)
 
 
 def _iterations(cfg, n):
@@ -205,13 +218,16 @@ def test_ppo_with_the_kernel_tracks_ppo_without_and_repeats_bit_for_bit():
         run, state = _iterations(dataclasses.replace(cfg, sgd_kernel=flag), 1)
         new, metrics = run(state)
         runs.setdefault(flag, []).append((new, metrics))
-    (plain, _), = runs[False]
+    ((plain, _),) = runs[False]
     (fast, m_fast), (again, _) = runs[True]
     for a, b in zip(jax.tree_util.tree_leaves(fast.params), jax.tree_util.tree_leaves(again.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     moved = 0.0
-    for a, b, c in zip(jax.tree_util.tree_leaves(fast.params), jax.tree_util.tree_leaves(plain.params),
-                       jax.tree_util.tree_leaves(_iterations(cfg, 0)[1].params)):
+    for a, b, c in zip(
+        jax.tree_util.tree_leaves(fast.params),
+        jax.tree_util.tree_leaves(plain.params),
+        jax.tree_util.tree_leaves(_iterations(cfg, 0)[1].params),
+    ):
         a, b, c = (np.asarray(v, np.float64) for v in (a, b, c))
         assert np.isfinite(a).all()
         # the update itself (b - c) is reproduced to a small fraction of its size
@@ -230,8 +246,11 @@ def test_entropy_draws_made_ahead_are_the_losss_own_draws():
     for flag in (False, True):
         run, state = _iterations(PPOConfig(**base, sgd_kernel=flag), 1)
         results[flag] = run(state)[0].params
-    for a, b, c in zip(jax.tree_util.tree_leaves(results[True]), jax.tree_util.tree_leaves(results[False]),
-                       jax.tree_util.tree_leaves(state.params)):
+    for a, b, c in zip(
+        jax.tree_util.tree_leaves(results[True]),
+        jax.tree_util.tree_leaves(results[False]),
+        jax.tree_util.tree_leaves(state.params),
+    ):
         a, b, c = (np.asarray(v, np.float64) for v in (a, b, c))
         assert np.max(np.abs(a - b)) <= 1e-4 * max(np.max(np.abs(b - c)), 1e-9)
 
@@ -247,8 +266,9 @@ def test_the_program_calls_the_kernel_only_when_asked():
     for target in (mlp_kernel.FORWARD, mlp_kernel.BACKWARD, mlp_kernel.INFER):  # INFER: the rollouts' policy
         assert target not in texts[False] and target in texts[True], target
     # widths the kernel does not take: brax's networks
-    cfg = PPOConfig(**dict(TINY, policy_hidden_layer_sizes=(12, 12), value_hidden_layer_sizes=(12, 12)),
-                    sgd_kernel=True)
+    cfg = PPOConfig(
+        **dict(TINY, policy_hidden_layer_sizes=(12, 12), value_hidden_layer_sizes=(12, 12)), sgd_kernel=True
+    )
     train = make_train(cfg)
     params = build_env_params(cfg)
     state = jax.jit(train.init)(jax.random.PRNGKey(0), params)
@@ -311,9 +331,14 @@ def test_a_missing_compiler_falls_back_to_brax_networks(tmp_path):
         "params = build_env_params(cfg)\n"
         "state = jax.jit(train.init)(jax.random.PRNGKey(0), params)\n"
         "text = jax.jit(lambda s: train.iterations(s, params, 1)).lower(state).as_text()\n"
-        "print(mlp_kernel.available(), mlp_kernel.FORWARD in text)\n")
-    env = dict(os.environ, CXX=str(tmp_path / "no-such-compiler"), XDG_CACHE_HOME=str(tmp_path / "cache"),
-               TF_CPP_MIN_LOG_LEVEL="3")
+        "print(mlp_kernel.available(), mlp_kernel.FORWARD in text)\n"
+    )
+    env = dict(
+        os.environ,
+        CXX=str(tmp_path / "no-such-compiler"),
+        XDG_CACHE_HOME=str(tmp_path / "cache"),
+        TF_CPP_MIN_LOG_LEVEL="3",
+    )
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.split() == ["False", "False"]

@@ -6,9 +6,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import brute_principles
 
 import jaxflock
-from helpers import brute_principles
 from jaxflock import dynamics, neighbours
 from jaxflock.env import NeighbourOverflowError
 from jaxflock.policies import member_directions
@@ -70,8 +70,9 @@ def test_list_mode_steps_equal_all_pairs_steps():
     listed = jaxflock.FlockEnv(scene, "test", neighbour_list=True)
     assert dense.params.list_spec is None and listed.params.list_spec is not None
     # raw steps do not resize (rollout does): room for every drone, so the list cannot overflow
-    listed.params = listed.params.replace(list_spec=dataclasses.replace(listed.params.list_spec, capacity=300,
-                                                                        budget=300))
+    listed.params = listed.params.replace(
+        list_spec=dataclasses.replace(listed.params.list_spec, capacity=300, budget=300)
+    )
     policy = jaxflock.BoidsPolicy.option(4)
     step = lambda env: jax.jit(lambda s: dynamics.step(env.params, s, member_directions(policy, env.params, s, None)))  # noqa: E731
     sl = listed.reset()
@@ -99,7 +100,11 @@ def test_rollout_grows_an_overflowing_list_and_reruns(capsys):
     policy = jaxflock.BoidsPolicy.option(4)
     state = small.refresh_neighbours(small.reset())
     with pytest.raises(NeighbourOverflowError, match="capacity 4"):
-        small.check(jax.jit(lambda s: dynamics.step(small.params, s, member_directions(policy, small.params, s, None))[0])(state))
+        small.check(
+            jax.jit(lambda s: dynamics.step(small.params, s, member_directions(policy, small.params, s, None))[0])(
+                state
+            )
+        )
     a = small.rollout(policy, steps=60, chunk=30)
     assert "resized" in capsys.readouterr().err
     assert small.params.list_spec.capacity > 4 and not small.neighbour_overflow(a.final_state)

@@ -10,8 +10,13 @@ NOTEBOOKS = sorted((pathlib.Path(__file__).parent.parent / "notebooks").glob("*.
 
 
 def test_there_are_notebooks():
-    assert [p.name for p in NOTEBOOKS] == ["01_quickstart.ipynb", "02_train_ppo.ipynb", "03_pybullet_parity.ipynb",
-                                           "04_paper_results.ipynb"]
+    assert [p.name for p in NOTEBOOKS] == [
+        "01_quickstart.ipynb",
+        "02_train_ppo.ipynb",
+        "03_pybullet_parity.ipynb",
+        "04_paper_results.ipynb",
+        "05_your_own_approach.ipynb",
+    ]
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)

@@ -15,8 +15,8 @@ from flax import struct
 
 import jaxflock
 from jaxflock import approaches, dynamics
-from jaxflock.parity import BulletFlockEnv
 from jaxflock.evaluation import Suite
+from jaxflock.parity import BulletFlockEnv
 from jaxflock.parity.compare import replay, replay_statistical, replay_windows
 from jaxflock.policies import member_directions
 from jaxflock.scene import Scene
@@ -102,7 +102,8 @@ def ambiguous_drones(scene, pos, new_pos, alive, R=5.0, rd=0.1):
 
 
 POLICIES = [jaxflock.BoidsPolicy.option(k) for k in (1, 2, 3, 4)] + [
-    linear_policy(name, seed) for seed, name in enumerate(("weights", "central", "vector1", "vector2", "yawpitch"))]
+    linear_policy(name, seed) for seed, name in enumerate(("weights", "central", "vector1", "vector2", "yawpitch"))
+]
 
 
 def test_one_step_from_many_random_states(world, record_property):
@@ -120,8 +121,9 @@ def test_one_step_from_many_random_states(world, record_property):
         per = bullet.perceive()
         np.testing.assert_allclose(per["principles"], np.asarray(state.principles), atol=TOL, rtol=0)
         spec = approaches.get(policy.approach)
-        np.testing.assert_allclose(bullet.observation(policy.approach, per),
-                                   np.asarray(spec.observe(params, state)), atol=TOL, rtol=0)
+        np.testing.assert_allclose(
+            bullet.observation(policy.approach, per), np.asarray(spec.observe(params, state)), atol=TOL, rtol=0
+        )
         new, kinds = step(params, state, policy)
         bullet_kinds = bullet.step(policy)
         b_pos, b_dir = bullet.poses()
@@ -137,8 +139,10 @@ def test_one_step_from_many_random_states(world, record_property):
         ambiguous += int(amb.sum())
         removals += int(np.sum(bullet_kinds > 0))
     record_property("ambiguous_drone_steps", ambiguous)
-    print(f"\n{n_states} states, {checked} drone updates, {removals} removals, "
-          f"{ambiguous} within {AMBIGUOUS} of a threshold (excluded)")
+    print(
+        f"\n{n_states} states, {checked} drone updates, {removals} removals, "
+        f"{ambiguous} within {AMBIGUOUS} of a threshold (excluded)"
+    )
     assert removals > n_states  # the states really were crowded and near collisions
     assert ambiguous <= 0.01 * checked
 
@@ -160,8 +164,15 @@ def test_boids_option4_test_scene_float32(world):
     with jax.enable_x64(True):
         env64 = jaxflock.FlockEnv(scene, "test")
         # the same start as the float32 run (and as PyBullet): float32-rounded positions
-        start = dynamics.make_state(env64.params, np.asarray(start32.pos, np.float64), np.asarray(start32.dir),
-                                    np.asarray(start32.alive), 0.0, 0.0, 0)
+        start = dynamics.make_state(
+            env64.params,
+            np.asarray(start32.pos, np.float64),
+            np.asarray(start32.dir),
+            np.asarray(start32.alive),
+            0.0,
+            0.0,
+            0,
+        )
         run64 = env64.rollout(policy, steps=1000, state=start, record_positions=True)
         pos64 = np.asarray(run64.metrics["pos"], np.float64)
         alive64 = np.asarray(run64.metrics["alive_mask"])
@@ -208,8 +219,7 @@ def test_boids_option4_whole_test_episode_float64_resync_windows(world):
 def test_resync_windows_catch_a_dynamics_mismatch():
     # a reference engine with a 1 % larger perception radius: the windows must disagree
     scene = Scene.reference(750)
-    wider = Scene(scene.starts, scene.centres, scene.radii,
-                  dataclasses.replace(scene.world, perception_radius=5.05))
+    wider = Scene(scene.starts, scene.centres, scene.radii, dataclasses.replace(scene.world, perception_radius=5.05))
     with jax.enable_x64(True), BulletFlockEnv(wider, "test", visuals=False) as other:
         report = replay_windows(scene, "test", jaxflock.BoidsPolicy.option(2), window=100, steps=300, bullet=other)
     assert not report.agree and report.max_window_position_error > 1e-6

@@ -32,8 +32,9 @@ def test_list_codes_and_default_angles(tmp_path):
     assert len(p) == 3 and p.yaw == 0.0 and p.pitch == 0.0
 
 
-@pytest.mark.parametrize("codes,msg", [("0105", "'5' at step 3"), ("00x", "'x' at step 2"), ([0, 7], "7 at step 1"),
-                                       ([0, 1.5], "1.5")])
+@pytest.mark.parametrize(
+    "codes,msg", [("0105", "'5' at step 3"), ("00x", "'x' at step 2"), ([0, 7], "7 at step 1"), ([0, 1.5], "1.5")]
+)
 def test_bad_codes_are_named(tmp_path, codes, msg):
     f = tmp_path / "bad.json"
     f.write_text(json.dumps({"start": {"position": [0, 0, 5]}, "codes": codes}))
@@ -103,7 +104,7 @@ def test_shipped_paths_differ(shipped):
     trajs = {n: p.trajectory() for n, p in shipped.items()}
     names = list(trajs)
     for i, a in enumerate(names):
-        for b in names[i + 1:]:
+        for b in names[i + 1 :]:
             # compare the (y, z) profiles at the same x
             xs = np.linspace(30, 630, 200)
             ya = np.stack([np.interp(xs, trajs[a][:, 0], trajs[a][:, k]) for k in (1, 2)], 1)

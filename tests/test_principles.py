@@ -4,8 +4,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from helpers import brute_principles
+
 from jaxflock import dynamics
 from jaxflock.approaches import weighted_directions
 from jaxflock.params import build_params
@@ -20,7 +20,9 @@ def params_for(starts, centres=np.zeros((0, 3)), radii=np.zeros(0)):
 
 def state_for(params, pos, dirs, alive=None):
     alive = np.ones(len(pos), bool) if alive is None else alive
-    return dynamics.make_state(params, jnp.asarray(pos, jnp.float32), jnp.asarray(dirs, jnp.float32), alive, 0.0, 0.0, 0)
+    return dynamics.make_state(
+        params, jnp.asarray(pos, jnp.float32), jnp.asarray(dirs, jnp.float32), alive, 0.0, 0.0, 0
+    )
 
 
 def test_three_drones_by_hand():

@@ -85,8 +85,10 @@ def test_too_few_drones():
         Scene(np.zeros((1, 3)), np.zeros((0, 3)), np.zeros(0))
 
 
-@pytest.mark.parametrize("field,value", [("speed", 0.0), ("speed", -0.1), ("perception_radius", 0),
-                                         ("drone_radius", -1.0), ("turn_rate", float("nan"))])
+@pytest.mark.parametrize(
+    "field,value",
+    [("speed", 0.0), ("speed", -0.1), ("perception_radius", 0), ("drone_radius", -1.0), ("turn_rate", float("nan"))],
+)
 def test_non_positive_constants(field, value):
     with pytest.raises(ValueError, match=field):
         WorldConfig(**{field: value})

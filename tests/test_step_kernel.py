@@ -19,8 +19,9 @@ from jaxflock.learning import mlp_kernel
 from jaxflock.params import build_params
 
 # CI machines have a compiler: there a missing kernel is a failure, not a skip
-pytestmark = pytest.mark.skipif(not step_kernel.available() and not os.environ.get("CI"),
-                                reason="no C++ compiler on this machine")
+pytestmark = pytest.mark.skipif(
+    not step_kernel.available() and not os.environ.get("CI"), reason="no C++ compiler on this machine"
+)
 f32 = np.float32
 
 
@@ -54,11 +55,16 @@ def numpy_oracle(params, pos, vel, alive, moving):
                 avo[i] = (avo[i] + (w * rel).astype(f32)).astype(f32)
     d2 = np.array([[d2_of((pos[j] - pos[i]).astype(f32)) for j in range(n)] for i in range(n)])
     two = f32(f32(2) * rd)
-    drone = np.array([i > 0 and moving[i] and any(j != i and moving[j] and d2[i, j] < f32(two * two)
-                                                  for j in range(n)) for i in range(n)])
+    drone = np.array(
+        [
+            i > 0 and moving[i] and any(j != i and moving[j] and d2[i, j] < f32(two * two) for j in range(n))
+            for i in range(n)
+        ]
+    )
     floor = pos[:, 2] < rd
-    kind = np.where(drone, dynamics.DRONE, np.where(obstacle, dynamics.OBSTACLE,
-                                                    np.where(floor, dynamics.FLOOR, dynamics.NONE)))
+    kind = np.where(
+        drone, dynamics.DRONE, np.where(obstacle, dynamics.OBSTACLE, np.where(floor, dynamics.FLOOR, dynamics.NONE))
+    )
     kind = np.where(moving, kind, dynamics.NONE).astype(np.int8)
     surv = alive & (kind == dynamics.NONE)
     out = np.zeros((n, 5, 3), f32)
@@ -110,9 +116,18 @@ def random_swarms(params, seed, e, n, spread=3.0):
 
 
 def one_swarm(p, pos, vel, alive, moving):
-    return step_kernel.member_terms(pos, vel, alive, moving, p.grid, p.centres, p.radii, p.drone_radius,
-                                    p.perception_radius,
-                                    reference=lambda: dynamics.member_terms_reference(p, pos, vel, alive, moving))
+    return step_kernel.member_terms(
+        pos,
+        vel,
+        alive,
+        moving,
+        p.grid,
+        p.centres,
+        p.radii,
+        p.drone_radius,
+        p.perception_radius,
+        reference=lambda: dynamics.member_terms_reference(p, pos, vel, alive, moving),
+    )
 
 
 def kernel_fn(params_axis=None):
@@ -159,7 +174,8 @@ def test_batched_kernel_equals_one_swarm_at_a_time_shared_or_own_fields():
     own = kernel_fn(0)(stacked, pos, vel, alive, moving)
     # and a vmap of a vmap (environments x seeds)
     nested = jax.jit(jax.vmap(jax.vmap(one_swarm, in_axes=(None, 0, 0, 0, 0)), in_axes=(None, 0, 0, 0, 0)))(
-        params, *(x.reshape((2, 3) + x.shape[1:]) for x in (pos, vel, alive, moving)))
+        params, *(x.reshape((2, 3) + x.shape[1:]) for x in (pos, vel, alive, moving))
+    )
     single = jax.jit(one_swarm)
     for e in (0, 3, 5):
         alone = single(params, pos[e], vel[e], alive[e], moving[e])
@@ -176,8 +192,11 @@ def test_the_hand_built_step_situations_hold_with_the_kernel(monkeypatch):
 
     # the parameters setup() builds ask for the kernel
     monkeypatch.setattr(test_dynamics, "build_params", functools.partial(build_params, step_kernel=True))
-    cases = [f for name, f in vars(test_dynamics).items()
-             if name.startswith("test_") and callable(f) and not inspect.signature(f).parameters]
+    cases = [
+        f
+        for name, f in vars(test_dynamics).items()
+        if name.startswith("test_") and callable(f) and not inspect.signature(f).parameters
+    ]
     assert len(cases) >= 8
     for case in cases:
         case()
@@ -247,9 +266,14 @@ def test_a_missing_compiler_falls_back_to_the_jax_step(tmp_path):
         "assert not step_kernel.available()\n"
         "env = jaxflock.FlockEnv(jaxflock.Scene.reference(750), 'test', num_envs=2, step_kernel=True)\n"
         "run = env.rollout(jaxflock.BoidsPolicy.option(4), steps=50, state=env.reset(start_step=3000))\n"
-        "print(run.metrics['alive'][-1].tolist())\n")
-    env = dict(os.environ, CXX=str(tmp_path / "no-such-compiler"),
-               XDG_CACHE_HOME=str(tmp_path / "cache"), TF_CPP_MIN_LOG_LEVEL="3")
+        "print(run.metrics['alive'][-1].tolist())\n"
+    )
+    env = dict(
+        os.environ,
+        CXX=str(tmp_path / "no-such-compiler"),
+        XDG_CACHE_HOME=str(tmp_path / "cache"),
+        TF_CPP_MIN_LOG_LEVEL="3",
+    )
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     expect = rollout(False, jaxflock.Scene.reference(750), steps=50, envs=2).metrics["alive"][-1].tolist()
@@ -261,12 +285,23 @@ def test_a_missing_compiler_falls_back_to_the_jax_step(tmp_path):
 # ----------------------------------------------------- movement vector I's observation
 def nearest_pair(params_axis=None):
     def kernel(p, s):
-        return step_kernel.nearest_features(s.pos, s.alive, p.grid, p.centres, p.radii, p.drone_radius,
-                                            p.perception_radius, 10, 5,
-                                            reference=lambda: approaches.nearest_features_reference(p, s))
+        return step_kernel.nearest_features(
+            s.pos,
+            s.alive,
+            p.grid,
+            p.centres,
+            p.radii,
+            p.drone_radius,
+            p.perception_radius,
+            10,
+            5,
+            reference=lambda: approaches.nearest_features_reference(p, s),
+        )
 
-    return (jax.jit(jax.vmap(kernel, in_axes=(params_axis, 0))),
-            jax.jit(jax.vmap(approaches.nearest_features_reference, in_axes=(params_axis, 0))))
+    return (
+        jax.jit(jax.vmap(kernel, in_axes=(params_axis, 0))),
+        jax.jit(jax.vmap(approaches.nearest_features_reference, in_axes=(params_axis, 0))),
+    )
 
 
 @pytest.mark.parametrize("start_step", [0, 3000])
@@ -292,11 +327,23 @@ def test_nearest_features_by_hand():
     import test_dynamics
 
     pos = [[0, 0, 10], [20, 0, 10], [21, 0, 10], [20, 2, 10], [20, 0, 13], [20.5, 0, 10], [20, 0, 25]]
-    params, state = test_dynamics.setup(pos, [test_dynamics.X] * 7,
-                                        alive=np.array([True, True, True, True, True, False, True]))
-    drones, obstacles = jax.jit(lambda p, s: step_kernel.nearest_features(
-        s.pos, s.alive, p.grid, p.centres, p.radii, p.drone_radius, p.perception_radius, 10, 5,
-        reference=lambda: approaches.nearest_features_reference(p, s)))(params, state)
+    params, state = test_dynamics.setup(
+        pos, [test_dynamics.X] * 7, alive=np.array([True, True, True, True, True, False, True])
+    )
+    drones, obstacles = jax.jit(
+        lambda p, s: step_kernel.nearest_features(
+            s.pos,
+            s.alive,
+            p.grid,
+            p.centres,
+            p.radii,
+            p.drone_radius,
+            p.perception_radius,
+            10,
+            5,
+            reference=lambda: approaches.nearest_features_reference(p, s),
+        )
+    )(params, state)
     want = np.zeros((10, 4), f32)
     want[:3] = [[1, 1, 0, 0], [2, 0, 1, 0], [3, 0, 0, 1]]
     np.testing.assert_allclose(np.asarray(drones)[1], want, atol=1e-6)
@@ -340,9 +387,9 @@ def test_several_devices_use_the_jax_step_with_one_line():
         "state = env.reset()\n"
         "text = env._chunk_fn(2).lower(env.params, state, jaxflock.BoidsPolicy.option(4), jax.random.PRNGKey(0), 2)"
         ".as_text()\n"
-        "print(jax.device_count(), step_kernel.TARGET in text)\n")
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               TF_CPP_MIN_LOG_LEVEL="3")
+        "print(jax.device_count(), step_kernel.TARGET in text)\n"
+    )
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", TF_CPP_MIN_LOG_LEVEL="3")
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.split() == ["2", "False"]

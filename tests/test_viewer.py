@@ -16,11 +16,21 @@ DOWN, TRIGGERED, RELEASED = pybullet.KEY_IS_DOWN, pybullet.KEY_WAS_TRIGGERED, py
 L, R, U, D = pybullet.B3G_LEFT_ARROW, pybullet.B3G_RIGHT_ARROW, pybullet.B3G_UP_ARROW, pybullet.B3G_DOWN_ARROW
 
 
-@pytest.mark.parametrize("keys,code", [
-    ({}, 0), ({L: DOWN}, 4), ({R: DOWN}, 2), ({U: DOWN}, 1), ({D: DOWN}, 3),
-    ({L: TRIGGERED}, 4), ({L: RELEASED}, 0), ({L: DOWN, R: DOWN}, 0), ({U: DOWN, D: DOWN}, 0),
-    ({ord("a"): DOWN}, 0),
-])
+@pytest.mark.parametrize(
+    "keys,code",
+    [
+        ({}, 0),
+        ({L: DOWN}, 4),
+        ({R: DOWN}, 2),
+        ({U: DOWN}, 1),
+        ({D: DOWN}, 3),
+        ({L: TRIGGERED}, 4),
+        ({L: RELEASED}, 0),
+        ({L: DOWN, R: DOWN}, 0),
+        ({U: DOWN, D: DOWN}, 0),
+        ({ord("a"): DOWN}, 0),
+    ],
+)
 def test_arrow_keys_map_to_spec_codes(keys, code):
     assert KeyboardLeader().code(keys) == code
 
@@ -38,8 +48,21 @@ def test_record_flight_from_synthetic_events(tmp_path, capsys):
     assert flown == list(path.codes)
     f = tmp_path / "mine.json"
     path.save(f)
-    code = cli.main(["simulate", "--path", str(f), "--obstacles", "0", "--drones", "3", "--quiet", "--no-plots",
-                     "--out", str(tmp_path / "o")])
+    code = cli.main(
+        [
+            "simulate",
+            "--path",
+            str(f),
+            "--obstacles",
+            "0",
+            "--drones",
+            "3",
+            "--quiet",
+            "--no-plots",
+            "--out",
+            str(tmp_path / "o"),
+        ]
+    )
     assert code == 0
     assert json.loads((tmp_path / "o" / "summary.json").read_text())["steps"] == 18
 
@@ -95,14 +118,42 @@ def test_headless_frames_and_gif(tmp_path):
 def test_replay_command_reports_agreement(tmp_path, capsys):
     import jax
 
-    code = cli.main(["replay", "--engine", "pybullet", "--obstacles", "250", "--drones", "8", "--steps", "60",
-                     "--resync", "0", "--quiet", "--out", str(tmp_path), "--video", str(tmp_path / "v.gif"),
-                     "--video-every", "30", "--video-size", "64x48"])
+    code = cli.main(
+        [
+            "replay",
+            "--engine",
+            "pybullet",
+            "--obstacles",
+            "250",
+            "--drones",
+            "8",
+            "--steps",
+            "60",
+            "--resync",
+            "0",
+            "--quiet",
+            "--out",
+            str(tmp_path),
+            "--video",
+            str(tmp_path / "v.gif"),
+            "--video-every",
+            "30",
+            "--video-size",
+            "64x48",
+        ]
+    )
     out = capsys.readouterr().out
     assert code == 0, out
     report = json.loads((tmp_path / "parity_report.json").read_text())
-    for key in ("steps", "max_position_error", "events_jax", "events_pybullet", "events_agree", "alive_end_jax",
-                "alive_end_pybullet"):
+    for key in (
+        "steps",
+        "max_position_error",
+        "events_jax",
+        "events_pybullet",
+        "events_agree",
+        "alive_end_jax",
+        "alive_end_pybullet",
+    ):
         assert key in report
     assert report["steps"] == 60 and report["events_agree"] is True and report["max_position_error"] < 1e-9
     assert (tmp_path / "position_error.png").stat().st_size > 1000 and (tmp_path / "v.gif").exists()
@@ -113,8 +164,25 @@ def test_replay_command_reports_agreement(tmp_path, capsys):
 def test_replay_exits_non_zero_when_engines_disagree(tmp_path, capsys):
     # float32 JAX against float64 PyBullet cannot meet a 1e-12 tolerance
     for mode in (["--resync", "0"], []):  # a free run, and the default re-synchronised windows
-        code = cli.main(["replay", "--obstacles", "0", "--drones", "4", "--steps", "30", "--quiet", "--precision",
-                         "float32", "--tolerance", "1e-12", "--out", str(tmp_path), *mode])
+        code = cli.main(
+            [
+                "replay",
+                "--obstacles",
+                "0",
+                "--drones",
+                "4",
+                "--steps",
+                "30",
+                "--quiet",
+                "--precision",
+                "float32",
+                "--tolerance",
+                "1e-12",
+                "--out",
+                str(tmp_path),
+                *mode,
+            ]
+        )
         assert code == 1
         assert "DISAGREE" in capsys.readouterr().out
         report = json.loads((tmp_path / "parity_report.json").read_text())

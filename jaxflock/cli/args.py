@@ -93,25 +93,45 @@ def boids_option(text: str) -> int:
 # ----------------------------------------------------------- argument groups
 def add_scene_args(p: argparse.ArgumentParser):
     g = p.add_argument_group("scene")
-    g.add_argument("--obstacles", type=int_at_least(0, "--obstacles"), default=750,
-                   help="sphere obstacles in the field (default 750)")
-    g.add_argument("--drones", type=int_at_least(2, "--drones"), default=30, help="swarm size N, leader included (default 30)")
-    g.add_argument("--path", default="test", help="leader path: train_1, train_2, train_3, test, or a .json file (default test)")
-    g.add_argument("--envs", type=int_at_least(1, "--envs"), default=1,
-                   help="environments run at once; more than 1 uses random starts and fields (default 1)")
-    g.add_argument("--layout", choices=("reference", "random"), default=None,
-                   help="reference: the paper's layout; random: from --seed (default: reference for 1 env, random for more)")
+    g.add_argument(
+        "--obstacles",
+        type=int_at_least(0, "--obstacles"),
+        default=750,
+        help="sphere obstacles in the field (default 750)",
+    )
+    g.add_argument(
+        "--drones", type=int_at_least(2, "--drones"), default=30, help="swarm size N, leader included (default 30)"
+    )
+    g.add_argument(
+        "--path", default="test", help="leader path: train_1, train_2, train_3, test, or a .json file (default test)"
+    )
+    g.add_argument(
+        "--envs",
+        type=int_at_least(1, "--envs"),
+        default=1,
+        help="environments run at once; more than 1 uses random starts and fields (default 1)",
+    )
+    g.add_argument(
+        "--layout",
+        choices=("reference", "random"),
+        default=None,
+        help="reference: the paper's layout; random: from --seed (default: reference for 1 env, random for more)",
+    )
     g.add_argument("--seed", type=int_at_least(0, "--seed"), default=0, help="seed of random layouts and policies")
     g.add_argument("--steps", type=int_at_least(1, "--steps"), default=None, help="stop after this many steps")
     g.add_argument("--speed", type=positive("--speed"), default=None, help="units per step (default 0.1)")
     g.add_argument("--radius", type=positive("--radius"), default=None, help="perception radius R (default 5.0)")
-    g.add_argument("--allow-unsafe-path", action="store_true",
-                   help="fly a path that starts under the floor or inside an obstacle, or leaves the world "
-                        "(refused by default)")
+    g.add_argument(
+        "--allow-unsafe-path",
+        action="store_true",
+        help="fly a path that starts under the floor or inside an obstacle, or leaves the world (refused by default)",
+    )
 
 
-STEP_KERNEL_HELP = ("step with jaxflock's CPU step kernel (faster on CPU; the same dynamics to float32 rounding, "
-                    "so another draw of a chaotic flock, not bit for bit; recorded in the outputs)")
+STEP_KERNEL_HELP = (
+    "step with jaxflock's CPU step kernel (faster on CPU; the same dynamics to float32 rounding, "
+    "so another draw of a chaotic flock, not bit for bit; recorded in the outputs)"
+)
 
 
 def add_kernel_args(p: argparse.ArgumentParser):
@@ -120,11 +140,18 @@ def add_kernel_args(p: argparse.ArgumentParser):
 
 def add_policy_args(p: argparse.ArgumentParser):
     g = p.add_argument_group("policy")
-    g.add_argument("--approach", default=None,
-                   help="boids (default), or with --policy the trained approach (checked against the checkpoint)")
+    g.add_argument(
+        "--approach",
+        default=None,
+        help="boids (default), or with --policy the trained approach (checked against the checkpoint)",
+    )
     g.add_argument("--option", type=boids_option, default=None, help="boids weight option 1-4 (SPEC 4; default 4)")
-    g.add_argument("--weights", type=weight_list, default=None,
-                   help="custom boids weights ali,coh,sep,lead,avo (e.g. 0.4,0.8,0.2,0.5,0.6)")
+    g.add_argument(
+        "--weights",
+        type=weight_list,
+        default=None,
+        help="custom boids weights ali,coh,sep,lead,avo (e.g. 0.4,0.8,0.2,0.5,0.6)",
+    )
     g.add_argument("--policy", default=None, help="a trained policy: a run directory or checkpoint")
 
 
@@ -139,8 +166,13 @@ def attach_dash_values(parser: argparse.ArgumentParser, argv: list[str]) -> list
             parsers += list(action.choices.values())
     for p in parsers:
         for action in p._actions:
-            if action.option_strings and action.nargs is None and not isinstance(
-                    action, (argparse._StoreTrueAction, argparse._StoreFalseAction, argparse._HelpAction)):
+            if (
+                action.option_strings
+                and action.nargs is None
+                and not isinstance(
+                    action, (argparse._StoreTrueAction, argparse._StoreFalseAction, argparse._HelpAction)
+                )
+            ):
                 takes_value.update(action.option_strings)
     known = {o for p in parsers for a in p._actions for o in a.option_strings}
     out, i = [], 0

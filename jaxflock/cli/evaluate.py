@@ -21,8 +21,9 @@ def run(args) -> int:
     if args.baseline is not None and args.baseline not in names:
         names.insert(0, args.baseline)
     policies = [(name, evaluation.parse_policy(name)) for name in names]
-    suite = evaluation.Suite.named(args.suite, path=args.path, obstacles=args.obstacles, scenes=args.scenes,
-                                   n_drones=args.drones)
+    suite = evaluation.Suite.named(
+        args.suite, path=args.path, obstacles=args.obstacles, scenes=args.scenes, n_drones=args.drones
+    )
     check_suite(suite, args)
     printers: dict = {}
 
@@ -30,8 +31,15 @@ def run(args) -> int:
         printers.setdefault(name, progress_printer(f"{name}: "))(done, total, seconds)
 
     t0 = time.perf_counter()
-    ev = evaluation.evaluate(policies, suite, baseline=args.baseline, steps=args.steps, seed=args.seed,
-                             progress=None if args.quiet else progress, step_kernel=args.step_kernel)
+    ev = evaluation.evaluate(
+        policies,
+        suite,
+        baseline=args.baseline,
+        steps=args.steps,
+        seed=args.seed,
+        progress=None if args.quiet else progress,
+        step_kernel=args.step_kernel,
+    )
     result = ev.to_json()
     result.update({"wall_seconds": time.perf_counter() - t0, "steps_limit": args.steps, "machine": machine_info()})
     with staged_output(args.out) as tmp:
@@ -40,6 +48,8 @@ def run(args) -> int:
         if not args.no_plots:
             plot_evaluation(ev, tmp)
     print(ev.table())
-    print(f"wrote {args.out}/evaluation.json" + ("" if args.no_plots else
-                                                 ", survivors.png, leader_distance.png, survivors_per_scene.png"))
+    print(
+        f"wrote {args.out}/evaluation.json"
+        + ("" if args.no_plots else ", survivors.png, leader_distance.png, survivors_per_scene.png")
+    )
     return 0

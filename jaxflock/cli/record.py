@@ -33,8 +33,13 @@ def run(args) -> int:
 
     print("arrow keys steer the leader (left/right: yaw, up/down: pitch); q or Esc stops", file=sys.stderr)
     try:
-        path = record_flight(gui_key_events(bullet, 1.0 / args.fps), start, args.max_steps, on_code=fly,
-                             name=os.path.splitext(os.path.basename(args.out))[0])
+        path = record_flight(
+            gui_key_events(bullet, 1.0 / args.fps),
+            start,
+            args.max_steps,
+            on_code=fly,
+            name=os.path.splitext(os.path.basename(args.out))[0],
+        )
     finally:
         bullet.close()
     path.save(args.out)

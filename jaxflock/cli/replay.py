@@ -48,32 +48,57 @@ def _replay_statistical(args) -> int:
         raise CliError("--scenes uses the suite's random scenes: drop --layout/--envs")
     check_output_dir(args.out, STATISTICAL_FILES)
     policy, label = resolve_policy(args)
-    suite = Suite.named("test", path=args.path if args.path != "test" else None, obstacles=args.obstacles,
-                        scenes=args.scenes, n_drones=args.drones)
+    suite = Suite.named(
+        "test",
+        path=args.path if args.path != "test" else None,
+        obstacles=args.obstacles,
+        scenes=args.scenes,
+        n_drones=args.drones,
+    )
     check_suite(suite, args)
     progress = None if args.quiet else progress_printer("pybullet scene ")
-    report = replay_statistical(suite, policy, steps=args.steps, key=jax.random.PRNGKey(args.seed),
-                                progress=progress, step_kernel=args.step_kernel)
+    report = replay_statistical(
+        suite,
+        policy,
+        steps=args.steps,
+        key=jax.random.PRNGKey(args.seed),
+        progress=progress,
+        step_kernel=args.step_kernel,
+    )
     result = report.to_json()
-    result.update({"policy": label, "approach": args.approach, "step_kernel": args.step_kernel,
-                   "machine": machine_info()})
+    result.update(
+        {"policy": label, "approach": args.approach, "step_kernel": args.step_kernel, "machine": machine_info()}
+    )
     with staged_output(args.out) as tmp:
         with open(os.path.join(tmp, "parity_report.json"), "w") as fh:
             json.dump(result, fh, indent=1)
-        plot_per_scene({f"JAX {args.precision}": report.values("alive_end", "jax"),
-                        "PyBullet": report.values("alive_end", "pybullet")}, {},
-                       os.path.join(tmp, "parity_scenes.png"),
-                       f"{label}: drones alive at the end, random-{args.scenes}", "drones alive at end")
-    print(f"{label} | random-{args.scenes} scenes of suite test ({suite.describe()['key_stream']}) | "
-          f"JAX {args.precision} vs PyBullet float64")
+        plot_per_scene(
+            {
+                f"JAX {args.precision}": report.values("alive_end", "jax"),
+                "PyBullet": report.values("alive_end", "pybullet"),
+            },
+            {},
+            os.path.join(tmp, "parity_scenes.png"),
+            f"{label}: drones alive at the end, random-{args.scenes}",
+            "drones alive at end",
+        )
+    print(
+        f"{label} | random-{args.scenes} scenes of suite test ({suite.describe()['key_stream']}) | "
+        f"JAX {args.precision} vs PyBullet float64"
+    )
     for m, text in (("alive_end", "drones alive at end"), ("mean_leader_distance", "mean leader distance")):
         p = report.paired[m]
         jm, bm = report.mean(m, "jax"), report.mean(m, "pybullet")
-        print(f"{text:22s} jax {jm:7.2f}  pybullet {bm:7.2f}  paired jax - pybullet {p['mean']:+.2f} "
-              f"[{p['ci_low']:+.2f}, {p['ci_high']:+.2f}] ({p['verdict']})" if p["ci_low"] is not None else
-              f"{text:22s} jax {jm:7.2f}  pybullet {bm:7.2f}  (one scene: no interval)")
-    print(f"engines {'agree' if report.agree else 'DISAGREE'} statistically "
-          f"(every 95 % interval of the paired differences {'contains' if report.agree else 'must contain'} 0)")
+        print(
+            f"{text:22s} jax {jm:7.2f}  pybullet {bm:7.2f}  paired jax - pybullet {p['mean']:+.2f} "
+            f"[{p['ci_low']:+.2f}, {p['ci_high']:+.2f}] ({p['verdict']})"
+            if p["ci_low"] is not None
+            else f"{text:22s} jax {jm:7.2f}  pybullet {bm:7.2f}  (one scene: no interval)"
+        )
+    print(
+        f"engines {'agree' if report.agree else 'DISAGREE'} statistically "
+        f"(every 95 % interval of the paired differences {'contains' if report.agree else 'must contain'} 0)"
+    )
     print(f"wrote {args.out}/parity_report.json and parity_scenes.png")
     return 0 if report.agree else 1
 
@@ -103,24 +128,56 @@ def _replay(args) -> int:
     progress = None if args.quiet else progress_printer("pybullet ")
     try:
         if args.resync is not None:
-            report = replay_windows(scene, path, policy, window=args.resync, steps=args.steps,
-                                    key=jax.random.PRNGKey(args.seed), tolerance=args.tolerance, bullet=bullet,
-                                    progress=progress, on_step=on_step, step_kernel=args.step_kernel)
+            report = replay_windows(
+                scene,
+                path,
+                policy,
+                window=args.resync,
+                steps=args.steps,
+                key=jax.random.PRNGKey(args.seed),
+                tolerance=args.tolerance,
+                bullet=bullet,
+                progress=progress,
+                on_step=on_step,
+                step_kernel=args.step_kernel,
+            )
         else:
-            report = replay(scene, path, policy, steps=args.steps, key=jax.random.PRNGKey(args.seed),
-                            tolerance=args.tolerance, bullet=bullet, progress=progress, on_step=on_step,
-                            step_kernel=args.step_kernel)
+            report = replay(
+                scene,
+                path,
+                policy,
+                steps=args.steps,
+                key=jax.random.PRNGKey(args.seed),
+                tolerance=args.tolerance,
+                bullet=bullet,
+                progress=progress,
+                on_step=on_step,
+                step_kernel=args.step_kernel,
+            )
     finally:
         bullet.close()
     result = report.to_json()
-    result.update({"policy": label, "approach": args.approach, "path": path.name, "obstacles": args.obstacles,
-                   "n_drones": scene.n_drones, "layout": layout, "step_kernel": args.step_kernel,
-                   "machine": machine_info()})
+    result.update(
+        {
+            "policy": label,
+            "approach": args.approach,
+            "path": path.name,
+            "obstacles": args.obstacles,
+            "n_drones": scene.n_drones,
+            "layout": layout,
+            "step_kernel": args.step_kernel,
+            "machine": machine_info(),
+        }
+    )
     with staged_output(args.out) as tmp:
         with open(os.path.join(tmp, "parity_report.json"), "w") as fh:
             json.dump(result, fh, indent=1)
-        plot_position_error(report.position_error(), args.tolerance, os.path.join(tmp, "position_error.png"),
-                            f"{label}, path {path.name}, {args.precision}")
+        plot_position_error(
+            report.position_error(),
+            args.tolerance,
+            os.path.join(tmp, "position_error.png"),
+            f"{label}, path {path.name}, {args.precision}",
+        )
     if writer is not None:
         print(f"wrote {writer.close()}")
     if args.resync is not None:
@@ -131,15 +188,23 @@ def _replay(args) -> int:
         ("update time per drone (ms)", fmt(j["update_ms"], None, 5), fmt(b["update_ms"], None, 5)),
         ("mean leader distance", fmt(j["mean_leader_distance"]), fmt(b["mean_leader_distance"])),
         ("steps", str(j["steps"]), str(b["steps"])),
-        ("collisions floor/obstacle/drone", "/".join(str(j["collisions"][k]) for k in REMOVAL_KINDS),
-         "/".join(str(b["collisions"][k]) for k in REMOVAL_KINDS)),
+        (
+            "collisions floor/obstacle/drone",
+            "/".join(str(j["collisions"][k]) for k in REMOVAL_KINDS),
+            "/".join(str(b["collisions"][k]) for k in REMOVAL_KINDS),
+        ),
     ]
-    print_side_by_side(rows, f"{label} | path {path.name} | {args.obstacles} obstacles | {scene.n_drones} drones | "
-                             f"JAX {args.precision} vs PyBullet")
+    print_side_by_side(
+        rows,
+        f"{label} | path {path.name} | {args.obstacles} obstacles | {scene.n_drones} drones | "
+        f"JAX {args.precision} vs PyBullet",
+    )
     verdict = "agree" if report.agree else "DISAGREE"
-    print(f"engines {verdict}: {len(report.jax.events())} removal events "
-          f"{'identical' if report.events_agree else 'differ'}, max position error "
-          f"{report.max_position_error:.3g} (tolerance {args.tolerance:g})")
+    print(
+        f"engines {verdict}: {len(report.jax.events())} removal events "
+        f"{'identical' if report.events_agree else 'differ'}, max position error "
+        f"{report.max_position_error:.3g} (tolerance {args.tolerance:g})"
+    )
     if not report.events_agree and report.first_disagreement():
         print(f"first difference: {report.first_disagreement()}")
     print(f"wrote {args.out}/parity_report.json and position_error.png")
@@ -148,19 +213,27 @@ def _replay(args) -> int:
 
 def _print_windows(report, result, label, path, args, scene) -> int:
     j = result["jax"]
-    print(f"{label} | path {path.name} | {args.obstacles} obstacles | {scene.n_drones} drones | JAX {args.precision} "
-          f"vs PyBullet, re-synchronised every {args.resync} steps")
-    print(f"steps {result['steps']}, JAX: alive at end {j['alive_end']} / {scene.n_drones}, mean leader distance "
-          f"{fmt(j['mean_leader_distance'])}, removals floor/obstacle/drone "
-          + "/".join(str(j["collisions"][k]) for k in REMOVAL_KINDS))
+    print(
+        f"{label} | path {path.name} | {args.obstacles} obstacles | {scene.n_drones} drones | JAX {args.precision} "
+        f"vs PyBullet, re-synchronised every {args.resync} steps"
+    )
+    print(
+        f"steps {result['steps']}, JAX: alive at end {j['alive_end']} / {scene.n_drones}, mean leader distance "
+        f"{fmt(j['mean_leader_distance'])}, removals floor/obstacle/drone "
+        + "/".join(str(j["collisions"][k]) for k in REMOVAL_KINDS)
+    )
     verdict = "agree" if report.agree else "DISAGREE"
-    print(f"engines {verdict}: {report.windows_agree} of {report.windows} windows agree ({result['events']} removal "
-          f"events), max position error in a window {report.max_window_position_error:.3g} "
-          f"(tolerance {args.tolerance:g})")
+    print(
+        f"engines {verdict}: {report.windows_agree} of {report.windows} windows agree ({result['events']} removal "
+        f"events), max position error in a window {report.max_window_position_error:.3g} "
+        f"(tolerance {args.tolerance:g})"
+    )
     if not report.agree:
         bad = next(r for r in result["per_window"] if not r["agree"])
-        print(f"first disagreeing window {bad['window']} (steps {bad['start']}-{bad['start'] + bad['steps'] - 1}): "
-              f"jax {bad['events_jax']} pybullet {bad['events_pybullet']}, error {bad['max_position_error']:.3g}")
+        print(
+            f"first disagreeing window {bad['window']} (steps {bad['start']}-{bad['start'] + bad['steps'] - 1}): "
+            f"jax {bad['events_jax']} pybullet {bad['events_pybullet']}, error {bad['max_position_error']:.3g}"
+        )
     print(f"wrote {args.out}/parity_report.json and position_error.png")
     return 0 if report.agree else 1
 

@@ -12,10 +12,11 @@ import jax
 import numpy as np
 
 from ..env import FlockEnv
-from ..evaluation import PAPER_TABLE2, series_dict, summarise
+from ..evaluation import PAPER_TABLE2
 from ..outputs import check_output_dir, staged_output
 from ..paths import LeaderPath
 from ..runtime import machine_info, progress_printer
+from ..summary import series_dict, summarise
 from ..viz import plot_series
 from .common import REMOVAL_KINDS, build_scenes, fmt, resolve_policy
 
@@ -32,8 +33,9 @@ def run(args) -> int:
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # empty means on steps without members are expected
-        rollout = env.rollout(policy, steps=args.steps, key=jax.random.PRNGKey(args.seed), chunk=args.chunk,
-                              progress=progress)
+        rollout = env.rollout(
+            policy, steps=args.steps, key=jax.random.PRNGKey(args.seed), chunk=args.chunk, progress=progress
+        )
         per_env = rollout.per_env()
         series = series_dict(rollout, rollout.chunk)
     base = {
@@ -75,19 +77,32 @@ def print_table(summary: dict, paper: tuple | None, stream=None):
     n = summary["n_drones"]
     whole = 0 if summary["envs"] == 1 else 1
     rows = [
-        ("drones alive at end", f"{fmt(summary['alive_end'], summary.get('alive_end_std'), whole)} / {n}",
-         f"{paper[0]} / 30" if paper else ""),
-        ("update time per drone (ms)", fmt(summary["update_ms"], summary.get("update_ms_std"), 5),
-         f"{paper[1]:.2f}" if paper else ""),
-        ("mean leader distance", fmt(summary["mean_leader_distance"], summary.get("mean_leader_distance_std")),
-         f"{paper[2]:.2f}" if paper else ""),
+        (
+            "drones alive at end",
+            f"{fmt(summary['alive_end'], summary.get('alive_end_std'), whole)} / {n}",
+            f"{paper[0]} / 30" if paper else "",
+        ),
+        (
+            "update time per drone (ms)",
+            fmt(summary["update_ms"], summary.get("update_ms_std"), 5),
+            f"{paper[1]:.2f}" if paper else "",
+        ),
+        (
+            "mean leader distance",
+            fmt(summary["mean_leader_distance"], summary.get("mean_leader_distance_std")),
+            f"{paper[2]:.2f}" if paper else "",
+        ),
         ("steps", fmt(summary["steps"], summary.get("steps_std"), 0), ""),
-        ("collisions floor/obstacle/drone",
-         "/".join(fmt(summary["collisions"][k], None, whole)
-                  for k in REMOVAL_KINDS), ""),
+        (
+            "collisions floor/obstacle/drone",
+            "/".join(fmt(summary["collisions"][k], None, whole) for k in REMOVAL_KINDS),
+            "",
+        ),
     ]
-    head = (f"{summary['policy']} | path {summary['path']} | {summary['obstacles']} obstacles | "
-            f"{n} drones | {summary['envs']} env(s), {summary['layout']} layout")
+    head = (
+        f"{summary['policy']} | path {summary['path']} | {summary['obstacles']} obstacles | "
+        f"{n} drones | {summary['envs']} env(s), {summary['layout']} layout"
+    )
     w0 = max(len(r[0]) for r in rows)
     w1 = max(max(len(r[1]) for r in rows), len("jaxflock"))
     print(head, file=stream)

@@ -14,9 +14,25 @@ from ..learning.ppo import PPOConfig
 from ..learning.run import train
 from .args import CliError
 
-PPO_FLAGS = ("approach", "training_set", "num_timesteps", "num_envs", "seed", "random_fields", "learning_rate",
-             "entropy_cost", "discounting", "reward_scaling", "unroll_length", "batch_size", "num_minibatches",
-             "num_updates_per_batch", "episode_length", "sgd_kernel", "step_kernel")
+PPO_FLAGS = (
+    "approach",
+    "training_set",
+    "num_timesteps",
+    "num_envs",
+    "seed",
+    "random_fields",
+    "learning_rate",
+    "entropy_cost",
+    "discounting",
+    "reward_scaling",
+    "unroll_length",
+    "batch_size",
+    "num_minibatches",
+    "num_updates_per_batch",
+    "episode_length",
+    "sgd_kernel",
+    "step_kernel",
+)
 
 
 def train_config(args) -> PPOConfig:
@@ -42,8 +58,7 @@ def train_config(args) -> PPOConfig:
 def join_processes(args) -> bool:
     """Start the multi-process runtime the flags or JAX's variables ask for
     (before any other JAX work); False for a one-process run."""
-    flags = distributed.DistributedConfig(args.coordinator, args.num_processes, args.process_id,
-                                          auto=args.distributed)
+    flags = distributed.DistributedConfig(args.coordinator, args.num_processes, args.process_id, auto=args.distributed)
     try:
         config = flags if flags.requested else distributed.from_environment()
         return distributed.initialize(config, log=lambda line: print(f"jaxflock: {line}", file=sys.stderr, flush=True))
@@ -56,18 +71,29 @@ def run(args) -> int:
     cfg = train_config(args)
     if args.resume and args.overwrite:
         raise CliError("give --resume or --overwrite, not both")
-    result = train(cfg, args.out, resume=args.resume, checkpoint_every=args.checkpoint_every, quiet=args.quiet,
-                   overwrite=args.overwrite, seeds=args.seeds)
+    result = train(
+        cfg,
+        args.out,
+        resume=args.resume,
+        checkpoint_every=args.checkpoint_every,
+        quiet=args.quiet,
+        overwrite=args.overwrite,
+        seeds=args.seeds,
+    )
     if multi and jax.process_index() > 0:
         print(f"process {jax.process_index()} of {jax.process_count()}: done ({args.out} is written by process 0)")
         return 0
     if args.seeds > 1:
-        print(f"trained {cfg.approach} on set {cfg.training_set}, {args.seeds} seeds in one program: "
-              f"{result['drone_steps']:,} drone-steps in {result['seconds']:.0f}s; wrote {args.out}/metrics.csv "
-              f"(a column per seed), learning_curve.png and one run per seed")
+        print(
+            f"trained {cfg.approach} on set {cfg.training_set}, {args.seeds} seeds in one program: "
+            f"{result['drone_steps']:,} drone-steps in {result['seconds']:.0f}s; wrote {args.out}/metrics.csv "
+            f"(a column per seed), learning_curve.png and one run per seed"
+        )
         print(f"evaluate them with: jaxflock evaluate {' '.join(result['runs'])}")
         return 0
-    print(f"trained {cfg.approach} on set {cfg.training_set}: {result['drone_steps']:,} drone-steps in "
-          f"{result['seconds']:.0f}s; wrote {args.out}/metrics.csv, learning_curve.png and checkpoints/")
+    print(
+        f"trained {cfg.approach} on set {cfg.training_set}: {result['drone_steps']:,} drone-steps in "
+        f"{result['seconds']:.0f}s; wrote {args.out}/metrics.csv, learning_curve.png and checkpoints/"
+    )
     print(f"run it with: jaxflock simulate --policy {args.out}")
     return 0

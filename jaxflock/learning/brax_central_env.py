@@ -28,16 +28,18 @@ from .networks import to_action_box
 
 class CentralFlockEnv(Env):
     """Args:
-      pool: stacked [P, ...] environment parameters (e.g. a training set's slots).
-      cfg: episode rules; ``cfg.approach`` must be one per swarm (``per_drone``
-        false: the centralised approach, or a user's).
+    pool: stacked [P, ...] environment parameters (e.g. a training set's slots).
+    cfg: episode rules; ``cfg.approach`` must be one per swarm (``per_drone``
+      false: the centralised approach, or a user's).
     """
 
     def __init__(self, pool: EnvParams, cfg: training_env.RLConfig | None = None):
         self.cfg = cfg or training_env.RLConfig(approach=approaches.CENTRAL)
         if self.cfg.approach.per_drone:
-            raise ValueError(f"CentralFlockEnv is for an approach with one action per swarm, got "
-                             f"{self.cfg.approach.name!r} (per drone)")
+            raise ValueError(
+                f"CentralFlockEnv is for an approach with one action per swarm, got "
+                f"{self.cfg.approach.name!r} (per drone)"
+            )
         self.pool = pool
         self.pool_size = int(pool.starts.shape[0])
         self.spec = self.cfg.approach
@@ -67,8 +69,14 @@ class CentralFlockEnv(Env):
         obs = self.spec.observe(params, swarm)[0]
         zero = jnp.zeros((), obs.dtype)
         metrics = {"alive_fraction": jnp.ones((), obs.dtype), "removed": zero}
-        return State(pipeline_state=swarm, obs=obs, reward=zero, done=zero, metrics=metrics,
-                     info={"params": params, "steps": jnp.zeros((), jnp.int32)})
+        return State(
+            pipeline_state=swarm,
+            obs=obs,
+            reward=zero,
+            done=zero,
+            metrics=metrics,
+            info={"params": params, "steps": jnp.zeros((), jnp.int32)},
+        )
 
     def step(self, state: State, action: jax.Array) -> State:
         params = state.info["params"]
@@ -81,8 +89,15 @@ class CentralFlockEnv(Env):
         done = after.done | training_env.truncation(after, steps, self._truncation_cfg, params)
         members = neighbours.alive_members(after.alive)
         n = after.pos.shape[0]
-        metrics = dict(state.metrics, alive_fraction=jnp.sum(members) / (n - 1),
-                       removed=jnp.sum(kinds != 0).astype(reward.dtype))  # keep keys wrappers added
+        metrics = dict(
+            state.metrics, alive_fraction=jnp.sum(members) / (n - 1), removed=jnp.sum(kinds != 0).astype(reward.dtype)
+        )  # keep keys wrappers added
         info = dict(state.info, steps=steps)
-        return state.replace(pipeline_state=after, obs=self.spec.observe(params, after)[0], reward=reward,
-                             done=done.astype(reward.dtype), metrics=metrics, info=info)
+        return state.replace(
+            pipeline_state=after,
+            obs=self.spec.observe(params, after)[0],
+            reward=reward,
+            done=done.astype(reward.dtype),
+            metrics=metrics,
+            info=info,
+        )

@@ -17,8 +17,8 @@ import shutil
 import warnings
 
 import jax
-import orbax.checkpoint as ocp
 import numpy as np
+import orbax.checkpoint as ocp
 from brax.training.acme import running_statistics, specs
 from brax.training.types import UInt64
 
@@ -40,8 +40,10 @@ def checkpoint_dir(run_or_checkpoints: str) -> str:
 
 def manager(run_dir: str, max_to_keep: int = 3) -> ocp.CheckpointManager:
     """A manager writing to ``run_dir/checkpoints``."""
-    return ocp.CheckpointManager(os.path.join(os.path.abspath(run_dir), CHECKPOINT_DIR),
-                                 options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True))
+    return ocp.CheckpointManager(
+        os.path.join(os.path.abspath(run_dir), CHECKPOINT_DIR),
+        options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True),
+    )
 
 
 def _numpy(tree):
@@ -56,7 +58,8 @@ def _numpy(tree):
     def global_copy(x):
         x = np.asarray(x)
         return jax.make_array_from_single_device_arrays(
-            x.shape, replicated, [jax.device_put(x, d) for d in jax.local_devices()])
+            x.shape, replicated, [jax.device_put(x, d) for d in jax.local_devices()]
+        )
 
     def one(x):
         if isinstance(x, UInt64):
@@ -66,15 +69,24 @@ def _numpy(tree):
     return jax.tree_util.tree_map(one, tree, is_leaf=lambda x: isinstance(x, UInt64))
 
 
-def save(directory: str, step: int, config: dict, normalizer, policy_params, train_state=None,
-         mgr: ocp.CheckpointManager | None = None) -> str:
+def save(
+    directory: str,
+    step: int,
+    config: dict,
+    normalizer,
+    policy_params,
+    train_state=None,
+    mgr: ocp.CheckpointManager | None = None,
+) -> str:
     """Write one checkpoint; returns its directory."""
     own = mgr is None
     mgr = mgr or manager(directory)
     if jax.process_count() > 1:  # every process calls this (orbax's save is collective); process 0 writes
         normalizer, policy_params, train_state = _numpy((normalizer, policy_params, train_state))
-    items = {"config": ocp.args.JsonSave(config),
-             "policy": ocp.args.StandardSave({"normalizer": normalizer, "policy": policy_params})}
+    items = {
+        "config": ocp.args.JsonSave(config),
+        "policy": ocp.args.StandardSave({"normalizer": normalizer, "policy": policy_params}),
+    }
     if train_state is not None:
         items["train_state"] = ocp.args.StandardSave(train_state)
     # Ctrl-C waits for the save: an interrupted save leaves orbax's threads
@@ -138,8 +150,9 @@ def _restore(directory: str, item: str, restore_args):
             warnings.simplefilter("ignore")  # orbax warns about sharding metadata on CPU
             return getattr(mgr.restore(step, args=ocp.args.Composite(**{item: restore_args})), item), step
     except Exception as err:
-        raise CheckpointError(f"checkpoint {where!r} is corrupted or does not match this run "
-                              f"({_first_line(err)})") from None
+        raise CheckpointError(
+            f"checkpoint {where!r} is corrupted or does not match this run ({_first_line(err)})"
+        ) from None
     finally:
         mgr.close()
 
@@ -159,17 +172,21 @@ def resolve_approach(config: dict, approach=None, where: str = "checkpoint"):
     name = config.get("approach")
     if approach is None:
         if name not in approaches.APPROACHES:
-            raise ValueError(f"{where} is for approach {name!r}, which is not registered: pass its Approach value "
-                             "(approach=...) or register it with jaxflock.register_approach")
+            raise ValueError(
+                f"{where} is for approach {name!r}, which is not registered: pass its Approach value "
+                "(approach=...) or register it with jaxflock.register_approach"
+            )
         spec = approaches.get(name)
     else:
         spec = approaches.get(approach)
         if spec.name != name:
             raise ValueError(f"{where} holds a {name!r} policy, not {spec.name!r}")
     if config.get("obs_size") != spec.obs_size or config.get("action_size") != spec.action_size:
-        raise ValueError(f"{where} has observation size {config.get('obs_size')} and action size "
-                         f"{config.get('action_size')}, but approach {name!r} now has {spec.obs_size} and "
-                         f"{spec.action_size}: it was trained on another observation layout")
+        raise ValueError(
+            f"{where} has observation size {config.get('obs_size')} and action size "
+            f"{config.get('action_size')}, but approach {name!r} now has {spec.obs_size} and "
+            f"{spec.action_size}: it was trained on another observation layout"
+        )
     return spec
 
 
@@ -192,16 +209,23 @@ def network_of(config: dict, network_factory=None, where: str = "checkpoint"):
 def _policy_target(config: dict, spec=None, network=None):
     spec = spec or approaches.get(config["approach"])
     nets = make_networks(spec, network or network_of(config))
-    return {"normalizer": running_statistics.init_state(specs.Array((spec.obs_size,), jax.numpy.float32)),
-            "policy": nets.policy_network.init(jax.random.PRNGKey(0))}
+    return {
+        "normalizer": running_statistics.init_state(specs.Array((spec.obs_size,), jax.numpy.float32)),
+        "policy": nets.policy_network.init(jax.random.PRNGKey(0)),
+    }
 
 
 def policy_of(config: dict, restored: dict, spec, network, deterministic: bool) -> NetworkPolicy:
     """A :class:`NetworkPolicy` from a saved configuration and its restored arrays."""
-    return NetworkPolicy(normalizer=restored["normalizer"], policy_params=restored["policy"], approach=spec,
-                         policy_hidden=tuple(config["policy_hidden_layer_sizes"]),
-                         value_hidden=tuple(config["value_hidden_layer_sizes"]), deterministic=deterministic,
-                         network=network)
+    return NetworkPolicy(
+        normalizer=restored["normalizer"],
+        policy_params=restored["policy"],
+        approach=spec,
+        policy_hidden=tuple(config["policy_hidden_layer_sizes"]),
+        value_hidden=tuple(config["value_hidden_layer_sizes"]),
+        deterministic=deterministic,
+        network=network,
+    )
 
 
 def load_policy(directory: str, approach=None, deterministic: bool = True, network_factory=None):
@@ -244,4 +268,3 @@ def restore_train_state(directory: str, target):
     state, step = _restore(directory, "train_state", ocp.args.StandardRestore(target))
     _check_shapes(state, target, os.path.join(checkpoint_dir(directory), str(step), "train_state"))
     return state
-

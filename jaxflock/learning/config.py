@@ -23,8 +23,14 @@ from .training_sets import TRAINING_SETS
 #: Fields written to config.json only when not at their default, so every
 #: configuration saved before they existed stays equal to itself.
 _WRITTEN_WHEN_SET = {"sgd_kernel": False, "step_kernel": False, "reward": "spec5", "truncation": "spec5"}
-_POSITIVE_INTS = ("num_envs", "unroll_length", "batch_size", "num_minibatches", "num_updates_per_batch",
-                  "num_timesteps")
+_POSITIVE_INTS = (
+    "num_envs",
+    "unroll_length",
+    "batch_size",
+    "num_minibatches",
+    "num_updates_per_batch",
+    "num_timesteps",
+)
 _POSITIVE_NUMBERS = ("learning_rate", "discounting", "gae_lambda", "clipping_epsilon", "reward_scaling")
 
 
@@ -95,27 +101,37 @@ class PPOConfig:
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
         if (self.batch_size * self.num_minibatches) % self.num_envs:
-            raise ValueError(f"batch_size * num_minibatches ({self.batch_size} * {self.num_minibatches} = "
-                             f"{self.batch_size * self.num_minibatches}) must be divisible by num_envs "
-                             f"({self.num_envs})")
+            raise ValueError(
+                f"batch_size * num_minibatches ({self.batch_size} * {self.num_minibatches} = "
+                f"{self.batch_size * self.num_minibatches}) must be divisible by num_envs "
+                f"({self.num_envs})"
+            )
         for name in _POSITIVE_NUMBERS:
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
-        for name in ("sgd_kernel", "step_kernel", "normalize_observations", "normalize_advantage",
-                     "random_starts", "random_fields"):
+        for name in (
+            "sgd_kernel",
+            "step_kernel",
+            "normalize_observations",
+            "normalize_advantage",
+            "random_starts",
+            "random_fields",
+        ):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if isinstance(self.n_drones, bool) or not isinstance(self.n_drones, int) or self.n_drones < 2:
             raise ValueError(f"n_drones must be an integer >= 2, got {self.n_drones!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= MAX_TRAINING_SEED:
             # suites draw their scenes from PRNGKey(10000 + k) and up: training keys stay clear of them
-            raise ValueError(f"seed must be an integer in 0..{MAX_TRAINING_SEED} (larger keys belong to the "
-                             f"evaluation suites), got {self.seed!r}")
+            raise ValueError(
+                f"seed must be an integer in 0..{MAX_TRAINING_SEED} (larger keys belong to the "
+                f"evaluation suites), got {self.seed!r}"
+            )
 
     @property
     def trainer(self) -> str:
-        """"jaxflock" (per-drone, :func:`~jaxflock.learning.ppo.make_train`) or
+        """ "jaxflock" (per-drone, :func:`~jaxflock.learning.ppo.make_train`) or
         "brax" (one action per swarm, through brax's own ``ppo.train``)."""
         return "jaxflock" if self.approach.per_drone else "brax"
 
@@ -139,9 +155,14 @@ class PPOConfig:
         return max(1, -(-self.num_timesteps // self.drone_steps_per_iteration))
 
     def rl_config(self) -> training_env.RLConfig:
-        return training_env.RLConfig(approach=self.approach, random_starts=self.random_starts,
-                                     episode_length=self.episode_length, reward_scaling=self.reward_scaling,
-                                     reward=self.reward, truncation=self.truncation)
+        return training_env.RLConfig(
+            approach=self.approach,
+            random_starts=self.random_starts,
+            episode_length=self.episode_length,
+            reward_scaling=self.reward_scaling,
+            reward=self.reward,
+            truncation=self.truncation,
+        )
 
     def to_json(self) -> dict:
         """The recorded form: names for the values, every other field as it is."""

@@ -67,18 +67,29 @@ class DistributedConfig:
     def check(self) -> "DistributedConfig":
         if not self.explicit:  # nothing asked, or auto-detection left to jax
             return self
-        missing = [name for name, v in (("coordinator", self.coordinator), ("num_processes", self.num_processes),
-                                        ("process_id", self.process_id)) if v is None]
+        missing = [
+            name
+            for name, v in (
+                ("coordinator", self.coordinator),
+                ("num_processes", self.num_processes),
+                ("process_id", self.process_id),
+            )
+            if v is None
+        ]
         if missing:
-            raise DistributedError(f"a multi-process run needs coordinator, num_processes and process_id; "
-                                   f"missing {', '.join(missing)}")
+            raise DistributedError(
+                f"a multi-process run needs coordinator, num_processes and process_id; missing {', '.join(missing)}"
+            )
         host, sep, port = str(self.coordinator).rpartition(":")
         if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
             raise DistributedError(f"coordinator must be HOST:PORT, got {self.coordinator!r}")
         if isinstance(self.num_processes, bool) or not isinstance(self.num_processes, int) or self.num_processes < 1:
             raise DistributedError(f"num_processes must be a positive integer, got {self.num_processes!r}")
-        if (isinstance(self.process_id, bool) or not isinstance(self.process_id, int)
-                or not 0 <= self.process_id < self.num_processes):
+        if (
+            isinstance(self.process_id, bool)
+            or not isinstance(self.process_id, int)
+            or not 0 <= self.process_id < self.num_processes
+        ):
             raise DistributedError(f"process_id must be in 0..{self.num_processes - 1}, got {self.process_id!r}")
         return self
 
@@ -100,8 +111,9 @@ def from_environment(environ=None) -> DistributedConfig:
         except ValueError:
             raise DistributedError(f"{name} must be an integer, got {v!r}") from None
 
-    return DistributedConfig(values["JAX_COORDINATOR_ADDRESS"], integer("JAX_NUM_PROCESSES"),
-                             integer("JAX_PROCESS_ID")).check()
+    return DistributedConfig(
+        values["JAX_COORDINATOR_ADDRESS"], integer("JAX_NUM_PROCESSES"), integer("JAX_PROCESS_ID")
+    ).check()
 
 
 def initialize(config: DistributedConfig, timeout_s: int = 300, log=None) -> bool:
@@ -117,8 +129,10 @@ def initialize(config: DistributedConfig, timeout_s: int = 300, log=None) -> boo
     if jax.distributed.is_initialized():
         return True
     if config.auto and config.coordinator is None and not _cluster_detected():
-        raise DistributedError("--distributed found no cluster to join (no SLURM, Open MPI or other environment "
-                               "jax.distributed detects); give --coordinator, --num-processes and --process-id")
+        raise DistributedError(
+            "--distributed found no cluster to join (no SLURM, Open MPI or other environment "
+            "jax.distributed detects); give --coordinator, --num-processes and --process-id"
+        )
     # CPU devices of different processes exchange data through gloo (the default has no collectives)
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
     if log is not None:
@@ -127,8 +141,12 @@ def initialize(config: DistributedConfig, timeout_s: int = 300, log=None) -> boo
         if config.auto and config.coordinator is None:
             jax.distributed.initialize(initialization_timeout=timeout_s)
         else:
-            jax.distributed.initialize(coordinator_address=config.coordinator, num_processes=config.num_processes,
-                                       process_id=config.process_id, initialization_timeout=timeout_s)
+            jax.distributed.initialize(
+                coordinator_address=config.coordinator,
+                num_processes=config.num_processes,
+                process_id=config.process_id,
+                initialization_timeout=timeout_s,
+            )
     except (RuntimeError, ValueError) as err:
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise DistributedError(f"could not join the multi-process run as {config.describe()}: {first}") from None

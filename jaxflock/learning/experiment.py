@@ -53,8 +53,10 @@ class Experiment:
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{self._where()}: selection.{field} must be a positive integer, got {v!r}")
         if self.ppo.trainer == "brax" and self.candidates != 1:
-            raise ValueError(f"{self._where()}: {self.ppo.approach.name!r} trains through brax's ppo.train, which "
-                             "cannot resume: set selection.candidates = 1")
+            raise ValueError(
+                f"{self._where()}: {self.ppo.approach.name!r} trains through brax's ppo.train, which "
+                "cannot resume: set selection.candidates = 1"
+            )
         if not self.name or os.sep in self.name or self.name.startswith("."):
             raise ValueError(f"{self._where()}: name {self.name!r} must be a plain file name")
 
@@ -75,9 +77,16 @@ class Experiment:
         return [e * per_it for e in sorted(ends)]
 
     def to_json(self) -> dict:
-        return {"name": self.name, "train": self.ppo.to_json(),
-                "selection": {"candidates": self.candidates, "validation_scenes": self.validation_scenes,
-                              "validation_steps": self.validation_steps, "checkpoint_every": self.checkpoint_every}}
+        return {
+            "name": self.name,
+            "train": self.ppo.to_json(),
+            "selection": {
+                "candidates": self.candidates,
+                "validation_scenes": self.validation_scenes,
+                "validation_steps": self.validation_steps,
+                "checkpoint_every": self.checkpoint_every,
+            },
+        }
 
 
 def load_experiment(path: str) -> Experiment:
@@ -95,8 +104,9 @@ def load_experiment(path: str) -> Experiment:
         raise ValueError(f"experiment file {path!r} is not valid TOML ({err})") from None
     unknown = set(data) - {"name", "train", "selection"}
     if unknown:
-        raise ValueError(f"experiment file {path!r}: unknown top-level keys {sorted(unknown)} "
-                         "(use name, [train], [selection])")
+        raise ValueError(
+            f"experiment file {path!r}: unknown top-level keys {sorted(unknown)} (use name, [train], [selection])"
+        )
     train = data.get("train")
     if not isinstance(train, dict) or "approach" not in train:
         raise ValueError(f"experiment file {path!r} needs a [train] table with at least 'approach'")
@@ -105,13 +115,17 @@ def load_experiment(path: str) -> Experiment:
         raise ValueError(f"experiment file {path!r}: 'selection' must be a table")
     bad = set(selection) - SELECTION_KEYS
     if bad:
-        raise ValueError(f"experiment file {path!r}: unknown [selection] keys {sorted(bad)} "
-                         f"(use {', '.join(sorted(SELECTION_KEYS))})")
+        raise ValueError(
+            f"experiment file {path!r}: unknown [selection] keys {sorted(bad)} "
+            f"(use {', '.join(sorted(SELECTION_KEYS))})"
+        )
     known = {f.name for f in dataclasses.fields(PPOConfig)}
     bad = set(train) - known
     if bad:
-        raise ValueError(f"experiment file {path!r}: unknown [train] keys {sorted(bad)} "
-                         f"(PPOConfig fields: {', '.join(sorted(known))})")
+        raise ValueError(
+            f"experiment file {path!r}: unknown [train] keys {sorted(bad)} "
+            f"(PPOConfig fields: {', '.join(sorted(known))})"
+        )
     try:
         ppo = PPOConfig(**train)
     except (TypeError, ValueError) as err:
@@ -130,8 +144,9 @@ def selection_score(alive_mean: float, distance_mean: float) -> float:
 
 
 # ================================================================== running
-def run_experiment(exp: Experiment, runs_root: str, models_dir: str, results_dir: str | None = None,
-                   quiet: bool = False, stream=None) -> dict:
+def run_experiment(
+    exp: Experiment, runs_root: str, models_dir: str, results_dir: str | None = None, quiet: bool = False, stream=None
+) -> dict:
     """Train ``exp`` (resuming whatever part is already in ``runs_root``),
     select its candidate on the validation suite and export the model to
     ``models_dir/<name>``; returns (and writes to ``results_dir/<name>.json``,
@@ -166,40 +181,61 @@ def run_experiment(exp: Experiment, runs_root: str, models_dir: str, results_dir
             cfg = dataclasses.replace(exp.ppo, num_timesteps=end)
             resume = cfg.trainer == "jaxflock" and checkpoint.has_checkpoint(run_dir)
             if resume and checkpoint.load_config(run_dir)[1] > cfg.num_iterations:
-                raise ValueError(f"{run_dir!r} has trained past {end:,} drone-steps, a candidate of experiment "
-                                 f"{exp.name!r}: remove it (train_all.py --retrain) to train it again")
+                raise ValueError(
+                    f"{run_dir!r} has trained past {end:,} drone-steps, a candidate of experiment "
+                    f"{exp.name!r}: remove it (train_all.py --retrain) to train it again"
+                )
             if not quiet:
                 stream.write(f"[{exp.name}] training to {end:,} drone-steps{' (resumed)' if resume else ''}\n")
             t0 = time.perf_counter()
-            train(cfg, run_dir, resume=resume, overwrite=not resume, checkpoint_every=exp.checkpoint_every,
-                  quiet=quiet, stream=stream)
+            train(
+                cfg,
+                run_dir,
+                resume=resume,
+                overwrite=not resume,
+                checkpoint_every=exp.checkpoint_every,
+                quiet=quiet,
+                stream=stream,
+            )
             spent[str(end)] = time.perf_counter() - t0
             write_json(seconds_file, spent)
-            shipped.export(checkpoint.load_policy(run_dir), config_json(cfg, _trainer(cfg)), cand,
-                           meta={"drone_steps": end})
+            shipped.export(
+                checkpoint.load_policy(run_dir), config_json(cfg, _trainer(cfg)), cand, meta={"drone_steps": end}
+            )
         candidates.append((end, cand))
     suite = Suite.named("validation", scenes=exp.validation_scenes)
     if not quiet:
-        stream.write(f"[{exp.name}] selecting among {len(candidates)} candidates on the validation suite "
-                     f"({exp.validation_scenes} scenes)\n")
+        stream.write(
+            f"[{exp.name}] selecting among {len(candidates)} candidates on the validation suite "
+            f"({exp.validation_scenes} scenes)\n"
+        )
     t0 = time.perf_counter()
-    ev = evaluate([(str(end), shipped.load_model_dir(c)) for end, c in candidates], suite,
-                  steps=exp.validation_steps)
+    ev = evaluate([(str(end), shipped.load_model_dir(c)) for end, c in candidates], suite, steps=exp.validation_steps)
     rows = []
     for (end, _), res in zip(candidates, ev.results):
         summary = res.random_summary(suite)
         alive, dist = summary["alive_end"], summary["mean_leader_distance"]
-        rows.append({"drone_steps": end, "alive_end": alive, "mean_leader_distance": dist,
-                     "score": selection_score(alive["mean"], dist["mean"] if dist["mean"] is not None else 1e9)})
+        rows.append(
+            {
+                "drone_steps": end,
+                "alive_end": alive,
+                "mean_leader_distance": dist,
+                "score": selection_score(alive["mean"], dist["mean"] if dist["mean"] is not None else 1e9),
+            }
+        )
     best = max(range(len(rows)), key=lambda i: (rows[i]["score"], rows[i]["drone_steps"]))
     record = {
         "name": exp.name,
         "experiment": exp.to_json(),
         "train_seconds": sum(spent.values()),
         "drone_steps": candidates[-1][0],
-        "validation": {"suite": suite.describe(), "steps": exp.validation_steps,
-                       "seconds": time.perf_counter() - t0,
-                       "score": "mean survivors - max(0, mean leader distance - 8)", "candidates": rows},
+        "validation": {
+            "suite": suite.describe(),
+            "steps": exp.validation_steps,
+            "seconds": time.perf_counter() - t0,
+            "score": "mean survivors - max(0, mean leader distance - 8)",
+            "candidates": rows,
+        },
         "chosen": {"drone_steps": rows[best]["drone_steps"], "score": rows[best]["score"]},
     }
     chosen_dir = candidates[best][1]
@@ -207,18 +243,26 @@ def run_experiment(exp: Experiment, runs_root: str, models_dir: str, results_dir
     if os.path.isdir(out):
         shutil.rmtree(out)
     shutil.copytree(chosen_dir, out)  # the candidate is already an exported model: add how it was chosen
-    write_json(os.path.join(out, shipped.MODEL_FILE),
-               {**shipped.read_meta(chosen_dir), "name": exp.name, "drone_steps": rows[best]["drone_steps"],
-                "selected_by": "validation suite score " + record["validation"]["score"],
-                "validation": rows[best]})
+    write_json(
+        os.path.join(out, shipped.MODEL_FILE),
+        {
+            **shipped.read_meta(chosen_dir),
+            "name": exp.name,
+            "drone_steps": rows[best]["drone_steps"],
+            "selected_by": "validation suite score " + record["validation"]["score"],
+            "validation": rows[best],
+        },
+    )
     if results_dir is not None:
         os.makedirs(results_dir, exist_ok=True)
         write_json(os.path.join(results_dir, f"{exp.name}.json"), record)
         if os.path.exists(os.path.join(run_dir, METRICS_FILE)):
             shutil.copyfile(os.path.join(run_dir, METRICS_FILE), os.path.join(results_dir, f"{exp.name}_metrics.csv"))
     if not quiet:
-        stream.write(f"[{exp.name}] chose the policy after {rows[best]['drone_steps']:,} drone-steps "
-                     f"(validation score {rows[best]['score']:.2f}); exported to {out}\n")
+        stream.write(
+            f"[{exp.name}] chose the policy after {rows[best]['drone_steps']:,} drone-steps "
+            f"(validation score {rows[best]['score']:.2f}); exported to {out}\n"
+        )
     return record
 
 

@@ -34,6 +34,7 @@ def device_mesh(devices=None) -> Mesh:
 def place(tree, mesh: Mesh, env_axis: int | None):
     """Shard ``tree``'s arrays along ``env_axis`` over the mesh (None, or
     arrays with fewer axes: replicated)."""
+
     def put(x):
         x = jnp.asarray(x)
         parts = [None] * x.ndim
@@ -63,8 +64,15 @@ def init_state(train: Trainer, keys, env_params, mesh: Mesh, seeds: bool = False
     return place_state(jax.jit(fn)(keys, env_params), mesh, seeds)
 
 
-def fit(train: Trainer, state: TrainState, env_params: EnvParams, chunk: int = 10, mesh: Mesh | None = None,
-        seeds: bool = False, on_chunk: Callable[[TrainState, dict, float, int], None] | None = None) -> TrainState:
+def fit(
+    train: Trainer,
+    state: TrainState,
+    env_params: EnvParams,
+    chunk: int = 10,
+    mesh: Mesh | None = None,
+    seeds: bool = False,
+    on_chunk: Callable[[TrainState, dict, float, int], None] | None = None,
+) -> TrainState:
     """Run ``train``'s iterations from ``state`` to ``cfg.num_iterations``.
 
     ``chunk`` iterations run per host call, in one compiled ``lax.scan``;
@@ -95,7 +103,8 @@ def fit(train: Trainer, state: TrainState, env_params: EnvParams, chunk: int = 1
         if bool(np.any(distributed.to_host(state.overflow))):
             raise NeighbourOverflowError(
                 "a training swarm outgrew its neighbour list; use fewer drones or build the environment "
-                "parameters with a larger list_spec")
+                "parameters with a larger list_spec"
+            )
         it += n
         if on_chunk is not None:
             on_chunk(state, metrics, seconds, n)

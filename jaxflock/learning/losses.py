@@ -21,8 +21,16 @@ import jax
 import jax.numpy as jnp
 
 
-def masked_gae(*, rewards: jax.Array, values: jax.Array, bootstrap_value: jax.Array, termination: jax.Array,
-               truncation: jax.Array, discount: float, gae_lambda: float) -> tuple[jax.Array, jax.Array]:
+def masked_gae(
+    *,
+    rewards: jax.Array,
+    values: jax.Array,
+    bootstrap_value: jax.Array,
+    termination: jax.Array,
+    truncation: jax.Array,
+    discount: float,
+    gae_lambda: float,
+) -> tuple[jax.Array, jax.Array]:
     """Generalised advantage estimation over [T, B] trajectories.
 
     With ``v'_t`` the next value (``values[t + 1]``, or ``bootstrap_value`` after
@@ -62,10 +70,20 @@ def masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
     return jnp.sum(jnp.where(mask, x, 0.0)) / count
 
 
-def ppo_loss(*, log_prob: jax.Array, old_log_prob: jax.Array, advantages: jax.Array, values: jax.Array,
-             value_targets: jax.Array, entropy: jax.Array, mask: jax.Array, clipping_epsilon: float,
-             vf_loss_coefficient: float, entropy_cost: float,
-             normalize_advantage: bool = True) -> tuple[jax.Array, dict]:
+def ppo_loss(
+    *,
+    log_prob: jax.Array,
+    old_log_prob: jax.Array,
+    advantages: jax.Array,
+    values: jax.Array,
+    value_targets: jax.Array,
+    entropy: jax.Array,
+    mask: jax.Array,
+    clipping_epsilon: float,
+    vf_loss_coefficient: float,
+    entropy_cost: float,
+    normalize_advantage: bool = True,
+) -> tuple[jax.Array, dict]:
     """The clipped PPO objective over the entries where ``mask`` holds.
 
     All arrays [T, B]. ``mask`` is valid & not truncated. With advantages
@@ -89,5 +107,9 @@ def ppo_loss(*, log_prob: jax.Array, old_log_prob: jax.Array, advantages: jax.Ar
     value_loss = vf_loss_coefficient * 0.5 * mean((value_targets - values) ** 2)
     entropy_mean = mean(entropy)
     total = policy_loss + value_loss - entropy_cost * entropy_mean
-    return total, {"policy_loss": policy_loss, "value_loss": value_loss, "entropy": entropy_mean,
-                   "valid_samples": jnp.sum(mask).astype(values.dtype)}
+    return total, {
+        "policy_loss": policy_loss,
+        "value_loss": value_loss,
+        "entropy": entropy_mean,
+        "valid_samples": jnp.sum(mask).astype(values.dtype),
+    }

@@ -59,8 +59,13 @@ MAX_WIDTH = 256
 
 def available() -> bool:
     """Whether the kernel is built and registered (once per process)."""
-    return native.load(SOURCE, FLAGS, ((FORWARD, "JaxflockMlpForward"), (INFER, "JaxflockMlpInfer"),
-                                       (BACKWARD, "JaxflockMlpBackward")), WHAT, "brax's networks")
+    return native.load(
+        SOURCE,
+        FLAGS,
+        ((FORWARD, "JaxflockMlpForward"), (INFER, "JaxflockMlpInfer"), (BACKWARD, "JaxflockMlpBackward")),
+        WHAT,
+        "brax's networks",
+    )
 
 
 def layer_widths(params) -> tuple[int, ...]:
@@ -74,14 +79,17 @@ def layer_widths(params) -> tuple[int, ...]:
 def fits(widths: tuple[int, ...]) -> bool:
     """Whether the kernel handles a network of these widths."""
     hidden = widths[1:-1]
-    return (all(w % 16 == 0 and w <= MAX_WIDTH for w in hidden) and widths[0] <= MAX_WIDTH
-            and widths[-1] <= MAX_WIDTH)
+    return all(w % 16 == 0 and w <= MAX_WIDTH for w in hidden) and widths[0] <= MAX_WIDTH and widths[-1] <= MAX_WIDTH
 
 
 def applies(params, x) -> bool:
     """Whether the kernel can stand in for brax's MLP here."""
-    return (x.dtype == jnp.float32 and fits(layer_widths(params))
-            and native.one_device(WHAT, "brax's networks") and available())
+    return (
+        x.dtype == jnp.float32
+        and fits(layer_widths(params))
+        and native.one_device(WHAT, "brax's networks")
+        and available()
+    )
 
 
 def _flatten(params) -> jax.Array:
@@ -103,8 +111,10 @@ def _mlp_rows(flat: jax.Array, x: jax.Array, widths: tuple[int, ...]) -> jax.Arr
 
 def _forward(flat, x, widths):
     rows = x.shape[0]
-    out = (jax.ShapeDtypeStruct((rows, widths[-1]), jnp.float32),
-           jax.ShapeDtypeStruct((rows, _residual_width(widths)), jnp.float32))
+    out = (
+        jax.ShapeDtypeStruct((rows, widths[-1]), jnp.float32),
+        jax.ShapeDtypeStruct((rows, _residual_width(widths)), jnp.float32),
+    )
     return jax.ffi.ffi_call(FORWARD, out, vmap_method="broadcast_all")(x, flat, dims=np.asarray(widths, np.int64))
 
 
@@ -116,7 +126,9 @@ def _mlp_rows_fwd(flat, x, widths):
 def _mlp_rows_bwd(widths, saved, dy):
     flat, x, residuals = saved
     out = jax.ShapeDtypeStruct(flat.shape, jnp.float32)
-    grad = jax.ffi.ffi_call(BACKWARD, out, vmap_method="broadcast_all")(x, flat, residuals, dy, dims=np.asarray(widths, np.int64))
+    grad = jax.ffi.ffi_call(BACKWARD, out, vmap_method="broadcast_all")(
+        x, flat, residuals, dy, dims=np.asarray(widths, np.int64)
+    )
     # x enters only through stop_gradient (see mlp): its cotangent is zero by construction
     return grad, jnp.zeros_like(x)
 

@@ -54,8 +54,14 @@ class NetworkPolicy:
 
     def logits(self, obs: jax.Array) -> jax.Array:
         network = self._networks().policy_network
-        return kernels.network_apply(network, self.normalizer, self.policy_params, obs,
-                                     enabled=self.kernel and kernel_fits(self.network), differentiable=False)
+        return kernels.network_apply(
+            network,
+            self.normalizer,
+            self.policy_params,
+            obs,
+            enabled=self.kernel and kernel_fits(self.network),
+            differentiable=False,
+        )
 
     def act(self, obs: jax.Array, key: jax.Array) -> jax.Array:
         dist = self._networks().parametric_action_distribution

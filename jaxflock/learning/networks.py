@@ -57,12 +57,18 @@ class MLPNetworks:
     def name(self) -> str:
         return "mlp"
 
-    def __call__(self, observation_size: int, action_size: int,
-                 preprocess_observations_fn=running_statistics.normalize):
+    def __call__(
+        self, observation_size: int, action_size: int, preprocess_observations_fn=running_statistics.normalize
+    ):
         extra = {} if ACTIVATIONS[self.activation] is None else {"activation": ACTIVATIONS[self.activation]}
         return ppo_networks.make_ppo_networks(
-            observation_size, action_size, preprocess_observations_fn=preprocess_observations_fn,
-            policy_hidden_layer_sizes=self.policy_hidden, value_hidden_layer_sizes=self.value_hidden, **extra)
+            observation_size,
+            action_size,
+            preprocess_observations_fn=preprocess_observations_fn,
+            policy_hidden_layer_sizes=self.policy_hidden,
+            value_hidden_layer_sizes=self.value_hidden,
+            **extra,
+        )
 
 
 @functools.lru_cache(maxsize=None)
@@ -70,8 +76,9 @@ def _build(factory: Callable, obs_size: int, action_size: int):
     return factory(obs_size, action_size, preprocess_observations_fn=running_statistics.normalize)
 
 
-def make_networks(approach, factory: Callable | tuple[int, ...] = MLPNetworks(),
-                  value_hidden: tuple[int, ...] | None = None):
+def make_networks(
+    approach, factory: Callable | tuple[int, ...] = MLPNetworks(), value_hidden: tuple[int, ...] | None = None
+):
     """brax PPO networks for an approach's observation and action sizes.
 
     Args:
@@ -105,8 +112,9 @@ def factory_name(factory: Callable) -> str:
     if isinstance(factory, functools.partial):
         name = name or getattr(factory.func, "__name__", None)
     if not isinstance(name, str) or not name or name == "<lambda>":
-        raise ValueError(f"a network factory needs a name to be recorded (a def, or a 'name' attribute), "
-                         f"got {factory!r}")
+        raise ValueError(
+            f"a network factory needs a name to be recorded (a def, or a 'name' attribute), got {factory!r}"
+        )
     return name
 
 

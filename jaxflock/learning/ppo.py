@@ -45,7 +45,6 @@ from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from brax.training import distribution
 from brax.training.acme import running_statistics, specs
@@ -60,6 +59,7 @@ from .losses import masked_gae, ppo_loss
 from .network_policy import NetworkPolicy
 from .networks import NetworkParams, kernel_fits, make_networks, to_action_box
 from .training_sets import build_slot_params, plan_slots
+
 
 @struct.dataclass
 class TrainState:
@@ -105,8 +105,10 @@ def _optimizer(cfg: PPOConfig):
 
 def check_trainable(cfg: PPOConfig) -> None:
     if cfg.trainer != "jaxflock":
-        raise ValueError(f"approach {cfg.approach.name!r} has one action per swarm: it trains through "
-                         "brax.training.agents.ppo.train (jaxflock.learning.run.train_central), not this trainer")
+        raise ValueError(
+            f"approach {cfg.approach.name!r} has one action per swarm: it trains through "
+            "brax.training.agents.ppo.train (jaxflock.learning.run.train_central), not this trainer"
+        )
 
 
 def build_env_params(cfg: PPOConfig) -> EnvParams:
@@ -189,18 +191,24 @@ def make_train(cfg: PPOConfig, **values) -> Trainer:
             state, norm = carry
             t, k = inputs
             if cfg.normalize_observations:
-                weights = neighbours.alive_members(state.swarm.alive).astype(state.obs.dtype) if spec.per_drone else None
+                weights = (
+                    neighbours.alive_members(state.swarm.alive).astype(state.obs.dtype) if spec.per_drone else None
+                )
                 norm = running_statistics.update(norm, state.obs, weights=weights)
             action = jax.random.uniform(k, state.obs.shape[:-1] + (spec.action_size,), state.obs.dtype, lo, hi)
             state = env_step(env_params, state, action)
             restart = restart_at == t
             swarm = jax.tree_util.tree_map(lambda a, b: jnp.where(_expand(restart, a), a, b), state.start, state.swarm)
-            state = state.replace(swarm=swarm, obs=jnp.where(_expand(restart, state.obs), state.start_obs, state.obs),
-                                  steps=jnp.where(restart, 0, state.steps))
+            state = state.replace(
+                swarm=swarm,
+                obs=jnp.where(_expand(restart, state.obs), state.start_obs, state.obs),
+                steps=jnp.where(restart, 0, state.steps),
+            )
             return (state, norm), None
 
-        (env_state, normalizer), _ = jax.lax.scan(body, (env_state, normalizer),
-                                                  (jnp.arange(length), jax.random.split(k_act, length)))
+        (env_state, normalizer), _ = jax.lax.scan(
+            body, (env_state, normalizer), (jnp.arange(length), jax.random.split(k_act, length))
+        )
         return env_state, normalizer
 
     def init(key, env_params: EnvParams) -> TrainState:
@@ -209,17 +217,25 @@ def make_train(cfg: PPOConfig, **values) -> Trainer:
         normalizer = running_statistics.init_state(specs.Array((spec.obs_size,), float_dtype()))
         k_env, k_clock = jax.random.split(k_env)
         env_state = jax.vmap(functools.partial(training_env.reset, cfg=rl_cfg))(
-            env_params, jax.random.split(k_env, cfg.num_envs))
+            env_params, jax.random.split(k_env, cfg.num_envs)
+        )
         env_state, normalizer = warm_up(env_params, env_state, normalizer, k_clock)
-        return TrainState(params=params, normalizer=normalizer, opt_state=optimizer.init(params),
-                          env_state=env_state, key=key, iteration=jnp.zeros((), jnp.int32),
-                          overflow=jnp.any(env_state.overflow))
+        return TrainState(
+            params=params,
+            normalizer=normalizer,
+            opt_state=optimizer.init(params),
+            env_state=env_state,
+            key=key,
+            iteration=jnp.zeros((), jnp.int32),
+            overflow=jnp.any(env_state.overflow),
+        )
 
     # ------------------------------------------------------------- rollout
     def forward(network, normalizer, params, obs, differentiable=True):
         """``network.apply``, by the SGD kernel where asked for and it applies."""
-        return kernels.network_apply(network, normalizer, params, obs, enabled=use_kernel,
-                                     differentiable=differentiable)
+        return kernels.network_apply(
+            network, normalizer, params, obs, enabled=use_kernel, differentiable=differentiable
+        )
 
     def policy_sample(params, normalizer, obs, key):
         logits = forward(nets.policy_network, normalizer, params.policy, obs, differentiable=False)
@@ -255,16 +271,27 @@ def make_train(cfg: PPOConfig, **values) -> Trainer:
         b, t, n = values.shape
         to_tb = lambda x: jnp.swapaxes(x, 0, 1).reshape(t, b * n)  # noqa: E731  [B,T,N] -> [T, B*N]
         targets, advantages = masked_gae(
-            rewards=to_tb(mb.reward), values=to_tb(values), bootstrap_value=bootstrap.reshape(b * n),
-            termination=to_tb(mb.termination), truncation=to_tb(mb.truncation),
-            discount=cfg.discounting, gae_lambda=cfg.gae_lambda)
+            rewards=to_tb(mb.reward),
+            values=to_tb(values),
+            bootstrap_value=bootstrap.reshape(b * n),
+            termination=to_tb(mb.termination),
+            truncation=to_tb(mb.truncation),
+            discount=cfg.discounting,
+            gae_lambda=cfg.gae_lambda,
+        )
         return ppo_loss(
-            log_prob=to_tb(dist.log_prob(logits, mb.raw_action)), old_log_prob=to_tb(mb.log_prob),
-            advantages=advantages, values=to_tb(values), value_targets=targets,
+            log_prob=to_tb(dist.log_prob(logits, mb.raw_action)),
+            old_log_prob=to_tb(mb.log_prob),
+            advantages=advantages,
+            values=to_tb(values),
+            value_targets=targets,
             entropy=to_tb(dist.entropy(logits, key) if noise is None else entropy_given_noise(dist, logits, noise)),
             mask=to_tb(mb.valid & (mb.truncation == 0)),
-            clipping_epsilon=cfg.clipping_epsilon, vf_loss_coefficient=cfg.vf_loss_coefficient,
-            entropy_cost=cfg.entropy_cost, normalize_advantage=cfg.normalize_advantage)
+            clipping_epsilon=cfg.clipping_epsilon,
+            vf_loss_coefficient=cfg.vf_loss_coefficient,
+            entropy_cost=cfg.entropy_cost,
+            normalize_advantage=cfg.normalize_advantage,
+        )
 
     grad_fn = jax.grad(loss, has_aux=True)
 
@@ -282,7 +309,8 @@ def make_train(cfg: PPOConfig, **values) -> Trainer:
             key, k_perm = jax.random.split(key)
             perm = jax.random.permutation(k_perm, batch.reward.shape[0])
             shuffled = jax.tree_util.tree_map(
-                lambda x: x[perm].reshape((cfg.num_minibatches, cfg.batch_size) + x.shape[1:]), batch)
+                lambda x: x[perm].reshape((cfg.num_minibatches, cfg.batch_size) + x.shape[1:]), batch
+            )
             noise = None
             if draws_ahead:  # the k_loss keys minibatch_step will split, in its order
                 keys, k = [], key
@@ -293,8 +321,9 @@ def make_train(cfg: PPOConfig, **values) -> Trainer:
                 noise = jnp.stack([jax.random.normal(k_loss, (cfg.batch_size,) + shape) for k_loss in keys])
             return jax.lax.scan(minibatch_step, (params, opt_state, key), (shuffled, noise))
 
-        (params, opt_state, _), aux = jax.lax.scan(epoch, (params, opt_state, key), None,
-                                                   length=cfg.num_updates_per_batch)
+        (params, opt_state, _), aux = jax.lax.scan(
+            epoch, (params, opt_state, key), None, length=cfg.num_updates_per_batch
+        )
         return params, opt_state, jax.tree_util.tree_map(jnp.mean, aux)
 
     # ----------------------------------------------------------- iteration
@@ -307,16 +336,24 @@ def make_train(cfg: PPOConfig, **values) -> Trainer:
             return env_state, (data, env_state.obs)
 
         env_state, (data, last_obs) = jax.lax.scan(
-            collect, env_state, jax.random.split(k_unroll, cfg.unrolls_per_iteration))
+            collect, env_state, jax.random.split(k_unroll, cfg.unrolls_per_iteration)
+        )
         obs, raw, log_prob, reward, valid, term, trunc, done = data  # each [U, T, E, N, ...]
 
         def trajectories(x):  # [U, T, E, ...] -> [U * E, T, ...]
             x = jnp.swapaxes(x, 1, 2)
             return x.reshape((-1,) + x.shape[2:])
 
-        batch = Batch(obs=trajectories(obs), raw_action=trajectories(raw), log_prob=trajectories(log_prob),
-                      reward=trajectories(reward), valid=trajectories(valid), termination=trajectories(term),
-                      truncation=trajectories(trunc), next_obs=last_obs.reshape((-1,) + last_obs.shape[2:]))
+        batch = Batch(
+            obs=trajectories(obs),
+            raw_action=trajectories(raw),
+            log_prob=trajectories(log_prob),
+            reward=trajectories(reward),
+            valid=trajectories(valid),
+            termination=trajectories(term),
+            truncation=trajectories(trunc),
+            next_obs=last_obs.reshape((-1,) + last_obs.shape[2:]),
+        )
         normalizer = state.normalizer
         if cfg.normalize_observations:
             # statistics of valid member observations only
@@ -324,14 +361,23 @@ def make_train(cfg: PPOConfig, **values) -> Trainer:
         params, opt_state, losses = sgd(state.params, state.opt_state, normalizer, batch, k_sgd)
         n_valid = jnp.maximum(jnp.sum(batch.valid), 1)
         metrics = dict(losses)
-        metrics.update({
-            "mean_reward": jnp.sum(batch.reward) / n_valid / cfg.reward_scaling,
-            "alive_fraction": jnp.mean(valid[..., 1:]),
-            "episodes": jnp.sum(done),
-            "removals": jnp.sum(term * valid),
-        })
-        new = TrainState(params=params, normalizer=normalizer, opt_state=opt_state, env_state=env_state, key=key,
-                         iteration=state.iteration + 1, overflow=state.overflow | jnp.any(env_state.overflow))
+        metrics.update(
+            {
+                "mean_reward": jnp.sum(batch.reward) / n_valid / cfg.reward_scaling,
+                "alive_fraction": jnp.mean(valid[..., 1:]),
+                "episodes": jnp.sum(done),
+                "removals": jnp.sum(term * valid),
+            }
+        )
+        new = TrainState(
+            params=params,
+            normalizer=normalizer,
+            opt_state=opt_state,
+            env_state=env_state,
+            key=key,
+            iteration=state.iteration + 1,
+            overflow=state.overflow | jnp.any(env_state.overflow),
+        )
         return new, metrics
 
     def iterations(state: TrainState, env_params: EnvParams, n: int):
@@ -340,15 +386,26 @@ def make_train(cfg: PPOConfig, **values) -> Trainer:
     def train(key, env_params: EnvParams):
         return iterations(init(key, env_params), env_params, cfg.num_iterations)
 
-    return Trainer(init=init, iteration=iteration, iterations=iterations, train=train, networks=nets, cfg=cfg,
-                   loss=loss, unroll=unroll)
+    return Trainer(
+        init=init,
+        iteration=iteration,
+        iterations=iterations,
+        train=train,
+        networks=nets,
+        cfg=cfg,
+        loss=loss,
+        unroll=unroll,
+    )
 
 
 def policy_from_state(cfg: PPOConfig, state: TrainState, deterministic: bool = True) -> NetworkPolicy:
     """The trained policy (a :class:`~jaxflock.learning.network_policy.NetworkPolicy`)."""
-    return NetworkPolicy(normalizer=jax.device_get(state.normalizer), policy_params=jax.device_get(state.params.policy),
-                         approach=cfg.approach, policy_hidden=cfg.policy_hidden_layer_sizes,
-                         value_hidden=cfg.value_hidden_layer_sizes, deterministic=deterministic,
-                         network=cfg.networks)
-
-
+    return NetworkPolicy(
+        normalizer=jax.device_get(state.normalizer),
+        policy_params=jax.device_get(state.params.policy),
+        approach=cfg.approach,
+        policy_hidden=cfg.policy_hidden_layer_sizes,
+        value_hidden=cfg.value_hidden_layer_sizes,
+        deterministic=deterministic,
+        network=cfg.networks,
+    )

@@ -33,8 +33,11 @@ def spec5_reward(before, after, kinds, params):
     """SPEC 5: -1000 for a drone contact, -500 for an obstacle or the floor,
     else ``20 - |p_L - p_i|`` at the new positions."""
     dist = jnp.sqrt(jnp.sum((after.pos - after.pos[0]) ** 2, axis=-1))
-    return jnp.where(kinds == dynamics.DRONE, -1000.0,
-                     jnp.where((kinds == dynamics.OBSTACLE) | (kinds == dynamics.FLOOR), -500.0, 20.0 - dist))
+    return jnp.where(
+        kinds == dynamics.DRONE,
+        -1000.0,
+        jnp.where((kinds == dynamics.OBSTACLE) | (kinds == dynamics.FLOOR), -500.0, 20.0 - dist),
+    )
 
 
 def spec5_truncation(params, state):
@@ -54,8 +57,10 @@ def name_of(fn: Callable, what: str = "reward") -> str:
             return name
     name = getattr(fn, "name", None) or getattr(fn, "__name__", None)
     if not isinstance(name, str) or not name or name == "<lambda>":
-        raise ValueError(f"a {what} needs a name to be recorded: give the function a name (def, not lambda) "
-                         f"or a 'name' attribute, got {fn!r}")
+        raise ValueError(
+            f"a {what} needs a name to be recorded: give the function a name (def, not lambda) "
+            f"or a 'name' attribute, got {fn!r}"
+        )
     return name
 
 
@@ -65,8 +70,9 @@ def _register(table: dict, what: str, name: str, fn: Callable, replace: bool) ->
     if not callable(fn):
         raise ValueError(f"{what} {name!r} must be a function, got {type(fn).__name__}")
     if name in table and table[name] is not fn and (name == "spec5" or not replace):
-        raise ValueError(f"{what} name {name!r} is taken; choose another name"
-                         + ("" if name == "spec5" else " or pass replace=True"))
+        raise ValueError(
+            f"{what} name {name!r} is taken; choose another name" + ("" if name == "spec5" else " or pass replace=True")
+        )
     table[name] = fn
     return fn
 
@@ -88,5 +94,7 @@ def resolve(value, what: str = "reward") -> Callable:
         return value
     if isinstance(value, str) and value in table:
         return table[value]
-    raise ValueError(f"unknown {what} {value!r}: use one of {', '.join(table)} (or register your own with "
-                     f"jaxflock.learning.rewards.register_{what})")
+    raise ValueError(
+        f"unknown {what} {value!r}: use one of {', '.join(table)} (or register your own with "
+        f"jaxflock.learning.rewards.register_{what})"
+    )

@@ -37,9 +37,11 @@ def _fmt_seconds(s: float) -> str:
 def progress_line(row: dict, total: int, seeds: int = 1) -> str:
     which = f" x {seeds} seeds" if seeds > 1 else ""
     mean = " (mean of seeds)" if seeds > 1 else ""
-    return (f"steps {row['drone_steps']:,}/{total:,}{which} | {row['drone_steps_per_s']:,.0f} drone-steps/s | "
-            f"mean reward {row['mean_reward']:.2f}{mean} | alive {row['alive_fraction']:.2f} | "
-            f"left {_fmt_seconds(row['seconds_left'])}")
+    return (
+        f"steps {row['drone_steps']:,}/{total:,}{which} | {row['drone_steps_per_s']:,.0f} drone-steps/s | "
+        f"mean reward {row['mean_reward']:.2f}{mean} | alive {row['alive_fraction']:.2f} | "
+        f"left {_fmt_seconds(row['seconds_left'])}"
+    )
 
 
 class MetricsLog:
@@ -82,8 +84,7 @@ def _as_int(text: str) -> float:
 
 def is_run_dir(path: str) -> bool:
     """Whether ``path`` holds a jaxflock training run."""
-    return any(os.path.exists(os.path.join(path, f)) for f in ("config.json", METRICS_FILE,
-                                                                 checkpoint.CHECKPOINT_DIR))
+    return any(os.path.exists(os.path.join(path, f)) for f in ("config.json", METRICS_FILE, checkpoint.CHECKPOINT_DIR))
 
 
 def prepare_run_dir(out: str, resume: bool, overwrite: bool) -> None:
@@ -133,8 +134,17 @@ def config_json(cfg: PPOConfig, trainer: str = "jaxflock") -> dict:
     return dict(cfg.to_json(), trainer=trainer, obs_size=spec.obs_size, action_size=spec.action_size)
 
 
-def train(cfg: PPOConfig, out: str, resume: bool = False, checkpoint_every: int = 10, quiet: bool = False,
-          stream=None, min_interval: float = 2.0, overwrite: bool = False, seeds: int = 1) -> dict:
+def train(
+    cfg: PPOConfig,
+    out: str,
+    resume: bool = False,
+    checkpoint_every: int = 10,
+    quiet: bool = False,
+    stream=None,
+    min_interval: float = 2.0,
+    overwrite: bool = False,
+    seeds: int = 1,
+) -> dict:
     """Train ``cfg`` into ``out``; returns a summary dict.
 
     With ``resume`` the latest checkpoint in ``out`` is restored (its saved
@@ -151,28 +161,36 @@ def train(cfg: PPOConfig, out: str, resume: bool = False, checkpoint_every: int 
     mean and spread. ``checkpoint_every`` iterations run per host call.
     """
     with GracefulInterrupt() as interrupt:
-        return _train(cfg, out, resume, checkpoint_every, quiet, stream or sys.stderr, min_interval, overwrite,
-                      interrupt, seeds)
+        return _train(
+            cfg, out, resume, checkpoint_every, quiet, stream or sys.stderr, min_interval, overwrite, interrupt, seeds
+        )
 
 
 def _train(cfg, out, resume, checkpoint_every, quiet, stream, min_interval, overwrite, interrupt, seeds=1) -> dict:
     central = cfg.trainer == "brax"
     if central and resume:
-        raise ValueError(f"--resume is not available for {cfg.approach.name!r}: it trains through brax's own "
-                         "ppo.train, which restarts from scratch; train it again with more --steps")
+        raise ValueError(
+            f"--resume is not available for {cfg.approach.name!r}: it trains through brax's own "
+            "ppo.train, which restarts from scratch; train it again with more --steps"
+        )
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
         raise ValueError(f"seeds must be a positive integer, got {seeds!r}")
     if seeds > 1 and central:
-        raise ValueError(f"--seeds is not available for {cfg.approach.name!r} (brax's ppo.train trains one seed "
-                         "per call)")
+        raise ValueError(
+            f"--seeds is not available for {cfg.approach.name!r} (brax's ppo.train trains one seed per call)"
+        )
     if cfg.seed + seeds - 1 > MAX_TRAINING_SEED:
-        raise ValueError(f"seeds {cfg.seed}..{cfg.seed + seeds - 1} reach past {MAX_TRAINING_SEED} "
-                         "(larger keys belong to the evaluation suites)")
+        raise ValueError(
+            f"seeds {cfg.seed}..{cfg.seed + seeds - 1} reach past {MAX_TRAINING_SEED} "
+            "(larger keys belong to the evaluation suites)"
+        )
     processes = jax.process_count()
     if processes > 1 and (central or seeds > 1):
-        raise ValueError(f"a {processes}-process run trains one seed of a decentralised approach; "
-                         f"{'central trains through brax ppo.train' if central else '--seeds'} "
-                         "runs in one process")
+        raise ValueError(
+            f"a {processes}-process run trains one seed of a decentralised approach; "
+            f"{'central trains through brax ppo.train' if central else '--seeds'} "
+            "runs in one process"
+        )
     primary = distributed.is_primary()
     cfgs = [dataclasses.replace(cfg, seed=cfg.seed + k) for k in range(seeds)]
     dirs = [out] if seeds == 1 else [os.path.join(out, f"seed_{c.seed}") for c in cfgs]
@@ -221,7 +239,9 @@ def _train(cfg, out, resume, checkpoint_every, quiet, stream, min_interval, over
     managers = [checkpoint.manager(d) for d in dirs]
     if primary:
         logs = [MetricsLog(os.path.join(d, METRICS_FILE), resume, start_it if resume else None) for d in dirs]
-        combined = SeedTable(os.path.join(out, METRICS_FILE), [c.seed for c in cfgs], resume, start_it) if many else None
+        combined = (
+            SeedTable(os.path.join(out, METRICS_FILE), [c.seed for c in cfgs], resume, start_it) if many else None
+        )
         for c, d in zip(cfgs, dirs):
             write_json(os.path.join(d, "config.json"), config_json(c))
     total = cfg.num_iterations * cfg.drone_steps_per_iteration
@@ -240,9 +260,16 @@ def _train(cfg, out, resume, checkpoint_every, quiet, stream, min_interval, over
             for i in range(n):
                 row_it = it - n + 1 + i
                 m = {name: float(np.asarray(v)[k, i] if many else np.asarray(v)[i]) for name, v in metrics.items()}
-                rows.append({"iteration": row_it, "drone_steps": row_it * cfg.drone_steps_per_iteration,
-                             "seconds": elapsed[0], "drone_steps_per_s": rate,
-                             "seconds_left": per_it * (cfg.num_iterations - it), **m})
+                rows.append(
+                    {
+                        "iteration": row_it,
+                        "drone_steps": row_it * cfg.drone_steps_per_iteration,
+                        "seconds": elapsed[0],
+                        "drone_steps_per_s": rate,
+                        "seconds_left": per_it * (cfg.num_iterations - it),
+                        **m,
+                    }
+                )
             rows_by_seed.append(rows)
             for row in rows if primary else ():
                 logs[k].write(row)
@@ -271,12 +298,21 @@ def _train(cfg, out, resume, checkpoint_every, quiet, stream, min_interval, over
             for mgr in managers:
                 mgr.close()
     for c, d in zip(cfgs, dirs) if primary else ():
-        plot_learning_curve(os.path.join(d, METRICS_FILE), os.path.join(d, CURVE_FILE),
-                            f"{c.approach.name}, set {c.training_set}, seed {c.seed}")
+        plot_learning_curve(
+            os.path.join(d, METRICS_FILE),
+            os.path.join(d, CURVE_FILE),
+            f"{c.approach.name}, set {c.training_set}, seed {c.seed}",
+        )
     if combined is not None:
         combined.plot(os.path.join(out, CURVE_FILE), f"{cfg.approach.name}, set {cfg.training_set}, {seeds} seeds")
-    return {"out": out, "runs": dirs, "iterations": iteration_of(state), "processes": processes,
-            "drone_steps": drone_steps(cfg, state) * seeds, "seconds": time.perf_counter() - t_start}
+    return {
+        "out": out,
+        "runs": dirs,
+        "iterations": iteration_of(state),
+        "processes": processes,
+        "drone_steps": drone_steps(cfg, state) * seeds,
+        "seconds": time.perf_counter() - t_start,
+    }
 
 
 def check_resumable(cfg: PPOConfig, run_dir: str) -> None:
@@ -327,8 +363,9 @@ class SeedTable:
             plot_seed_curves(x, reward, alive, tmp, title)
 
 
-def train_central(cfg: PPOConfig, out: str, quiet: bool = False, stream=None,
-                  interrupt: GracefulInterrupt | None = None) -> dict:
+def train_central(
+    cfg: PPOConfig, out: str, quiet: bool = False, stream=None, interrupt: GracefulInterrupt | None = None
+) -> dict:
     """The centralised approach through ``brax.training.agents.ppo.train``."""
     from brax.training.agents.ppo import train as brax_ppo
 
@@ -349,10 +386,15 @@ def train_central(cfg: PPOConfig, out: str, quiet: bool = False, stream=None,
         reward = float(metrics.get("eval/episode_reward", float("nan")))
         length = max(float(metrics.get("eval/avg_episode_length", 1.0)), 1.0)
         alive = float(metrics.get("eval/episode_alive_fraction", float("nan"))) / length
-        row = {"iteration": step, "drone_steps": int(step) * members, "seconds": elapsed,
-               "drone_steps_per_s": int(step) * members / elapsed if elapsed > 0 else 0.0,
-               "seconds_left": elapsed / max(step, 1) * (env_steps - step),
-               "mean_reward": reward / length / cfg.reward_scaling, "alive_fraction": alive}
+        row = {
+            "iteration": step,
+            "drone_steps": int(step) * members,
+            "seconds": elapsed,
+            "drone_steps_per_s": int(step) * members / elapsed if elapsed > 0 else 0.0,
+            "seconds_left": elapsed / max(step, 1) * (env_steps - step),
+            "mean_reward": reward / length / cfg.reward_scaling,
+            "alive_fraction": alive,
+        }
         log.write(row)
         if not quiet:
             stream.write(progress_line(row, env_steps * members) + "\n")
@@ -362,17 +404,35 @@ def train_central(cfg: PPOConfig, out: str, quiet: bool = False, stream=None,
 
     network_factory = cfg.networks
     _, params, _ = brax_ppo.train(
-        env, num_timesteps=env_steps, episode_length=cfg.episode_length, num_envs=cfg.num_envs,
-        unroll_length=cfg.unroll_length, batch_size=cfg.batch_size, num_minibatches=cfg.num_minibatches,
-        num_updates_per_batch=cfg.num_updates_per_batch, learning_rate=cfg.learning_rate,
-        entropy_cost=cfg.entropy_cost, discounting=cfg.discounting, gae_lambda=cfg.gae_lambda,
-        clipping_epsilon=cfg.clipping_epsilon, normalize_observations=cfg.normalize_observations,
-        reward_scaling=1.0, max_grad_norm=cfg.max_grad_norm, num_evals=16, num_eval_envs=8,
-        network_factory=network_factory, progress_fn=progress, seed=cfg.seed)
+        env,
+        num_timesteps=env_steps,
+        episode_length=cfg.episode_length,
+        num_envs=cfg.num_envs,
+        unroll_length=cfg.unroll_length,
+        batch_size=cfg.batch_size,
+        num_minibatches=cfg.num_minibatches,
+        num_updates_per_batch=cfg.num_updates_per_batch,
+        learning_rate=cfg.learning_rate,
+        entropy_cost=cfg.entropy_cost,
+        discounting=cfg.discounting,
+        gae_lambda=cfg.gae_lambda,
+        clipping_epsilon=cfg.clipping_epsilon,
+        normalize_observations=cfg.normalize_observations,
+        reward_scaling=1.0,
+        max_grad_norm=cfg.max_grad_norm,
+        num_evals=16,
+        num_eval_envs=8,
+        network_factory=network_factory,
+        progress_fn=progress,
+        seed=cfg.seed,
+    )
     normalizer, policy_params = params[0], params[1]
     config = config_json(cfg, trainer="brax")
     write_json(os.path.join(out, "config.json"), config)
     checkpoint.save(out, env_steps, config, jax.device_get(normalizer), jax.device_get(policy_params))
-    plot_learning_curve(os.path.join(out, METRICS_FILE), os.path.join(out, CURVE_FILE),
-                        f"{cfg.approach.name} (brax ppo.train), set {cfg.training_set}")
+    plot_learning_curve(
+        os.path.join(out, METRICS_FILE),
+        os.path.join(out, CURVE_FILE),
+        f"{cfg.approach.name} (brax ppo.train), set {cfg.training_set}",
+    )
     return {"out": out, "drone_steps": env_steps * members, "seconds": time.perf_counter() - t0}

@@ -89,22 +89,25 @@ def load_model_dir(path: str, approach=None, deterministic: bool = True, network
         with np.load(where) as data:
             stored = {k: data[k] for k in data.files}
     except Exception as err:  # a truncated or foreign file: OSError, BadZipFile, ValueError, EOFError, ...
-        raise checkpoint.CheckpointError(f"model parameters {where!r} are unreadable "
-                                         f"({type(err).__name__}: {err})") from None
+        raise checkpoint.CheckpointError(
+            f"model parameters {where!r} are unreadable ({type(err).__name__}: {err})"
+        ) from None
     leaves, treedef = jax.tree_util.tree_flatten_with_path(target)
     values = []
     for p, like in leaves:
         name = jax.tree_util.keystr(p)
         if name not in stored or stored[name].shape != np.shape(like):
-            raise checkpoint.CheckpointError(f"model parameters {where!r} do not match its configuration "
-                                             f"(array {name} missing or of another shape)")
+            raise checkpoint.CheckpointError(
+                f"model parameters {where!r} do not match its configuration (array {name} missing or of another shape)"
+            )
         values.append(jax.numpy.asarray(stored[name]))
     restored = jax.tree_util.tree_unflatten(treedef, values)
     return checkpoint.policy_of(config, restored, spec, network, deterministic)
 
 
-def load(spec: str, approach=None, deterministic: bool = True, models_dir: str = MODELS_DIR,
-         network_factory=None) -> NetworkPolicy:
+def load(
+    spec: str, approach=None, deterministic: bool = True, models_dir: str = MODELS_DIR, network_factory=None
+) -> NetworkPolicy:
     """A trained policy: a shipped model's name (``weights_small``), an
     exported model directory, or a ``jaxflock train`` run directory.
 
@@ -119,11 +122,11 @@ def load(spec: str, approach=None, deterministic: bool = True, models_dir: str =
     if os.path.isdir(text):
         if is_model_dir(text):
             return load_model_dir(text, approach, deterministic, network_factory)
-        return checkpoint.load_policy(text, approach=approach, deterministic=deterministic,
-                                      network_factory=network_factory)
+        return checkpoint.load_policy(
+            text, approach=approach, deterministic=deterministic, network_factory=network_factory
+        )
     if is_model_dir(os.path.join(models_dir, text)) and os.sep not in text:
         return load_model_dir(os.path.join(models_dir, text), approach, deterministic, network_factory)
     names = shipped_models(models_dir)
     known = f"shipped models: {', '.join(names)}" if names else "no models are shipped in this install"
-    raise ValueError(f"no trained policy {text!r}: not a run directory, a model directory or a shipped model "
-                     f"({known})")
+    raise ValueError(f"no trained policy {text!r}: not a run directory, a model directory or a shipped model ({known})")

@@ -68,8 +68,9 @@ class RLConfig:
         object.__setattr__(self, "reward", rewards.resolve(self.reward, "reward"))
         object.__setattr__(self, "truncation", rewards.resolve(self.truncation, "truncation"))
         if spec == approaches.BOIDS:
-            raise ValueError("boids has fixed weights and nothing to learn: pick weights, central, vector1, "
-                             "vector2 or yawpitch")
+            raise ValueError(
+                "boids has fixed weights and nothing to learn: pick weights, central, vector1, vector2 or yawpitch"
+            )
 
 
 @struct.dataclass
@@ -152,8 +153,13 @@ def refresh_start(params: EnvParams, state: RLState, cfg: RLConfig) -> RLState:
     return state.replace(key=key, start=start, start_obs=cfg.approach.observe(params, start))
 
 
-def member_rewards(before: SwarmState, after: SwarmState, kinds: jax.Array, params: EnvParams | None = None,
-                   reward=rewards.spec5_reward) -> tuple[jax.Array, jax.Array]:
+def member_rewards(
+    before: SwarmState,
+    after: SwarmState,
+    kinds: jax.Array,
+    params: EnvParams | None = None,
+    reward=rewards.spec5_reward,
+) -> tuple[jax.Array, jax.Array]:
     """Rewards [N] of ``reward`` (SPEC 5's by default), 0 where not valid, and the valid mask [N] of one step."""
     valid = neighbours.alive_members(before.alive)
     r = reward(before, after, kinds, params)

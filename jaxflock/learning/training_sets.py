@@ -21,11 +21,7 @@ from ..params import build_params
 from ..paths import TRAIN_PATHS, LeaderPath
 from ..scene import Scene
 
-TRAINING_SETS = {
-    "small": (0, 250, 500),
-    "big": (1000, 1250, 1500),
-    "combi": (0, 250, 500, 750, 1000, 1250, 1500),
-}
+TRAINING_SETS = {"small": (0, 250, 500), "big": (1000, 1250, 1500), "combi": (0, 250, 500, 750, 1000, 1250, 1500)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,8 +34,9 @@ class SlotPlan:
     seed: int
 
 
-def plan_slots(set_name: str, num_envs: int, seed: int, random_fields: bool = False,
-               paths: tuple[str, ...] = TRAIN_PATHS) -> SlotPlan:
+def plan_slots(
+    set_name: str, num_envs: int, seed: int, random_fields: bool = False, paths: tuple[str, ...] = TRAIN_PATHS
+) -> SlotPlan:
     """Draw every slot's obstacle count and path from the set.
 
     The draw is stratified: the (count, path) pairs are repeated to fill the
@@ -53,8 +50,9 @@ def plan_slots(set_name: str, num_envs: int, seed: int, random_fields: bool = Fa
     return SlotPlan(tuple(pairs[k][0] for k in order), tuple(pairs[k][1] for k in order), random_fields, seed)
 
 
-def build_slot_params(plan: SlotPlan, n_drones: int = 30, cell_size: float | None = None,
-                      step_kernel: bool = False) -> EnvParams:
+def build_slot_params(
+    plan: SlotPlan, n_drones: int = 30, cell_size: float | None = None, step_kernel: bool = False
+) -> EnvParams:
     """Stacked [E, ...] parameters for the slots of a plan (stepped by the CPU
     step kernel where it applies, if ``step_kernel``)."""
     loaded = {name: LeaderPath.load(name) for name in set(plan.paths)}

@@ -42,13 +42,22 @@ def _obs_per_drone(env, spec, per) -> np.ndarray:
         unit = np.where(dist > 0, off / np.where(dist > 0, dist, 1.0), 0.0)
     features = {
         "leader_distance": dist,
-        "alignment": p[:, 0], "cohesion": p[:, 1], "separation": p[:, 2],
-        "leader_following": p[:, 3], "obstacle_avoidance": p[:, 4],
-        "leader_unit": unit, "velocity": env.world.speed * per["dir"], "direction": per["dir"],
-        "neighbours": per["neighbours"].reshape(env.n, -1), "obstacles": per["obstacles"].reshape(env.n, -1),
+        "alignment": p[:, 0],
+        "cohesion": p[:, 1],
+        "separation": p[:, 2],
+        "leader_following": p[:, 3],
+        "obstacle_avoidance": p[:, 4],
+        "leader_unit": unit,
+        "velocity": env.world.speed * per["dir"],
+        "direction": per["dir"],
+        "neighbours": per["neighbours"].reshape(env.n, -1),
+        "obstacles": per["obstacles"].reshape(env.n, -1),
     }
-    obs = np.concatenate([np.asarray(features[f.name], float).reshape(env.n, f.size) for f in spec.features],
-                         axis=1) if spec.features else np.zeros((env.n, 0))
+    obs = (
+        np.concatenate([np.asarray(features[f.name], float).reshape(env.n, f.size) for f in spec.features], axis=1)
+        if spec.features
+        else np.zeros((env.n, 0))
+    )
     return np.where(_members(env, per)[:, None], obs, 0.0)
 
 
@@ -78,8 +87,9 @@ def _each_member(env, per, new_direction) -> np.ndarray:
 
 
 def _weighted(env, per, weights_of) -> np.ndarray:
-    return _each_member(env, per, lambda i, d: _unit_or(d + sum(weights_of(i)[k] * per["principles"][i, k]
-                                                                for k in range(5)), d))
+    return _each_member(
+        env, per, lambda i, d: _unit_or(d + sum(weights_of(i)[k] * per["principles"][i, k] for k in range(5)), d)
+    )
 
 
 def _steer_boids(env, action, per):
@@ -135,10 +145,17 @@ def snapshot(env, per):
         env._jax_params = build_params(env.scene, env.path, neighbour_list=False)
     dtype = float_dtype()
     state = SwarmState(
-        pos=jnp.asarray(per["pos"], dtype), dir=jnp.asarray(per["dir"], dtype), alive=jnp.asarray(per["alive"]),
-        yaw=jnp.asarray(env.yaw, dtype), pitch=jnp.asarray(env.pitch, dtype), t=jnp.asarray(env.t, jnp.int32),
-        done=jnp.asarray(env.done), removed_at=jnp.asarray(env.removed_at, jnp.int32),
-        removal_kind=jnp.asarray(env.removal_kind, jnp.int8), principles=jnp.asarray(per["principles"], dtype))
+        pos=jnp.asarray(per["pos"], dtype),
+        dir=jnp.asarray(per["dir"], dtype),
+        alive=jnp.asarray(per["alive"]),
+        yaw=jnp.asarray(env.yaw, dtype),
+        pitch=jnp.asarray(env.pitch, dtype),
+        t=jnp.asarray(env.t, jnp.int32),
+        done=jnp.asarray(env.done),
+        removed_at=jnp.asarray(env.removed_at, jnp.int32),
+        removal_kind=jnp.asarray(env.removal_kind, jnp.int8),
+        principles=jnp.asarray(per["principles"], dtype),
+    )
     return env._jax_params, state
 
 
@@ -161,7 +178,9 @@ def steer(env, approach, action, per) -> np.ndarray:
     import jax.numpy as jnp
 
     params, state = snapshot(env, per)
-    dirs = np.asarray(spec.steer(params, state, jnp.asarray(action, state.pos.dtype)), np.float64)
+    dirs = np.array(
+        spec.steer(params, state, jnp.asarray(action, state.pos.dtype)), np.float64
+    )  # a copy: written below
     keep = ~_members(env, per)
     dirs[keep] = per["dir"][keep]
     return dirs

@@ -38,10 +38,10 @@ import pybullet
 from pybullet_utils import bullet_client
 
 from .. import approaches as approach_defs
-from . import bullet_approaches
-from ..runtime import quiet_native_stdout
 from ..paths import LeaderPath
+from ..runtime import quiet_native_stdout
 from ..scene import Scene
+from . import bullet_approaches
 
 NONE, FLOOR, OBSTACLE, DRONE = 0, 1, 2, 3
 CODE_TURNS = {0: (0, 0), 1: (0, 1), 2: (-1, 0), 3: (0, -1), 4: (1, 0)}
@@ -138,8 +138,12 @@ class BulletFlockEnv:
         if render:
             vertices, indices = cone_mesh()
             self._visual = {
-                True: pb.createVisualShape(pybullet.GEOM_MESH, vertices=vertices, indices=indices, rgbaColor=LEADER_RGBA),
-                False: pb.createVisualShape(pybullet.GEOM_MESH, vertices=vertices, indices=indices, rgbaColor=MEMBER_RGBA),
+                True: pb.createVisualShape(
+                    pybullet.GEOM_MESH, vertices=vertices, indices=indices, rgbaColor=LEADER_RGBA
+                ),
+                False: pb.createVisualShape(
+                    pybullet.GEOM_MESH, vertices=vertices, indices=indices, rgbaColor=MEMBER_RGBA
+                ),
             }
         else:
             self._visual = {True: -1, False: -1}
@@ -152,9 +156,13 @@ class BulletFlockEnv:
                 pb.removeBody(self.drone_ids[i])
                 self.drone_ids[i] = None
             if alive[i]:
-                self.drone_ids[i] = pb.createMultiBody(0, self._drone_shape, self._visual[i == 0],
-                                                       basePosition=[float(v) for v in pos[i]],
-                                                       baseOrientation=quaternion_for(dirs[i]))
+                self.drone_ids[i] = pb.createMultiBody(
+                    0,
+                    self._drone_shape,
+                    self._visual[i == 0],
+                    basePosition=[float(v) for v in pos[i]],
+                    baseOrientation=quaternion_for(dirs[i]),
+                )
         self._drone_index = {b: i for i, b in enumerate(self.drone_ids) if b is not None}
         self._dead_pos = np.asarray(pos, dtype=np.float64).copy()
         self._dead_dir = np.asarray(dirs, dtype=np.float64).copy()
@@ -176,8 +184,9 @@ class BulletFlockEnv:
         k = int(start_step)
         offsets = self.scene.starts - self.scene.starts[0]
         pos = traj[k] + offsets if k else self.scene.starts + (self.path.start - self.scene.starts[0])
-        heading = np.array([math.cos(pitch[k]) * math.cos(yaw[k]), math.cos(pitch[k]) * math.sin(yaw[k]),
-                            math.sin(pitch[k])])
+        heading = np.array(
+            [math.cos(pitch[k]) * math.cos(yaw[k]), math.cos(pitch[k]) * math.sin(yaw[k]), math.sin(pitch[k])]
+        )
         self.set_state(pos, np.tile(heading, (self.n, 1)), np.ones(self.n, bool), yaw[k], pitch[k], k)
 
     def set_state(self, pos, dirs, alive, yaw: float, pitch: float, t: int):
@@ -260,8 +269,14 @@ class BulletFlockEnv:
             near = sorted((d, b) for d, b in obst if d > 0)[: approach_defs.N_OBSTACLES]
             for slot, (d, body) in enumerate(near):
                 obstacles[i, slot] = [d, *((self.obstacle_centre[body] - me) / d)]
-        return {"pos": pos, "dir": dirs, "alive": alive, "principles": principles,
-                "neighbours": neighbours, "obstacles": obstacles}
+        return {
+            "pos": pos,
+            "dir": dirs,
+            "alive": alive,
+            "principles": principles,
+            "neighbours": neighbours,
+            "obstacles": obstacles,
+        }
 
     def observation(self, approach, per: dict | None = None) -> np.ndarray:
         """Observation of ``approach`` (a value or a registered name) from
@@ -326,8 +341,9 @@ class BulletFlockEnv:
         action = np.asarray(policy.act(obs, key), dtype=np.float64)
         return self.step_directions(self._member_directions(policy.approach, action, per), per, leader_code)
 
-    def step_directions(self, member_dirs: np.ndarray, per: dict | None = None,
-                        leader_code: int | None = None) -> np.ndarray:
+    def step_directions(
+        self, member_dirs: np.ndarray, per: dict | None = None, leader_code: int | None = None
+    ) -> np.ndarray:
         """One step with given member directions [N, 3] (row 0 ignored)."""
         if self.done:
             return np.zeros(self.n, np.int8)

@@ -141,9 +141,14 @@ def run_jax(env: FlockEnv, policy, steps: int | None, key, chunk: int = 250) -> 
     )
 
 
-def run_bullet(bullet: BulletFlockEnv, policy, steps: int, key=None,
-               progress: Callable[[int, int, float], None] | None = None,
-               on_step: Callable[[int], None] | None = None) -> EngineRun:
+def run_bullet(
+    bullet: BulletFlockEnv,
+    policy,
+    steps: int,
+    key=None,
+    progress: Callable[[int, int, float], None] | None = None,
+    on_step: Callable[[int], None] | None = None,
+) -> EngineRun:
     pos, alive, seconds = [], [], []
     start = time.perf_counter()
     for t in range(steps):
@@ -170,9 +175,18 @@ def run_bullet(bullet: BulletFlockEnv, policy, steps: int, key=None,
     )
 
 
-def replay(scene, path, policy, steps: int | None = None, key=None, tolerance: float = 1e-3,
-           bullet: BulletFlockEnv | None = None, progress=None, on_step=None,
-           step_kernel: bool = False) -> ParityReport:
+def replay(
+    scene,
+    path,
+    policy,
+    steps: int | None = None,
+    key=None,
+    tolerance: float = 1e-3,
+    bullet: BulletFlockEnv | None = None,
+    progress=None,
+    on_step=None,
+    step_kernel: bool = False,
+) -> ParityReport:
     """Run ``policy`` in both engines from the same start and compare.
 
     Args:
@@ -194,8 +208,14 @@ def replay(scene, path, policy, steps: int | None = None, key=None, tolerance: f
     own = bullet is None
     bullet = bullet or BulletFlockEnv(scene, path, visuals=False)
     try:
-        bullet.set_state(np.asarray(start.pos, np.float64), np.asarray(start.dir, np.float64),
-                         np.asarray(start.alive), float(start.yaw), float(start.pitch), int(start.t))
+        bullet.set_state(
+            np.asarray(start.pos, np.float64),
+            np.asarray(start.dir, np.float64),
+            np.asarray(start.alive),
+            float(start.yaw),
+            float(start.pitch),
+            int(start.t),
+        )
         budget = steps if steps is not None else len(env.paths[0]) - int(start.t)
         bullet_run = run_bullet(bullet, policy, budget, key, progress, on_step)
     finally:
@@ -207,8 +227,11 @@ def replay(scene, path, policy, steps: int | None = None, key=None, tolerance: f
 
 # ============================================== re-synchronised windows (SPEC 6.2)
 def _window_events(removed_at: np.ndarray, removal_kind: np.ndarray, start: int, stop: int) -> list[Event]:
-    return sorted((int(t), int(i), KIND_NAMES[int(k)]) for i, (t, k) in enumerate(zip(removed_at, removal_kind))
-                  if start <= t < stop and k > 0)
+    return sorted(
+        (int(t), int(i), KIND_NAMES[int(k)])
+        for i, (t, k) in enumerate(zip(removed_at, removal_kind))
+        if start <= t < stop and k > 0
+    )
 
 
 @dataclasses.dataclass
@@ -266,10 +289,19 @@ class WindowReport:
         }
 
 
-def replay_windows(scene, path, policy, window: int = 100, steps: int | None = None, key=None,
-                   tolerance: float = 1e-6, bullet: BulletFlockEnv | None = None,
-                   progress: Callable[[int, int, float], None] | None = None,
-                   on_step: Callable[[int], None] | None = None, step_kernel: bool = False) -> WindowReport:
+def replay_windows(
+    scene,
+    path,
+    policy,
+    window: int = 100,
+    steps: int | None = None,
+    key=None,
+    tolerance: float = 1e-6,
+    bullet: BulletFlockEnv | None = None,
+    progress: Callable[[int, int, float], None] | None = None,
+    on_step: Callable[[int], None] | None = None,
+    step_kernel: bool = False,
+) -> WindowReport:
     """Run ``policy`` through a whole episode in JAX; every ``window`` steps
     restart PyBullet from the JAX snapshot and compare the next window.
 
@@ -296,8 +328,14 @@ def replay_windows(scene, path, policy, window: int = 100, steps: int | None = N
         while done_steps < total and not bool(state.done):
             n = min(window, total - done_steps)
             t0 = int(state.t)
-            bullet.set_state(np.asarray(state.pos, np.float64), np.asarray(state.dir, np.float64),
-                             np.asarray(state.alive), float(state.yaw), float(state.pitch), t0)
+            bullet.set_state(
+                np.asarray(state.pos, np.float64),
+                np.asarray(state.dir, np.float64),
+                np.asarray(state.alive),
+                float(state.yaw),
+                float(state.pitch),
+                t0,
+            )
             c0 = time.perf_counter()
             state, key, (metrics, (pos, alive)) = chunk(state, key, n)
             jax.block_until_ready(state)
@@ -326,13 +364,20 @@ def replay_windows(scene, path, policy, window: int = 100, steps: int | None = N
             ev_j = _window_events(np.asarray(state.removed_at), np.asarray(state.removal_kind), t0, stop)
             ev_b = _window_events(bullet.removed_at, bullet.removal_kind, t0, stop)
             max_err = float(error.max()) if error.size else 0.0
-            rows.append({
-                "window": len(rows), "start": t0, "steps": int(len(j_pos)), "steps_pybullet": int(len(b_pos)),
-                "events_jax": [list(e) for e in ev_j], "events_pybullet": [list(e) for e in ev_b],
-                "events_agree": ev_j == ev_b, "max_position_error": max_err,
-                "agree": ev_j == ev_b and len(j_pos) == len(b_pos) and max_err <= tolerance,
-                "_error": error,
-            })
+            rows.append(
+                {
+                    "window": len(rows),
+                    "start": t0,
+                    "steps": int(len(j_pos)),
+                    "steps_pybullet": int(len(b_pos)),
+                    "events_jax": [list(e) for e in ev_j],
+                    "events_pybullet": [list(e) for e in ev_b],
+                    "events_agree": ev_j == ev_b,
+                    "max_position_error": max_err,
+                    "agree": ev_j == ev_b and len(j_pos) == len(b_pos) and max_err <= tolerance,
+                    "_error": error,
+                }
+            )
             jax_pos.append(j_pos)
             jax_alive.append(j_alive)
             done_steps += n
@@ -346,74 +391,14 @@ def replay_windows(scene, path, policy, window: int = 100, steps: int | None = N
     jax_run = EngineRun(
         pos=np.concatenate(jax_pos) if jax_pos else np.zeros((0, n_drones, 3)),
         alive=np.concatenate(jax_alive) if jax_alive else np.zeros((0, n_drones), bool),
-        removed_at=np.asarray(state.removed_at), removal_kind=np.asarray(state.removal_kind),
+        removed_at=np.asarray(state.removed_at),
+        removal_kind=np.asarray(state.removal_kind),
         step_seconds=np.repeat(seconds, [len(p) for p in jax_pos])[:s_total] if seconds else np.zeros(0),
-        n_drones=n_drones)
+        n_drones=n_drones,
+    )
     precision = "float64" if jax.config.jax_enable_x64 else "float32"
     return WindowReport(rows, window, tolerance, precision, jax_run)
 
 
-# ==================================================== statistical check (SPEC 6.2)
-@dataclasses.dataclass
-class StatisticalReport:
-    """JAX against PyBullet over the random scenes of a suite: per-scene
-    survivors and mean leader distance, and their paired differences."""
-
-    suite: dict
-    per_scene: list[dict]
-    paired: dict
-    precision: str
-
-    @property
-    def agree(self) -> bool:
-        return all(p["verdict"] == "contains 0" for p in self.paired.values())
-
-    def values(self, metric: str, engine: str) -> list:
-        """``metric`` (``alive_end``, ``mean_leader_distance``, ``steps``) of
-        every scene in one engine (``jax`` or ``pybullet``), None where a
-        scene has no value."""
-        return [r[f"{metric}_{engine}"] for r in self.per_scene]
-
-    def mean(self, metric: str, engine: str) -> float:
-        """Mean of ``metric`` over the scenes with a value, in one engine."""
-        return float(np.mean([v for v in self.values(metric, engine) if v is not None]))
-
-    def to_json(self) -> dict:
-        return {"mode": "statistical", "suite": self.suite, "scenes": len(self.per_scene),
-                "precision_jax": self.precision, "paired_jax_minus_pybullet": self.paired, "agree": self.agree,
-                "per_scene": self.per_scene}
-
-
-def replay_statistical(suite, policy, steps: int | None = None, key=None,
-                       progress: Callable[[int, int, float], None] | None = None,
-                       step_kernel: bool = False) -> StatisticalReport:
-    """SPEC 6.2's statistical check: the random scenes of ``suite`` in JAX (one
-    vmapped rollout, in the current precision: float32 is the speed path) and
-    in PyBullet (each from its own float64 start); the paired differences
-    JAX - PyBullet of survivors and mean leader distance with their 95 %
-    intervals. The engines agree when every interval contains zero."""
-    import jax
-
-    from ..evaluation import evaluate, paired
-
-    rand = dataclasses.replace(suite, reference=False)
-    key = jax.random.PRNGKey(0) if key is None else key
-    ev = evaluate([("policy", policy)], rand, steps=steps, step_kernel=step_kernel)
-    jax_rows = ev.results[0].per_scene
-    scenes, paths = rand.build()
-    rows, t_start = [], time.perf_counter()
-    for k, (scene, path) in enumerate(zip(scenes, paths)):
-        with BulletFlockEnv(scene, path, visuals=False) as bullet:
-            run = run_bullet(bullet, policy, steps if steps is not None else len(path), key)
-        b = run.summary()
-        j = jax_rows[k]
-        rows.append({"scene": j["scene"], "alive_end_jax": j["alive_end"], "alive_end_pybullet": b["alive_end"],
-                     "mean_leader_distance_jax": j["mean_leader_distance"],
-                     "mean_leader_distance_pybullet": b["mean_leader_distance"],
-                     "steps_jax": j["steps"], "steps_pybullet": b["steps"]})
-        if progress is not None:
-            progress(k + 1, len(scenes), time.perf_counter() - t_start)
-    diffs = {m: paired([r[f"{m}_jax"] for r in rows], [r[f"{m}_pybullet"] for r in rows])
-             for m in ("alive_end", "mean_leader_distance")}
-    precision = "float64" if jax.config.jax_enable_x64 else "float32"
-    return StatisticalReport(rand.describe(), rows, diffs, precision)
+# the statistical check (SPEC 6.2) lives in its own module; its names are the harness's too
+from .statistical import StatisticalReport, replay_statistical  # noqa: E402, F401

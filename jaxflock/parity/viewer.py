@@ -55,8 +55,13 @@ class KeyboardLeader:
         return any(_down(keys, k) for k in QUIT_KEYS)
 
 
-def record_flight(key_events: Iterable[Mapping[int, int]], start, max_steps: int,
-                  on_code: Callable[[int], bool] | None = None, name: str = "recorded") -> LeaderPath:
+def record_flight(
+    key_events: Iterable[Mapping[int, int]],
+    start,
+    max_steps: int,
+    on_code: Callable[[int], bool] | None = None,
+    name: str = "recorded",
+) -> LeaderPath:
     """A leader path from a stream of keyboard-event dicts, one per step.
 
     Args:
@@ -76,8 +81,9 @@ def record_flight(key_events: Iterable[Mapping[int, int]], start, max_steps: int
         codes.append(code)
         if on_code is not None and on_code(code) is False:
             break
-    return LeaderPath(np.asarray(codes, dtype=np.int8), start, name=name,
-                      description="recorded with the keyboard in jaxflock record")
+    return LeaderPath(
+        np.asarray(codes, dtype=np.int8), start, name=name, description="recorded with the keyboard in jaxflock record"
+    )
 
 
 class VideoWriter:
@@ -105,10 +111,10 @@ class VideoWriter:
             if self.ext == ".gif":
                 from PIL import Image
 
-                images = [Image.fromarray(f).quantize(colors=64, method=Image.Quantize.MEDIANCUT)
-                          for f in self.frames]
-                images[0].save(tmp, save_all=True, append_images=images[1:], duration=int(1000 / self.fps),
-                               loop=0, optimize=True)
+                images = [Image.fromarray(f).quantize(colors=64, method=Image.Quantize.MEDIANCUT) for f in self.frames]
+                images[0].save(
+                    tmp, save_all=True, append_images=images[1:], duration=int(1000 / self.fps), loop=0, optimize=True
+                )
             else:
                 import imageio.v2 as imageio
 
