@@ -17,6 +17,9 @@ principle vectors are recomputed from the unchanged snapshot).
 
 from __future__ import annotations
 
+import dataclasses
+from typing import Callable
+
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -30,6 +33,49 @@ from .principles import principle_vectors
 #: Removal kinds, as recorded in ``SwarmState.removal_kind``.
 NONE, FLOOR, OBSTACLE, DRONE = 0, 1, 2, 3
 KIND_NAMES = ("none", "floor", "obstacle", "drone")
+
+
+def collisions(params: "EnvParams", sur: Surroundings, pos: jax.Array, alive: jax.Array) -> jax.Array:
+    """Removal kind [N] int8 of each drone alive before the step, at new positions.
+
+    The leader (row 0) is removed only by the floor or an obstacle: a member
+    touching it is removed with kind DRONE, the leader stays (SPEC 3.6, 3.8).
+    """
+    rd = params.drone_radius
+    floor = pos[:, 2] < rd
+    reach = sur.obst_radius + rd
+    obstacle = jnp.any(sur.obst_valid & (sur.obst_d2 < reach * reach), axis=1)
+    drone = jnp.any(neighbours.within(sur.d2, pair_mask(sur, alive), 2 * rd), axis=1)
+    # SPEC 3.8: a member touching the leader is removed, the leader is not
+    drone = drone & (jnp.arange(pos.shape[0]) > 0)  # never the leader
+    kind = jnp.where(drone, DRONE, jnp.where(obstacle, OBSTACLE, jnp.where(floor, FLOOR, NONE)))
+    return jnp.where(alive, kind, NONE).astype(jnp.int8)
+
+
+@dataclasses.dataclass(frozen=True)
+class ContactModel:
+    """How contacts remove drones after a move: a value the step reads from
+    ``EnvParams.contacts`` (static, so each model compiles its own program).
+
+    Attributes:
+      name: recorded with a run's results.
+      removal_kinds: ``(params, sur, pos, moving) -> [N] int8``: the removal
+        kind of each drone moving in the step, at the new positions ``pos``
+        [N, 3], given their surroundings ``sur``
+        (:class:`~jaxflock.perception.Surroundings`); NONE for drones not
+        moving. The leader is never removed by a member (SPEC 3.8).
+    """
+
+    name: str
+    removal_kinds: Callable
+
+    def __repr__(self) -> str:
+        return f"ContactModel({self.name!r})"
+
+
+#: SPEC 3's contacts: spheres of radius r_d against the floor, the obstacle
+#: spheres and each other; both members of a touching pair are removed.
+SPHERES = ContactModel("spheres", collisions)
 
 
 @struct.dataclass
@@ -51,6 +97,7 @@ class EnvParams:
       n_obstacles: int32, the real obstacle count (padding excluded).
       list_spec: static; None for all-pairs neighbours, else the sizes of
         the neighbour list (large swarms).
+      contacts: static; the :class:`ContactModel` (SPEC 3's spheres by default).
       step_kernel: static; step with the CPU step kernel where it applies
         (:mod:`jaxflock.step_kernel`). Static, so programs with and without it
         are compiled and cached apart.
@@ -72,6 +119,7 @@ class EnvParams:
     n_obstacles: jax.Array
     list_spec: ListSpec | None = struct.field(pytree_node=False, default=None)
     step_kernel: bool = struct.field(pytree_node=False, default=False)
+    contacts: ContactModel = struct.field(pytree_node=False, default=SPHERES)
 
     @property
     def n_drones(self) -> int:
@@ -181,23 +229,6 @@ def reset(params: EnvParams, start_step=0, offsets: jax.Array | None = None) -> 
     return make_state(params, pos, direction, jnp.ones(n, bool), yaw, pitch, k)
 
 
-def collisions(params: EnvParams, sur: Surroundings, pos: jax.Array, alive: jax.Array) -> jax.Array:
-    """Removal kind [N] int8 of each drone alive before the step, at new positions.
-
-    The leader (row 0) is removed only by the floor or an obstacle: a member
-    touching it is removed with kind DRONE, the leader stays (SPEC 3.6, 3.8).
-    """
-    rd = params.drone_radius
-    floor = pos[:, 2] < rd
-    reach = sur.obst_radius + rd
-    obstacle = jnp.any(sur.obst_valid & (sur.obst_d2 < reach * reach), axis=1)
-    drone = jnp.any(neighbours.within(sur.d2, pair_mask(sur, alive), 2 * rd), axis=1)
-    # SPEC 3.8: a member touching the leader is removed, the leader is not
-    drone = drone & (jnp.arange(pos.shape[0]) > 0)  # never the leader
-    kind = jnp.where(drone, DRONE, jnp.where(obstacle, OBSTACLE, jnp.where(floor, FLOOR, NONE)))
-    return jnp.where(alive, kind, NONE).astype(jnp.int8)
-
-
 def member_terms(
     params: EnvParams,
     pos: jax.Array,
@@ -220,13 +251,14 @@ def member_terms(
         moving,
         nl,
         reference=lambda: member_terms_reference(params, pos, vel, alive, moving, nl),
+        sphere_contacts=params.contacts == SPHERES,
     )
 
 
 def member_terms_reference(params: EnvParams, pos, vel, alive, moving, nl=None):
     """:func:`member_terms` in JAX (the definition; any device, dtype and neighbour mode)."""
     sur = sense(pos, params.grid, params.centres, params.radii, nl)
-    kind = collisions(params, sur, pos, moving)
+    kind = params.contacts.removal_kinds(params, sur, pos, moving)
     # written as the step always wrote it (alive & ~hit): XLA fuses `kind == NONE` otherwise
     # and its reassociated sums then round differently, changing committed trajectories
     return kind, principle_vectors(sur, pos, vel, alive & ~(kind != NONE), params.perception_radius)

@@ -88,6 +88,9 @@ class FlockEnv:
       step_kernel: step with the CPU step kernel (:mod:`jaxflock.step_kernel`:
         faster, the same in distribution, not bit for bit the JAX step; off by
         default, and recorded by every command that runs it).
+      contacts: how contacts remove drones, a
+        :class:`~jaxflock.dynamics.ContactModel` (default SPEC 3's spheres,
+        ``dynamics.SPHERES``).
 
     Example::
 
@@ -107,6 +110,7 @@ class FlockEnv:
         num_envs: int | None = None,
         neighbour_list: bool | None = None,
         step_kernel: bool = False,
+        contacts: dynamics.ContactModel = dynamics.SPHERES,
     ):
         if isinstance(scene, Scene):
             self.scenes = [scene]
@@ -128,6 +132,7 @@ class FlockEnv:
             cell_size,
             neighbour_list=neighbour_list,
             step_kernel=step_kernel,
+            contacts=contacts,
         )
         self.num_envs = len(self.scenes) if per_env_params else num_envs
         #: 0 when every environment has its own params, None when they share one scene

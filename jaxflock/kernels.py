@@ -32,12 +32,12 @@ import jax
 from . import step_kernel
 
 
-def member_terms(params, pos, vel, alive, moving, nl, reference: Callable):
+def member_terms(params, pos, vel, alive, moving, nl, reference: Callable, sphere_contacts: bool = True):
     """Removal kinds [N] int8 and principle vectors [N, 5, 3] of one swarm:
     ``reference()`` (the JAX code), or the step kernel where
     ``params.step_kernel`` asks for it and it applies (all pairs, no
-    neighbour list ``nl``)."""
-    if nl is not None or not params.step_kernel:
+    neighbour list ``nl``, ``sphere_contacts``: SPEC 3's, which the kernel computes)."""
+    if nl is not None or not params.step_kernel or not sphere_contacts:
         return reference()
     return step_kernel.member_terms(
         pos,

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import broadphase, neighbours
-from .dynamics import EnvParams
+from .dynamics import SPHERES, ContactModel, EnvParams
 from .paths import LeaderPath
 from .scene import Scene
 
@@ -68,6 +68,7 @@ def build_params(
     capacity: int | None = None,
     neighbour_list: bool | None = None,
     step_kernel: bool = False,
+    contacts: ContactModel = SPHERES,
 ) -> EnvParams:
     """Device parameters for one scene, or stacked [E, ...] for a list.
 
@@ -81,6 +82,8 @@ def build_params(
         above :data:`jaxflock.neighbours.LIST_ABOVE` drones.
       step_kernel: step with the CPU step kernel where it applies
         (:mod:`jaxflock.kernels`); a recorded setting of the run.
+      contacts: how contacts remove drones (a :class:`ContactModel` value;
+        SPEC 3's sphere contacts by default).
     """
     single = isinstance(scenes, Scene)
     scene_list = [scenes] if single else list(scenes)
@@ -113,13 +116,15 @@ def build_params(
     if not isinstance(step_kernel, (bool, np.bool_)):
         raise ValueError(f"step_kernel must be True or False, got {step_kernel!r}")
     kernel = bool(step_kernel)
+    if not isinstance(contacts, ContactModel):
+        raise ValueError(f"contacts must be a ContactModel, got {type(contacts).__name__}")
     memo: dict = {}
     items = []
     for s, p, cells in zip(scene_list, path_list, lists):
         key = (id(s), id(p))
         if key not in memo:
             memo[key] = _one_params(s, p, spec, cells, k, m_max, t_max, dtype).replace(
-                list_spec=list_spec, step_kernel=kernel
+                list_spec=list_spec, step_kernel=kernel, contacts=contacts
             )
         items.append(memo[key])
     if single:

@@ -18,161 +18,14 @@ trajectories agree to 1e-3 only for the first couple of hundred steps; see
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from typing import Callable
 
 import numpy as np
 
-from ..dynamics import KIND_NAMES
 from ..env import FlockEnv
 from .bullet_env import BulletFlockEnv
-
-Event = tuple[int, int, str]
-
-
-@dataclasses.dataclass
-class EngineRun:
-    """One engine's record of an episode ([S] per step, [S, N, 3] positions)."""
-
-    pos: np.ndarray
-    alive: np.ndarray
-    removed_at: np.ndarray
-    removal_kind: np.ndarray
-    step_seconds: np.ndarray
-    n_drones: int
-
-    @property
-    def steps(self) -> int:
-        return int(self.pos.shape[0])
-
-    def events(self) -> list[Event]:
-        return _window_events(self.removed_at, self.removal_kind, 0, math.inf)
-
-    def summary(self) -> dict:
-        """The paper's three numbers and the collisions by kind."""
-        members = self.alive[:, 1:]
-        dist = np.linalg.norm(self.pos[:, 1:] - self.pos[:, :1], axis=-1)
-        per_step = [d[m].mean() for d, m in zip(dist, members) if m.any()]
-        alive_before = np.concatenate([[self.n_drones], self.alive.sum(axis=1)[:-1]])
-        counts = {name: 0 for name in KIND_NAMES[1:]}
-        for _, _, kind in self.events():
-            counts[kind] += 1
-        return {
-            "steps": self.steps,
-            "alive_end": int(self.alive[-1].sum()) if self.steps else self.n_drones,
-            "update_ms": float(np.mean(1e3 * self.step_seconds / alive_before)) if self.steps else None,
-            "mean_leader_distance": float(np.mean(per_step)) if per_step else None,
-            "collisions": counts,
-        }
-
-
-@dataclasses.dataclass
-class ParityReport:
-    jax: EngineRun
-    pybullet: EngineRun
-    tolerance: float
-    precision: str
-
-    @property
-    def steps(self) -> int:
-        return min(self.jax.steps, self.pybullet.steps)
-
-    def position_error(self) -> np.ndarray:
-        """[S] largest position difference over drones alive in both engines."""
-        s = self.steps
-        both = self.jax.alive[:s] & self.pybullet.alive[:s]
-        err = np.linalg.norm(self.jax.pos[:s] - self.pybullet.pos[:s], axis=-1)
-        return np.where(both.any(axis=1), np.max(np.where(both, err, 0.0), axis=1), 0.0)
-
-    @property
-    def max_position_error(self) -> float:
-        err = self.position_error()
-        return float(err.max()) if err.size else 0.0
-
-    @property
-    def events_agree(self) -> bool:
-        return self.jax.events() == self.pybullet.events() and self.jax.steps == self.pybullet.steps
-
-    @property
-    def agree(self) -> bool:
-        return self.events_agree and self.max_position_error <= self.tolerance
-
-    def first_disagreement(self) -> dict | None:
-        a, b = self.jax.events(), self.pybullet.events()
-        for ea, eb in zip(a, b):
-            if ea != eb:
-                return {"jax": ea, "pybullet": eb}
-        if len(a) != len(b):
-            longer = a if len(a) > len(b) else b
-            return {"only_in": "jax" if len(a) > len(b) else "pybullet", "event": longer[min(len(a), len(b))]}
-        return None
-
-    def to_json(self) -> dict:
-        return {
-            "steps": self.steps,
-            "precision": self.precision,
-            "tolerance": self.tolerance,
-            "max_position_error": self.max_position_error,
-            "events_jax": [list(e) for e in self.jax.events()],
-            "events_pybullet": [list(e) for e in self.pybullet.events()],
-            "events_agree": self.events_agree,
-            "first_disagreement": self.first_disagreement(),
-            "alive_end_jax": self.jax.summary()["alive_end"],
-            "alive_end_pybullet": self.pybullet.summary()["alive_end"],
-            "agree": self.agree,
-            "jax": self.jax.summary(),
-            "pybullet": self.pybullet.summary(),
-        }
-
-
-def run_jax(env: FlockEnv, policy, steps: int | None, key, chunk: int = 250) -> EngineRun:
-    run = env.rollout(policy, steps=steps, key=key, chunk=chunk, record_positions=True)
-    active = run.metrics["active"].astype(bool)
-    s = int(active.sum())
-    final = run.final_state
-    return EngineRun(
-        pos=np.asarray(run.metrics["pos"][:s], dtype=np.float64),
-        alive=np.asarray(run.metrics["alive_mask"][:s], dtype=bool),
-        removed_at=np.asarray(final.removed_at),
-        removal_kind=np.asarray(final.removal_kind),
-        step_seconds=np.repeat(run.chunk_seconds / run.chunk, run.chunk)[:s],
-        n_drones=env.n_drones,
-    )
-
-
-def run_bullet(
-    bullet: BulletFlockEnv,
-    policy,
-    steps: int,
-    key=None,
-    progress: Callable[[int, int, float], None] | None = None,
-    on_step: Callable[[int], None] | None = None,
-) -> EngineRun:
-    pos, alive, seconds = [], [], []
-    start = time.perf_counter()
-    for t in range(steps):
-        if bullet.done:
-            break
-        t0 = time.perf_counter()
-        bullet.step(policy, key)
-        seconds.append(time.perf_counter() - t0)
-        p, _ = bullet.poses()
-        pos.append(p)
-        alive.append(bullet.alive)
-        if on_step is not None:
-            on_step(t)
-        if progress is not None:
-            progress(t + 1, steps, time.perf_counter() - start)
-    n = bullet.n
-    return EngineRun(
-        pos=np.asarray(pos).reshape(-1, n, 3),
-        alive=np.asarray(alive).reshape(-1, n),
-        removed_at=bullet.removed_at.copy(),
-        removal_kind=bullet.removal_kind.copy(),
-        step_seconds=np.asarray(seconds),
-        n_drones=n,
-    )
+from .engines import EngineRun, Event, ParityReport, _window_events, run_bullet, run_jax  # noqa: F401 (re-exported)
 
 
 def replay(
@@ -226,14 +79,6 @@ def replay(
 
 
 # ============================================== re-synchronised windows (SPEC 6.2)
-def _window_events(removed_at: np.ndarray, removal_kind: np.ndarray, start: int, stop: int) -> list[Event]:
-    return sorted(
-        (int(t), int(i), KIND_NAMES[int(k)])
-        for i, (t, k) in enumerate(zip(removed_at, removal_kind))
-        if start <= t < stop and k > 0
-    )
-
-
 @dataclasses.dataclass
 class WindowReport:
     """Whole-episode parity by re-synchronised windows.
@@ -400,5 +245,87 @@ def replay_windows(
     return WindowReport(rows, window, tolerance, precision, jax_run)
 
 
-# the statistical check (SPEC 6.2) lives in its own module; its names are the harness's too
-from .statistical import StatisticalReport, replay_statistical  # noqa: E402, F401
+# ==================================================== statistical check (SPEC 6.2)
+@dataclasses.dataclass
+class StatisticalReport:
+    """JAX against PyBullet over the random scenes of a suite: per-scene
+    survivors and mean leader distance, and their paired differences."""
+
+    suite: dict
+    per_scene: list[dict]
+    paired: dict
+    precision: str
+
+    @property
+    def agree(self) -> bool:
+        return all(p["verdict"] == "contains 0" for p in self.paired.values())
+
+    def values(self, metric: str, engine: str) -> list:
+        """``metric`` (``alive_end``, ``mean_leader_distance``, ``steps``) of
+        every scene in one engine (``jax`` or ``pybullet``), None where a
+        scene has no value."""
+        return [r[f"{metric}_{engine}"] for r in self.per_scene]
+
+    def mean(self, metric: str, engine: str) -> float:
+        """Mean of ``metric`` over the scenes with a value, in one engine."""
+        return float(np.mean([v for v in self.values(metric, engine) if v is not None]))
+
+    def to_json(self) -> dict:
+        return {
+            "mode": "statistical",
+            "suite": self.suite,
+            "scenes": len(self.per_scene),
+            "precision_jax": self.precision,
+            "paired_jax_minus_pybullet": self.paired,
+            "agree": self.agree,
+            "per_scene": self.per_scene,
+        }
+
+
+def replay_statistical(
+    suite,
+    policy,
+    steps: int | None = None,
+    key=None,
+    progress: Callable[[int, int, float], None] | None = None,
+    step_kernel: bool = False,
+) -> StatisticalReport:
+    """SPEC 6.2's statistical check: the random scenes of ``suite`` in JAX (one
+    vmapped rollout, in the current precision: float32 is the speed path) and
+    in PyBullet (each from its own float64 start); the paired differences
+    JAX - PyBullet of survivors and mean leader distance with their 95 %
+    intervals. The engines agree when every interval contains zero."""
+    import jax
+
+    from ..evaluation import evaluate, paired
+
+    rand = dataclasses.replace(suite, reference=False)
+    key = jax.random.PRNGKey(0) if key is None else key
+    ev = evaluate([("policy", policy)], rand, steps=steps, step_kernel=step_kernel)
+    jax_rows = ev.results[0].per_scene
+    scenes, paths = rand.build()
+    rows, t_start = [], time.perf_counter()
+    for k, (scene, path) in enumerate(zip(scenes, paths)):
+        with BulletFlockEnv(scene, path, visuals=False) as bullet:
+            run = run_bullet(bullet, policy, steps if steps is not None else len(path), key)
+        b = run.summary()
+        j = jax_rows[k]
+        rows.append(
+            {
+                "scene": j["scene"],
+                "alive_end_jax": j["alive_end"],
+                "alive_end_pybullet": b["alive_end"],
+                "mean_leader_distance_jax": j["mean_leader_distance"],
+                "mean_leader_distance_pybullet": b["mean_leader_distance"],
+                "steps_jax": j["steps"],
+                "steps_pybullet": b["steps"],
+            }
+        )
+        if progress is not None:
+            progress(k + 1, len(scenes), time.perf_counter() - t_start)
+    diffs = {
+        m: paired([r[f"{m}_jax"] for r in rows], [r[f"{m}_pybullet"] for r in rows])
+        for m in ("alive_end", "mean_leader_distance")
+    }
+    precision = "float64" if jax.config.jax_enable_x64 else "float32"
+    return StatisticalReport(rand.describe(), rows, diffs, precision)
