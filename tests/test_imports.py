@@ -87,7 +87,8 @@ import jax  # jax itself sets TF_CPP_MIN_LOG_LEVEL; from here on only jaxflock i
 after_jax = dict(os.environ)
 import importlib, pkgutil
 for m in pkgutil.walk_packages(jaxflock.__path__, "jaxflock."):
-    if m.name != "jaxflock.__main__":  # that one runs the command line
+    # __main__ runs the command line; jaxflock.interop.* import optional packages (tested by their own tests)
+    if m.name != "jaxflock.__main__" and not m.name.startswith("jaxflock.interop."):
         importlib.import_module(m.name)
 from jax._src import xla_bridge
 print(json.dumps({"untouched": untouched, "same_after_all_modules": dict(os.environ) == after_jax,
