@@ -504,3 +504,23 @@ def test_seeds_side_by_side_equal_single_seed_runs(tmp_path, capsys):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-6)
     loaded = checkpoint.load_policy(str(tmp_path / "many" / "seed_6"))
     assert loaded.approach.name == "weights"
+
+
+def test_drone_minibatches_regroup_the_same_transitions(rollout_batch):
+    """minibatch_unit="drone" only regroups rows: each drone's trajectory becomes a row
+    of its own, so GAE (per drone trajectory) and the masked means over the whole
+    batch are those of the swarm layout, to rounding."""
+    from jaxflock.learning.ppo import drone_columns
+
+    trainer, state, batch = rollout_batch
+    columns = drone_columns(batch)
+    b, t, n = batch.reward.shape
+    assert columns.reward.shape == (b * n, t, 1) and columns.next_obs.shape == (b * n, 1, batch.obs.shape[-1])
+    # row e * n + i of the columns is drone i of trajectory e, every step
+    np.testing.assert_array_equal(np.asarray(columns.obs[3 * n + 2, :, 0]), np.asarray(batch.obs[3, :, 2]))
+    loss = jax.jit(lambda bt: trainer.loss(state.params, state.normalizer, bt, jax.random.PRNGKey(2))[1])
+    swarm, drone = loss(batch), loss(columns)
+    for name in ("policy_loss", "value_loss", "valid_samples"):
+        np.testing.assert_allclose(float(drone[name]), float(swarm[name]), rtol=1e-5, atol=1e-7)
+    with pytest.raises(ValueError, match="minibatch_unit must be one of swarm, drone, got 'agent'"):
+        PPOConfig(minibatch_unit="agent")

@@ -32,6 +32,7 @@ PPO_FLAGS = (
     "episode_length",
     "sgd_kernel",
     "step_kernel",
+    "minibatch_unit",
 )
 
 

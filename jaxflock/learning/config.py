@@ -22,7 +22,14 @@ from .training_sets import TRAINING_SETS
 
 #: Fields written to config.json only when not at their default, so every
 #: configuration saved before they existed stays equal to itself.
-_WRITTEN_WHEN_SET = {"sgd_kernel": False, "step_kernel": False, "reward": "spec5", "truncation": "spec5"}
+_WRITTEN_WHEN_SET = {
+    "sgd_kernel": False,
+    "step_kernel": False,
+    "reward": "spec5",
+    "truncation": "spec5",
+    "minibatch_unit": "swarm",
+}
+MINIBATCH_UNITS = ("swarm", "drone")
 _POSITIVE_INTS = (
     "num_envs",
     "unroll_length",
@@ -48,6 +55,12 @@ class PPOConfig:
       network_factory: brax's ``network_factory(obs_size, action_size, ...)``;
         None: :class:`~jaxflock.learning.networks.MLPNetworks` of the two
         hidden-size fields.
+      minibatch_unit: what SGD's minibatches are drawn as: ``"swarm"``
+        (``batch_size`` whole swarm-trajectories of ``unroll_length`` steps,
+        every drone of a swarm in one minibatch; brax's way and the shipped
+        recipes') or ``"drone"`` (the same number of rows, each one drone's
+        trajectory, drawn from all swarms: less correlated minibatches, as
+        Stable-Baselines3 draws single transitions; docs/training.md).
       step_kernel, sgd_kernel: the CPU kernels (:mod:`jaxflock.kernels`): the
         same functions to float32 rounding, so another draw of the same recipe.
     """
@@ -82,6 +95,7 @@ class PPOConfig:
     reward: Callable | str = "spec5"
     truncation: Callable | str = "spec5"
     network_factory: Callable | None = None
+    minibatch_unit: str = "swarm"
 
     def __post_init__(self):
         spec = approaches.get(self.approach)
@@ -94,6 +108,8 @@ class PPOConfig:
             raise ValueError(f"network_factory must be a function, got {self.network_factory!r}")
         for name in ("policy_hidden_layer_sizes", "value_hidden_layer_sizes"):
             object.__setattr__(self, name, _layer_sizes(name, getattr(self, name)))
+        if self.minibatch_unit not in MINIBATCH_UNITS:
+            raise ValueError(f"minibatch_unit must be one of {', '.join(MINIBATCH_UNITS)}, got {self.minibatch_unit!r}")
         if self.training_set not in TRAINING_SETS:
             raise ValueError(f"unknown training set {self.training_set!r}: use one of {', '.join(TRAINING_SETS)}")
         for name in _POSITIVE_INTS:

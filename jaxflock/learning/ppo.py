@@ -93,6 +93,20 @@ class Batch:
     next_obs: jax.Array  # [U * E, N, obs]: the observation after the last step
 
 
+def drone_columns(batch: Batch) -> Batch:
+    """[B, T, N, ...] -> [B * N, T, 1, ...]: every drone's trajectory a row of its
+    own, so minibatches draw drones from many swarms (``minibatch_unit="drone"``);
+    GAE stays per drone trajectory, as before."""
+
+    def split(x):
+        x = jnp.swapaxes(x, 1, 2)  # [B, N, T, ...]
+        return x.reshape((-1, x.shape[2], 1) + x.shape[3:])
+
+    rows = {f.name: split(getattr(batch, f.name)) for f in dataclasses.fields(batch) if f.name != "next_obs"}
+    nxt = batch.next_obs
+    return Batch(**rows, next_obs=nxt.reshape((-1, 1) + nxt.shape[2:]))
+
+
 def _expand(mask: jax.Array, like: jax.Array) -> jax.Array:
     """[E] mask broadcast against an [E, ...] array."""
     return mask.reshape(mask.shape + (1,) * (like.ndim - mask.ndim))
@@ -296,6 +310,10 @@ def make_train(cfg: PPOConfig, **values) -> Trainer:
     grad_fn = jax.grad(loss, has_aux=True)
 
     def sgd(params, opt_state, normalizer, batch: Batch, key):
+        if cfg.minibatch_unit == "drone":
+            batch = drone_columns(batch)
+        per = batch.reward.shape[0] // cfg.num_minibatches  # rows of a minibatch (batch_size for "swarm")
+
         def minibatch_step(carry, xs):
             params, opt_state, key = carry
             mb, noise = xs
@@ -309,7 +327,7 @@ def make_train(cfg: PPOConfig, **values) -> Trainer:
             key, k_perm = jax.random.split(key)
             perm = jax.random.permutation(k_perm, batch.reward.shape[0])
             shuffled = jax.tree_util.tree_map(
-                lambda x: x[perm].reshape((cfg.num_minibatches, cfg.batch_size) + x.shape[1:]), batch
+                lambda x: x[perm].reshape((cfg.num_minibatches, per) + x.shape[1:]), batch
             )
             noise = None
             if draws_ahead:  # the k_loss keys minibatch_step will split, in its order
@@ -318,7 +336,7 @@ def make_train(cfg: PPOConfig, **values) -> Trainer:
                     k, k_loss = jax.random.split(k)
                     keys.append(k_loss)
                 shape = batch.raw_action.shape[1:]
-                noise = jnp.stack([jax.random.normal(k_loss, (cfg.batch_size,) + shape) for k_loss in keys])
+                noise = jnp.stack([jax.random.normal(k_loss, (per,) + shape) for k_loss in keys])
             return jax.lax.scan(minibatch_step, (params, opt_state, key), (shuffled, noise))
 
         (params, opt_state, _), aux = jax.lax.scan(
