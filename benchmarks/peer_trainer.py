@@ -1,0 +1,556 @@
+"""Stable-Baselines3's PPO as a peer of jaxflock's PPO, on the same flock.
+
+The paper trained with Stable-Baselines3. Here both trainers learn movement
+vector I on training set ``small`` from the same scenes, with jaxflock's
+hyperparameters mapped to SB3's names (:func:`sb3_arguments`), for the same
+member drone-steps and three seeds each (jaxflock also with its CPU
+kernels, ``--step-kernel --sgd-kernel``, where they build). SB3 steps the flock through
+``jaxflock.interop.FlockVectorEnv`` (E swarms x 29 member slots, one jitted
+call per step; parameter sharing: one policy for every slot, as the paper's
+SuperSuit vector did) behind an SB3 ``VecEnv`` (:class:`SB3VecEnv`). Every
+``--every`` iterations each trainer's policy is kept; afterwards every kept
+policy flies the validation suite in jaxflock's evaluator (an SB3 policy as a
+jaxflock policy: its network's forward re-written in JAX with its weights,
+checked against torch, ``SB3Policy``) and is scored like the shipped
+models (survivors less one per unit of leader distance beyond 8).
+
+    python benchmarks/peer_trainer.py --smoke    # seconds: checks that the script works
+    python benchmarks/peer_trainer.py --full     # 3 seeds x 3 trainers x 16 M drone-steps (about 25 minutes)
+    python benchmarks/peer_trainer.py --full --variant drone_minibatches     # one difference changed
+
+Writes benchmarks/results/peer_trainer.json and peer_trainer.png (validation
+score against drone-steps and against wall-clock seconds, mean and range of
+the seeds). Needs ``pip install torch==2.13.0 -e ".[sb3]"`` (not in CI).
+
+Differences that remain, by design of each library (docs/training.md):
+jaxflock masks the leader's and removed members' rows out of the losses and
+the observation statistics; SB3 sees a removed member's slot as a zero
+observation with zero reward until its swarm resets (SuperSuit's "black
+death"), and its observation statistics include those rows. jaxflock's policy
+is brax's tanh-squashed Gaussian, SB3's an unsquashed Gaussian whose actions
+are clipped to the box.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+RESULTS = os.path.join(HERE, "results")
+
+
+# ---------------------------------------------------------------- the recipe
+def jaxflock_config(seed: int, iterations: int, smoke: bool):
+    """vector1_small's recipe (experiments/vector1_small.toml) for ``iterations``."""
+    from jaxflock.learning.config import PPOConfig
+
+    size = dict(num_envs=8, batch_size=8, num_minibatches=2, unroll_length=10) if smoke else {}
+    recipe = dict(approach="vector1", training_set="small", num_envs=64, batch_size=32, num_minibatches=4, seed=seed)
+    cfg = PPOConfig(**{**recipe, **size})
+    return dataclasses.replace(cfg, num_timesteps=iterations * cfg.drone_steps_per_iteration)
+
+
+def sb3_arguments(cfg) -> dict:
+    """jaxflock's PPO hyperparameters in SB3's names. One SB3 rollout is one
+    jaxflock iteration: ``n_steps`` = unrolls x unroll length per slot, over
+    ``num_envs * (N - 1)`` slots; ``batch_size`` (SB3: transitions per
+    minibatch) = rollout / ``num_minibatches``; ``n_epochs`` =
+    ``num_updates_per_batch``. The reward scaling is applied by the
+    environment, the observation normalisation by ``VecNormalize``."""
+    import torch
+
+    slots = cfg.num_envs * (cfg.n_drones - 1)
+    n_steps = cfg.unrolls_per_iteration * cfg.unroll_length
+    return dict(
+        n_steps=n_steps,
+        batch_size=n_steps * slots // cfg.num_minibatches,
+        n_epochs=cfg.num_updates_per_batch,
+        learning_rate=cfg.learning_rate,
+        gamma=cfg.discounting,
+        gae_lambda=cfg.gae_lambda,
+        clip_range=cfg.clipping_epsilon,
+        ent_coef=cfg.entropy_cost,
+        vf_coef=cfg.vf_loss_coefficient,
+        max_grad_norm=cfg.max_grad_norm,
+        normalize_advantage=cfg.normalize_advantage,
+        policy_kwargs=dict(
+            net_arch=dict(pi=list(cfg.policy_hidden_layer_sizes), vf=list(cfg.value_hidden_layer_sizes)),
+            activation_fn=torch.nn.SiLU,
+        ),
+    )
+
+
+# ------------------------------------------------- SB3's side of the flock
+def sb3_vec_env(cfg):
+    """``FlockVectorEnv`` of the run's scenes as an SB3 ``VecEnv``."""
+    from stable_baselines3.common.vec_env import VecEnv
+
+    from jaxflock.interop import FlockVectorEnv
+
+    class SB3VecEnv(VecEnv):
+        """SB3's ``VecEnv`` over a gymnasium ``VectorEnv`` with SAME_STEP autoreset
+        (the final observation of an ended episode goes to
+        ``infos[i]["terminal_observation"]``, a truncation is marked
+        ``TimeLimit.truncated`` so SB3 bootstraps it)."""
+
+        def __init__(self, vec):
+            self.vec = vec
+            super().__init__(vec.num_envs, vec.single_observation_space, vec.single_action_space)
+            self._actions = None
+
+        def reset(self):
+            obs, _ = self.vec.reset(seed=cfg.seed)
+            return obs
+
+        def step_async(self, actions):
+            self._actions = np.asarray(actions, np.float32)
+
+        def step_wait(self):
+            obs, rewards, terminated, truncated, infos = self.vec.step(self._actions)
+            done = terminated | truncated
+            final, has_final = infos.get("final_obs"), infos.get("_final_obs")
+            out = [{} for _ in range(self.num_envs)]
+            for i in np.flatnonzero(done):
+                if has_final is not None and has_final[i]:
+                    out[i]["terminal_observation"] = final[i]
+                out[i]["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
+            return obs, rewards.astype(np.float32), done, out
+
+        def close(self):
+            self.vec.close()
+
+        def get_attr(self, attr_name, indices=None):
+            return [getattr(self.vec, attr_name)] * len(self._get_indices(indices))
+
+        def set_attr(self, attr_name, value, indices=None):
+            setattr(self.vec, attr_name, value)
+
+        def env_method(self, method_name, *args, indices=None, **kwargs):
+            return [getattr(self.vec, method_name)(*args, **kwargs)] * len(self._get_indices(indices))
+
+        def env_is_wrapped(self, wrapper_class, indices=None):
+            return [False] * len(self._get_indices(indices))
+
+    vec = FlockVectorEnv(
+        approach=cfg.approach,
+        num_swarms=cfg.num_envs,
+        training_set=cfg.training_set,
+        episode_length=cfg.episode_length,
+        random_starts=cfg.random_starts,
+        reward_scaling=cfg.reward_scaling,
+        seed=cfg.seed,
+    )
+    return SB3VecEnv(vec)
+
+
+def sb3_policy(model, normalizer):
+    """An SB3 policy as a jaxflock policy (``SB3Policy``, built by ``_sb3_policy_class``)."""
+    import jax.numpy as jnp
+
+    from jaxflock import approaches
+
+    policy = model.policy
+    layers = [m for m in policy.mlp_extractor.policy_net if hasattr(m, "weight")] + [policy.action_net]
+    params = tuple((jnp.asarray(m.weight.detach().numpy().T), jnp.asarray(m.bias.detach().numpy())) for m in layers)
+    return _policy_class()(
+        params=params,
+        obs_mean=jnp.asarray(normalizer.obs_rms.mean, jnp.float32),
+        obs_var=jnp.asarray(normalizer.obs_rms.var, jnp.float32),
+        clip_obs=float(normalizer.clip_obs),
+        epsilon=float(normalizer.epsilon),
+        approach=approaches.get("vector1"),
+    )
+
+
+def _sb3_policy_class():
+    import jax
+    import jax.numpy as jnp
+    from flax import struct
+
+    from jaxflock import approaches
+
+    @struct.dataclass
+    class SB3Policy:
+        """SB3's deterministic action (the Gaussian's mean of its MLP with SiLU
+        between layers, on VecNormalize's normalised observation) in JAX, so
+        jaxflock's evaluator can jit and vmap it; the approach's steering clips
+        it to the box, as SB3 clips its actions."""
+
+        params: tuple
+        obs_mean: jax.Array
+        obs_var: jax.Array
+        clip_obs: float = struct.field(pytree_node=False)
+        epsilon: float = struct.field(pytree_node=False)
+        approach: approaches.Approach = struct.field(pytree_node=False)
+
+        def act(self, obs, key):
+            x = jnp.clip((obs - self.obs_mean) / jnp.sqrt(self.obs_var + self.epsilon), -self.clip_obs, self.clip_obs)
+            for w, b in self.params[:-1]:
+                x = jax.nn.silu(x @ w + b)
+            w, b = self.params[-1]
+            return x @ w + b
+
+    return SB3Policy
+
+
+_POLICY_CLASS = []
+
+
+def _policy_class():
+    """:class:`SB3Policy`, defined on first use (so ``--help`` imports no jax)."""
+    if not _POLICY_CLASS:
+        _POLICY_CLASS.append(_sb3_policy_class())
+    return _POLICY_CLASS[0]
+
+
+def check_against_torch(model, normalizer, policy, obs) -> float:
+    """Largest difference of the JAX policy's actions from SB3's own
+    deterministic actions before clipping, on observations ``obs``."""
+    import torch
+
+    with torch.no_grad():
+        normed = torch.as_tensor(normalizer.normalize_obs(obs), dtype=torch.float32)
+        latent = model.policy.mlp_extractor.forward_actor(model.policy.extract_features(normed))
+        theirs = model.policy.action_net(latent).numpy()
+    mine = np.asarray(policy.act(obs, None))
+    return float(np.max(np.abs(mine - theirs)))
+
+
+# ------------------------------------------------------------------ training
+def train_jaxflock(cfg, every: int):
+    """jaxflock's PPO; the policy after every ``every`` iterations, with the
+    drone-steps and the wall-clock seconds so far (compilation included)."""
+    import jax
+
+    from jaxflock.learning.loop import device_mesh, fit, init_state, iteration_of
+    from jaxflock.learning.ppo import build_env_params, make_train, policy_from_state
+
+    t0 = time.perf_counter()
+    trainer = make_train(cfg)
+    mesh = device_mesh()
+    params = build_env_params(cfg)
+    state = init_state(trainer, jax.random.PRNGKey(cfg.seed), params, mesh)
+    kept = []
+
+    def keep(st, metrics, seconds, n):
+        it = iteration_of(st)
+        kept.append((it * cfg.drone_steps_per_iteration, time.perf_counter() - t0, policy_from_state(cfg, st)))
+
+    fit(trainer, state, params, chunk=every, mesh=mesh, on_chunk=keep)
+    return kept
+
+
+def train_sb3(cfg, every: int):
+    """SB3's PPO on the same flock; kept like :func:`train_jaxflock`."""
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    torch.set_num_threads(os.cpu_count() or 1)
+    t0 = time.perf_counter()
+    env = VecNormalize(sb3_vec_env(cfg), norm_obs=True, norm_reward=False, clip_obs=1e6, gamma=cfg.discounting)
+    model = PPO("MlpPolicy", env, seed=cfg.seed, device="cpu", verbose=0, **sb3_arguments(cfg))
+    per_call = every * cfg.drone_steps_per_iteration
+    kept = []
+    while model.num_timesteps < cfg.num_timesteps:
+        model.learn(total_timesteps=per_call, reset_num_timesteps=False)
+        kept.append((int(model.num_timesteps), time.perf_counter() - t0, sb3_policy(model, env)))
+    obs = env.get_original_obs() if hasattr(env, "get_original_obs") else None
+    error = check_against_torch(model, env, kept[-1][2], obs) if obs is not None else float("nan")
+    env.close()
+    return kept, error
+
+
+# ------------------------------------------------- jaxflock's variants
+def normal_mlp(observation_size, action_size, preprocess_observations_fn):
+    """The recipe's 2 x 64 networks with brax's unsquashed Gaussian (as SB3's)
+    instead of its tanh-squashed one; the approach's steering clips the action."""
+    from brax.training.agents.ppo import networks as ppo_networks
+
+    return ppo_networks.make_ppo_networks(
+        observation_size,
+        action_size,
+        preprocess_observations_fn=preprocess_observations_fn,
+        policy_hidden_layer_sizes=(64, 64),
+        value_hidden_layer_sizes=(64, 64),
+        distribution_type="normal",
+    )
+
+
+#: One difference from SB3 changed at a time (``--variant``), each with the CPU
+#: kernels where the variant allows (the SGD kernel computes tanh-Gaussian
+#: recipes' networks only).
+VARIANTS = {
+    "drone_minibatches": lambda cfg: dataclasses.replace(
+        cfg, step_kernel=True, sgd_kernel=True, minibatch_unit="drone"
+    ),
+    "normal_distribution": lambda cfg: dataclasses.replace(cfg, step_kernel=True, network_factory=normal_mlp),
+}
+
+
+def run_variant(name: str, seeds, iterations: int, every: int, scenes: int, out: str) -> int:
+    """Train one jaxflock variant and pair it with the SB3 runs of peer_trainer.json."""
+    import json
+
+    from jaxflock.outputs import write_json
+    from jaxflock.runtime import machine_info
+    from jaxflock.statistics import paired
+
+    with open(os.path.join(RESULTS, "peer_trainer.json")) as fh:
+        base = json.load(fh)
+    if base["iterations"] != iterations or base["kept_every_iterations"] != every:
+        raise SystemExit("peer_trainer: --variant needs the --iterations/--every of peer_trainer.json")
+    runs = []
+    for seed in seeds:
+        cfg = VARIANTS[name](jaxflock_config(seed, iterations, False))
+        kept = train_jaxflock(cfg, every)
+        print(f"seed {seed}: {name} done in {kept[-1][1]:.0f} s", file=sys.stderr, flush=True)
+        vals = validate([p for _, _, p in kept], scenes, None)
+        runs.append([{"drone_steps": d, "seconds": s, **v} for (d, s, _), v in zip(kept, vals)])
+    curve = summarise_curve(runs)
+    each = [
+        {
+            "drone_steps": a[0]["drone_steps"],
+            **paired([x for r in a for x in r["scores"]], [x for r in b for x in r["scores"]]),
+        }
+        for a, b in zip(zip(*runs), zip(*base["raw"]["sb3"]))
+    ]
+    result = {
+        "benchmark": "peer_trainer",
+        "variant": name,
+        "machine": machine_info(),
+        "seeds": len(seeds),
+        "config": VARIANTS[name](jaxflock_config(0, iterations, False)).to_json(),
+        "curve": curve,
+        "paired_variant_minus_sb3_at_each_point": each,
+        "raw": runs,
+    }
+    write_json(out, result)
+    print(
+        f"{name}: final score {curve[-1]['score_mean']:.2f} (alive {curve[-1]['alive_mean']:.1f}, distance "
+        f"{curve[-1]['distance_mean']:.1f}); paired - sb3 {each[-1]['mean']:+.2f} "
+        f"[{each[-1]['ci_low']:+.2f}, {each[-1]['ci_high']:+.2f}]; wrote {out}"
+    )
+    return 0
+
+
+# ---------------------------------------------------------------- evaluation
+def score_rows(per_scene) -> list[float]:
+    from jaxflock.learning.experiment import selection_score
+
+    return [selection_score(r["alive_end"], r["mean_leader_distance"]) for r in per_scene]
+
+
+def validate(policies, scenes: int, steps: int | None) -> list[dict]:
+    import jaxflock
+
+    suite = jaxflock.Suite.named("validation", scenes=scenes)
+    ev = jaxflock.evaluate([(f"p{k}", p) for k, p in enumerate(policies)], suite, steps=steps)
+    out = []
+    for r in ev.results:
+        rows = r.per_scene
+        out.append(
+            {
+                "scores": score_rows(rows),
+                "alive": [x["alive_end"] for x in rows],
+                "distance": [x["mean_leader_distance"] for x in rows],
+            }
+        )
+    return out
+
+
+def summarise_curve(runs: list[list[dict]]) -> list[dict]:
+    """Per kept point: drone-steps, seconds (mean of seeds) and the seeds' scores."""
+    points = []
+    for k in range(min(len(r) for r in runs)):
+        scores = [float(np.mean(r[k]["scores"])) for r in runs]
+        points.append(
+            {
+                "drone_steps": runs[0][k]["drone_steps"],
+                "seconds": float(np.mean([r[k]["seconds"] for r in runs])),
+                "score_mean": float(np.mean(scores)),
+                "score_min": float(min(scores)),
+                "score_max": float(max(scores)),
+                "scores": scores,
+                "alive_mean": float(np.mean([np.mean(r[k]["alive"]) for r in runs])),
+                "distance_mean": float(np.mean([np.mean(r[k]["distance"]) for r in runs])),
+            }
+        )
+    return points
+
+
+def plot(result, out_png):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    for name, colour in (("jaxflock", "tab:blue"), ("jaxflock_kernels", "tab:green"), ("sb3", "tab:orange")):
+        if name not in result["curves"]:
+            continue
+        pts = result["curves"][name]
+        for ax, key in zip(axes, ("drone_steps", "seconds")):
+            x = [p[key] for p in pts]
+            ax.plot(
+                x,
+                [p["score_mean"] for p in pts],
+                "-o",
+                color=colour,
+                ms=3,
+                label=f"{result['labels'][name]} (mean of {result['seeds']} seeds)",
+            )
+            ax.fill_between(x, [p["score_min"] for p in pts], [p["score_max"] for p in pts], color=colour, alpha=0.2)
+    axes[0].set_xlabel("member drone-steps trained")
+    axes[1].set_xlabel("wall-clock seconds (training, compilation included)")
+    axes[1].set_xscale("log")
+    for ax in axes:
+        ax.set_ylabel("validation score (survivors - max(0, distance - 8))")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(
+        f"movement vector I, set small: jaxflock PPO vs Stable-Baselines3 PPO "
+        f"(validation suite, {result['validation_scenes']} scenes; band: range of seeds)",
+        fontsize=10,
+    )
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    mode = parser.add_mutually_exclusive_group(required=True)
+    mode.add_argument("--smoke", action="store_true", help="tiny sizes, one seed: checks that the script works")
+    mode.add_argument("--full", action="store_true", help="3 seeds per trainer, --iterations each")
+    parser.add_argument("--iterations", type=int, default=216, help="with --full: 74,240 drone-steps each (216)")
+    parser.add_argument("--every", type=int, default=27, help="with --full: keep a policy every this many (27)")
+    parser.add_argument(
+        "--variant",
+        choices=sorted(VARIANTS),
+        default=None,
+        help="with --full: train only this jaxflock variant, paired with peer_trainer.json's SB3 runs",
+    )
+    parser.add_argument("--out", default=None, help="default benchmarks/results/peer_trainer[_VARIANT].json")
+    args = parser.parse_args(argv)
+    if args.out is None:
+        args.out = os.path.join(RESULTS, "peer_trainer" + (f"_{args.variant}" if args.variant else "") + ".json")
+    from jaxflock.outputs import write_json
+    from jaxflock.runtime import enable_compilation_cache, machine_info, quiet_cache_warnings
+    from jaxflock.statistics import paired
+
+    quiet_cache_warnings()
+    enable_compilation_cache()
+    if args.variant is not None:
+        if args.smoke:
+            raise SystemExit("peer_trainer: --variant runs with --full")
+        return run_variant(args.variant, (0, 1, 2), args.iterations, args.every, 16, args.out)
+    from jaxflock import step_kernel
+    from jaxflock.learning import mlp_kernel
+
+    seeds, iterations, every = ((0,), 2, 1) if args.smoke else ((0, 1, 2), args.iterations, args.every)
+    scenes, steps = (2, 200) if args.smoke else (16, None)
+    trainers = ("jaxflock", "sb3")
+    if step_kernel.available() and mlp_kernel.available():  # jaxflock with its CPU kernels, a third line
+        trainers = ("jaxflock", "jaxflock_kernels", "sb3")
+    raw = {name: [] for name in trainers}
+    torch_error = []
+    for seed in seeds:
+        cfg = jaxflock_config(seed, iterations, args.smoke)
+        for name in trainers:
+            print(f"seed {seed}: training {name} for {cfg.num_timesteps:,} drone-steps", file=sys.stderr, flush=True)
+            if name == "jaxflock":
+                kept = train_jaxflock(cfg, every)
+            elif name == "jaxflock_kernels":
+                kept = train_jaxflock(dataclasses.replace(cfg, step_kernel=True, sgd_kernel=True), every)
+            else:
+                kept, err = train_sb3(cfg, every)
+                torch_error.append(err)
+            print(
+                f"seed {seed}: {name} done in {kept[-1][1]:.0f} s; validating {len(kept)} policies",
+                file=sys.stderr,
+                flush=True,
+            )
+            vals = validate([p for _, _, p in kept], scenes, steps)
+            raw[name].append([{"drone_steps": d, "seconds": s, **v} for (d, s, _), v in zip(kept, vals)])
+    curves = {name: summarise_curve(runs) for name, runs in raw.items()}
+    # paired at equal drone-steps (the last kept point): per seed and scene
+    last = {name: [r[-1] for r in runs] for name, runs in raw.items()}
+    diffs_j = [s for r in last["jaxflock"] for s in r["scores"]]
+    diffs_s = [s for r in last["sb3"] for s in r["scores"]]
+    sb3_final = curves["sb3"][-1]["score_mean"]
+    reach = next((p for p in curves["jaxflock"] if p["score_mean"] >= sb3_final), None)
+    reach_k = next((p for p in curves.get("jaxflock_kernels", []) if p["score_mean"] >= sb3_final), None)
+    # paired jaxflock - sb3 at every kept point (equal drone-steps), over seeds and scenes
+    each = [
+        {
+            "drone_steps": a[0]["drone_steps"],
+            **paired([x for r in a for x in r["scores"]], [x for r in b for x in r["scores"]]),
+        }
+        for a, b in zip(zip(*raw["jaxflock"]), zip(*raw["sb3"]))
+    ]
+    cfg = jaxflock_config(0, iterations, args.smoke)
+    result = {
+        "benchmark": "peer_trainer",
+        "mode": "smoke" if args.smoke else "full",
+        "machine": machine_info(),
+        "approach": "vector1",
+        "training_set": "small",
+        "seeds": len(seeds),
+        "drone_steps": cfg.num_timesteps,
+        "iterations": iterations,
+        "kept_every_iterations": every,
+        "validation_scenes": scenes,
+        "validation_steps": steps,
+        "jaxflock_config": cfg.to_json(),
+        "sb3_arguments": {k: (str(v) if k == "policy_kwargs" else v) for k, v in sb3_arguments(cfg).items()},
+        "labels": {
+            "jaxflock": "jaxflock PPO",
+            "jaxflock_kernels": "jaxflock PPO, CPU kernels",
+            "sb3": "Stable-Baselines3 PPO",
+        },
+        "drone_steps_per_second": {
+            name: float(np.mean([r[-1]["drone_steps"] / r[-1]["seconds"] for r in runs])) for name, runs in raw.items()
+        },
+        "sb3_policy_in_jax_max_abs_error": max(torch_error) if torch_error else None,
+        "curves": curves,
+        "final_paired_jaxflock_minus_sb3": paired(diffs_j, diffs_s),
+        "paired_jaxflock_minus_sb3_at_each_point": each,
+        "sb3_final_score": sb3_final,
+        "jaxflock_seconds_to_sb3_final_score": None if reach is None else reach["seconds"],
+        "sb3_seconds": curves["sb3"][-1]["seconds"],
+        "wall_clock_ratio_sb3_over_jaxflock_to_that_score": (
+            None if reach is None else curves["sb3"][-1]["seconds"] / reach["seconds"]
+        ),
+        "jaxflock_kernels_seconds_to_sb3_final_score": None if reach_k is None else reach_k["seconds"],
+        "wall_clock_ratio_sb3_over_jaxflock_kernels_to_that_score": (
+            None if reach_k is None else curves["sb3"][-1]["seconds"] / reach_k["seconds"]
+        ),
+        "raw": raw,
+    }
+    write_json(args.out, result)
+    plot(result, os.path.splitext(args.out)[0] + ".png")
+    p = result["final_paired_jaxflock_minus_sb3"]
+    print(
+        f"final validation score: jaxflock {curves['jaxflock'][-1]['score_mean']:.2f}, sb3 {sb3_final:.2f}; "
+        f"paired jaxflock - sb3 {p['mean']:+.2f} [{p['ci_low'] if p['ci_low'] is None else round(p['ci_low'], 2)}, "
+        f"{p['ci_high'] if p['ci_high'] is None else round(p['ci_high'], 2)}]"
+    )
+    ratio = result["wall_clock_ratio_sb3_over_jaxflock_to_that_score"]
+    reached = "never" if reach is None else f"{reach['seconds']:.0f} s"
+    print(
+        f"jaxflock reached SB3's final score in {reached} vs SB3's {result['sb3_seconds']:.0f} s"
+        + ("" if ratio is None else f" ({ratio:.1f}x)")
+    )
+    print(f"wrote {args.out} and {os.path.splitext(args.out)[0]}.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
