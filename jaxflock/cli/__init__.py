@@ -278,6 +278,13 @@ def build_parser() -> argparse.ArgumentParser:
         tr.add_argument(flag, dest=field, type=kind, default=None, help=f"PPO {field} (brax name)")
     tr.add_argument("--step-kernel", action="store_true", default=None, help=STEP_KERNEL_HELP)
     tr.add_argument(
+        "--minibatch-unit",
+        choices=("swarm", "drone"),
+        default=None,
+        help="SGD minibatches of whole swarm-trajectories (default, the recipes') or of single drones' "
+        "trajectories from all swarms",
+    )
+    tr.add_argument(
         "--sgd-kernel",
         action="store_true",
         default=None,

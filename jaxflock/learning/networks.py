@@ -73,7 +73,10 @@ class MLPNetworks:
 
 @functools.lru_cache(maxsize=None)
 def _build(factory: Callable, obs_size: int, action_size: int):
-    return factory(obs_size, action_size, preprocess_observations_fn=running_statistics.normalize)
+    # eagerly, even when first asked for inside a jit trace: brax's networks keep a
+    # dummy input array, which a trace would leave in the cache as a leaked tracer
+    with jax.ensure_compile_time_eval():
+        return factory(obs_size, action_size, preprocess_observations_fn=running_statistics.normalize)
 
 
 def make_networks(
