@@ -11,7 +11,7 @@ SuperSuit vector did) behind an SB3 ``VecEnv`` (:class:`SB3VecEnv`). Every
 ``--every`` iterations each trainer's policy is kept; afterwards every kept
 policy flies the validation suite in jaxflock's evaluator (an SB3 policy as a
 jaxflock policy: its network's forward re-written in JAX with its weights,
-checked against torch, ``SB3Policy``) and is scored like the shipped
+checked against torch, :class:`SB3Policy`) and is scored like the shipped
 models (survivors less one per unit of leader distance beyond 8).
 
     python benchmarks/peer_trainer.py --smoke    # seconds: checks that the script works
@@ -39,7 +39,12 @@ import os
 import sys
 import time
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+from flax import struct
+
+from jaxflock import approaches
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "results")
@@ -149,16 +154,34 @@ def sb3_vec_env(cfg):
     return SB3VecEnv(vec)
 
 
-def sb3_policy(model, normalizer):
-    """An SB3 policy as a jaxflock policy (``SB3Policy``, built by ``_sb3_policy_class``)."""
-    import jax.numpy as jnp
+@struct.dataclass
+class SB3Policy:
+    """SB3's deterministic action (the Gaussian's mean of its MLP with SiLU
+    between layers, on VecNormalize's normalised observation) in JAX, so
+    jaxflock's evaluator can jit and vmap it; the approach's steering clips
+    it to the box, as SB3 clips its actions."""
 
-    from jaxflock import approaches
+    params: tuple
+    obs_mean: jax.Array
+    obs_var: jax.Array
+    clip_obs: float = struct.field(pytree_node=False)
+    epsilon: float = struct.field(pytree_node=False)
+    approach: approaches.Approach = struct.field(pytree_node=False)
 
+    def act(self, obs, key):
+        x = jnp.clip((obs - self.obs_mean) / jnp.sqrt(self.obs_var + self.epsilon), -self.clip_obs, self.clip_obs)
+        for w, b in self.params[:-1]:
+            x = jax.nn.silu(x @ w + b)
+        w, b = self.params[-1]
+        return x @ w + b
+
+
+def sb3_policy(model, normalizer) -> SB3Policy:
+    """An SB3 policy (and its VecNormalize statistics) as a jaxflock policy."""
     policy = model.policy
     layers = [m for m in policy.mlp_extractor.policy_net if hasattr(m, "weight")] + [policy.action_net]
     params = tuple((jnp.asarray(m.weight.detach().numpy().T), jnp.asarray(m.bias.detach().numpy())) for m in layers)
-    return _policy_class()(
+    return SB3Policy(
         params=params,
         obs_mean=jnp.asarray(normalizer.obs_rms.mean, jnp.float32),
         obs_var=jnp.asarray(normalizer.obs_rms.var, jnp.float32),
@@ -166,47 +189,6 @@ def sb3_policy(model, normalizer):
         epsilon=float(normalizer.epsilon),
         approach=approaches.get("vector1"),
     )
-
-
-def _sb3_policy_class():
-    import jax
-    import jax.numpy as jnp
-    from flax import struct
-
-    from jaxflock import approaches
-
-    @struct.dataclass
-    class SB3Policy:
-        """SB3's deterministic action (the Gaussian's mean of its MLP with SiLU
-        between layers, on VecNormalize's normalised observation) in JAX, so
-        jaxflock's evaluator can jit and vmap it; the approach's steering clips
-        it to the box, as SB3 clips its actions."""
-
-        params: tuple
-        obs_mean: jax.Array
-        obs_var: jax.Array
-        clip_obs: float = struct.field(pytree_node=False)
-        epsilon: float = struct.field(pytree_node=False)
-        approach: approaches.Approach = struct.field(pytree_node=False)
-
-        def act(self, obs, key):
-            x = jnp.clip((obs - self.obs_mean) / jnp.sqrt(self.obs_var + self.epsilon), -self.clip_obs, self.clip_obs)
-            for w, b in self.params[:-1]:
-                x = jax.nn.silu(x @ w + b)
-            w, b = self.params[-1]
-            return x @ w + b
-
-    return SB3Policy
-
-
-_POLICY_CLASS = []
-
-
-def _policy_class():
-    """:class:`SB3Policy`, defined on first use (so ``--help`` imports no jax)."""
-    if not _POLICY_CLASS:
-        _POLICY_CLASS.append(_sb3_policy_class())
-    return _POLICY_CLASS[0]
 
 
 def check_against_torch(model, normalizer, policy, obs) -> float:
