@@ -17,7 +17,7 @@ from typing import Callable
 from .. import approaches
 from ..scene import MAX_TRAINING_SEED
 from . import rewards, training_env
-from .networks import MLPNetworks, factory_name
+from .networks import MLPNetworks, factory_name, layer_sizes
 from .training_sets import TRAINING_SETS
 
 #: Fields written to config.json only when not at their default, so every
@@ -107,7 +107,7 @@ class PPOConfig:
         if self.network_factory is not None and not callable(self.network_factory):
             raise ValueError(f"network_factory must be a function, got {self.network_factory!r}")
         for name in ("policy_hidden_layer_sizes", "value_hidden_layer_sizes"):
-            object.__setattr__(self, name, _layer_sizes(name, getattr(self, name)))
+            object.__setattr__(self, name, layer_sizes(name, getattr(self, name)))
         if self.minibatch_unit not in MINIBATCH_UNITS:
             raise ValueError(f"minibatch_unit must be one of {', '.join(MINIBATCH_UNITS)}, got {self.minibatch_unit!r}")
         if self.training_set not in TRAINING_SETS:
@@ -201,12 +201,3 @@ class PPOConfig:
         if unknown:
             raise ValueError(f"unknown config keys {sorted(unknown)}")
         return cls(**data)
-
-
-def _layer_sizes(name: str, value) -> tuple[int, ...]:
-    if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__"):
-        raise ValueError(f"{name} must be a list of positive integers, got {value!r}")
-    sizes = tuple(value)
-    if not sizes or any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in sizes):
-        raise ValueError(f"{name} must be a non-empty list of positive integers, got {list(sizes)!r}")
-    return sizes

@@ -27,6 +27,16 @@ from .. import approaches
 ACTIVATIONS = {"silu": None, "relu": linen.relu, "tanh": linen.tanh, "elu": linen.elu}
 
 
+def layer_sizes(name: str, value) -> tuple[int, ...]:
+    """``value`` as a tuple of hidden-layer widths, or a ValueError naming ``name``."""
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__"):
+        raise ValueError(f"{name} must be a list of positive integers, got {value!r}")
+    sizes = tuple(value)
+    if not sizes or any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in sizes):
+        raise ValueError(f"{name} must be a non-empty list of positive integers, got {list(sizes)!r}")
+    return sizes
+
+
 @dataclasses.dataclass(frozen=True)
 class MLPNetworks:
     """brax's PPO networks: a tanh-Gaussian policy MLP and a value MLP,
@@ -43,13 +53,7 @@ class MLPNetworks:
 
     def __post_init__(self):
         for what in ("policy_hidden", "value_hidden"):
-            sizes = getattr(self, what)
-            if isinstance(sizes, (str, bytes)) or not hasattr(sizes, "__iter__"):
-                raise ValueError(f"{what} must be a list of positive integers, got {sizes!r}")
-            sizes = tuple(sizes)
-            if not sizes or any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in sizes):
-                raise ValueError(f"{what} must be a non-empty list of positive integers, got {list(sizes)!r}")
-            object.__setattr__(self, what, sizes)
+            object.__setattr__(self, what, layer_sizes(what, getattr(self, what)))
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"unknown activation {self.activation!r}: use one of {', '.join(ACTIVATIONS)}")
 
