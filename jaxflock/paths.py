@@ -37,6 +37,7 @@ from importlib import resources
 
 import numpy as np
 
+from . import checks
 from .scene import Scene, WorldConfig
 
 CODE_NONE, CODE_PITCH_UP, CODE_YAW_RIGHT, CODE_PITCH_DOWN, CODE_YAW_LEFT = 0, 1, 2, 3, 4
@@ -44,6 +45,10 @@ CODE_NONE, CODE_PITCH_UP, CODE_YAW_RIGHT, CODE_PITCH_DOWN, CODE_YAW_LEFT = 0, 1,
 CODE_TURNS = np.array([[0, 0], [0, 1], [-1, 0], [0, -1], [1, 0]], dtype=np.float64)
 FORMAT = "jaxflock.leader_path"
 VERSION = 1
+#: Bounds on a start pose: beyond them float32 positions and angles lose the
+#: precision of one step (0.1 units, 0.02 rad), so they are refused, not flown.
+MAX_COORDINATE = 1e6
+MAX_ANGLE = 1e3
 SHIPPED = ("train_1", "train_2", "train_3", "test")
 TRAIN_PATHS = ("train_1", "train_2", "train_3")
 TWO_PI = 2.0 * math.pi
@@ -90,18 +95,26 @@ class LeaderPath:
     pitch: float = 0.0
     name: str = "custom"
     description: str = ""
+    source: str = ""
 
     def __post_init__(self):
         object.__setattr__(self, "codes", parse_codes(self.codes))
-        start = np.asarray(self.start, dtype=np.float64).reshape(-1)
-        if start.shape != (3,) or not np.all(np.isfinite(start)):
-            raise PathError(f"start position must be 3 finite numbers, got {self.start!r}")
-        object.__setattr__(self, "start", start)
-        for name in ("yaw", "pitch"):
-            v = float(getattr(self, name))
-            if not math.isfinite(v):
-                raise PathError(f"start {name} must be finite, got {v!r}")
-            object.__setattr__(self, name, v)
+        start = self.start
+        if isinstance(start, np.ndarray):
+            start = start.reshape(-1).tolist()
+        if isinstance(start, (str, bytes)) or not hasattr(start, "__len__") or len(start) != 3:
+            raise PathError(f"start position must be 3 numbers, got {self.start!r}")
+        try:
+            start = [
+                checks.number(f"start position {'xyz'[i]}", v, -MAX_COORDINATE, MAX_COORDINATE)
+                for i, v in enumerate(start)
+            ]
+            for name in ("yaw", "pitch"):
+                v = checks.number(f"start {name}", getattr(self, name), -MAX_ANGLE, MAX_ANGLE)
+                object.__setattr__(self, name, v)
+        except checks.SettingError as err:
+            raise PathError(str(err)) from None
+        object.__setattr__(self, "start", np.asarray(start, dtype=np.float64))
 
     def __len__(self) -> int:
         return int(self.codes.shape[0])
@@ -132,6 +145,9 @@ class LeaderPath:
         fmt = data.get("format", FORMAT)
         if fmt != FORMAT:
             raise PathError(f"{where}: format is {fmt!r}, expected {FORMAT!r}")
+        version = data.get("version", VERSION)
+        if isinstance(version, bool) or version != VERSION:
+            raise PathError(f"{where}: version is {version!r}; this jaxflock reads version {VERSION}")
         start = data.get("start")
         if not isinstance(start, dict) or "position" not in start:
             raise PathError(f'{where} has no start pose (expected "start": {{"position": [x, y, z]}})')
@@ -145,6 +161,7 @@ class LeaderPath:
                 pitch=start.get("pitch", 0.0),
                 name=str(data.get("name", os.path.splitext(os.path.basename(where))[0])),
                 description=str(data.get("description", "")),
+                source=where,
             )
         except PathError:
             raise
@@ -248,7 +265,7 @@ def check_path_safety(path: LeaderPath, scene: Scene) -> None:
     world = scene.world
     traj = path.trajectory(world)
     rd = world.drone_radius
-    where = f"path {path.name!r}"
+    where = f"path {path.name!r}" + (f" (file {path.source!r})" if path.source not in ("", path.name) else "")
     p0 = traj[0]
     if p0[2] < rd:
         raise PathError(

@@ -48,6 +48,10 @@ def member_directions(policy, params: EnvParams, state: SwarmState, key: jax.Arr
     return approach.steer(params, state, policy.act(approach.observe(params, state), key))
 
 
+#: The largest boids weight: five unit vectors times it stay far inside float32.
+MAX_WEIGHT = 1e6
+
+
 def check_weights(weights) -> np.ndarray:
     """Five finite, non-negative weights, or a ValueError naming the bad one."""
     try:
@@ -57,8 +61,9 @@ def check_weights(weights) -> np.ndarray:
     if w.shape != (5,):
         raise ValueError(f"boids weights must be 5 numbers ({', '.join(PRINCIPLE_NAMES)}), got {w.size}")
     for name, v in zip(PRINCIPLE_NAMES, w):
-        if not math.isfinite(v) or v < 0:
-            raise ValueError(f"boids weight {name} must be a finite number >= 0, got {float(v)!r}")
+        # weights are relative; past MAX_WEIGHT their weighted sum could overflow float32
+        if not math.isfinite(v) or v < 0 or v > MAX_WEIGHT:
+            raise ValueError(f"boids weight {name} must be a finite number in [0, {MAX_WEIGHT:g}], got {float(v)!r}")
     return w
 
 

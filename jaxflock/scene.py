@@ -16,6 +16,9 @@ import numbers
 
 import numpy as np
 
+from . import checks
+from .memory import check_scene_fits
+
 Box = tuple[tuple[float, float], tuple[float, float], tuple[float, float]]
 
 #: Obstacle counts the paper used (SPEC 1); any count >= 0 works.
@@ -29,29 +32,34 @@ MAX_TRAINING_SEED = min(SUITE_KEY_BASE.values()) - 1
 
 
 def check_count(name: str, value, minimum: int = 0) -> int:
-    """Return ``value`` as an int, or raise a ValueError that names it."""
-    if isinstance(value, bool):
-        raise ValueError(f"{name} must be an integer, got {value!r}")
-    if not isinstance(value, numbers.Integral):
-        if isinstance(value, numbers.Real) and float(value).is_integer():
+    """Return ``value`` as an int in ``[minimum, 2**31 - 1]`` (an integral
+    float such as ``750.0`` counts), or raise a ValueError that names it."""
+    if isinstance(value, numbers.Real) and not isinstance(value, (bool, numbers.Integral)):
+        if math.isfinite(float(value)) and float(value).is_integer() and abs(float(value)) <= 2**53:
             value = int(value)
-        else:
-            raise ValueError(f"{name} must be an integer, got {value!r}")
-    value = int(value)
-    if value < minimum:
-        raise ValueError(f"{name} must be >= {minimum}, got {value}")
-    return value
+    return checks.integer(name, value, minimum)
 
 
 def check_positive(name: str, value) -> float:
     """Return ``value`` as a finite float > 0, or raise a ValueError naming it."""
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a positive number, got {value!r}") from None
-    if not math.isfinite(v) or v <= 0.0:
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-    return v
+    if isinstance(value, str):  # the API takes numbers; text is the CLI's to parse
+        try:
+            value = float(value)
+        except ValueError:
+            raise ValueError(f"{name} must be a positive number, got {value!r}") from None
+    return checks.positive(name, value)
+
+
+#: The range a world length may take (world units): the field is about 1,200
+#: long, and float32 positions there resolve about 1e-4; outside it a step is
+#: lost in rounding (or flies off the world), so such lengths are refused.
+MIN_LENGTH, MAX_LENGTH = 1e-6, 1e4
+
+
+def check_length(name: str, value) -> float:
+    """A world length (speed per step, radius) in [MIN_LENGTH, MAX_LENGTH]."""
+    check_positive(name, value)
+    return checks.number(name, float(value), MIN_LENGTH, MAX_LENGTH)
 
 
 def _check_box(name: str, box) -> Box:
@@ -59,6 +67,8 @@ def _check_box(name: str, box) -> Box:
         out = tuple((float(lo), float(hi)) for lo, hi in box)
     except (TypeError, ValueError):
         raise ValueError(f"{name} must be three (low, high) pairs, got {box!r}") from None
+    if not all(abs(v) <= 1e6 for pair in out for v in pair):  # also refuses NaN and infinity
+        raise ValueError(f"{name} must hold finite numbers within +-1e6, got {box!r}")
     if len(out) != 3 or any(not (lo <= hi) for lo, hi in out):
         raise ValueError(f"{name} must be three (low, high) pairs with low <= high, got {box!r}")
     return out  # type: ignore[return-value]
@@ -87,8 +97,9 @@ class WorldConfig:
     obstacle_radius_range: tuple[float, float] = (0.5, 3.0)
 
     def __post_init__(self):
-        for name in ("speed", "turn_rate", "perception_radius", "drone_radius"):
-            object.__setattr__(self, name, check_positive(name, getattr(self, name)))
+        for name in ("speed", "perception_radius", "drone_radius"):
+            object.__setattr__(self, name, check_length(name, getattr(self, name)))
+        object.__setattr__(self, "turn_rate", checks.number("turn_rate", self.turn_rate, above=0.0, maximum=math.pi))
         object.__setattr__(self, "start_box", _check_box("start_box", self.start_box))
         object.__setattr__(self, "field_box", _check_box("field_box", self.field_box))
         lo, hi = (float(v) for v in self.obstacle_radius_range)
@@ -155,6 +166,7 @@ class Scene:
         """
         obstacles = check_count("obstacles", obstacles)
         n_drones = check_count("n_drones", n_drones, minimum=2)
+        check_scene_fits(obstacles)
         world = world or WorldConfig()
         saved = np.random.get_state()
         try:
@@ -200,6 +212,7 @@ class Scene:
 
         obstacles = check_count("obstacles", obstacles)
         n_drones = check_count("n_drones", n_drones, minimum=2)
+        check_scene_fits(obstacles)
         world = world or WorldConfig()
         k_start, k_centre, k_radius = jax.random.split(key, 3)
         starts = _uniform_in_box(jax, k_start, n_drones, world.start_box)

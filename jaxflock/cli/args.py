@@ -3,13 +3,16 @@ types, the scene and policy argument groups, and the fix-up of option values
 that start with '-'.
 
 Imported by ``jaxflock.cli`` itself, so it imports nothing heavy at its top:
-the two types that check their value with the library (``positive``,
-``weight_list``) import it when they parse.
+``weight_list`` imports the policies module only when it parses; the other
+types check through the light ``jaxflock.checks``.
 """
 
 from __future__ import annotations
 
 import argparse
+import re
+
+from .. import checks
 
 
 class CliError(Exception):
@@ -20,33 +23,44 @@ class Parser(argparse.ArgumentParser):
     """argparse that reports a bad argument in one line (no usage dump)."""
 
     def error(self, message):
+        # "argument --seed: --seed must be ..." -> "--seed must be ...": the check names the flag already
+        message = re.sub(r"^argument (\S+): \1 ", r"\1 ", message)
         self.exit(2, f"jaxflock: error: {message} (see {self.prog} --help)\n")
 
 
 # ----------------------------------------------------------- argument types
-def int_at_least(minimum: int, what: str):
-    def parse(text: str) -> int:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{what} must be an integer, got {text!r}") from None
-        if not value.is_integer():
-            raise argparse.ArgumentTypeError(f"{what} must be an integer, got {text!r}")
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"{what} must be >= {minimum}, got {text!r}")
-        return int(value)
+# Each parses the text and hands the value to jaxflock.checks, the rule the
+# dataclasses and recipe files use too.
+def int_at_least(minimum: int, what: str, maximum: int = checks.MAX_COUNT):
+    return checks.flag(what, checks.integer, minimum=minimum, maximum=maximum)
+
+
+def seed_flag(what: str = "--seed"):
+    return checks.flag(what, checks.seed)
+
+
+def ppo_flag(what: str, field: str):
+    """The type of a ``train`` flag: PPOConfig's own check of ``field``."""
+
+    def parse(text: str):
+        from ..learning.config import FIELD_CHECKS  # at parse time: config imports the approaches (jax)
+
+        return checks.flag(what, FIELD_CHECKS[field])(text)
 
     return parse
 
 
 def positive(what: str):
-    def parse(text: str) -> float:
-        from ..scene import check_positive  # at parse time: keeps `import jaxflock.cli` light
+    return checks.flag(what, checks.positive)
 
-        try:
-            return check_positive(what, text)
-        except ValueError as err:
-            raise argparse.ArgumentTypeError(f"{err}") from None
+
+def length(what: str):
+    """A world length flag (--speed, --radius): the scene's own check."""
+
+    def parse(text: str):
+        from ..scene import check_length  # at parse time: scene imports jax
+
+        return checks.flag(what, check_length)(text)
 
     return parse
 
@@ -65,23 +79,15 @@ def weight_list(text: str) -> tuple[float, ...]:
 
 
 def drone_steps(text: str) -> int:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--steps must be a number of drone-steps like 2e6, got {text!r}") from None
-    if not (value >= 1 and value.is_integer()):
-        raise argparse.ArgumentTypeError(f"--steps must be a positive whole number, got {text!r}")
-    return int(value)
+    return checks.flag("--steps", checks.integer, minimum=1, maximum=10**15)(text)
 
 
 def layer_sizes(text: str) -> tuple[int, ...]:
     try:
-        sizes = tuple(int(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--hidden must be comma-separated sizes like 64,64, got {text!r}") from None
-    if not sizes or min(sizes) < 1:
-        raise argparse.ArgumentTypeError(f"--hidden sizes must be positive, got {text!r}")
-    return sizes
+        sizes = tuple(checks.parse_number("--hidden", v) for v in text.split(","))
+        return checks.sizes("--hidden", sizes)
+    except checks.SettingError as err:
+        raise argparse.ArgumentTypeError(f"{err} (comma-separated sizes like 64,64)") from None
 
 
 def boids_option(text: str) -> int:
@@ -117,10 +123,10 @@ def add_scene_args(p: argparse.ArgumentParser):
         default=None,
         help="reference: the paper's layout; random: from --seed (default: reference for 1 env, random for more)",
     )
-    g.add_argument("--seed", type=int_at_least(0, "--seed"), default=0, help="seed of random layouts and policies")
+    g.add_argument("--seed", type=seed_flag(), default=0, help="seed of random layouts and policies")
     g.add_argument("--steps", type=int_at_least(1, "--steps"), default=None, help="stop after this many steps")
-    g.add_argument("--speed", type=positive("--speed"), default=None, help="units per step (default 0.1)")
-    g.add_argument("--radius", type=positive("--radius"), default=None, help="perception radius R (default 5.0)")
+    g.add_argument("--speed", type=length("--speed"), default=None, help="units per step (default 0.1)")
+    g.add_argument("--radius", type=length("--radius"), default=None, help="perception radius R (default 5.0)")
     g.add_argument(
         "--allow-unsafe-path",
         action="store_true",

@@ -11,13 +11,12 @@ observation and action sizes, so a saved run says what it was trained with.
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Callable
 
-from .. import approaches
+from .. import approaches, checks
 from ..scene import MAX_TRAINING_SEED
 from . import rewards, training_env
-from .networks import MLPNetworks, factory_name, layer_sizes
+from .networks import MLPNetworks, factory_name
 from .training_sets import TRAINING_SETS
 
 #: Fields written to config.json only when not at their default, so every
@@ -28,17 +27,100 @@ _WRITTEN_WHEN_SET = {
     "reward": "spec5",
     "truncation": "spec5",
     "minibatch_unit": "swarm",
+    "advantages": "minibatch",
 }
 MINIBATCH_UNITS = ("swarm", "drone")
-_POSITIVE_INTS = (
-    "num_envs",
-    "unroll_length",
-    "batch_size",
-    "num_minibatches",
-    "num_updates_per_batch",
-    "num_timesteps",
-)
-_POSITIVE_NUMBERS = ("learning_rate", "discounting", "gae_lambda", "clipping_epsilon", "reward_scaling")
+ADVANTAGES = ("minibatch", "rollout")
+
+
+#: The largest loss coefficient or scale: the losses are float32 sums, and a
+#: factor beyond this turns an ordinary loss into infinity (then NaN).
+MAX_COEFFICIENT = 1e6
+
+
+def _coefficient(name, value):
+    return checks.number(name, value, 0.0, MAX_COEFFICIENT)
+
+
+def _scale(name, value):
+    return checks.number(name, value, above=0.0, maximum=MAX_COEFFICIENT)
+
+
+def _ratio(name, value):
+    return checks.number(name, value, above=0.0, below=1.0)
+
+
+def _discount(name, value):
+    return checks.number(name, value, above=0.0, maximum=1.0)
+
+
+def _learning_rate(name, value):
+    return checks.number(name, value, above=0.0, maximum=1.0)
+
+
+def _count(name, value):
+    return checks.integer(name, value, 1)
+
+
+def _timesteps(name, value):
+    return checks.integer(name, value, 1, 10**15)
+
+
+def _drones(name, value):
+    return checks.integer(name, value, 2)
+
+
+def _training_set(name, value):
+    if value not in TRAINING_SETS:
+        raise checks.SettingError(f"unknown training set {value!r}: use one of {', '.join(TRAINING_SETS)}")
+    return value
+
+
+def _training_seed(name, value):
+    # suites draw their scenes from PRNGKey(10000 + k) and up: training keys stay clear of them
+    try:
+        return checks.integer(name, value, 0, MAX_TRAINING_SEED)
+    except checks.SettingError as err:
+        raise checks.SettingError(f"{err} (larger keys belong to the evaluation suites)") from None
+
+
+#: The check of every plain field of :class:`PPOConfig`, by field name: the one
+#: rule the API, the TOML recipes and ``jaxflock train``'s flags share.
+FIELD_CHECKS: dict[str, Callable] = {
+    "num_timesteps": _timesteps,
+    "num_envs": _count,
+    "unroll_length": _count,
+    "batch_size": _count,
+    "num_minibatches": _count,
+    "num_updates_per_batch": _count,
+    "episode_length": _count,
+    "learning_rate": _learning_rate,
+    "entropy_cost": _coefficient,
+    "discounting": _discount,
+    "gae_lambda": checks.fraction,
+    "clipping_epsilon": _ratio,
+    "vf_loss_coefficient": _coefficient,
+    "max_grad_norm": checks.optional(_scale),
+    "reward_scaling": _scale,
+    "policy_hidden_layer_sizes": checks.sizes,
+    "value_hidden_layer_sizes": checks.sizes,
+    "n_drones": _drones,
+    "seed": _training_seed,
+    "minibatch_unit": lambda n, v: checks.choice(n, v, MINIBATCH_UNITS),
+    "advantages": lambda n, v: checks.choice(n, v, ADVANTAGES),
+    "training_set": _training_set,
+    **{
+        name: checks.boolean
+        for name in (
+            "sgd_kernel",
+            "step_kernel",
+            "normalize_observations",
+            "normalize_advantage",
+            "random_starts",
+            "random_fields",
+        )
+    },
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,6 +143,12 @@ class PPOConfig:
         recipes') or ``"drone"`` (the same number of rows, each one drone's
         trajectory, drawn from all swarms: less correlated minibatches, as
         Stable-Baselines3 draws single transitions; docs/training.md).
+      advantages: where GAE is computed: ``"minibatch"`` (brax's way and the
+        shipped recipes': in each minibatch's loss, under the value network
+        of that moment, with brax's advantage ``r + discount * target' - v``)
+        or ``"rollout"`` (once per iteration from the values before SGD, with
+        GAE's own advantage ``target - v``: Stable-Baselines3's, CleanRL's
+        and purejaxrl's way; docs/training.md).
       step_kernel, sgd_kernel: the CPU kernels (:mod:`jaxflock.kernels`): the
         same functions to float32 rounding, so another draw of the same recipe.
     """
@@ -96,6 +184,7 @@ class PPOConfig:
     truncation: Callable | str = "spec5"
     network_factory: Callable | None = None
     minibatch_unit: str = "swarm"
+    advantages: str = "minibatch"
 
     def __post_init__(self):
         spec = approaches.get(self.approach)
@@ -106,43 +195,13 @@ class PPOConfig:
         object.__setattr__(self, "truncation", rewards.resolve(self.truncation, "truncation"))
         if self.network_factory is not None and not callable(self.network_factory):
             raise ValueError(f"network_factory must be a function, got {self.network_factory!r}")
-        for name in ("policy_hidden_layer_sizes", "value_hidden_layer_sizes"):
-            object.__setattr__(self, name, layer_sizes(name, getattr(self, name)))
-        if self.minibatch_unit not in MINIBATCH_UNITS:
-            raise ValueError(f"minibatch_unit must be one of {', '.join(MINIBATCH_UNITS)}, got {self.minibatch_unit!r}")
-        if self.training_set not in TRAINING_SETS:
-            raise ValueError(f"unknown training set {self.training_set!r}: use one of {', '.join(TRAINING_SETS)}")
-        for name in _POSITIVE_INTS:
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        for name, check in FIELD_CHECKS.items():
+            object.__setattr__(self, name, check(name, getattr(self, name)))
         if (self.batch_size * self.num_minibatches) % self.num_envs:
             raise ValueError(
                 f"batch_size * num_minibatches ({self.batch_size} * {self.num_minibatches} = "
                 f"{self.batch_size * self.num_minibatches}) must be divisible by num_envs "
                 f"({self.num_envs})"
-            )
-        for name in _POSITIVE_NUMBERS:
-            v = getattr(self, name)
-            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a positive number, got {v!r}")
-        for name in (
-            "sgd_kernel",
-            "step_kernel",
-            "normalize_observations",
-            "normalize_advantage",
-            "random_starts",
-            "random_fields",
-        ):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
-        if isinstance(self.n_drones, bool) or not isinstance(self.n_drones, int) or self.n_drones < 2:
-            raise ValueError(f"n_drones must be an integer >= 2, got {self.n_drones!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= MAX_TRAINING_SEED:
-            # suites draw their scenes from PRNGKey(10000 + k) and up: training keys stay clear of them
-            raise ValueError(
-                f"seed must be an integer in 0..{MAX_TRAINING_SEED} (larger keys belong to the "
-                f"evaluation suites), got {self.seed!r}"
             )
 
     @property

@@ -21,7 +21,7 @@ from brax.training.acme import running_statistics
 from brax.training.agents.ppo import networks as ppo_networks
 from flax import linen, struct
 
-from .. import approaches
+from .. import approaches, checks
 
 #: Activations an :class:`MLPNetworks` may name (None: brax's default, SiLU).
 ACTIVATIONS = {"silu": None, "relu": linen.relu, "tanh": linen.tanh, "elu": linen.elu}
@@ -29,12 +29,7 @@ ACTIVATIONS = {"silu": None, "relu": linen.relu, "tanh": linen.tanh, "elu": line
 
 def layer_sizes(name: str, value) -> tuple[int, ...]:
     """``value`` as a tuple of hidden-layer widths, or a ValueError naming ``name``."""
-    if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__"):
-        raise ValueError(f"{name} must be a list of positive integers, got {value!r}")
-    sizes = tuple(value)
-    if not sizes or any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in sizes):
-        raise ValueError(f"{name} must be a non-empty list of positive integers, got {list(sizes)!r}")
-    return sizes
+    return checks.sizes(name, value)
 
 
 @dataclasses.dataclass(frozen=True)
