@@ -1,5 +1,3 @@
-import sys
+from ._console import entry
 
-from .cli import main
-
-sys.exit(main())
+entry()

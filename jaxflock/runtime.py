@@ -9,27 +9,36 @@ import os
 import platform
 import signal
 import sys
+import tempfile
 import threading
 
 
 @contextlib.contextmanager
-def quiet_native_stdout():
+def quiet_native_stdout(streams: tuple[int, ...] = (1,)):
     """Silence what C code prints to file descriptor 1 meanwhile (PyBullet
-    prints its build time on import and "argv[0]=" on connect)."""
+    prints "argv[0]=" on connect); ``streams=(1, 2)`` silences descriptor 2
+    too (PyBullet prints its build time to stderr on import)."""
+    saved = {}
     try:
         sys.stdout.flush()
-        saved = os.dup(1)
-    except (OSError, ValueError):  # no real descriptor 1: nothing to silence
+        sys.stderr.flush()
+        for fd in streams:
+            saved[fd] = os.dup(fd)
+    except (OSError, ValueError):  # no real descriptor: nothing to silence
+        for dup in saved.values():
+            os.close(dup)
         yield
         return
     devnull = os.open(os.devnull, os.O_WRONLY)
     try:
-        os.dup2(devnull, 1)
+        for fd in streams:
+            os.dup2(devnull, fd)
         yield
     finally:
-        _flush_c_stdio()  # C's stdout buffer still holds the text: flush it into /dev/null
-        os.dup2(saved, 1)
-        os.close(saved)
+        _flush_c_stdio()  # C's buffers still hold the text: flush it into /dev/null
+        for fd, dup in saved.items():
+            os.dup2(dup, fd)
+            os.close(dup)
         os.close(devnull)
 
 
@@ -45,6 +54,21 @@ def quiet_cache_warnings() -> None:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
 
+def quiet_library_logs() -> None:
+    """Keep orbax's and absl's log lines (INFO chatter, ERROR lines when a
+    write fails) off the terminal: jaxflock reports faults in its own one
+    line. Python's ``logging`` carries absl's records, so no import is needed."""
+    import logging
+
+    logging.getLogger("absl").setLevel(logging.CRITICAL)
+    # matplotlib warns twice when its config folder cannot be made (a read-only HOME)
+    # and then makes a temporary one itself: make it first, silently
+    if "MPLCONFIGDIR" not in os.environ:
+        default = os.path.join(os.path.expanduser("~"), ".config", "matplotlib")
+        if _unusable_dir(default):
+            os.environ["MPLCONFIGDIR"] = tempfile.mkdtemp(prefix="jaxflock-matplotlib-")
+
+
 def _flush_c_stdio() -> None:
     try:
         import ctypes
@@ -54,25 +78,115 @@ def _flush_c_stdio() -> None:
         pass
 
 
-def enable_compilation_cache(path: str | None = None) -> str:
+def enable_compilation_cache(path: str | None = None, warn=None) -> str | None:
     """Turn on JAX's persistent compilation cache (idempotent).
 
     The directory is ``path``, else ``$JAXFLOCK_CACHE_DIR``, else
-    ``~/.cache/jaxflock/xla``.
+    ``~/.cache/jaxflock/xla``. A directory that cannot be used (a file is
+    there, it is read-only, ``HOME`` is read-only) only costs speed: the
+    cache stays off, ``warn`` (default: one line on stderr) says why, and
+    None is returned.
     """
-    import jax
-
     path = (
         path
         or os.environ.get("JAXFLOCK_CACHE_DIR")
         or os.path.join(os.path.expanduser("~"), ".cache", "jaxflock", "xla")
     )
-    os.makedirs(path, exist_ok=True)
+    problem = _unusable_dir(path)
+    if problem:
+        (warn or _warn_line)(f"compilation cache {path!r} is not usable ({problem}); running without it")
+        return None
+    import jax
+
     jax.config.update("jax_compilation_cache_dir", path)
     # cache everything that took noticeable time to compile, however small
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return path
+
+
+def _warn_line(text: str) -> None:
+    print(f"jaxflock: warning: {text}", file=sys.stderr, flush=True)
+
+
+def _unusable_dir(path: str) -> str | None:
+    """Why ``path`` cannot serve as a writable directory, or None."""
+    try:
+        os.makedirs(path, exist_ok=True)
+    except FileExistsError:
+        return "a file is in the way"
+    except OSError as err:
+        return err.strerror or str(err)
+    if not os.path.isdir(path):
+        return "not a directory"
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".probe-", dir=path)
+        os.close(fd)
+        os.remove(probe)
+    except OSError as err:
+        return err.strerror or str(err)
+    return None
+
+
+class _MainThreadOnly:
+    """``sys.stderr`` for the main thread only; other threads' text is dropped."""
+
+    def __init__(self, stream):
+        self._stream = stream
+
+    def write(self, text):
+        if threading.current_thread() is threading.main_thread():
+            return self._stream.write(text)
+        return len(text)
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
+@contextlib.contextmanager
+def worker_threads_muted():
+    """Drop what threads other than the main one print on ``sys.stderr``
+    meanwhile, and for good if the block fails.
+
+    When orbax (tensorstore) fails to read a checkpoint, its asyncio loop
+    closes while worker callbacks are pending; they then print "Event loop is
+    closed" tracebacks, before and after the one-line error the failure
+    becomes. Nothing of jaxflock's own prints from a worker thread."""
+    previous = sys.stderr
+    if isinstance(previous, _MainThreadOnly):
+        yield
+        return
+    sys.stderr = _MainThreadOnly(previous)
+    try:
+        yield
+    except BaseException:
+        raise  # stays muted: the pending callbacks still fire while the error is reported
+    else:
+        if isinstance(sys.stderr, _MainThreadOnly) and sys.stderr._stream is previous:
+            sys.stderr = previous
+
+
+def deliver_lost_interrupts() -> None:
+    """Make a Ctrl-C that Python would drop stop the program after all.
+
+    A KeyboardInterrupt raised while a garbage-collection callback or a
+    ``__del__`` runs (XLA registers one of each) is printed as "Exception
+    ignored in ..." and dropped, and the program runs on to the end with exit
+    0. Such exceptions go through ``sys.unraisablehook``: there the signal is
+    sent again, from a thread, so that it lands in ordinary code. Idempotent.
+    """
+    previous = sys.unraisablehook
+    if getattr(previous, "_jaxflock", False):
+        return
+
+    def hook(unraisable):
+        if unraisable.exc_type is not None and issubclass(unraisable.exc_type, KeyboardInterrupt):
+            threading.Timer(0.01, os.kill, (os.getpid(), signal.SIGINT)).start()
+            return
+        previous(unraisable)
+
+    hook._jaxflock = True  # type: ignore[attr-defined]
+    sys.unraisablehook = hook
 
 
 def cpu_model() -> str:
@@ -129,8 +243,8 @@ def deferred_interrupt():
     """Hold Ctrl-C (SIGINT) until the block has finished, then raise
     KeyboardInterrupt: for writes that must complete or not start, such as a
     checkpoint save whose worker threads would otherwise die mid-write."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        yield  # not ours to handle: another thread's block, or the parent chose to ignore Ctrl-C
         return
     caught: list[int] = []
     previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))

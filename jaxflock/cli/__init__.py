@@ -14,9 +14,17 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
-from ..runtime import enable_compilation_cache, quiet_cache_warnings
+from .. import checks
+from ..runtime import (
+    deferred_interrupt,
+    deliver_lost_interrupts,
+    enable_compilation_cache,
+    quiet_cache_warnings,
+    quiet_library_logs,
+)
 from .args import (
     STEP_KERNEL_HELP,
     CliError,
@@ -28,7 +36,8 @@ from .args import (
     drone_steps,
     int_at_least,
     layer_sizes,
-    positive,
+    ppo_flag,
+    seed_flag,
 )
 
 __all__ = ["CliError", "build_parser", "main"]
@@ -118,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rep.add_argument(
         "--tolerance",
-        type=positive("--tolerance"),
+        type=checks.flag("--tolerance", checks.number, above=0.0, maximum=1e4),
         default=None,
         help="largest position difference that still agrees (default 1e-3; 1e-6 with --resync)",
     )
@@ -181,7 +190,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--scenes", type=int_at_least(1, "--scenes"), default=32, help="random scenes K (default 32)")
     ev.add_argument("--drones", type=int_at_least(2, "--drones"), default=30, help="swarm size N (default 30)")
     ev.add_argument("--steps", type=int_at_least(1, "--steps"), default=None, help="stop after this many steps")
-    ev.add_argument("--seed", type=int_at_least(0, "--seed"), default=0, help="key of stochastic policies")
+    ev.add_argument("--seed", type=seed_flag(), default=0, help="key of stochastic policies")
     ev.add_argument("--out", default="runs/evaluate", help="output directory (default runs/evaluate)")
     ev.add_argument(
         "--allow-unsafe-path",
@@ -246,7 +255,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="parallel environments (num_envs, default 32)",
     )
-    tr.add_argument("--seed", type=int_at_least(0, "--seed"), default=None, help="seed (0..9999; default 0)")
+    tr.add_argument("--seed", type=ppo_flag("--seed", "seed"), default=None, help="seed (0..9999; default 0)")
     tr.add_argument(
         "--seeds",
         type=int_at_least(1, "--seeds"),
@@ -264,18 +273,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tr.add_argument("--no-random-starts", action="store_true", help="always start at the path start")
     tr.add_argument("--hidden", type=layer_sizes, default=None, help="hidden layer sizes of both networks (64,64)")
-    for flag, field, kind in (
-        ("--learning-rate", "learning_rate", float),
-        ("--entropy-cost", "entropy_cost", float),
-        ("--discounting", "discounting", float),
-        ("--reward-scaling", "reward_scaling", float),
-        ("--unroll-length", "unroll_length", int),
-        ("--batch-size", "batch_size", int),
-        ("--num-minibatches", "num_minibatches", int),
-        ("--num-updates-per-batch", "num_updates_per_batch", int),
-        ("--episode-length", "episode_length", int),
+    for field in (
+        "learning_rate",
+        "entropy_cost",
+        "discounting",
+        "reward_scaling",
+        "unroll_length",
+        "batch_size",
+        "num_minibatches",
+        "num_updates_per_batch",
+        "episode_length",
     ):
-        tr.add_argument(flag, dest=field, type=kind, default=None, help=f"PPO {field} (brax name)")
+        flag = "--" + field.replace("_", "-")
+        tr.add_argument(flag, dest=field, type=ppo_flag(flag, field), default=None, help=f"PPO {field} (brax name)")
     tr.add_argument("--step-kernel", action="store_true", default=None, help=STEP_KERNEL_HELP)
     tr.add_argument(
         "--minibatch-unit",
@@ -342,30 +352,98 @@ def _one_line(err: BaseException) -> str:
     return " ".join(str(err).split()) or type(err).__name__
 
 
-def main(argv=None) -> int:
-    quiet_cache_warnings()
-    parser = build_parser()
-    argv = sys.argv[1:] if argv is None else list(argv)
+#: Set by :func:`entry` (the console script): a failure then ends the process
+#: at once, its line the last output (see :func:`_fail`).
+_CONSOLE = False
+
+
+def main(argv=None, interrupted: bool = False) -> int:
+    """Run one command; return its exit code (2: a user error, 130: Ctrl-C).
+
+    ``interrupted``: a Ctrl-C came while the console script was importing."""
+    deliver_lost_interrupts()
     try:
-        args = parser.parse_args(attach_dash_values(parser, argv))
-    except SystemExit as stop:  # --help or a bad argument: argparse has printed its line
-        return int(stop.code or 0)
-    if args.command is None:
-        parser.print_help()
-        return 2
-    enable_compilation_cache()
+        if interrupted:
+            raise KeyboardInterrupt
+        return _run(argv)
+    except KeyboardInterrupt:
+        return _fail("jaxflock: interrupted", 130)
+
+
+def _run(argv) -> int:
+    # Ctrl-C is held while the parser and the heavy libraries load: an interrupt
+    # inside numpy's or jax's import can leave them half-imported and end in an
+    # unrelated traceback; held, it is raised cleanly right after
+    with deferred_interrupt():
+        quiet_cache_warnings()
+        parser = build_parser()
+        argv = sys.argv[1:] if argv is None else list(argv)
+        try:
+            args = parser.parse_args(attach_dash_values(parser, argv))
+        except SystemExit as stop:  # --help or a bad argument: argparse has printed its line
+            return int(stop.code or 0)
+        if args.command is None:
+            parser.print_help()
+            return 2
+        quiet_library_logs()
+        import jax  # noqa: F401
+
     try:
+        enable_compilation_cache()
         return int(args.func(args) or 0)
     except (CliError, ValueError) as err:
-        print(f"jaxflock: error: {_one_line(err)}", file=sys.stderr)
-        return 2
+        return _fail(f"jaxflock: error: {_one_line(err)}", 2)
+    except BrokenPipeError:  # the reader went away (`jaxflock models | head`): nothing left to say
+        _silence_stdout()
+        return 0
     except OSError as err:  # a file system fault the checks before could not foresee
         where = f" {err.filename!r}" if getattr(err, "filename", None) else ""
-        print(f"jaxflock: error: cannot use{where}: {err.strerror or err}", file=sys.stderr)
-        return 2
+        return _fail(f"jaxflock: error: cannot use{where}: {err.strerror or err}", 2)
     except MemoryError:
-        print("jaxflock: error: out of memory: use fewer --envs, --drones or --obstacles", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("jaxflock: interrupted", file=sys.stderr)
-        return 130
+        return _fail("jaxflock: error: out of memory: use fewer --envs, --drones or --obstacles", 2)
+
+
+def _fail(line: str, code: int) -> int:
+    """Print the one line of a failure and return ``code``.
+
+    Under the console script the process then ends at once: orbax's and
+    absl's worker threads print tracebacks ("Event loop is closed") and log
+    lines while an interpreter shuts down, so descriptor 2 is pointed at
+    /dev/null first, the line goes out on a copy of it, and nothing more runs."""
+    if not _CONSOLE:
+        print(line, file=sys.stderr)
+        return code
+    try:
+        sys.stdout.flush()
+    except (OSError, ValueError):
+        pass
+    try:
+        sys.stderr.flush()
+        real = os.dup(2)
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, 2)
+        os.write(real, (line + "\n").encode())
+    except (OSError, ValueError):
+        pass
+    os._exit(code)
+
+
+def entry(interrupted=()) -> None:
+    """The ``jaxflock`` console script (and ``python -m jaxflock``), called by
+    :mod:`jaxflock._console` with the interrupts it recorded while importing."""
+    import signal
+
+    global _CONSOLE
+    _CONSOLE = True
+    if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    sys.exit(main(interrupted=bool(interrupted)))
+
+
+def _silence_stdout() -> None:
+    # Python flushes stdout again at exit and would report the broken pipe there
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass

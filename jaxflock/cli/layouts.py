@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from ..approaches import observation_tables
+from ..outputs import atomic_file, check_output_file
 
 LAYOUTS_HEADER = """# Observation layouts
 
@@ -16,7 +17,8 @@ are zero; the learner masks them out. Units: world units, steps, radians.
 def run(args) -> int:
     text = LAYOUTS_HEADER + observation_tables()
     if args.write:
-        with open(args.write, "w") as fh:
+        check_output_file(args.write, "--write")
+        with atomic_file(args.write) as fh:
             fh.write(text)
         print(f"wrote {args.write}")
     else:

@@ -8,7 +8,7 @@ import sys
 import numpy as np
 
 from ..parity.bullet_env import BulletFlockEnv
-from ..parity.viewer import gui_key_events, has_display, record_flight
+from ..parity.viewer import display_problem, gui_key_events, record_flight
 from ..paths import LeaderPath
 from ..policies import BoidsPolicy
 from ..scene import Scene
@@ -18,8 +18,8 @@ from .args import CliError
 def run(args) -> int:
     if not args.out.endswith(".json"):
         raise CliError(f"--out must be a .json file, got {args.out!r}")
-    if not has_display():
-        raise CliError("record needs a display for the PyBullet window (DISPLAY is not set)")
+    if display_problem():
+        raise CliError(f"record needs a display for the PyBullet window ({display_problem()})")
     scene = Scene.reference(args.obstacles, n_drones=args.drones)
     start = scene.starts[0]
     placeholder = LeaderPath(np.zeros(args.max_steps, np.int8), start)

@@ -14,7 +14,7 @@ from ..evaluation import Suite
 from ..outputs import check_output_dir, check_output_file, staged_output
 from ..parity.bullet_env import BulletFlockEnv
 from ..parity.compare import replay, replay_statistical, replay_windows
-from ..parity.viewer import VideoWriter, has_display
+from ..parity.viewer import VideoWriter, display_problem
 from ..paths import LeaderPath
 from ..runtime import machine_info, progress_printer
 from ..viz import plot_per_scene, plot_position_error
@@ -106,8 +106,8 @@ def _replay_statistical(args) -> int:
 def _replay(args) -> int:
     if args.envs != 1:
         raise CliError(f"replay runs one environment, got --envs {args.envs}")
-    if args.gui and not has_display():
-        raise CliError("--gui needs a display (DISPLAY is not set); use --video FILE.gif to render headless")
+    if args.gui and display_problem():
+        raise CliError(f"--gui needs a display ({display_problem()}); use --video FILE.gif to render headless")
     size = _video_size(args.video_size) if args.video else None
     check_output_dir(args.out, REPLAY_FILES)
     if args.video:

@@ -3,8 +3,8 @@ the JAX environment."""
 
 from ..runtime import quiet_native_stdout
 
-with quiet_native_stdout():
-    import pybullet  # noqa: F401  (its C code prints the build time on import)
+with quiet_native_stdout((1, 2)):
+    import pybullet  # noqa: F401  (its C code prints the build time to stderr on import)
 
 from .bullet_env import BulletFlockEnv  # noqa: E402
 

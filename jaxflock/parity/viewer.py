@@ -4,6 +4,7 @@ the keyboard leader and recording a flight as a leader-path file."""
 from __future__ import annotations
 
 import os
+import sys
 import time
 from typing import Callable, Iterable, Mapping
 
@@ -145,4 +146,63 @@ def gui_key_events(bullet, real_time: float | None = None):
 
 
 def has_display() -> bool:
-    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    return display_problem() is None
+
+
+def display_problem() -> str | None:
+    """Why PyBullet's window cannot open here, or None.
+
+    PyBullet's GUI on Linux is an X11 client that ends the whole process with
+    "cannot connect to X server" when the display is not there, so the X
+    server is asked first (libX11's ``XOpenDisplay``, else a connect to its
+    socket)."""
+    display = os.environ.get("DISPLAY")
+    if not display:
+        return "DISPLAY is not set"
+    if sys.platform == "darwin":
+        return None
+    opened = _x_open_display(display)
+    if opened is None:
+        opened = _x_socket_answers(display)
+    return None if opened else f"cannot connect to the X server at DISPLAY={display!r}"
+
+
+def _x_open_display(display: str) -> bool | None:
+    try:
+        import ctypes
+        import ctypes.util
+
+        name = ctypes.util.find_library("X11")
+        if not name:
+            return None
+        x11 = ctypes.CDLL(name)
+    except OSError:
+        return None
+    x11.XOpenDisplay.restype = ctypes.c_void_p
+    x11.XOpenDisplay.argtypes = [ctypes.c_char_p]
+    x11.XCloseDisplay.argtypes = [ctypes.c_void_p]
+    handle = x11.XOpenDisplay(display.encode())
+    if not handle:
+        return False
+    x11.XCloseDisplay(handle)
+    return True
+
+
+def _x_socket_answers(display: str) -> bool:
+    import socket
+
+    host, _, rest = display.rpartition(":")
+    try:
+        number = int(rest.split(".")[0])
+    except ValueError:
+        return False
+    try:
+        if host in ("", "unix"):
+            with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
+                sock.settimeout(1.0)
+                sock.connect(f"/tmp/.X11-unix/X{number}")
+        else:
+            socket.create_connection((host, 6000 + number), timeout=1.0).close()
+    except OSError:
+        return False
+    return True

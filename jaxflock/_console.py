@@ -1,0 +1,21 @@
+"""The ``jaxflock`` console script and ``python -m jaxflock``.
+
+Ctrl-C is recorded from this module's first line, before anything heavy is
+imported: an interrupt inside an import would otherwise end in a traceback
+(or be lost), and the command line promises one line and exit code 130 at
+any moment. Only the interpreter's own start-up, before this line, is left
+to Python's default. A SIGINT that the parent process set to be ignored
+stays ignored.
+"""
+
+import signal
+
+_pending: list = []
+if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
+    signal.signal(signal.SIGINT, lambda signum, frame: _pending.append(signum))
+
+
+def entry() -> None:
+    from .cli import entry as run  # the imports happen here, with Ctrl-C recorded
+
+    run(interrupted=_pending)
