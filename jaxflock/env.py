@@ -21,50 +21,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import dynamics, neighbours
+from . import dynamics
 from .dynamics import SwarmState
+from .memory import ResourceError, check_fits, estimate_memory  # noqa: F401  (their home before memory.py)
 from .metrics import Rollout, StepMetrics, step_metrics
 from .params import DEFAULT_CELL_SIZE, build_params
 from .paths import LeaderPath
 from .policies import member_directions
 from .scene import Scene
-
-
-class ResourceError(ValueError):
-    """A run that will not fit in this machine's memory (the message names the estimate)."""
-
-
-#: Rough per-item costs behind :func:`estimate_memory` (measured on the 2-core VM:
-#: 1024 envs x 30 drones x 1500 obstacles, one scene each, held 1.5 GiB resident).
-_BASE_BYTES = 600 * 2**20
-_BYTES_PER_OBSTACLE = 768  # host scene and grid building, device centres, radii and cell lists
-_BYTES_PER_PAIR = 96  # [N, N] offsets, distances and masks of one swarm, several copies
-
-
-def estimate_memory(envs: int, drones: int, obstacles: int, scenes: int | None = None) -> int:
-    """Bytes a rollout of ``envs`` swarms of ``drones`` through ``obstacles``
-    obstacles will need, roughly, with ``scenes`` distinct scenes (default:
-    one per environment)."""
-    scenes = envs if scenes is None else scenes
-    partners = min(drones, 64) if drones > neighbours.LIST_ABOVE else drones
-    return int(
-        _BASE_BYTES + scenes * obstacles * _BYTES_PER_OBSTACLE + envs * drones * (partners * _BYTES_PER_PAIR + 4096)
-    )
-
-
-def check_fits(envs: int, drones: int, obstacles: int, scenes: int | None = None) -> None:
-    """Raise :class:`ResourceError` when :func:`estimate_memory` exceeds the
-    memory available now, naming the estimate and the machine's memory."""
-    from .runtime import available_memory, format_bytes
-
-    need = estimate_memory(envs, drones, obstacles, scenes)
-    have = available_memory()
-    if have is not None and need > have:
-        count = lambda v: f"{v:,}" if v < 10**15 else f"{float(v):.3g}"  # noqa: E731
-        raise ResourceError(
-            f"{count(envs)} env(s) x {count(drones)} drones x {count(obstacles)} obstacles need about "
-            f"{format_bytes(need)} of memory; this machine has {format_bytes(have)} available"
-        )
 
 
 class NeighbourOverflowError(RuntimeError):

@@ -68,11 +68,42 @@ def check_output_dir(out: str, files: Iterable[str] = (), what: str = "--out") -
         os.remove(probe)
     except OSError as err:
         raise OutputError(f"{what} {out!r} cannot be written ({base}: {_describe(err)})") from None
+    _check_name_lengths(path, base, what, out)
+    _check_free_space(base, what, out)
     for name in files:
         target = os.path.join(path, name)
         if os.path.isdir(target):
             raise OutputError(f"{what} {out!r} holds a directory {name!r} where the result file {name!r} goes")
     return path
+
+
+def _check_name_lengths(path: str, base: str, what: str, out) -> None:
+    """Refuse a name the file system would refuse only when the result is moved in."""
+    try:
+        name_max = os.pathconf(base, "PC_NAME_MAX")
+        path_max = os.pathconf(base, "PC_PATH_MAX")
+    except (OSError, ValueError):
+        return
+    for part in os.path.relpath(path, base).split(os.sep):
+        if len(os.fsencode(part)) > name_max:
+            raise OutputError(f"{what} {out!r}: the name {part[:40]!r}... is longer than {name_max} bytes")
+    if len(os.fsencode(path)) + 64 > path_max:
+        raise OutputError(f"{what} {out!r} is too long a path for this file system ({path_max} bytes)")
+
+
+#: Results, plots and checkpoints of one command take a few MiB: a place with
+#: less free space is refused before the work, not after it.
+MIN_FREE_BYTES = 16 * 2**20
+
+
+def _check_free_space(base: str, what: str, out) -> None:
+    try:
+        st = os.statvfs(base)
+    except (OSError, AttributeError):
+        return
+    free = st.f_bavail * st.f_frsize
+    if free < MIN_FREE_BYTES:
+        raise OutputError(f"{what} {out!r} cannot be written ({base}: only {free // 1024} KiB free on its device)")
 
 
 def check_output_file(file: str, what: str) -> str:
@@ -96,14 +127,19 @@ def staged_output(out: str, what: str = "--out") -> Iterator[str]:
     made = _missing_dirs(parent)
     try:
         os.makedirs(parent, exist_ok=True)
-        tmp = tempfile.mkdtemp(prefix=f".{os.path.basename(path)}.partial-", dir=parent)
+        tmp = tempfile.mkdtemp(prefix=".jaxflock-partial-", dir=parent)  # short: any valid --out name fits
         os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700; the result gets the usual mode
     except OSError as err:
         _remove_empty(made)
         raise OutputError(f"{what} {out!r} cannot be written ({_describe(err)})") from None
     try:
-        yield tmp
-        _commit(tmp, path, out, what)
+        try:
+            yield tmp
+            _commit(tmp, path, out, what)
+        except OSError as err:
+            if not err.errno:
+                raise
+            raise OutputError(f"{what} {out!r} cannot be written ({_describe(err)})") from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         _remove_empty(made)
@@ -159,15 +195,42 @@ def _commit(tmp: str, path: str, out: str, what: str) -> None:
 @contextlib.contextmanager
 def atomic_path(path: str) -> Iterator[str]:
     """Yield a temporary sibling of ``path`` (same extension, so writers that
-    pick a format from it still do); rename it into place on success."""
-    root, ext = os.path.splitext(os.fspath(path))
-    tmp = f"{root}.partial-{os.getpid()}{ext}"
+    pick a format from it still do); rename it into place on success.
+
+    The temporary name is short (``.partial-XXXXXXXX.ext``), so a ``path``
+    whose name is as long as the file system allows still works. A target
+    that is not a regular file (``/dev/stdout``, ``/dev/full``, a pipe) is
+    written directly: there is nothing to replace atomically."""
+    path = os.fspath(path)
+    if os.path.exists(path) and not os.path.isfile(path) and not os.path.isdir(path):
+        with _naming(path):
+            yield path
+        return
+    ext = os.path.splitext(path)[1]
+    with _naming(path):
+        fd, tmp = tempfile.mkstemp(prefix=".partial-", suffix=ext, dir=os.path.dirname(os.path.abspath(path)))
+        os.close(fd)
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; the result gets the usual mode
     try:
-        yield tmp
-        os.replace(tmp, path)
+        with _naming(path):
+            yield tmp
+            os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
+
+
+@contextlib.contextmanager
+def _naming(path: str):
+    """An OSError while ``path`` is written (a failed ``write``: ENOSPC, EIO,
+    which name no file, or one about the temporary file) names ``path``, so
+    the one-line error says which file the user asked for."""
+    try:
+        yield
+    except OSError as err:
+        if not err.errno:
+            raise
+        raise OSError(err.errno, _describe(err), path) from None  # the user's name, never the temporary's
 
 
 @contextlib.contextmanager
@@ -184,3 +247,56 @@ def write_json(path: str, obj, indent: int | None = 1) -> None:
 
     with atomic_file(path) as fh:
         json.dump(obj, fh, indent=indent)
+
+
+# ------------------------------------------------------------ one writer
+LOCK_FILE = ".jaxflock.lock"
+
+
+class RunLock:
+    """An exclusive lock on a run directory, so one process writes it.
+
+    ``fcntl.flock`` on ``DIR/.jaxflock.lock``: the kernel drops it when the
+    holder exits however it exits (kill -9 included), so a stale file never
+    blocks. A second writer gets an :class:`OutputError` naming the holder's
+    pid. The file is removed on release; :func:`listing_without_lock` is
+    what "is this directory empty" must look at meanwhile.
+    """
+
+    def __init__(self, directory: str):
+        self.directory = directory
+        self.file = os.path.join(directory, LOCK_FILE)
+        self._fd: int | None = None
+
+    def __enter__(self) -> "RunLock":
+        import fcntl
+
+        fd = os.open(self.file, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = os.read(fd, 32).decode(errors="replace").strip() or "another process"
+            os.close(fd)
+            raise OutputError(
+                f"{self.directory!r} is being written by process {holder} (lock {self.file}); "
+                "wait for it to finish or stop it"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.write(fd, str(os.getpid()).encode())
+        self._fd = fd
+        return self
+
+    def __exit__(self, *exc) -> bool:
+        if self._fd is not None:
+            try:
+                os.remove(self.file)
+            except OSError:
+                pass
+            os.close(self._fd)  # closing releases the flock
+            self._fd = None
+        return False
+
+
+def listing_without_lock(directory: str) -> list[str]:
+    """``os.listdir`` less the run lock's file."""
+    return [n for n in os.listdir(directory) if n != LOCK_FILE]

@@ -17,6 +17,7 @@ import numpy as np
 
 from . import broadphase, neighbours
 from .dynamics import SPHERES, ContactModel, EnvParams
+from .memory import check_list_fits
 from .paths import LeaderPath
 from .scene import Scene
 
@@ -52,7 +53,7 @@ def size_neighbour_list(scenes: Sequence[Scene], paths: Sequence[LeaderPath]) ->
     most, most_candidates = 1, 1
     for scene, path in zip(scenes, paths):
         pos = scene.starts + (path.start - scene.starts[0])
-        counts = np.array([len(c) - 1 for c in cKDTree(pos).query_ball_point(pos, spec.cutoff)])
+        counts = np.asarray(cKDTree(pos).query_ball_point(pos, spec.cutoff, return_length=True)) - 1
         cells = np.floor(pos / spec.cutoff).astype(np.int64)
         per_bucket = np.bincount(spec.bucket_of(cells), minlength=int(np.prod(spec.hash_dims)))
         candidates = per_bucket[spec.bucket_of(cells[:, None, :] + neighbours.CELL_OFFSETS[None])].sum(axis=1)
@@ -113,6 +114,8 @@ def build_params(
     n = scene_list[0].n_drones
     use_list = n > neighbours.LIST_ABOVE if neighbour_list is None else bool(neighbour_list)
     list_spec = size_neighbour_list(scene_list, path_list) if use_list else None
+    if list_spec is not None:  # before the lists are allocated
+        check_list_fits(list_spec, len(scene_list), n)
     if not isinstance(step_kernel, (bool, np.bool_)):
         raise ValueError(f"step_kernel must be True or False, got {step_kernel!r}")
     kernel = bool(step_kernel)

@@ -23,7 +23,7 @@ from brax.training.acme import running_statistics, specs
 from brax.training.types import UInt64
 
 from .. import approaches
-from ..runtime import deferred_interrupt
+from ..runtime import deferred_interrupt, worker_threads_muted
 from .network_policy import NetworkPolicy
 from .networks import MLPNetworks, make_networks
 
@@ -127,7 +127,30 @@ def _first_line(err: BaseException) -> str:
     return f"{type(err).__name__}: {text[0][:200]}" if text else type(err).__name__
 
 
+def _checkpoints_of(directory: str) -> str:
+    one = _one_checkpoint(directory)
+    return one[0] if one else checkpoint_dir(directory)
+
+
+def _one_checkpoint(directory: str) -> tuple[str, int] | None:
+    """``RUN/checkpoints/13`` -> (``RUN/checkpoints``, 13); None for anything else."""
+    path = os.path.abspath(directory)
+    parent, name = os.path.split(path)
+    if name.isdigit() and os.path.basename(parent) == CHECKPOINT_DIR and os.path.isdir(path):
+        return parent, int(name)
+    return None
+
+
 def _latest(directory: str) -> tuple[ocp.CheckpointManager, int]:
+    """The manager of ``directory``'s checkpoints and its latest step (or, for
+    one checkpoint's directory ``RUN/checkpoints/13``, that step)."""
+    one = _one_checkpoint(directory)
+    if one is not None:
+        try:
+            mgr = ocp.CheckpointManager(one[0])
+        except Exception as err:
+            raise CheckpointError(f"checkpoints at {one[0]!r} are unreadable ({_first_line(err)})") from None
+        return mgr, one[1]
     path = checkpoint_dir(directory)
     if not os.path.isdir(path):
         raise CheckpointError(f"no checkpoints at {directory!r} (expected a run directory from jaxflock train)")
@@ -144,9 +167,9 @@ def _latest(directory: str) -> tuple[ocp.CheckpointManager, int]:
 def _restore(directory: str, item: str, restore_args):
     """Restore one item of the latest checkpoint, or a CheckpointError naming it."""
     mgr, step = _latest(directory)
-    where = os.path.join(checkpoint_dir(directory), str(step), item)
+    where = os.path.join(str(mgr.directory), str(step), item)
     try:
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), worker_threads_muted():
             warnings.simplefilter("ignore")  # orbax warns about sharding metadata on CPU
             return getattr(mgr.restore(step, args=ocp.args.Composite(**{item: restore_args})), item), step
     except Exception as err:
@@ -160,7 +183,7 @@ def _restore(directory: str, item: str, restore_args):
 def load_config(directory: str) -> tuple[dict, int]:
     config, step = _restore(directory, "config", ocp.args.JsonRestore())
     if not isinstance(config, dict) or "approach" not in config:
-        where = os.path.join(checkpoint_dir(directory), str(step), "config")
+        where = os.path.join(_checkpoints_of(directory), str(step), "config")
         raise CheckpointError(f"checkpoint {where!r} holds no jaxflock run configuration")
     return config, step
 
@@ -215,8 +238,20 @@ def _policy_target(config: dict, spec=None, network=None):
     }
 
 
-def policy_of(config: dict, restored: dict, spec, network, deterministic: bool) -> NetworkPolicy:
+def check_finite(tree, where: str) -> None:
+    """Refuse arrays holding NaN or infinity (a diverged run, a damaged file):
+    such a policy would fly NaN directions without a word."""
+    for p, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        arr = np.asarray(leaf)
+        if arr.dtype.kind in "fc" and not np.all(np.isfinite(arr)):
+            raise CheckpointError(f"{where} holds non-finite parameters (array {jax.tree_util.keystr(p)})")
+
+
+def policy_of(
+    config: dict, restored: dict, spec, network, deterministic: bool, where: str = "checkpoint"
+) -> NetworkPolicy:
     """A :class:`NetworkPolicy` from a saved configuration and its restored arrays."""
+    check_finite(restored, where)
     return NetworkPolicy(
         normalizer=restored["normalizer"],
         policy_params=restored["policy"],
@@ -252,8 +287,8 @@ def load_policy(directory: str, approach=None, deterministic: bool = True, netwo
     except (KeyError, TypeError, ValueError) as err:
         raise CheckpointError(f"checkpoint {directory!r} has an unusable configuration ({_first_line(err)})") from None
     restored, _ = _restore(directory, "policy", ocp.args.StandardRestore(target))
-    _check_shapes(restored, target, os.path.join(checkpoint_dir(directory), str(step), "policy"))
-    return policy_of(config, restored, spec, network, deterministic)
+    _check_shapes(restored, target, os.path.join(_checkpoints_of(directory), str(step), "policy"))
+    return policy_of(config, restored, spec, network, deterministic, where)
 
 
 def _check_shapes(restored, target, where: str) -> None:

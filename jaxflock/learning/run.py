@@ -3,6 +3,7 @@ checkpoints and resuming. Used by ``jaxflock train`` and the notebooks."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import math
@@ -15,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..outputs import atomic_file, atomic_path, check_output_dir, write_json
+from ..outputs import RunLock, atomic_file, atomic_path, check_output_dir, listing_without_lock, write_json
 from ..runtime import GracefulInterrupt, deferred_interrupt
 from ..scene import MAX_TRAINING_SEED
 from . import checkpoint, distributed
@@ -92,7 +93,7 @@ def prepare_run_dir(out: str, resume: bool, overwrite: bool) -> None:
     refused unless ``overwrite`` (which empties a run directory) or ``resume``."""
     check_output_dir(out)
     exists = os.path.isdir(out)
-    busy = exists and bool(os.listdir(out))
+    busy = exists and bool(listing_without_lock(out))
     if resume:
         if not exists:
             raise ValueError(f"--resume: {out!r} does not exist")
@@ -105,7 +106,7 @@ def prepare_run_dir(out: str, resume: bool, overwrite: bool) -> None:
     if busy:
         if not is_run_dir(out):
             raise ValueError(f"--overwrite: {out!r} is not a training run directory; refusing to empty it")
-        for name in os.listdir(out):
+        for name in listing_without_lock(out):
             target = os.path.join(out, name)
             shutil.rmtree(target) if os.path.isdir(target) and not os.path.islink(target) else os.remove(target)
 
@@ -160,13 +161,93 @@ def train(
     has every metric once per seed and ``out/learning_curve.png`` shows their
     mean and spread. ``checkpoint_every`` iterations run per host call.
     """
-    with GracefulInterrupt() as interrupt:
+    check_memory(cfg, seeds)
+    cfg = kernels_that_run(cfg)
+    with GracefulInterrupt() as interrupt, _writing(out, resume) as lock:
         return _train(
-            cfg, out, resume, checkpoint_every, quiet, stream or sys.stderr, min_interval, overwrite, interrupt, seeds
+            cfg,
+            out,
+            resume,
+            checkpoint_every,
+            quiet,
+            stream or sys.stderr,
+            min_interval,
+            overwrite,
+            interrupt,
+            seeds,
+            lock,
         )
 
 
-def _train(cfg, out, resume, checkpoint_every, quiet, stream, min_interval, overwrite, interrupt, seeds=1) -> dict:
+def kernels_that_run(cfg: PPOConfig) -> PPOConfig:
+    """``cfg`` with a CPU kernel that cannot be built here (no compiler) turned
+    off, so that config.json records what ran, not what was asked for (the
+    kernel's loader has said why on stderr)."""
+    from .. import step_kernel
+    from . import mlp_kernel
+
+    if cfg.sgd_kernel and not mlp_kernel.available():
+        cfg = dataclasses.replace(cfg, sgd_kernel=False)
+    if cfg.step_kernel and not step_kernel.available():
+        cfg = dataclasses.replace(cfg, step_kernel=False)
+    return cfg
+
+
+def check_memory(cfg: PPOConfig, seeds: int = 1) -> None:
+    """Refuse a run that will not fit in memory, before anything is written."""
+    from ..memory import check_train_fits
+    from .training_sets import TRAINING_SETS
+
+    rows = cfg.unrolls_per_iteration * cfg.unroll_length * cfg.num_envs * cfg.n_drones
+    check_train_fits(
+        cfg.num_envs * seeds,
+        cfg.n_drones,
+        max(TRAINING_SETS[cfg.training_set]),
+        rows * seeds,
+        cfg.approach.obs_size,
+        cfg.approach.action_size,
+    )
+
+
+@contextlib.contextmanager
+def _writing(out: str, resume: bool):
+    """Hold ``out``'s :class:`~jaxflock.outputs.RunLock` (process 0 only; the
+    others write nothing); a new run that fails before its first checkpoint
+    takes what it wrote with it, so no half-made run directory stays behind."""
+    if not distributed.is_primary():
+        yield None
+        return
+    check_output_dir(out)
+    created = not os.path.exists(out)
+    os.makedirs(out, exist_ok=True)
+    try:
+        with RunLock(out) as lock:
+            before = set(listing_without_lock(out))
+            try:
+                yield lock
+            except BaseException:
+                if not resume and not _has_any_checkpoint(out):
+                    _remove_new_entries(out, before)
+                raise
+    finally:
+        if created and os.path.isdir(out) and not os.listdir(out):
+            os.rmdir(out)
+
+
+def _has_any_checkpoint(out: str) -> bool:
+    subdirs = [os.path.join(out, n) for n in os.listdir(out) if os.path.isdir(os.path.join(out, n))]
+    return any(checkpoint.has_checkpoint(d) for d in [out, *subdirs])
+
+
+def _remove_new_entries(out: str, before: set) -> None:
+    for name in set(listing_without_lock(out)) - before:
+        target = os.path.join(out, name)
+        shutil.rmtree(target, ignore_errors=True) if os.path.isdir(target) else os.remove(target)
+
+
+def _train(
+    cfg, out, resume, checkpoint_every, quiet, stream, min_interval, overwrite, interrupt, seeds=1, lock=None
+) -> dict:
     central = cfg.trainer == "brax"
     if central and resume:
         raise ValueError(

@@ -102,7 +102,7 @@ def load_model_dir(path: str, approach=None, deterministic: bool = True, network
             )
         values.append(jax.numpy.asarray(stored[name]))
     restored = jax.tree_util.tree_unflatten(treedef, values)
-    return checkpoint.policy_of(config, restored, spec, network, deterministic)
+    return checkpoint.policy_of(config, restored, spec, network, deterministic, f"model {path!r}")
 
 
 def load(

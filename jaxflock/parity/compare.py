@@ -164,6 +164,8 @@ def replay_windows(
     total = len(env.paths[0]) - int(state.t)
     if steps is not None:
         total = min(total, int(steps))
+    # a window longer than what is flown would only size the recorded chunk (memory) for nothing
+    window = max(1, min(window, total))
     chunk = env.compile_chunk(policy, window, state, key, record=True)
     own = bullet is None
     bullet = bullet or BulletFlockEnv(scene, path, visuals=False)
