@@ -130,11 +130,18 @@ def test_path_is_a_directory(tmp_path, capsys):
 
 
 # ------------------------------------------------------- 3. resource bounds
-@pytest.mark.parametrize("value", ["1000000000000", "1e30"])
+@pytest.mark.parametrize("value", ["2000000000", "1e9"])
 def test_obstacle_counts_that_cannot_fit_name_the_estimate(tmp_path, capsys, value):
     code, _, err = run(capsys, "simulate", "--obstacles", value, "--quiet", "--out", tmp_path / "o")
     assert_one_line(code, err, "of memory; this machine has")
     assert "obstacles need about" in err and not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("value", ["1000000000000", "1e30", "9223372036854775807"])
+def test_counts_beyond_int32_are_refused_by_range(tmp_path, capsys, value):
+    code, _, err = run(capsys, "simulate", "--obstacles", value, "--quiet", "--out", tmp_path / "o")
+    assert_one_line(code, err, "--obstacles must be")
+    assert "2147483647" in err and not (tmp_path / "o").exists()
 
 
 def test_many_envs_and_drones_that_cannot_fit(tmp_path, capsys):
@@ -241,7 +248,8 @@ def test_a_failure_while_writing_leaves_the_old_result(tmp_path, capsys, monkeyp
 
     monkeypatch.setattr(json, "dump", lambda obj, fh, **k: broken() if "timing" in obj else fh.write("{}"))
     code, _, err = run(capsys, "simulate", *QUICK_SIM, "--steps", "10", "--out", out)
-    assert_one_line(code, err, "No space left")
+    assert_one_line(code, err, "no space left")
+    assert str(out) in err  # names --out, not the temporary directory it was written in
     assert (out / "summary.json").read_text() == before  # the old, complete result is untouched
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
 
@@ -408,7 +416,7 @@ def test_negative_and_nan_weights_name_the_value(tmp_path, capsys):
     code, _, err = run(capsys, "simulate", "--weights", "-1,1,1,1,1", "--out", tmp_path / "o")
     assert_one_line(code, err, "got -1.0")
     code, _, err = run(capsys, "simulate", "--weights", "1,nan,1,1,1", "--out", tmp_path / "o")
-    assert_one_line(code, err, "cohesion must be a finite number >= 0, got nan")
+    assert_one_line(code, err, "cohesion must be a finite number in [0, 1e+06], got nan")
     assert "np.float64" not in err
 
 
@@ -515,3 +523,447 @@ def _in_process(argv, stub_commands=False):
         for name, fn in saved.items():
             setattr(cli, name, fn)
     return code, err.getvalue()
+
+
+# ------------------------------------- the 19 cases of the hostile round (issue 22)
+def _console(*argv, env=None, timeout=180):
+    """The console entry (``python -m jaxflock``), as a user runs it."""
+    return subprocess.run(
+        [sys.executable, "-m", "jaxflock", *map(str, argv)],
+        capture_output=True,
+        text=True,
+        env=env or ENV,
+        timeout=timeout,
+    )
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("victim", ["data", "wider_config"])
+def test_corrupted_checkpoint_prints_nothing_after_its_line(trained_run, tmp_path, victim):
+    # orbax's worker threads printed "Event loop is closed" tracebacks at exit (case 1)
+    run_dir = _copy_run(trained_run, tmp_path)
+    step = _latest_step_dir(run_dir)
+    if victim == "data":
+        for f in (step / "policy").rglob("*"):
+            if f.is_file() and "/d/" in str(f):
+                _truncate(f, 0.0)
+    else:
+        meta = step / "config" / "metadata"
+        saved = json.loads(meta.read_text())
+        saved["policy_hidden_layer_sizes"] = [128, 128]
+        meta.write_text(json.dumps(saved))
+    for _ in range(3):  # the noise came in most tries, not all
+        proc = _console("simulate", "--policy", run_dir, *QUICK_SIM, "--out", tmp_path / "sim")
+        assert_one_line(proc.returncode, proc.stderr, "checkpoint")
+    assert not (tmp_path / "sim").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("delay", [0.05, 0.15, 0.3, 0.6, 1.0])
+def test_ctrl_c_from_the_first_instant(tmp_path, delay):
+    # case 2: before jax was imported a traceback came; inside a gc callback it was dropped
+    out = tmp_path / "o"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "jaxflock", "simulate", *QUICK_SIM, "--steps", "400", "--out", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=ENV,
+    )
+    time.sleep(delay)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert_one_line(proc.returncode, err, "interrupted", exit_code=130)
+    assert not out.exists()
+
+
+def test_huge_weights_are_refused(tmp_path, capsys):
+    code, _, err = run(capsys, "simulate", *QUICK_SIM, "--weights", "1e308,1e308,1e308,1e308,1e308", "--out", tmp_path)
+    assert_one_line(code, err, "got 1e+308")
+
+
+@pytest.mark.parametrize("command", ["simulate", "evaluate", "replay"])
+@pytest.mark.parametrize("seed", ["1e30", "9223372036854775807", "4294967296", "-1", "nan"])
+def test_seeds_that_jax_would_alias_are_refused(tmp_path, capsys, command, seed):
+    # case 4: PRNGKey keeps 32 bits, so 2**32 drew the scenes of seed 0
+    argv = [command, "--seed", seed, "--out", tmp_path / "o"]
+    if command == "evaluate":
+        argv.insert(1, "boids:4")
+    code, _, err = run(capsys, *argv)
+    assert_one_line(code, err, "--seed must be")
+    assert repr(seed) in err and not (tmp_path / "o").exists()
+
+
+def _path_file(tmp_path, **changes):
+    data = LeaderPath.load("test").to_json()
+    start = dict(data["start"], **changes.pop("start", {}))
+    data.update(changes, start=start)
+    f = tmp_path / "p.json"
+    f.write_text(json.dumps(data))
+    return f
+
+
+@pytest.mark.parametrize(
+    "changes, needle",
+    [
+        ({"start": {"yaw": 1e308}}, "start yaw must be <= 1000"),
+        ({"start": {"pitch": -1e300}}, "start pitch must be >= -1000"),
+        ({"start": {"position": ["0", "0", "7"]}}, "start position x must be a number, got '0'"),
+        ({"start": {"position": [0.0, 1e307, 7.0]}}, "start position y must be <="),
+        ({"version": 99}, "version is 99"),
+    ],
+)
+def test_path_file_numbers_are_checked(tmp_path, capsys, changes, needle):
+    # case 5 and the doubtful ones: a yaw of 1e308 flew NaN; version 99 and text positions passed
+    f = _path_file(tmp_path, **changes)
+    code, _, err = run(capsys, "simulate", *QUICK_SIM, "--path", f, "--out", tmp_path / "o")
+    assert_one_line(code, err, needle)
+    assert not (tmp_path / "o").exists()
+
+
+def test_unsafe_start_names_the_file(tmp_path, capsys):
+    f = _path_file(tmp_path, name="my path", start={"position": [0.0, 0.0, -3.0]})
+    code, _, err = run(capsys, "simulate", *QUICK_SIM, "--path", f, "--out", tmp_path / "o")
+    assert_one_line(code, err, str(f))
+
+
+def test_resync_longer_than_the_episode_runs(tmp_path, capsys):
+    # case 6: the window sized a recorded chunk of 1e12 steps (720 TB)
+    code, out, err = run(
+        capsys, "replay", "--resync", "1e9", "--steps", "5", "--obstacles", "0", "--quiet", "--out", tmp_path / "o"
+    )
+    assert code == 0, err
+    assert json.loads((tmp_path / "o" / "parity_report.json").read_text())
+
+
+@pytest.mark.parametrize("argv", [["replay", "--gui", "--steps", "5"], ["record", "--out", "flight.json"]])
+def test_no_x_server_is_one_line(tmp_path, capsys, monkeypatch, argv):
+    # case 7: PyBullet ended the process with "cannot connect to X server"
+    monkeypatch.setenv("DISPLAY", ":97")  # no server listens there
+    monkeypatch.chdir(tmp_path)
+    code, _, err = run(capsys, *argv)
+    assert_one_line(code, err, "DISPLAY=':97'")
+    assert listing(tmp_path) == []
+
+
+def test_layouts_into_a_full_device_or_a_missing_folder(tmp_path, capsys):
+    # case 8: a 0-byte file was left behind and the message named no path
+    before = sorted(os.listdir("/dev"))
+    code, _, err = run(capsys, "layouts", "--write", "/dev/full")
+    assert_one_line(code, err, "'/dev/full'")
+    assert sorted(os.listdir("/dev")) == before
+    code, _, err = run(capsys, "layouts", "--write", tmp_path / "nowhere" / "x.md")
+    assert_one_line(code, err, str(tmp_path / "nowhere" / "x.md"))
+    assert ".partial" not in err
+
+
+def test_long_out_names(tmp_path, capsys):
+    # case 9: a valid 250-character name was refused only after the run
+    ok = tmp_path / ("d" * 250)
+    code, _, err = run(capsys, "simulate", *QUICK_SIM, "--out", ok)
+    assert code == 0, err
+    assert (ok / "summary.json").exists()
+    t0 = time.perf_counter()
+    code, _, err = run(capsys, "simulate", *QUICK_SIM, "--steps", "1000", "--out", tmp_path / ("e" * 300))
+    assert_one_line(code, err, "longer than")
+    assert time.perf_counter() - t0 < 5.0  # before the run, not after it
+
+
+def test_a_nearly_full_disk_is_refused_before_the_work(tmp_path, capsys, monkeypatch):
+    # case 10: train on a full file system printed 934 lines; simulate failed after the run
+    real = os.statvfs
+
+    class Full:
+        def __init__(self, st):
+            self.f_bavail, self.f_frsize = 3, st.f_frsize
+
+    monkeypatch.setattr(os, "statvfs", lambda p: Full(real(p)))
+    for argv in (["simulate", *QUICK_SIM], ["train", *TINY_TRAIN, "--steps", "3000", "--quiet"]):
+        code, _, err = run(capsys, *argv, "--out", tmp_path / "o")
+        assert_one_line(code, err, "free on its device")
+        assert not (tmp_path / "o").exists()
+
+
+TRAIN_FLAG_CASES = [
+    ("--entropy-cost", "nan", "finite"),
+    ("--entropy-cost", "inf", "finite"),
+    ("--entropy-cost", "-5", ">= 0"),
+    ("--discounting", "2", "<= 1"),
+    ("--discounting", "0", "> 0"),
+    ("--learning-rate", "1e308", "<= 1"),
+    ("--episode-length", "0", "positive integer"),
+    ("--episode-length", "-3", "positive integer"),
+    ("--episode-length", "2.5", "an integer"),
+    ("--unroll-length", "1e30", "an integer"),
+    ("--reward-scaling", "-0", "> 0"),
+    ("--seed", "10000", "<= 9999"),
+]
+
+
+@pytest.mark.parametrize("flag, value, needle", TRAIN_FLAG_CASES)
+def test_train_flags_are_checked_like_the_config(tmp_path, capsys, flag, value, needle):
+    # cases 11-12: nan, negative and out-of-range hyperparameters trained (or crashed in a scan)
+    code, _, err = run(capsys, "train", *TINY_TRAIN, flag, value, "--out", tmp_path / "o")
+    assert_one_line(code, err, needle)
+    assert flag in err and repr(value) in err
+    assert not (tmp_path / "o").exists()
+
+
+TOML_CASES = [
+    ("gae_lambda = 5", "gae_lambda must be <= 1"),
+    ("entropy_cost = inf", "entropy_cost must be a finite number"),
+    ("entropy_cost = nan", "entropy_cost must be a finite number"),
+    ("policy_hidden_layer_sizes = [64.5, 64]", "policy_hidden_layer_sizes must be"),
+    ('policy_hidden_layer_sizes = "64"', "policy_hidden_layer_sizes must be a list"),
+    ('random_starts = "no"', "random_starts must be true or false, got 'no'"),
+    ("random_starts = 1", "random_starts must be true or false, got 1"),
+    ("value_hidden_layer_sizes = [64, -1]", "value_hidden_layer_sizes must be"),
+    ('max_grad_norm = "x"', "max_grad_norm must be a number, got 'x'"),
+    ("num_envs = 32.0", "num_envs must be an integer"),
+    ("episode_length = -3", "episode_length must be a positive integer"),
+    ("clipping_epsilon = 1.5", "clipping_epsilon must be < 1"),
+    ("vf_loss_coefficient = -1", "vf_loss_coefficient must be >= 0"),
+    ('minibatch_unit = "cell"', "minibatch_unit must be one of swarm, drone"),
+    ('advantages = "never"', "advantages must be one of minibatch, rollout"),
+    ("seed = 1e30", "seed must be an integer"),
+]
+
+
+@pytest.mark.parametrize("line, needle", TOML_CASES)
+def test_recipe_values_are_typed(tmp_path, capsys, line, needle):
+    # cases 11, 13-15: a string "64" trained a [6, 4] network; "no" was truthy; tracers crashed
+    recipe = tmp_path / "r.toml"
+    recipe.write_text(f'[train]\napproach = "weights"\n{line}\n')
+    code, _, err = run(capsys, "train", "--config", recipe, "--out", tmp_path / "o")
+    assert_one_line(code, err, needle)
+    assert str(recipe) in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_train_memory_is_estimated_before_anything(tmp_path, capsys):
+    # case 16: 100,000 drones x 4 envs ran into the OOM killer after three minutes
+    recipe = tmp_path / "big.toml"
+    recipe.write_text('[train]\napproach = "vector1"\nn_drones = 100000\n')
+    t0 = time.perf_counter()
+    code, _, err = run(capsys, "train", "--config", recipe, "--envs", "4", "--out", tmp_path / "o")
+    assert_one_line(code, err, "of memory; this machine has")
+    assert "100,000 drones" in err and time.perf_counter() - t0 < 10
+    assert not (tmp_path / "o").exists()
+    code, _, err = run(capsys, "simulate", "--drones", "100000", "--out", tmp_path / "o")
+    assert_one_line(code, err, "100,000 drones")
+
+
+def test_memory_estimate_follows_the_measured_crowd():
+    # the estimate was 1.6 GB where 100,000 drones used over 6.4 GB: the start crowd sizes the lists
+    from jaxflock import memory, neighbours
+    from jaxflock.params import size_neighbour_list
+    from jaxflock.scene import Scene
+
+    assert memory.LIST_ABOVE == neighbours.LIST_ABOVE
+    n = 2000
+    spec = size_neighbour_list([Scene.reference(0, n_drones=n)], [LeaderPath.load("test")])
+    slots = spec.capacity + spec.budget  # measured by the sizing itself
+    assert 0.8 * memory.LIST_SLOTS_PER_DRONE * n < slots < 1.5 * memory.LIST_SLOTS_PER_DRONE * n
+    assert memory.estimate_memory(1, n, 0) >= memory.list_memory(spec, 1, n) * 0.8
+
+
+def test_a_second_writer_is_refused_naming_the_holder(trained_run, tmp_path, capsys):
+    # case 17: two trains into one --out both "succeeded" with metrics written twice
+    from jaxflock.outputs import RunLock
+
+    run_dir = _copy_run(trained_run, tmp_path)
+    before = (run_dir / "metrics.csv").read_text()
+    with RunLock(str(run_dir)):
+        for extra in (["--resume"], ["--overwrite"]):
+            code, _, err = run(capsys, "train", *TINY_TRAIN, "--steps", "6000", "--out", run_dir, "--quiet", *extra)
+            assert_one_line(code, err, f"being written by process {os.getpid()}")
+    assert (run_dir / "metrics.csv").read_text() == before
+    assert not (run_dir / ".jaxflock.lock").exists()  # released with the holder
+    code, _, err = run(capsys, "train", *TINY_TRAIN, "--steps", "6000", "--out", run_dir, "--quiet", "--resume")
+    assert code == 0, err
+
+
+def test_an_unusable_cache_is_skipped_with_one_warning(tmp_path):
+    # case 18: a file where the cache goes ended the run with FileExistsError
+    from jaxflock.runtime import enable_compilation_cache
+
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    warned = []
+    for where in (blocker, blocker / "below"):
+        assert enable_compilation_cache(str(where), warn=warned.append) is None
+    assert len(warned) == 2 and all("running without it" in w for w in warned)
+    env = dict(ENV, JAXFLOCK_CACHE_DIR=str(blocker))
+    proc = _console("simulate", *QUICK_SIM, "--out", tmp_path / "o", env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert [line for line in proc.stderr.splitlines() if line.strip()] == [
+        f"jaxflock: warning: compilation cache {str(blocker)!r} is not usable (a file is in the way); "
+        "running without it"
+    ]
+
+
+@pytest.mark.parametrize(
+    "damage, needle",
+    [(lambda m: m["config"].pop("approach"), "KeyError"), (lambda m: m.update(validation=[1, 2]), "malformed")],
+)
+def test_models_table_checks_every_file_before_printing(tmp_path, capsys, monkeypatch, damage, needle):
+    # case 19: a KeyError came after part of the table was printed
+    from jaxflock.cli import models
+    from jaxflock.learning.shipped import MODELS_DIR
+
+    shutil.copytree(MODELS_DIR, tmp_path / "models")
+    meta_file = tmp_path / "models" / "weights_small" / "model.json"
+    meta = json.loads(meta_file.read_text())
+    damage(meta)
+    meta_file.write_text(json.dumps(meta))
+    monkeypatch.setattr(models, "MODELS_DIR", str(tmp_path / "models"))
+    monkeypatch.setattr(models, "shipped_models", lambda: sorted(os.listdir(tmp_path / "models")))
+    code, out, err = run(capsys, "models")
+    assert_one_line(code, err, needle)
+    assert str(meta_file) in err and out == ""
+
+
+def test_models_into_a_closed_pipe_is_quiet():
+    proc = subprocess.run(
+        f"{sys.executable} -m jaxflock models | head -c 1", shell=True, capture_output=True, text=True, env=ENV
+    )
+    assert proc.stderr == "" and proc.stdout == "m"
+
+
+def test_a_checkpoint_directory_is_a_policy(trained_run, tmp_path, capsys):
+    # doubtful case: the help said "a run directory or checkpoint"; a checkpoint was refused
+    step = _latest_step_dir(trained_run)
+    code, _, err = run(capsys, "simulate", "--policy", step, *QUICK_SIM, "--out", tmp_path / "o")
+    assert code == 0, err
+    code, _, err = run(capsys, "simulate", "--policy", step.parent / "99999", *QUICK_SIM, "--out", tmp_path / "p")
+    assert_one_line(code, err, "99999")
+
+
+def test_a_model_with_non_finite_parameters_is_refused(tmp_path, capsys):
+    # doubtful case: a NaN-filled model loaded and flew NaN without a word
+    import numpy as np
+
+    from jaxflock.learning.shipped import MODELS_DIR
+
+    model = tmp_path / "nanmodel"
+    shutil.copytree(os.path.join(MODELS_DIR, "weights_small"), model)
+    with np.load(model / "policy.npz") as data:
+        arrays = {k: data[k] for k in data.files}
+    first = sorted(k for k in arrays if arrays[k].dtype.kind == "f")[0]
+    arrays[first] = np.full_like(arrays[first], np.nan)
+    np.savez(model / "policy.npz", **arrays)
+    code, _, err = run(capsys, "simulate", "--policy", model, *QUICK_SIM, "--out", tmp_path / "o")
+    assert_one_line(code, err, "non-finite parameters")
+    assert not (tmp_path / "o").exists()
+
+
+def test_api_scene_of_a_billion_obstacles_is_refused_at_once():
+    from jaxflock.scene import Scene
+
+    t0 = time.perf_counter()
+    with pytest.raises(ValueError, match="1,000,000,000 obstacles need about"):
+        Scene.reference(obstacles=10**9)
+    assert time.perf_counter() - t0 < 2.0
+
+
+# ------------------------------------------- fuzzing every numeric flag and recipe
+SPECIAL_NUMBERS = ["nan", "inf", "-inf", "-0", "0", "1e308", "-1e308", str(2**63), str(2**31), "1e-320", "2.5"]
+
+
+def _numeric_flags():
+    """(command, flag) for every option of every command whose value is parsed as a number."""
+    import argparse
+
+    parser = cli.build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    found = []
+    for command, p in sorted(sub.choices.items()):
+        for action in p._actions:
+            if action.option_strings and action.type is not None and action.nargs is None:
+                found.append((command, action.option_strings[-1]))
+    return found
+
+
+NUMERIC_FLAGS = _numeric_flags()
+
+
+def test_the_fuzzed_flags_cover_every_command():
+    # the fuzzing below reaches every command that takes a number, not a hand-kept list
+    assert {c for c, _ in NUMERIC_FLAGS} >= {"simulate", "evaluate", "replay", "train", "record"}
+    assert ("train", "--entropy-cost") in NUMERIC_FLAGS and ("replay", "--resync") in NUMERIC_FLAGS
+
+
+def _accepted_values_are_sane(namespace):
+    import math
+
+    for name, value in vars(namespace).items():
+        if isinstance(value, bool) or not isinstance(value, (int, float, tuple)):
+            continue
+        for v in value if isinstance(value, tuple) else (value,):
+            assert math.isfinite(v), (name, value)
+            assert abs(v) <= 10**15, (name, value)
+
+
+@settings(max_examples=150, deadline=None)
+@given(flag=st.sampled_from(NUMERIC_FLAGS), value=st.sampled_from(SPECIAL_NUMBERS))
+def test_special_numbers_in_every_numeric_flag(flag, value):
+    command, option = flag
+    argv = [command, option, value, "--out", "/nonexistent/never-written"]
+    if command == "evaluate":
+        argv.insert(1, "boids:4")
+    parser = cli.build_parser()
+    try:
+        namespace = parser.parse_args(cli.attach_dash_values(parser, argv))
+    except SystemExit:  # refused: it must be the one line of the real command
+        code, err = _in_process(argv, stub_commands=True)
+        assert_one_line(code, err, option)
+        return
+    _accepted_values_are_sane(namespace)  # accepted: finite, and within what counts and shapes hold
+
+
+PPO_KEYS = sorted(f for f in __import__("jaxflock.learning.config", fromlist=["FIELD_CHECKS"]).FIELD_CHECKS)
+toml_values = st.one_of(
+    st.sampled_from(["nan", "inf", "-inf", "-0", "0", "1e308", "9223372036854775807", "-1", "0.5", "2.5", "3"]),
+    st.sampled_from(['"no"', '"64"', "true", "false", "[]", "[64.5]", "[64, -1]", "[8, 8]", '"x"', "{}"]),
+)
+
+
+@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(items=st.dictionaries(st.sampled_from(PPO_KEYS), toml_values, min_size=1, max_size=3))
+def test_random_recipes_are_typed_or_one_line(tmp_path_factory, items):
+    import dataclasses
+    import math
+
+    from jaxflock.learning.experiment import load_experiment
+
+    root = tmp_path_factory.mktemp("toml")
+    recipe = root / "r.toml"
+    body = "".join(f"{k} = {v}\n" for k, v in items.items())
+    recipe.write_text(f'[train]\napproach = "weights"\n{body}')
+    try:
+        exp = load_experiment(str(recipe))
+    except ValueError as err:
+        assert str(recipe) in str(err) and "\n" not in str(err)
+        return
+    cfg = exp.ppo  # accepted: every field has its declared type, every number is finite
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if f.type in ("bool",):
+            assert isinstance(v, bool), (f.name, v)
+        if f.type in ("int",):
+            assert isinstance(v, int) and not isinstance(v, bool), (f.name, v)
+        if f.type in ("float", "float | None") and v is not None:
+            assert isinstance(v, float) and math.isfinite(v), (f.name, v)
+        if f.type == "tuple[int, ...]":
+            assert all(isinstance(x, int) and x >= 1 for x in v), (f.name, v)
+
+
+def test_a_kernel_that_cannot_be_built_is_recorded_as_off(tmp_path, capsys, monkeypatch):
+    # doubtful case: --sgd-kernel without a compiler recorded sgd_kernel: true though JAX code ran
+    from jaxflock.learning import mlp_kernel
+
+    monkeypatch.setattr(mlp_kernel, "available", lambda: False)
+    out = tmp_path / "run"
+    code, _, err = run(capsys, "train", *TINY_TRAIN, "--steps", "600", "--sgd-kernel", "--quiet", "--out", out)
+    assert code == 0, err
+    assert json.loads((out / "config.json").read_text()).get("sgd_kernel", False) is False
