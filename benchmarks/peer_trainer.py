@@ -265,6 +265,33 @@ def normal_mlp(observation_size, action_size, preprocess_observations_fn):
     )
 
 
+def sb3_mlp(observation_size, action_size, preprocess_observations_fn):
+    """SB3's networks in brax: an unsquashed Gaussian with one learned log-std
+    per action (initially 0), orthogonal initialisation with gain sqrt(2) and
+    0.01 on the action-mean layer (the policy starts near zero)."""
+    import math
+
+    import jax
+    from brax.training.agents.ppo import networks as ppo_networks
+
+    return ppo_networks.make_ppo_networks(
+        observation_size,
+        action_size,
+        preprocess_observations_fn=preprocess_observations_fn,
+        policy_hidden_layer_sizes=(64, 64),
+        value_hidden_layer_sizes=(64, 64),
+        distribution_type="normal",
+        noise_std_type="log",
+        init_noise_std=1.0,
+        policy_network_kernel_init_fn=jax.nn.initializers.orthogonal,
+        policy_network_kernel_init_kwargs={"scale": math.sqrt(2.0)},
+        value_network_kernel_init_fn=jax.nn.initializers.orthogonal,
+        value_network_kernel_init_kwargs={"scale": math.sqrt(2.0)},
+        mean_kernel_init_fn=jax.nn.initializers.orthogonal,
+        mean_kernel_init_kwargs={"scale": 0.01},
+    )
+
+
 #: One difference from SB3 changed at a time (``--variant``), each with the CPU
 #: kernels where the variant allows (the SGD kernel computes tanh-Gaussian
 #: recipes' networks only).
@@ -273,6 +300,8 @@ VARIANTS = {
         cfg, step_kernel=True, sgd_kernel=True, minibatch_unit="drone"
     ),
     "normal_distribution": lambda cfg: dataclasses.replace(cfg, step_kernel=True, network_factory=normal_mlp),
+    "sb3_networks": lambda cfg: dataclasses.replace(cfg, step_kernel=True, network_factory=sb3_mlp),
+    "rollout_advantages": lambda cfg: dataclasses.replace(cfg, step_kernel=True, sgd_kernel=True, advantages="rollout"),
 }
 
 

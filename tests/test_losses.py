@@ -139,3 +139,34 @@ def test_advantage_normalisation_uses_only_the_mask():
     _, parts = loss(log_prob, normalize=True)
     expected = -(a[0] + 1.1 * a[1] + a[2] + a[3]) / 4
     assert float(parts["policy_loss"]) == pytest.approx(expected, abs=1e-5)
+
+
+def test_rollout_advantages_are_lambda_returns_less_values():
+    # advantages="rollout" uses targets - values: with no ends, the lambda-return of
+    # Sutton and Barto written out as the weighted sum of n-step returns, less v_t
+    rng = np.random.default_rng(3)
+    t_len, gamma, lam = 6, 0.9, 0.8
+    r = rng.normal(size=(t_len, 1))
+    v = rng.normal(size=(t_len, 1))
+    boot = rng.normal(size=(1,))
+    zeros = np.zeros((t_len, 1))
+    targets, _ = masked_gae(
+        rewards=jnp.asarray(r),
+        values=jnp.asarray(v),
+        bootstrap_value=jnp.asarray(boot),
+        termination=jnp.asarray(zeros),
+        truncation=jnp.asarray(zeros),
+        discount=gamma,
+        gae_lambda=lam,
+    )
+    vs = np.concatenate([v[:, 0], boot])
+
+    def n_step(t, n):  # r_t + ... + gamma^(n-1) r_{t+n-1} + gamma^n v_{t+n}
+        return sum(gamma**k * r[t + k, 0] for k in range(n)) + gamma**n * vs[t + n]
+
+    for t in range(t_len):
+        left = t_len - t
+        lam_return = (1 - lam) * sum(lam ** (n - 1) * n_step(t, n) for n in range(1, left)) + lam ** (
+            left - 1
+        ) * n_step(t, left)
+        np.testing.assert_allclose(float(targets[t, 0]) - v[t, 0], lam_return - v[t, 0], rtol=1e-5, atol=1e-5)

@@ -91,6 +91,10 @@ class Batch:
     termination: jax.Array
     truncation: jax.Array
     next_obs: jax.Array  # [U * E, N, obs]: the observation after the last step
+    # advantages and value targets [U * E, T, N] computed once from the rollout
+    # (``advantages="rollout"``); None: each minibatch's loss computes its own
+    advantage: jax.Array | None = None
+    target: jax.Array | None = None
 
 
 def drone_columns(batch: Batch) -> Batch:
@@ -102,7 +106,11 @@ def drone_columns(batch: Batch) -> Batch:
         x = jnp.swapaxes(x, 1, 2)  # [B, N, T, ...]
         return x.reshape((-1, x.shape[2], 1) + x.shape[3:])
 
-    rows = {f.name: split(getattr(batch, f.name)) for f in dataclasses.fields(batch) if f.name != "next_obs"}
+    rows = {
+        f.name: split(getattr(batch, f.name))
+        for f in dataclasses.fields(batch)
+        if f.name != "next_obs" and getattr(batch, f.name) is not None
+    }
     nxt = batch.next_obs
     return Batch(**rows, next_obs=nxt.reshape((-1, 1) + nxt.shape[2:]))
 
@@ -277,11 +285,8 @@ def make_train(cfg: PPOConfig, **values) -> Trainer:
     # the entropy's normal draws made before the minibatch loop (see entropy_given_noise)
     draws_ahead = use_kernel and isinstance(dist, distribution.NormalTanhDistribution)
 
-    def loss(params, normalizer, mb: Batch, key, noise=None):
-        # noise: the entropy's normal draws made ahead (the SGD kernel's mode); None: brax's own draw
-        logits = forward(nets.policy_network, normalizer, params.policy, mb.obs)
-        values = forward(nets.value_network, normalizer, params.value, mb.obs)  # [B, T, N]
-        bootstrap = forward(nets.value_network, normalizer, params.value, mb.next_obs)  # [B, N]
+    def gae(values, bootstrap, mb: Batch):
+        """Value targets and advantages [T, B*N] of ``mb`` under ``values`` [B, T, N]."""
         b, t, n = values.shape
         to_tb = lambda x: jnp.swapaxes(x, 0, 1).reshape(t, b * n)  # noqa: E731  [B,T,N] -> [T, B*N]
         targets, advantages = masked_gae(
@@ -293,6 +298,30 @@ def make_train(cfg: PPOConfig, **values) -> Trainer:
             discount=cfg.discounting,
             gae_lambda=cfg.gae_lambda,
         )
+        if cfg.advantages == "rollout":  # GAE's own advantage (Schulman et al. 2016), as SB3 and CleanRL
+            advantages = (targets - to_tb(values)) * (1.0 - to_tb(mb.truncation))
+        return targets, advantages
+
+    def rollout_advantages(params, normalizer, batch: Batch) -> Batch:
+        """``batch`` with advantages and targets from the values before SGD."""
+        values = forward(nets.value_network, normalizer, params.value, batch.obs, differentiable=False)
+        bootstrap = forward(nets.value_network, normalizer, params.value, batch.next_obs, differentiable=False)
+        targets, advantages = gae(values, bootstrap, batch)
+        b, t, n = values.shape
+        from_tb = lambda x: jnp.swapaxes(x.reshape(t, b, n), 0, 1)  # noqa: E731  [T, B*N] -> [B,T,N]
+        return batch.replace(advantage=from_tb(advantages), target=from_tb(targets))
+
+    def loss(params, normalizer, mb: Batch, key, noise=None):
+        # noise: the entropy's normal draws made ahead (the SGD kernel's mode); None: brax's own draw
+        logits = forward(nets.policy_network, normalizer, params.policy, mb.obs)
+        values = forward(nets.value_network, normalizer, params.value, mb.obs)  # [B, T, N]
+        b, t, n = values.shape
+        to_tb = lambda x: jnp.swapaxes(x, 0, 1).reshape(t, b * n)  # noqa: E731  [B,T,N] -> [T, B*N]
+        if mb.advantage is None:  # brax's way: GAE under the current value network, per minibatch
+            bootstrap = forward(nets.value_network, normalizer, params.value, mb.next_obs)  # [B, N]
+            targets, advantages = gae(values, bootstrap, mb)
+        else:
+            targets, advantages = to_tb(mb.target), to_tb(mb.advantage)
         return ppo_loss(
             log_prob=to_tb(dist.log_prob(logits, mb.raw_action)),
             old_log_prob=to_tb(mb.log_prob),
@@ -376,6 +405,8 @@ def make_train(cfg: PPOConfig, **values) -> Trainer:
         if cfg.normalize_observations:
             # statistics of valid member observations only
             normalizer = running_statistics.update(normalizer, batch.obs, weights=batch.valid.astype(obs.dtype))
+        if cfg.advantages == "rollout":
+            batch = rollout_advantages(state.params, normalizer, batch)
         params, opt_state, losses = sgd(state.params, state.opt_state, normalizer, batch, k_sgd)
         n_valid = jnp.maximum(jnp.sum(batch.valid), 1)
         metrics = dict(losses)
