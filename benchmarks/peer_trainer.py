@@ -302,6 +302,10 @@ VARIANTS = {
     "normal_distribution": lambda cfg: dataclasses.replace(cfg, step_kernel=True, network_factory=normal_mlp),
     "sb3_networks": lambda cfg: dataclasses.replace(cfg, step_kernel=True, network_factory=sb3_mlp),
     "rollout_advantages": lambda cfg: dataclasses.replace(cfg, step_kernel=True, sgd_kernel=True, advantages="rollout"),
+    # SB3's parts together: its policy, GAE once per rollout, minibatches of single drones
+    "sb3_parts_together": lambda cfg: dataclasses.replace(
+        cfg, step_kernel=True, network_factory=sb3_mlp, advantages="rollout", minibatch_unit="drone"
+    ),
 }
 
 
