@@ -228,8 +228,9 @@ def train_jaxflock(cfg, every: int):
     return kept
 
 
-def train_sb3(cfg, every: int):
-    """SB3's PPO on the same flock; kept like :func:`train_jaxflock`."""
+def train_sb3(cfg, every: int, change=None):
+    """SB3's PPO on the same flock; kept like :func:`train_jaxflock`.
+    ``change``: a function of SB3's keyword arguments (an SB3 variant)."""
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecNormalize
@@ -237,7 +238,8 @@ def train_sb3(cfg, every: int):
     torch.set_num_threads(os.cpu_count() or 1)
     t0 = time.perf_counter()
     env = VecNormalize(sb3_vec_env(cfg), norm_obs=True, norm_reward=False, clip_obs=1e6, gamma=cfg.discounting)
-    model = PPO("MlpPolicy", env, seed=cfg.seed, device="cpu", verbose=0, **sb3_arguments(cfg))
+    kwargs = sb3_arguments(cfg) if change is None else change(sb3_arguments(cfg))
+    model = PPO("MlpPolicy", env, seed=cfg.seed, device="cpu", verbose=0, **kwargs)
     per_call = every * cfg.drone_steps_per_iteration
     kept = []
     while model.num_timesteps < cfg.num_timesteps:
@@ -309,8 +311,17 @@ VARIANTS = {
 }
 
 
+def _adam_eps(kwargs: dict) -> dict:
+    policy = dict(kwargs["policy_kwargs"], optimizer_kwargs={"eps": 1e-8})  # optax's default
+    return dict(kwargs, policy_kwargs=policy)
+
+
+#: SB3 moved toward jaxflock, one difference at a time (``--variant sb3_...``).
+SB3_VARIANTS = {"sb3_adam_eps": _adam_eps}
+
+
 def run_variant(name: str, seeds, iterations: int, every: int, scenes: int, out: str) -> int:
-    """Train one jaxflock variant and pair it with the SB3 runs of peer_trainer.json."""
+    """Train one variant (of jaxflock, or of SB3) and pair it with the SB3 runs of peer_trainer.json."""
     import json
 
     from jaxflock.outputs import write_json
@@ -323,8 +334,10 @@ def run_variant(name: str, seeds, iterations: int, every: int, scenes: int, out:
         raise SystemExit("peer_trainer: --variant needs the --iterations/--every of peer_trainer.json")
     runs = []
     for seed in seeds:
-        cfg = VARIANTS[name](jaxflock_config(seed, iterations, False))
-        kept = train_jaxflock(cfg, every)
+        if name in SB3_VARIANTS:
+            kept, _ = train_sb3(jaxflock_config(seed, iterations, False), every, SB3_VARIANTS[name])
+        else:
+            kept = train_jaxflock(VARIANTS[name](jaxflock_config(seed, iterations, False)), every)
         print(f"seed {seed}: {name} done in {kept[-1][1]:.0f} s", file=sys.stderr, flush=True)
         vals = validate([p for _, _, p in kept], scenes, None)
         runs.append([{"drone_steps": d, "seconds": s, **v} for (d, s, _), v in zip(kept, vals)])
@@ -341,7 +354,14 @@ def run_variant(name: str, seeds, iterations: int, every: int, scenes: int, out:
         "variant": name,
         "machine": machine_info(),
         "seeds": len(seeds),
-        "config": VARIANTS[name](jaxflock_config(0, iterations, False)).to_json(),
+        "config": (
+            {
+                k: (str(v) if k == "policy_kwargs" else v)
+                for k, v in SB3_VARIANTS[name](sb3_arguments(jaxflock_config(0, iterations, False))).items()
+            }
+            if name in SB3_VARIANTS
+            else VARIANTS[name](jaxflock_config(0, iterations, False)).to_json()
+        ),
         "curve": curve,
         "paired_variant_minus_sb3_at_each_point": each,
         "raw": runs,
@@ -448,7 +468,7 @@ def main(argv=None) -> int:
     parser.add_argument("--every", type=int, default=27, help="with --full: keep a policy every this many (27)")
     parser.add_argument(
         "--variant",
-        choices=sorted(VARIANTS),
+        choices=sorted(VARIANTS) + sorted(SB3_VARIANTS),
         default=None,
         help="with --full: train only this jaxflock variant, paired with peer_trainer.json's SB3 runs",
     )

@@ -967,3 +967,28 @@ def test_a_kernel_that_cannot_be_built_is_recorded_as_off(tmp_path, capsys, monk
     code, _, err = run(capsys, "train", *TINY_TRAIN, "--steps", "600", "--sgd-kernel", "--quiet", "--out", out)
     assert code == 0, err
     assert json.loads((out / "config.json").read_text()).get("sgd_kernel", False) is False
+
+
+def test_an_interrupt_python_would_drop_is_delivered_again(monkeypatch):
+    # case 2's middle window: a KeyboardInterrupt raised inside XLA's gc callback was printed
+    # as "Exception ignored" and dropped, and the run went on to exit 0
+    import gc
+    import sys as _sys
+
+    from jaxflock.runtime import deliver_lost_interrupts
+
+    monkeypatch.setattr(_sys, "unraisablehook", _sys.unraisablehook)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        deliver_lost_interrupts()
+
+        class Dropped:
+            def __del__(self):
+                raise KeyboardInterrupt  # what Python hands to sys.unraisablehook
+
+        with pytest.raises(KeyboardInterrupt):
+            Dropped()
+            gc.collect()
+            time.sleep(2.0)  # the re-sent signal lands here, in ordinary code
+    finally:
+        signal.signal(signal.SIGINT, previous)
