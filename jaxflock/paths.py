@@ -163,8 +163,9 @@ class LeaderPath:
                 description=str(data.get("description", "")),
                 source=where,
             )
-        except PathError:
-            raise
+        except PathError as err:
+            message = str(err)
+            raise PathError(message if message.startswith(where) else f"{where}: {message}") from None
         except (TypeError, ValueError, AttributeError, OverflowError) as err:
             raise PathError(f"{where}: {err}") from None
 
@@ -181,6 +182,8 @@ class LeaderPath:
             raise PathError(f"unknown path {text!r}: use one of {', '.join(SHIPPED)} or a .json file")
         if os.path.isdir(text):
             raise PathError(f"path file {text!r} is a directory, not a .json file")
+        if os.path.exists(text) and not os.path.isfile(text):  # a FIFO or a device would block or never end
+            raise PathError(f"path file {text!r} is not a regular file")
         try:
             with open(text, "rb") as fh:
                 raw = fh.read()
@@ -196,6 +199,8 @@ class LeaderPath:
             raise PathError(f"path file {text!r} is not valid JSON: {err}") from None
         except RecursionError:
             raise PathError(f"path file {text!r} is not valid JSON: nested too deeply") from None
+        except ValueError as err:  # an integer of more than 4,300 digits
+            raise PathError(f"path file {text!r} is not valid JSON: {err}") from None
         path = cls.from_json(data, where=text)
         if len(path) == 0:
             raise PathError(f'path file {text!r} has no steps (its "codes" are empty)')

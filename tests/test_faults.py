@@ -992,3 +992,35 @@ def test_an_interrupt_python_would_drop_is_delivered_again(monkeypatch):
             time.sleep(2.0)  # the re-sent signal lands here, in ordinary code
     finally:
         signal.signal(signal.SIGINT, previous)
+
+
+# ------------------------------------------------ the second hostile round
+@pytest.mark.slow
+@pytest.mark.parametrize("name, value", [("JAX_PLATFORMS", "banana"), ("JAX_ENABLE_X64", "banana")])
+def test_a_bad_jax_variable_is_one_line_naming_it(tmp_path, name, value):
+    proc = _console("simulate", *QUICK_SIM, "--out", tmp_path / "o", env=dict(ENV, **{name: value}))
+    assert_one_line(proc.returncode, proc.stderr, "JAX cannot start here")
+    assert name in proc.stderr and not (tmp_path / "o").exists()
+
+
+def test_odd_path_files_are_one_line_naming_the_file(tmp_path, capsys):
+    fifo = tmp_path / "fifo.json"
+    os.mkfifo(fifo)  # opening it for reading would wait for a writer for ever
+    code, _, err = run(capsys, "simulate", *QUICK_SIM, "--path", fifo, "--out", tmp_path / "o")
+    assert_one_line(code, err, "is not a regular file")
+    big = tmp_path / "big.json"
+    big.write_text(json.dumps(LeaderPath.load("test").to_json()).replace('"yaw": 0.0', '"yaw": ' + "9" * 5001))
+    code, _, err = run(capsys, "simulate", *QUICK_SIM, "--path", big, "--out", tmp_path / "o")
+    assert_one_line(code, err, f"path file {str(big)!r} is not valid JSON")
+    text = _path_file(tmp_path, start={"position": ["1", 0, 7]})
+    code, _, err = run(capsys, "simulate", *QUICK_SIM, "--path", text, "--out", tmp_path / "o")
+    assert_one_line(code, err, f"{text}: start position x must be a number")
+
+
+def test_output_to_a_full_stdout_and_no_command(tmp_path):
+    proc = subprocess.run(
+        f"{sys.executable} -m jaxflock models > /dev/full", shell=True, capture_output=True, text=True, env=ENV
+    )
+    assert_one_line(proc.returncode, proc.stderr, "standard output")
+    proc = _console()
+    assert_one_line(proc.returncode, proc.stderr, "no command given")

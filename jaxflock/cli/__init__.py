@@ -384,10 +384,11 @@ def _run(argv) -> int:
             return int(stop.code or 0)
         if args.command is None:
             parser.print_help()
-            return 2
+            return _fail("jaxflock: error: no command given (see jaxflock --help)", 2)
         quiet_library_logs()
-        import jax  # noqa: F401
-
+        problem = _jax_problem()
+    if problem:
+        return _fail(f"jaxflock: error: JAX cannot start here: {problem}", 2)
     try:
         enable_compilation_cache()
         return int(args.func(args) or 0)
@@ -397,10 +398,28 @@ def _run(argv) -> int:
         _silence_stdout()
         return 0
     except OSError as err:  # a file system fault the checks before could not foresee
-        where = f" {err.filename!r}" if getattr(err, "filename", None) else ""
-        return _fail(f"jaxflock: error: cannot use{where}: {err.strerror or err}", 2)
+        if getattr(err, "filename", None):
+            return _fail(f"jaxflock: error: cannot use {err.filename!r}: {err.strerror or err}", 2)
+        return _fail(f"jaxflock: error: cannot write the output (standard output?): {err.strerror or err}", 2)
     except MemoryError:
         return _fail("jaxflock: error: out of memory: use fewer --envs, --drones or --obstacles", 2)
+
+
+def _jax_problem() -> str | None:
+    """Import JAX and start its backend; why that fails, in one line, or None.
+
+    A bad ``JAX_PLATFORMS`` or ``JAX_ENABLE_X64`` otherwise ends in a traceback
+    from deep inside JAX at the first array. (A bad ``XLA_FLAGS`` ends the
+    process inside XLA's C++, where nothing can catch it.)"""
+    try:
+        import jax
+
+        jax.devices()
+    except (RuntimeError, ValueError) as err:
+        names = [k for k in sorted(os.environ) if k.startswith(("JAX_", "XLA_"))]
+        hint = f" (check {', '.join(names)})" if names else ""
+        return f"{_one_line(err)}{hint}"
+    return None
 
 
 def _fail(line: str, code: int) -> int:

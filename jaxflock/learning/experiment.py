@@ -91,6 +91,8 @@ class Experiment:
 
 def load_experiment(path: str) -> Experiment:
     """Read ``path`` (TOML); every error names the file and the key."""
+    if os.path.exists(path) and not os.path.isdir(path) and not os.path.isfile(path):
+        raise ValueError(f"experiment file {path!r} is not a regular file")
     try:
         with open(path, "rb") as fh:
             data = tomllib.load(fh)
