@@ -403,23 +403,30 @@ def _run(argv) -> int:
         return _fail(f"jaxflock: error: cannot write the output (standard output?): {err.strerror or err}", 2)
     except MemoryError:
         return _fail("jaxflock: error: out of memory: use fewer --envs, --drones or --obstacles", 2)
+    except RuntimeError as err:
+        if "initialize backend" not in str(err):
+            raise
+        return _fail(f"jaxflock: error: JAX cannot start here: {_with_variables(err)}", 2)
 
 
 def _jax_problem() -> str | None:
-    """Import JAX and start its backend; why that fails, in one line, or None.
+    """Import JAX; why that fails, in one line, or None.
 
-    A bad ``JAX_PLATFORMS`` or ``JAX_ENABLE_X64`` otherwise ends in a traceback
-    from deep inside JAX at the first array. (A bad ``XLA_FLAGS`` ends the
-    process inside XLA's C++, where nothing can catch it.)"""
+    A bad ``JAX_ENABLE_X64`` fails here; a bad ``JAX_PLATFORMS`` fails when the
+    backend starts, at the command's first array (not here: a multi-process
+    run must join before the backend starts), and is caught in :func:`_run`.
+    (A bad ``XLA_FLAGS`` ends the process inside XLA's C++, where nothing can
+    catch it.)"""
     try:
-        import jax
-
-        jax.devices()
+        import jax  # noqa: F401  (reads the JAX_* variables; the backend starts later)
     except (RuntimeError, ValueError) as err:
-        names = [k for k in sorted(os.environ) if k.startswith(("JAX_", "XLA_"))]
-        hint = f" (check {', '.join(names)})" if names else ""
-        return f"{_one_line(err)}{hint}"
+        return _with_variables(err)
     return None
+
+
+def _with_variables(err: BaseException) -> str:
+    names = [k for k in sorted(os.environ) if k.startswith(("JAX_", "XLA_"))]
+    return _one_line(err) + (f" (check {', '.join(names)})" if names else "")
 
 
 def _fail(line: str, code: int) -> int:
