@@ -316,8 +316,13 @@ def _adam_eps(kwargs: dict) -> dict:
     return dict(kwargs, policy_kwargs=policy)
 
 
+def _value_loss_as_ours(kwargs: dict) -> dict:
+    # jaxflock's value loss is vf_coef * 0.5 * mean squared error (brax's), SB3's vf_coef * mse
+    return dict(kwargs, vf_coef=kwargs["vf_coef"] * 0.5)
+
+
 #: SB3 moved toward jaxflock, one difference at a time (``--variant sb3_...``).
-SB3_VARIANTS = {"sb3_adam_eps": _adam_eps}
+SB3_VARIANTS = {"sb3_adam_eps": _adam_eps, "sb3_value_loss": _value_loss_as_ours}
 
 
 def run_variant(name: str, seeds, iterations: int, every: int, scenes: int, out: str) -> int:
