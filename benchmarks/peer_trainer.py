@@ -304,6 +304,10 @@ VARIANTS = {
     "normal_distribution": lambda cfg: dataclasses.replace(cfg, step_kernel=True, network_factory=normal_mlp),
     "sb3_networks": lambda cfg: dataclasses.replace(cfg, step_kernel=True, network_factory=sb3_mlp),
     "rollout_advantages": lambda cfg: dataclasses.replace(cfg, step_kernel=True, sgd_kernel=True, advantages="rollout"),
+    # SB3's value loss: vf_coef * mse, i.e. brax's 0.5 * mse with twice the coefficient
+    "sb3_value_loss_scale": lambda cfg: dataclasses.replace(
+        cfg, step_kernel=True, sgd_kernel=True, vf_loss_coefficient=2 * cfg.vf_loss_coefficient
+    ),
     # SB3's parts together: its policy, GAE once per rollout, minibatches of single drones
     "sb3_parts_together": lambda cfg: dataclasses.replace(
         cfg, step_kernel=True, network_factory=sb3_mlp, advantages="rollout", minibatch_unit="drone"
