@@ -1024,3 +1024,18 @@ def test_output_to_a_full_stdout_and_no_command(tmp_path):
     assert_one_line(proc.returncode, proc.stderr, "standard output")
     proc = _console()
     assert_one_line(proc.returncode, proc.stderr, "no command given")
+
+
+def test_results_are_not_written_into_a_run_or_a_model(trained_run, tmp_path, capsys):
+    # second round: `simulate --policy RUN --out RUN` mixed summary.json into the training run
+    from jaxflock.learning.shipped import MODELS_DIR
+
+    run_dir = _copy_run(trained_run, tmp_path)
+    before = listing(run_dir)
+    code, _, err = run(capsys, "simulate", "--policy", run_dir, *QUICK_SIM, "--out", run_dir)
+    assert_one_line(code, err, "is a training run directory")
+    assert listing(run_dir) == before
+    model = tmp_path / "model"
+    shutil.copytree(os.path.join(MODELS_DIR, "weights_small"), model)
+    code, _, err = run(capsys, "evaluate", str(model), "--scenes", "2", "--steps", "20", "--out", model)
+    assert_one_line(code, err, "is a model directory")

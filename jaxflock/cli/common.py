@@ -14,6 +14,7 @@ import jax
 from .. import approaches
 from ..dynamics import KIND_NAMES
 from ..env import check_fits
+from ..outputs import check_output_dir
 from ..paths import LeaderPath, check_path_safety
 from ..policies import BoidsPolicy
 from ..scene import Scene, WorldConfig
@@ -21,6 +22,16 @@ from .args import CliError
 
 #: The removal kinds in the order the tables print them (floor/obstacle/drone).
 REMOVAL_KINDS: tuple[str, ...] = tuple(KIND_NAMES[1:])
+
+
+def check_result_dir(out: str, files) -> None:
+    """``outputs.check_output_dir``, and no results written into a training run
+    or a model directory (``--policy RUN --out RUN`` would mix a simulation's
+    files into the run's)."""
+    check_output_dir(out, files)
+    for marker, what in (("checkpoints", "a training run"), ("policy.npz", "a model")):
+        if os.path.exists(os.path.join(out, marker)):
+            raise CliError(f"--out {out!r} is {what} directory: write the results somewhere else")
 
 
 def resolve_policy(args):

@@ -8,15 +8,15 @@ import time
 
 from .. import evaluation
 from ..evaluation_plots import plot_evaluation
-from ..outputs import check_output_dir, staged_output
+from ..outputs import staged_output
 from ..runtime import machine_info, progress_printer
-from .common import check_suite
+from .common import check_result_dir, check_suite
 
 EVALUATE_FILES = ("evaluation.json", "survivors.png", "leader_distance.png", "survivors_per_scene.png")
 
 
 def run(args) -> int:
-    check_output_dir(args.out, EVALUATE_FILES)
+    check_result_dir(args.out, EVALUATE_FILES)
     names = list(dict.fromkeys(args.policies))  # a policy named twice runs once
     if args.baseline is not None and args.baseline not in names:
         names.insert(0, args.baseline)

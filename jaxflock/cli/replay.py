@@ -11,7 +11,7 @@ import sys
 import jax
 
 from ..evaluation import Suite
-from ..outputs import check_output_dir, check_output_file, staged_output
+from ..outputs import check_output_file, staged_output
 from ..parity.bullet_env import BulletFlockEnv
 from ..parity.compare import replay, replay_statistical, replay_windows
 from ..parity.viewer import VideoWriter, display_problem
@@ -19,7 +19,7 @@ from ..paths import LeaderPath
 from ..runtime import machine_info, progress_printer
 from ..viz import plot_per_scene, plot_position_error
 from .args import CliError
-from .common import REMOVAL_KINDS, build_scenes, check_suite, fmt, resolve_policy
+from .common import REMOVAL_KINDS, build_scenes, check_result_dir, check_suite, fmt, resolve_policy
 
 REPLAY_FILES = ("parity_report.json", "position_error.png")
 STATISTICAL_FILES = ("parity_report.json", "parity_scenes.png")
@@ -46,7 +46,7 @@ def _replay_statistical(args) -> int:
         raise CliError("--scenes runs many scenes headless: drop --gui/--video")
     if args.layout is not None or args.envs != 1:
         raise CliError("--scenes uses the suite's random scenes: drop --layout/--envs")
-    check_output_dir(args.out, STATISTICAL_FILES)
+    check_result_dir(args.out, STATISTICAL_FILES)
     policy, label = resolve_policy(args)
     suite = Suite.named(
         "test",
@@ -109,7 +109,7 @@ def _replay(args) -> int:
     if args.gui and display_problem():
         raise CliError(f"--gui needs a display ({display_problem()}); use --video FILE.gif to render headless")
     size = _video_size(args.video_size) if args.video else None
-    check_output_dir(args.out, REPLAY_FILES)
+    check_result_dir(args.out, REPLAY_FILES)
     if args.video:
         check_output_file(args.video, "--video")
     path = LeaderPath.load(args.path)

@@ -13,18 +13,18 @@ import numpy as np
 
 from ..env import FlockEnv
 from ..evaluation import PAPER_TABLE2
-from ..outputs import check_output_dir, staged_output
+from ..outputs import staged_output
 from ..paths import LeaderPath
 from ..runtime import machine_info, progress_printer
 from ..summary import series_dict, summarise
 from ..viz import plot_series
-from .common import REMOVAL_KINDS, build_scenes, fmt, resolve_policy
+from .common import REMOVAL_KINDS, build_scenes, check_result_dir, fmt, resolve_policy
 
 SIMULATE_FILES = ("summary.json", "series.json", "alive.png", "update_time.png", "leader_distance.png")
 
 
 def run(args) -> int:
-    check_output_dir(args.out, SIMULATE_FILES)
+    check_result_dir(args.out, SIMULATE_FILES)
     path = LeaderPath.load(args.path)
     policy, label = resolve_policy(args)
     scenes, layout = build_scenes(args, path)
