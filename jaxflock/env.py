@@ -23,7 +23,6 @@ import numpy as np
 
 from . import dynamics
 from .dynamics import SwarmState
-from .memory import ResourceError, check_fits, estimate_memory  # noqa: F401  (their home before memory.py)
 from .metrics import Rollout, StepMetrics, step_metrics
 from .params import DEFAULT_CELL_SIZE, build_params
 from .paths import LeaderPath

@@ -26,6 +26,7 @@ from ..runtime import (
     quiet_library_logs,
 )
 from .args import (
+    HYPERPARAMETER_FLAGS,
     STEP_KERNEL_HELP,
     CliError,
     Parser,
@@ -273,17 +274,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tr.add_argument("--no-random-starts", action="store_true", help="always start at the path start")
     tr.add_argument("--hidden", type=layer_sizes, default=None, help="hidden layer sizes of both networks (64,64)")
-    for field in (
-        "learning_rate",
-        "entropy_cost",
-        "discounting",
-        "reward_scaling",
-        "unroll_length",
-        "batch_size",
-        "num_minibatches",
-        "num_updates_per_batch",
-        "episode_length",
-    ):
+    for field in HYPERPARAMETER_FLAGS:
         flag = "--" + field.replace("_", "-")
         tr.add_argument(flag, dest=field, type=ppo_flag(flag, field), default=None, help=f"PPO {field} (brax name)")
     tr.add_argument("--step-kernel", action="store_true", default=None, help=STEP_KERNEL_HELP)

@@ -39,6 +39,21 @@ def seed_flag(what: str = "--seed"):
     return checks.flag(what, checks.seed)
 
 
+#: PPOConfig fields that ``train`` takes as ``--field-name`` flags of their own
+#: (one list: the parser adds them, ``train_config`` reads them).
+HYPERPARAMETER_FLAGS = (
+    "learning_rate",
+    "entropy_cost",
+    "discounting",
+    "reward_scaling",
+    "unroll_length",
+    "batch_size",
+    "num_minibatches",
+    "num_updates_per_batch",
+    "episode_length",
+)
+
+
 def ppo_flag(what: str, field: str):
     """The type of a ``train`` flag: PPOConfig's own check of ``field``."""
 
@@ -48,10 +63,6 @@ def ppo_flag(what: str, field: str):
         return checks.flag(what, FIELD_CHECKS[field])(text)
 
     return parse
-
-
-def positive(what: str):
-    return checks.flag(what, checks.positive)
 
 
 def length(what: str):

@@ -13,7 +13,7 @@ import jax
 
 from .. import approaches
 from ..dynamics import KIND_NAMES
-from ..env import check_fits
+from ..memory import check_fits
 from ..outputs import check_output_dir
 from ..paths import LeaderPath, check_path_safety
 from ..policies import BoidsPolicy

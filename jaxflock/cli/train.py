@@ -12,7 +12,7 @@ from ..learning import distributed
 from ..learning.experiment import load_experiment
 from ..learning.ppo import PPOConfig
 from ..learning.run import train
-from .args import CliError
+from .args import HYPERPARAMETER_FLAGS, CliError
 
 PPO_FLAGS = (
     "approach",
@@ -21,15 +21,7 @@ PPO_FLAGS = (
     "num_envs",
     "seed",
     "random_fields",
-    "learning_rate",
-    "entropy_cost",
-    "discounting",
-    "reward_scaling",
-    "unroll_length",
-    "batch_size",
-    "num_minibatches",
-    "num_updates_per_batch",
-    "episode_length",
+    *HYPERPARAMETER_FLAGS,
     "sgd_kernel",
     "step_kernel",
     "minibatch_unit",

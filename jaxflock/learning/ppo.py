@@ -97,6 +97,11 @@ class Batch:
     target: jax.Array | None = None
 
 
+def time_major(x: jax.Array) -> jax.Array:
+    """[B, T, N] -> [T, B * N]: the losses' layout (time first, every drone-trajectory a column)."""
+    return jnp.swapaxes(x, 0, 1).reshape(x.shape[1], x.shape[0] * x.shape[2])
+
+
 def drone_columns(batch: Batch) -> Batch:
     """[B, T, N, ...] -> [B * N, T, 1, ...]: every drone's trajectory a row of its
     own, so minibatches draw drones from many swarms (``minibatch_unit="drone"``);
@@ -287,19 +292,17 @@ def make_train(cfg: PPOConfig, **values) -> Trainer:
 
     def gae(values, bootstrap, mb: Batch):
         """Value targets and advantages [T, B*N] of ``mb`` under ``values`` [B, T, N]."""
-        b, t, n = values.shape
-        to_tb = lambda x: jnp.swapaxes(x, 0, 1).reshape(t, b * n)  # noqa: E731  [B,T,N] -> [T, B*N]
         targets, advantages = masked_gae(
-            rewards=to_tb(mb.reward),
-            values=to_tb(values),
-            bootstrap_value=bootstrap.reshape(b * n),
-            termination=to_tb(mb.termination),
-            truncation=to_tb(mb.truncation),
+            rewards=time_major(mb.reward),
+            values=time_major(values),
+            bootstrap_value=bootstrap.reshape(-1),
+            termination=time_major(mb.termination),
+            truncation=time_major(mb.truncation),
             discount=cfg.discounting,
             gae_lambda=cfg.gae_lambda,
         )
         if cfg.advantages == "rollout":  # GAE's own advantage (Schulman et al. 2016), as SB3 and CleanRL
-            advantages = (targets - to_tb(values)) * (1.0 - to_tb(mb.truncation))
+            advantages = (targets - time_major(values)) * (1.0 - time_major(mb.truncation))
         return targets, advantages
 
     def rollout_advantages(params, normalizer, batch: Batch) -> Batch:
@@ -308,28 +311,28 @@ def make_train(cfg: PPOConfig, **values) -> Trainer:
         bootstrap = forward(nets.value_network, normalizer, params.value, batch.next_obs, differentiable=False)
         targets, advantages = gae(values, bootstrap, batch)
         b, t, n = values.shape
-        from_tb = lambda x: jnp.swapaxes(x.reshape(t, b, n), 0, 1)  # noqa: E731  [T, B*N] -> [B,T,N]
-        return batch.replace(advantage=from_tb(advantages), target=from_tb(targets))
+        back = lambda x: jnp.swapaxes(x.reshape(t, b, n), 0, 1)  # noqa: E731  [T, B*N] -> [B, T, N]
+        return batch.replace(advantage=back(advantages), target=back(targets))
 
     def loss(params, normalizer, mb: Batch, key, noise=None):
         # noise: the entropy's normal draws made ahead (the SGD kernel's mode); None: brax's own draw
         logits = forward(nets.policy_network, normalizer, params.policy, mb.obs)
         values = forward(nets.value_network, normalizer, params.value, mb.obs)  # [B, T, N]
-        b, t, n = values.shape
-        to_tb = lambda x: jnp.swapaxes(x, 0, 1).reshape(t, b * n)  # noqa: E731  [B,T,N] -> [T, B*N]
         if mb.advantage is None:  # brax's way: GAE under the current value network, per minibatch
             bootstrap = forward(nets.value_network, normalizer, params.value, mb.next_obs)  # [B, N]
             targets, advantages = gae(values, bootstrap, mb)
         else:
-            targets, advantages = to_tb(mb.target), to_tb(mb.advantage)
+            targets, advantages = time_major(mb.target), time_major(mb.advantage)
         return ppo_loss(
-            log_prob=to_tb(dist.log_prob(logits, mb.raw_action)),
-            old_log_prob=to_tb(mb.log_prob),
+            log_prob=time_major(dist.log_prob(logits, mb.raw_action)),
+            old_log_prob=time_major(mb.log_prob),
             advantages=advantages,
-            values=to_tb(values),
+            values=time_major(values),
             value_targets=targets,
-            entropy=to_tb(dist.entropy(logits, key) if noise is None else entropy_given_noise(dist, logits, noise)),
-            mask=to_tb(mb.valid & (mb.truncation == 0)),
+            entropy=time_major(
+                dist.entropy(logits, key) if noise is None else entropy_given_noise(dist, logits, noise)
+            ),
+            mask=time_major(mb.valid & (mb.truncation == 0)),
             clipping_epsilon=cfg.clipping_epsilon,
             vf_loss_coefficient=cfg.vf_loss_coefficient,
             entropy_cost=cfg.entropy_cost,
