@@ -34,6 +34,7 @@ _EXPORTS = {
     "load_path": "paths",
     "Scene": "scene",
     "WorldConfig": "scene",
+    "Rules": "rules",
     "Suite": "evaluation",
     "evaluate": "evaluation",
 }

@@ -24,7 +24,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from . import kernels, neighbours
+from . import contacts, kernels, neighbours
+from . import rules as rule_sets
 from .broadphase import ObstacleGrid
 from .neighbours import ListSpec, NeighbourList
 from .perception import Surroundings, pair_mask, sense
@@ -98,6 +99,8 @@ class EnvParams:
       list_spec: static; None for all-pairs neighbours, else the sizes of
         the neighbour list (large swarms).
       contacts: static; the :class:`ContactModel` (SPEC 3's spheres by default).
+      rules: static; the :class:`~jaxflock.rules.Rules` (SPEC 3's by default;
+        ``Rules.paper()`` SPEC 7's).
       step_kernel: static; step with the CPU step kernel where it applies
         (:mod:`jaxflock.step_kernel`). Static, so programs with and without it
         are compiled and cached apart.
@@ -120,6 +123,7 @@ class EnvParams:
     list_spec: ListSpec | None = struct.field(pytree_node=False, default=None)
     step_kernel: bool = struct.field(pytree_node=False, default=False)
     contacts: ContactModel = struct.field(pytree_node=False, default=SPHERES)
+    rules: rule_sets.Rules = struct.field(pytree_node=False, default=rule_sets.DEFAULT)
 
     @property
     def n_drones(self) -> int:
@@ -264,8 +268,25 @@ def member_terms_reference(params: EnvParams, pos, vel, alive, moving, nl=None):
     return kind, principle_vectors(sur, pos, vel, alive & ~(kind != NONE), params.perception_radius)
 
 
+def advance(params: EnvParams, state: SwarmState, steer: Callable[[SwarmState], jax.Array]):
+    """One step of one swarm under ``params.rules``: ``steer(state) -> [N, 3]``
+    gives the members' new directions from a state (row i for drone i).
+
+    Synchronous rules call it once on the snapshot (:func:`step`); the
+    sequential update calls it for each drone on the swarm as that drone
+    sees it (:mod:`jaxflock.sequential`).
+    Returns:
+      The state at t + 1 and the removal kinds [N] int8 of this step.
+    """
+    if params.rules.update == "sequential":
+        from . import sequential  # it builds on this module
+
+        return sequential.step(params, state, steer)
+    return step(params, state, steer(state))
+
+
 def step(params: EnvParams, state: SwarmState, member_dirs: jax.Array) -> tuple[SwarmState, jax.Array]:
-    """One synchronous step of one swarm.
+    """One synchronous step of one swarm (see :func:`advance` for any rules).
 
     Args:
       params: the scene, path and constants.
@@ -275,6 +296,8 @@ def step(params: EnvParams, state: SwarmState, member_dirs: jax.Array) -> tuple[
     Returns:
       The state at t + 1 and the removal kinds [N] int8 of this step.
     """
+    if params.rules.update != "synchronous":
+        raise ValueError("a sequential update needs the steering, not directions: use dynamics.advance")
     n = state.pos.shape[0]
     # A finished episode stays as it is: nobody moves, the leader does not
     # turn and the clock stops. Masking does this at the cost of a few
@@ -294,7 +317,13 @@ def step(params: EnvParams, state: SwarmState, member_dirs: jax.Array) -> tuple[
     nl = state.neighbours
     if params.list_spec is not None:
         nl = neighbours.refresh_list(nl, pos, moving, params.list_spec, t)
-    kind, principles = member_terms(params, pos, params.speed * new_dir, state.alive, moving, nl)
+    if params.rules == rule_sets.DEFAULT:
+        kind, principles = member_terms(params, pos, params.speed * new_dir, state.alive, moving, nl)
+    else:
+        sur = sense(pos, params.grid, params.centres, params.radii, nl)
+        kind = contacts.removal_kinds(params.rules, params, sur, pos, new_dir, yaw, pitch, moving)
+        alive_after = state.alive & (kind == NONE)
+        principles = principle_vectors(sur, pos, params.speed * new_dir, alive_after, params.perception_radius)
     hit = kind != NONE
     alive = state.alive & ~hit
     new = SwarmState(

@@ -26,7 +26,8 @@ from .dynamics import SwarmState
 from .metrics import Rollout, StepMetrics, step_metrics
 from .params import DEFAULT_CELL_SIZE, build_params
 from .paths import LeaderPath
-from .policies import member_directions
+from .policies import steering
+from .rules import DEFAULT, Rules
 from .scene import Scene
 
 
@@ -54,6 +55,8 @@ class FlockEnv:
       contacts: how contacts remove drones, a
         :class:`~jaxflock.dynamics.ContactModel` (default SPEC 3's spheres,
         ``dynamics.SPHERES``).
+      rules: the rule set, a :class:`~jaxflock.rules.Rules` (default SPEC 3's;
+        ``Rules.paper()`` SPEC 7's: box contacts, one-sided, sequential).
 
     Example::
 
@@ -74,6 +77,7 @@ class FlockEnv:
         neighbour_list: bool | None = None,
         step_kernel: bool = False,
         contacts: dynamics.ContactModel = dynamics.SPHERES,
+        rules: Rules = DEFAULT,
     ):
         if isinstance(scene, Scene):
             self.scenes = [scene]
@@ -96,6 +100,7 @@ class FlockEnv:
             neighbour_list=neighbour_list,
             step_kernel=step_kernel,
             contacts=contacts,
+            rules=rules,
         )
         self.num_envs = len(self.scenes) if per_env_params else num_envs
         #: 0 when every environment has its own params, None when they share one scene
@@ -128,7 +133,11 @@ class FlockEnv:
 
     def step_directions(self, state: SwarmState, member_dirs: jax.Array) -> tuple[SwarmState, jax.Array]:
         """One step with given member directions [N, 3] (or [E, N, 3])."""
-        fn = self._cached("step_dirs", lambda: jax.jit(self._vmap(dynamics.step, 2)))
+
+        def fixed(params, state, dirs):
+            return dynamics.advance(params, state, lambda _: dirs)
+
+        fn = self._cached("step_dirs", lambda: jax.jit(self._vmap(fixed, 2)))
         return fn(self.params, state, member_dirs)
 
     def _keys(self, key):
@@ -141,7 +150,7 @@ class FlockEnv:
 
     def _policy_step_fn(self):
         def one(params, state, policy, key):
-            return dynamics.step(params, state, member_directions(policy, params, state, key))
+            return dynamics.advance(params, state, steering(policy, params, state, key))
 
         if not self.batched:
             return one

@@ -36,6 +36,7 @@ import numpy as np
 from .dynamics import KIND_NAMES
 from .paths import TRAIN_PATHS, LeaderPath
 from .policies import BOIDS_OPTIONS, BoidsPolicy, check_weights
+from .rules import DEFAULT, Rules
 from .scene import MAX_TRAINING_SEED, SUITE_KEY_BASE, Scene, check_count  # noqa: F401 (re-exported)
 from .statistics import mean_ci, paired, verdict  # noqa: F401 (the suite's statistics, used and re-exported)
 
@@ -191,6 +192,18 @@ def parse_policy(spec: str, approach: str | None = None):
         ) from None
 
 
+#: Under the default rules, the one line beside the paper's Table 2 (docs/results.md).
+PAPER_GAP_NOTE = (
+    "the paper's figures come from its own rules (one-sided box contacts, sequential update, "
+    "leader exposed; --rules paper) and its own, unpublished path"
+)
+PAPER_PATH_NOTE = "the paper's figures come from its own, unpublished path: compare in distribution only"
+
+
+def describe_rules(rules: Rules) -> str:
+    return f"{rules.contacts} contacts, removal {rules.removal}, {rules.update} update, leader {rules.leader}"
+
+
 def paper_figures(name: str) -> tuple | None:
     """The paper's Table 2 row of ``boids:K``, else None."""
     kind, _, rest = name.partition(":")
@@ -237,6 +250,7 @@ class Evaluation:
     baseline: str | None
     n_drones: int
     step_kernel: bool = False
+    rules: Rules = DEFAULT
 
     def result(self, name: str) -> PolicyResult:
         for r in self.results:
@@ -281,6 +295,7 @@ class Evaluation:
             "n_drones": self.n_drones,
             "baseline": self.baseline,
             "step_kernel": self.step_kernel,
+            "rules": self.rules.as_dict(),
             "policies": policies,
         }
 
@@ -320,8 +335,12 @@ class Evaluation:
             rows.append((f"{labels[m]}, {rand}", [ci_text(x[m], digits[m]) for x in summaries]))
         for kind in REMOVAL_KINDS:
             rows.append((f"removed by {kind}, {rand}", [ci_text(x["collisions"][kind], 1) for x in summaries]))
+        if self.rules.leader == "exposed":
+            lost = [sum(bool(x.get("leader_removed")) for x in r.random(s)) for r in self.results]
+            rows.append((f"leader removed, episodes of {rand}", [str(v) for v in lost]))
         papers = [paper_figures(r.name) for r in self.results]
-        if any(papers) and s.name == "test" and s.n_drones == 30:
+        paper_rows = any(papers) and s.name == "test" and s.n_drones == 30
+        if paper_rows:
             rows.append(("paper Table 2: alive at end", ["-" if p is None else str(p[0]) for p in papers]))
             rows.append(("paper Table 2: leader distance", ["-" if p is None else f"{p[2]:.2f}" for p in papers]))
         if self.baseline is not None:
@@ -343,6 +362,9 @@ class Evaluation:
         lines = [head, "  ".join([" " * w0] + [n.rjust(w) for n, w in zip(names, widths)])]
         for label, cells in rows:
             lines.append("  ".join([label.ljust(w0)] + [c.rjust(w) for c, w in zip(cells, widths)]))
+        lines.append(f"rules: {self.rules.name} ({describe_rules(self.rules)})")
+        if paper_rows:
+            lines.append(PAPER_GAP_NOTE if self.rules == DEFAULT else PAPER_PATH_NOTE)
         return "\n".join(lines)
 
 
@@ -356,6 +378,7 @@ def _per_scene(run, keys: list[int | None]) -> list[dict]:
                 "mean_leader_distance": e["mean_leader_distance"],
                 "steps": e["steps"],
                 "collisions": e["collisions"],
+                "leader_removed": e["leader_removed"],
             }
         )
     return out
@@ -369,6 +392,7 @@ def evaluate(
     seed: int = 0,
     progress: Callable[[str, int, int, float], None] | None = None,
     step_kernel: bool = False,
+    rules: Rules = DEFAULT,
 ) -> Evaluation:
     """Run every policy on every scene of ``suite`` (one vmapped rollout each).
 
@@ -381,6 +405,7 @@ def evaluate(
       progress: ``progress(name, done, total, seconds)`` after each chunk.
       step_kernel: step with the CPU step kernel (:mod:`jaxflock.kernels`;
         recorded in the result).
+      rules: the rule set (:class:`~jaxflock.rules.Rules`; recorded).
     """
     import jax
 
@@ -395,7 +420,7 @@ def evaluate(
     if baseline is not None and baseline not in names:
         raise ValueError(f"baseline {baseline!r} is not among the policies {names}")
     scenes, paths = suite.build()
-    env = FlockEnv(scenes, paths, step_kernel=step_kernel)
+    env = FlockEnv(scenes, paths, step_kernel=step_kernel, rules=rules)
     keys = suite.scene_keys()
     results = []
     for name, policy in policies:
@@ -415,4 +440,4 @@ def evaluate(
                 seconds=time.perf_counter() - t0,
             )
         )
-    return Evaluation(suite, results, baseline, env.n_drones, step_kernel)
+    return Evaluation(suite, results, baseline, env.n_drones, step_kernel, rules)

@@ -89,6 +89,7 @@ class Rollout:
         """The paper's numbers for each environment (SPEC 6)."""
         m = {k: (v if self.batched else v[:, None, ...]) for k, v in self.metrics.items()}
         ms = self.update_ms_per_step()
+        leader_alive = np.asarray(self.final_state.alive).reshape(-1, self.n_drones)[:, 0]
         out = []
         for e in range(m["alive"].shape[1]):
             active = m["active"][:, e].astype(bool)
@@ -104,6 +105,7 @@ class Rollout:
                     "update_ms": float(np.nanmean(ms[active])) if steps else None,
                     "mean_leader_distance": float(dist.mean()) if dist.size else None,
                     "collisions": {name: int(removed[k]) for k, name in enumerate(dynamics.KIND_NAMES) if k},
+                    "leader_removed": not bool(leader_alive[e]),
                 }
             )
         return out

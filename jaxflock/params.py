@@ -19,6 +19,7 @@ from . import broadphase, neighbours
 from .dynamics import SPHERES, ContactModel, EnvParams
 from .memory import check_list_fits
 from .paths import LeaderPath
+from .rules import DEFAULT, Rules, check_rules
 from .scene import Scene
 
 #: Default broadphase cell edge (world units); see benchmarks/NOTES.md.
@@ -30,9 +31,12 @@ def float_dtype():
     return jnp.zeros(()).dtype if jax.config.jax_enable_x64 else jnp.float32
 
 
-def _grid_spec(scenes: Sequence[Scene], cell_size: float) -> broadphase.GridSpec:
+def _grid_spec(scenes: Sequence[Scene], cell_size: float, rules: Rules = DEFAULT) -> broadphase.GridSpec:
     reach = max(
-        max(s.world.perception_radius, (float(s.radii.max()) if s.n_obstacles else 0.0) + s.world.drone_radius)
+        max(
+            s.world.perception_radius,
+            rules.grid_reach(float(s.radii.max()) if s.n_obstacles else 0.0, s.world.drone_radius),
+        )
         for s in scenes
     )
     lo = np.min([[b[0] for b in s.world.field_box] for s in scenes], axis=0)
@@ -70,6 +74,7 @@ def build_params(
     neighbour_list: bool | None = None,
     step_kernel: bool = False,
     contacts: ContactModel = SPHERES,
+    rules: Rules = DEFAULT,
 ) -> EnvParams:
     """Device parameters for one scene, or stacked [E, ...] for a list.
 
@@ -85,6 +90,8 @@ def build_params(
         (:mod:`jaxflock.kernels`); a recorded setting of the run.
       contacts: how contacts remove drones (a :class:`ContactModel` value;
         SPEC 3's sphere contacts by default).
+      rules: the rule set (:class:`~jaxflock.rules.Rules`; SPEC 3's by
+        default, ``Rules.paper()`` SPEC 7's).
     """
     single = isinstance(scenes, Scene)
     scene_list = [scenes] if single else list(scenes)
@@ -101,7 +108,8 @@ def build_params(
     for p in path_list:
         if len(p) == 0:
             raise ValueError(f"path {p.name!r} has no steps")
-    spec = _grid_spec(scene_list, cell_size)
+    check_rules(rules)
+    spec = _grid_spec(scene_list, cell_size, rules)
     unique = {id(s): s for s in scene_list}  # a scene repeated in a batch is gridded once
     grids = {key: broadphase.cell_lists(spec, s.centres)[0] for key, s in unique.items()}
     lists = [grids[id(s)] for s in scene_list]
@@ -121,18 +129,34 @@ def build_params(
     kernel = bool(step_kernel)
     if not isinstance(contacts, ContactModel):
         raise ValueError(f"contacts must be a ContactModel, got {type(contacts).__name__}")
+    if rules != DEFAULT:
+        _check_rules_apply(rules, contacts, kernel, list_spec)
     memo: dict = {}
     items = []
     for s, p, cells in zip(scene_list, path_list, lists):
         key = (id(s), id(p))
         if key not in memo:
             memo[key] = _one_params(s, p, spec, cells, k, m_max, t_max, dtype).replace(
-                list_spec=list_spec, step_kernel=kernel, contacts=contacts
+                list_spec=list_spec, step_kernel=kernel, contacts=contacts, rules=rules
             )
         items.append(memo[key])
     if single:
         return items[0]
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *items)
+
+
+def _check_rules_apply(rules: Rules, contacts: ContactModel, kernel: bool, list_spec) -> None:
+    if contacts is not SPHERES:
+        raise ValueError(
+            f"a ContactModel of your own ({contacts.name!r}) runs under the default rules only, not {rules.name!r}"
+        )
+    if kernel:
+        raise ValueError(f"the step kernel computes the default rules only, not {rules.name!r}: leave it off")
+    if list_spec is not None and rules.update == "sequential":
+        raise ValueError(
+            f"the sequential update needs all-pairs neighbours (at most {neighbours.LIST_ABOVE} drones, "
+            "or neighbour_list=False)"
+        )
 
 
 def _one_params(scene, path, spec, lists, k, m_max, t_max, dtype) -> EnvParams:

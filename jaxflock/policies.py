@@ -43,9 +43,18 @@ def member_directions(policy, params: EnvParams, state: SwarmState, key: jax.Arr
 
     With the step kernel (``params.step_kernel``) a policy that has a kernel
     form (``with_kernel()``: a trained network's) runs in it too."""
+    return steering(policy, params, state, key)(state)
+
+
+def steering(policy, params: EnvParams, state: SwarmState, key: jax.Array):
+    """``state -> [N, 3]`` directions under ``policy``: its actions are chosen
+    once, from ``state`` (the step's snapshot), and steered on whatever state
+    the update hands it (the same snapshot, or the swarm as a drone of a
+    sequential update sees it)."""
     approach = approaches.get(policy.approach)
     policy = kernels.policy_in_step(params, policy)
-    return approach.steer(params, state, policy.act(approach.observe(params, state), key))
+    action = policy.act(approach.observe(params, state), key)
+    return lambda seen: approach.steer(params, seen, action)
 
 
 #: The largest boids weight: five unit vectors times it stay far inside float32.

@@ -32,6 +32,7 @@ from .args import (
     Parser,
     add_kernel_args,
     add_policy_args,
+    add_rules_args,
     add_scene_args,
     attach_dash_values,
     drone_steps,
@@ -106,6 +107,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     sim.add_argument("--quiet", action="store_true", help="no progress line")
     add_kernel_args(sim)
+    add_rules_args(sim)
     sim.set_defaults(func=cmd_simulate)
 
     rep = sub.add_parser(
@@ -159,6 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--video-size", default="320x240", help="frame size WxH (default 320x240)")
     rep.add_argument("--quiet", action="store_true", help="no progress line")
     add_kernel_args(rep)
+    add_rules_args(rep)
     rep.set_defaults(func=cmd_replay)
 
     ev = sub.add_parser(
@@ -201,6 +204,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     ev.add_argument("--quiet", action="store_true", help="no progress lines")
     add_kernel_args(ev)
+    add_rules_args(ev)
     ev.set_defaults(func=cmd_evaluate)
 
     rec = sub.add_parser(
@@ -278,6 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
         flag = "--" + field.replace("_", "-")
         tr.add_argument(flag, dest=field, type=ppo_flag(flag, field), default=None, help=f"PPO {field} (brax name)")
     tr.add_argument("--step-kernel", action="store_true", default=None, help=STEP_KERNEL_HELP)
+    add_rules_args(tr, default=None)
     tr.add_argument(
         "--minibatch-unit",
         choices=("swarm", "drone"),

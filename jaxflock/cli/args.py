@@ -13,6 +13,7 @@ import argparse
 import re
 
 from .. import checks
+from ..rules import UPDATES, Rules
 
 
 class CliError(Exception):
@@ -153,6 +154,34 @@ STEP_KERNEL_HELP = (
 
 def add_kernel_args(p: argparse.ArgumentParser):
     p.add_argument("--step-kernel", action="store_true", help=STEP_KERNEL_HELP)
+
+
+def _rules_flag(text: str) -> Rules:
+    try:
+        return Rules.parse(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"--rules {text!r}: {err}") from None
+
+
+def add_rules_args(p: argparse.ArgumentParser, default: str | None = "default"):
+    g = p.add_argument_group("rules (docs/rules.md)")
+    g.add_argument(
+        "--rules",
+        type=_rules_flag,
+        default=None if default is None else Rules.parse(default),
+        metavar="RULES",
+        help="default (SPEC 3: sphere contacts, both removed, synchronous, leader protected), paper "
+        "(SPEC 7: the paper's code: one-sided box contacts, sequential, leader exposed), or field=value "
+        "pairs joined by ',' of contacts=spheres|boxes, removal=both|one-sided, "
+        "update=synchronous|sequential, leader=protected|exposed" + ("" if default else " (default: the recipe's)"),
+    )
+    g.add_argument("--update", choices=UPDATES, default=None, help="the update order, over the one --rules gives")
+
+
+def rules_of(args, base: Rules | None = None) -> Rules:
+    """The rule set the flags name (``--update`` over ``--rules``, over ``base``)."""
+    rules = args.rules if args.rules is not None else (base if base is not None else Rules())
+    return rules if args.update is None else rules.with_update(args.update)
 
 
 def add_policy_args(p: argparse.ArgumentParser):

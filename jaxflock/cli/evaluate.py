@@ -10,6 +10,7 @@ from .. import evaluation
 from ..evaluation_plots import plot_evaluation
 from ..outputs import staged_output
 from ..runtime import machine_info, progress_printer
+from .args import rules_of
 from .common import check_result_dir, check_suite
 
 EVALUATE_FILES = ("evaluation.json", "survivors.png", "leader_distance.png", "survivors_per_scene.png")
@@ -39,6 +40,7 @@ def run(args) -> int:
         seed=args.seed,
         progress=None if args.quiet else progress,
         step_kernel=args.step_kernel,
+        rules=rules_of(args),
     )
     result = ev.to_json()
     result.update({"wall_seconds": time.perf_counter() - t0, "steps_limit": args.steps, "machine": machine_info()})

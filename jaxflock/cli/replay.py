@@ -18,7 +18,7 @@ from ..parity.viewer import VideoWriter, display_problem
 from ..paths import LeaderPath
 from ..runtime import machine_info, progress_printer
 from ..viz import plot_per_scene, plot_position_error
-from .args import CliError
+from .args import CliError, rules_of
 from .common import REMOVAL_KINDS, build_scenes, check_result_dir, check_suite, fmt, resolve_policy
 
 REPLAY_FILES = ("parity_report.json", "position_error.png")
@@ -64,10 +64,17 @@ def _replay_statistical(args) -> int:
         key=jax.random.PRNGKey(args.seed),
         progress=progress,
         step_kernel=args.step_kernel,
+        rules=rules_of(args),
     )
     result = report.to_json()
     result.update(
-        {"policy": label, "approach": args.approach, "step_kernel": args.step_kernel, "machine": machine_info()}
+        {
+            "policy": label,
+            "approach": args.approach,
+            "step_kernel": args.step_kernel,
+            "rules": rules_of(args).as_dict(),
+            "machine": machine_info(),
+        }
     )
     with staged_output(args.out) as tmp:
         with open(os.path.join(tmp, "parity_report.json"), "w") as fh:
@@ -117,7 +124,7 @@ def _replay(args) -> int:
     scenes, layout = build_scenes(args, path)
     scene = scenes[0]
     writer = VideoWriter(args.video) if args.video else None
-    bullet = BulletFlockEnv(scene, path, gui=args.gui, visuals=bool(args.gui or args.video))
+    bullet = BulletFlockEnv(scene, path, gui=args.gui, visuals=bool(args.gui or args.video), rules=rules_of(args))
 
     def on_step(t: int):
         if args.gui:
@@ -140,6 +147,7 @@ def _replay(args) -> int:
                 progress=progress,
                 on_step=on_step,
                 step_kernel=args.step_kernel,
+                rules=rules_of(args),
             )
         else:
             report = replay(
@@ -153,6 +161,7 @@ def _replay(args) -> int:
                 progress=progress,
                 on_step=on_step,
                 step_kernel=args.step_kernel,
+                rules=rules_of(args),
             )
     finally:
         bullet.close()
@@ -166,6 +175,7 @@ def _replay(args) -> int:
             "n_drones": scene.n_drones,
             "layout": layout,
             "step_kernel": args.step_kernel,
+            "rules": rules_of(args).as_dict(),
             "machine": machine_info(),
         }
     )

@@ -12,12 +12,14 @@ import jax
 import numpy as np
 
 from ..env import FlockEnv
-from ..evaluation import PAPER_TABLE2
+from ..evaluation import PAPER_GAP_NOTE, PAPER_PATH_NOTE, PAPER_TABLE2, describe_rules
 from ..outputs import staged_output
 from ..paths import LeaderPath
+from ..rules import DEFAULT
 from ..runtime import machine_info, progress_printer
 from ..summary import series_dict, summarise
 from ..viz import plot_series
+from .args import rules_of
 from .common import REMOVAL_KINDS, build_scenes, check_result_dir, fmt, resolve_policy
 
 SIMULATE_FILES = ("summary.json", "series.json", "alive.png", "update_time.png", "leader_distance.png")
@@ -28,7 +30,8 @@ def run(args) -> int:
     path = LeaderPath.load(args.path)
     policy, label = resolve_policy(args)
     scenes, layout = build_scenes(args, path)
-    env = FlockEnv(scenes if args.envs > 1 else scenes[0], path, step_kernel=args.step_kernel)
+    rules = rules_of(args)
+    env = FlockEnv(scenes if args.envs > 1 else scenes[0], path, step_kernel=args.step_kernel, rules=rules)
     progress = None if args.quiet else progress_printer()
     t0 = time.perf_counter()
     with warnings.catch_warnings():
@@ -52,6 +55,7 @@ def run(args) -> int:
         "layout": layout,
         "seed": args.seed,
         "step_kernel": args.step_kernel,
+        "rules": rules.as_dict(),
         "wall_seconds": time.perf_counter() - t0,
         "machine": machine_info(),
     }
@@ -66,6 +70,9 @@ def run(args) -> int:
     option = args.option if args.option is not None else (4 if args.weights is None else None)
     paper = PAPER_TABLE2.get(option) if args.approach == "boids" and args.drones == 30 else None
     print_table(summary, paper)
+    print(f"rules: {rules.name} ({describe_rules(rules)})")
+    if paper is not None:
+        print(PAPER_GAP_NOTE if rules == DEFAULT else PAPER_PATH_NOTE)
     if args.envs == 1:
         print("one scene is one draw of a chaotic flock: `jaxflock evaluate` gives means with 95 % intervals")
     print(f"wrote {args.out}/summary.json, series.json" + ("" if args.no_plots else " and 3 plots"))

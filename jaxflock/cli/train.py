@@ -12,7 +12,7 @@ from ..learning import distributed
 from ..learning.experiment import load_experiment
 from ..learning.ppo import PPOConfig
 from ..learning.run import train
-from .args import HYPERPARAMETER_FLAGS, CliError
+from .args import HYPERPARAMETER_FLAGS, CliError, rules_of
 
 PPO_FLAGS = (
     "approach",
@@ -32,6 +32,8 @@ def train_config(args) -> PPOConfig:
     """The PPOConfig of ``jaxflock train``: the experiment file's (if any),
     then every flag given on the command line."""
     changes = {k: getattr(args, k) for k in PPO_FLAGS if getattr(args, k) is not None}
+    if args.rules is not None or args.update is not None:
+        changes["rules"] = None  # resolved below, over the recipe's
     if args.no_random_starts:
         changes["random_starts"] = False
     if args.hidden is not None:
@@ -40,12 +42,18 @@ def train_config(args) -> PPOConfig:
         exp = load_experiment(args.config)
         if args.out is None:
             args.out = os.path.join("runs", exp.name)
-        return dataclasses.replace(exp.ppo, **changes)
+        return dataclasses.replace(exp.ppo, **_with_rules(changes, args, exp.ppo.rules))
     if args.approach is None:
         raise CliError("give --approach (or --config FILE)")
     if args.out is None:
         raise CliError("give --out RUN_DIR")
-    return PPOConfig(**changes)
+    return PPOConfig(**_with_rules(changes, args, None))
+
+
+def _with_rules(changes: dict, args, base) -> dict:
+    if "rules" in changes:
+        changes["rules"] = rules_of(args, base)
+    return changes
 
 
 def join_processes(args) -> bool:

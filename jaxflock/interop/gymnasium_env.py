@@ -100,7 +100,7 @@ def swarm_step(cfg: training_env.RLConfig, params: EnvParams, state: SwarmState,
       action: [N, A] per-drone actions ([1, A] for a per-swarm approach).
     """
     spec = cfg.approach
-    after, kinds = dynamics.step(params, state, spec.steer(params, state, action))
+    after, kinds = dynamics.advance(params, state, lambda seen: spec.steer(params, seen, action))
     reward, valid = training_env.member_rewards(state, after, kinds, params, cfg.reward)
     lost = after.done & ~after.alive[0]
     ended = training_env.truncation(after, steps + 1, cfg, params) | after.done

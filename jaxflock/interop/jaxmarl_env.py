@@ -266,7 +266,7 @@ class FlockMultiAgentEnv(MultiAgentEnv):
         before = state.swarm
         act = jnp.stack([jnp.asarray(actions[a]) for a in self.agents])
         act = jnp.concatenate([jnp.zeros_like(act[:1]), act])  # the leader's row: the path steers it
-        after, kinds = dynamics.step(params, before, self.approach.steer(params, before, act))
+        after, kinds = dynamics.advance(params, before, lambda seen: self.approach.steer(params, seen, act))
         reward, _ = training_env.member_rewards(before, after, kinds, params, self.cfg.reward)
         steps = state.step + 1
         terminated = after.done

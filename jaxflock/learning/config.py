@@ -14,6 +14,7 @@ import dataclasses
 from typing import Callable
 
 from .. import approaches, checks
+from ..rules import Rules
 from ..scene import MAX_TRAINING_SEED
 from . import rewards, training_env
 from .networks import MLPNetworks, factory_name
@@ -28,6 +29,7 @@ _WRITTEN_WHEN_SET = {
     "truncation": "spec5",
     "minibatch_unit": "swarm",
     "advantages": "minibatch",
+    "rules": "default",
 }
 MINIBATCH_UNITS = ("swarm", "drone")
 ADVANTAGES = ("minibatch", "rollout")
@@ -36,6 +38,14 @@ ADVANTAGES = ("minibatch", "rollout")
 #: The largest loss coefficient or scale: the losses are float32 sums, and a
 #: factor beyond this turns an ordinary loss into infinity (then NaN).
 MAX_COEFFICIENT = 1e6
+
+
+def _rules(name, value):
+    if isinstance(value, Rules):
+        return value
+    if not isinstance(value, str):
+        raise ValueError(f"{name} must be a rule set (default, paper, or field=value pairs), got {value!r}")
+    return Rules.parse(value)
 
 
 def _coefficient(name, value):
@@ -109,6 +119,7 @@ FIELD_CHECKS: dict[str, Callable] = {
     "minibatch_unit": lambda n, v: checks.choice(n, v, MINIBATCH_UNITS),
     "advantages": lambda n, v: checks.choice(n, v, ADVANTAGES),
     "training_set": _training_set,
+    "rules": _rules,
     **{
         name: checks.boolean
         for name in (
@@ -149,6 +160,8 @@ class PPOConfig:
         or ``"rollout"`` (once per iteration from the values before SGD, with
         GAE's own advantage ``target - v``: Stable-Baselines3's, CleanRL's
         and purejaxrl's way; docs/training.md).
+      rules: the rule set of the learning environment (a
+        :class:`~jaxflock.rules.Rules` or its name: ``default``, ``paper``).
       step_kernel, sgd_kernel: the CPU kernels (:mod:`jaxflock.kernels`): the
         same functions to float32 rounding, so another draw of the same recipe.
     """
@@ -185,6 +198,7 @@ class PPOConfig:
     network_factory: Callable | None = None
     minibatch_unit: str = "swarm"
     advantages: str = "minibatch"
+    rules: Rules | str = "default"
 
     def __post_init__(self):
         spec = approaches.get(self.approach)
@@ -245,6 +259,7 @@ class PPOConfig:
         data["approach"] = self.approach.name
         data["reward"] = rewards.name_of(self.reward, "reward")
         data["truncation"] = rewards.name_of(self.truncation, "truncation")
+        data["rules"] = self.rules.name
         del data["network_factory"]
         if self.network_factory is not None:
             data["network"] = factory_name(self.network_factory)

@@ -141,7 +141,7 @@ def check_trainable(cfg: PPOConfig) -> None:
 def build_env_params(cfg: PPOConfig) -> EnvParams:
     """The stacked [E, ...] environments of ``cfg``'s training set and seed."""
     plan = plan_slots(cfg.training_set, cfg.num_envs, cfg.seed, cfg.random_fields)
-    return build_slot_params(plan, cfg.n_drones, step_kernel=cfg.step_kernel)
+    return build_slot_params(plan, cfg.n_drones, step_kernel=cfg.step_kernel, rules=cfg.rules)
 
 
 class Trainer(NamedTuple):

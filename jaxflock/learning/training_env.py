@@ -186,7 +186,7 @@ def step(params: EnvParams, state: RLState, action: jax.Array, cfg: RLConfig) ->
     """
     spec = cfg.approach
     before = state.swarm
-    after, kinds = dynamics.step(params, before, spec.steer(params, before, action))
+    after, kinds = dynamics.advance(params, before, lambda seen: spec.steer(params, seen, action))
     reward, valid = member_rewards(before, after, kinds, params, cfg.reward)
     reward = reward * cfg.reward_scaling
     steps = state.steps + 1

@@ -19,6 +19,7 @@ import numpy as np
 from ..dynamics import EnvParams
 from ..params import build_params
 from ..paths import TRAIN_PATHS, LeaderPath
+from ..rules import DEFAULT, Rules
 from ..scene import Scene
 
 TRAINING_SETS = {"small": (0, 250, 500), "big": (1000, 1250, 1500), "combi": (0, 250, 500, 750, 1000, 1250, 1500)}
@@ -51,7 +52,11 @@ def plan_slots(
 
 
 def build_slot_params(
-    plan: SlotPlan, n_drones: int = 30, cell_size: float | None = None, step_kernel: bool = False
+    plan: SlotPlan,
+    n_drones: int = 30,
+    cell_size: float | None = None,
+    step_kernel: bool = False,
+    rules: Rules = DEFAULT,
 ) -> EnvParams:
     """Stacked [E, ...] parameters for the slots of a plan (stepped by the CPU
     step kernel where it applies, if ``step_kernel``)."""
@@ -68,4 +73,4 @@ def build_slot_params(
                 cache[m] = Scene.reference(m, n_drones=n_drones)
             scenes.append(cache[m])
     kwargs = {} if cell_size is None else {"cell_size": cell_size}
-    return build_params(scenes, [loaded[p] for p in plan.paths], step_kernel=step_kernel, **kwargs)
+    return build_params(scenes, [loaded[p] for p in plan.paths], step_kernel=step_kernel, rules=rules, **kwargs)

@@ -39,6 +39,7 @@ from pybullet_utils import bullet_client
 
 from .. import approaches as approach_defs
 from ..paths import LeaderPath
+from ..rules import DEFAULT, Rules, check_rules
 from ..runtime import quiet_native_stdout
 from ..scene import Scene
 from . import bullet_approaches
@@ -100,9 +101,20 @@ class BulletFlockEnv:
       path: a path name, file or :class:`LeaderPath`.
       gui: open PyBullet's window (needs a display) instead of DIRECT mode.
       visuals: give bodies their visual shapes (needed for GUI and video).
+      rules: :data:`jaxflock.rules.DEFAULT` (SPEC 3, this class) or
+        ``Rules.paper()`` (SPEC 7: :class:`~jaxflock.parity.bullet_paper.BulletPaperEnv`,
+        which the constructor then returns).
     """
 
-    def __init__(self, scene: Scene, path="test", gui: bool = False, visuals: bool = True):
+    def __new__(cls, scene: Scene, path="test", gui: bool = False, visuals: bool = True, rules: Rules = DEFAULT):
+        if cls is BulletFlockEnv and rules != DEFAULT:
+            from .bullet_paper import BulletPaperEnv  # builds on this class
+
+            cls = BulletPaperEnv
+        return super().__new__(cls)
+
+    def __init__(self, scene: Scene, path="test", gui: bool = False, visuals: bool = True, rules: Rules = DEFAULT):
+        self.rules = self._check_rules(rules)
         self.scene = scene
         self.world = scene.world
         self.path = LeaderPath.load(path)
@@ -116,6 +128,12 @@ class BulletFlockEnv:
         self.n = scene.n_drones
         self._build(visuals)
         self.reset()
+
+    @staticmethod
+    def _check_rules(rules: Rules) -> Rules:
+        if check_rules(rules) != DEFAULT:
+            raise ValueError(f"rules {rules.name!r}: the PyBullet reference implements the default and paper rules")
+        return rules
 
     # ---------------------------------------------------------------- world
     def _build(self, visuals: bool):
@@ -231,7 +249,6 @@ class BulletFlockEnv:
         """
         pos, dirs = self.poses()
         alive = self.alive
-        R = self.world.perception_radius
         vel = self.world.speed * dirs
         principles = np.zeros((self.n, 5, 3))
         neighbours = np.zeros((self.n, approach_defs.N_NEIGHBOURS, 4))
@@ -240,30 +257,7 @@ class BulletFlockEnv:
             if not alive[i]:
                 continue
             me = pos[i]
-            drones, obst = [], []
-            for body in self._candidates(me, R):
-                j = self._drone_index.get(body)
-                if j is not None:
-                    if j != i:
-                        d = float(np.linalg.norm(pos[j] - me))
-                        if d < R:
-                            drones.append((d, j))
-                elif body in self.obstacle_centre:
-                    c = self.obstacle_centre[body]
-                    d = float(np.linalg.norm(me - c))
-                    if d < R:
-                        obst.append((d, body))
-            if drones:
-                idx = [j for _, j in drones]
-                principles[i, 0] = np.mean(vel[idx], axis=0) - vel[i]
-                principles[i, 1] = np.mean(pos[idx] - me, axis=0)
-                principles[i, 2] = np.sum(me - pos[idx], axis=0)
-            principles[i, 3] = pos[0] - me
-            a = np.zeros(3)
-            for d, body in obst:
-                if d > 0:
-                    a += (me - self.obstacle_centre[body]) / d * (R - d) / R
-            principles[i, 4] = _unit_or(a, np.zeros(3))
+            principles[i], drones, obst = self._principles_of(i, pos, vel)
             for slot, (d, j) in enumerate(sorted(drones)[: approach_defs.N_NEIGHBOURS]):
                 neighbours[i, slot] = [d, *((pos[j] - me) / d)] if d > 0 else 0.0
             near = sorted((d, b) for d, b in obst if d > 0)[: approach_defs.N_OBSTACLES]
@@ -277,6 +271,39 @@ class BulletFlockEnv:
             "neighbours": neighbours,
             "obstacles": obstacles,
         }
+
+    def _principles_of(self, i: int, pos: np.ndarray, vel: np.ndarray):
+        """Drone i's five principle vectors [5, 3] at positions ``pos`` (the
+        bodies' own, as PyBullet's broadphase finds them), with its drone and
+        obstacle neighbours as (distance, index or body) lists."""
+        R = self.world.perception_radius
+        me = pos[i]
+        drones, obst = [], []
+        for body in self._candidates(me, R):
+            j = self._drone_index.get(body)
+            if j is not None:
+                if j != i:
+                    d = float(np.linalg.norm(pos[j] - me))
+                    if d < R:
+                        drones.append((d, j))
+            elif body in self.obstacle_centre:
+                c = self.obstacle_centre[body]
+                d = float(np.linalg.norm(me - c))
+                if d < R:
+                    obst.append((d, body))
+        out = np.zeros((5, 3))
+        if drones:
+            idx = [j for _, j in drones]
+            out[0] = np.mean(vel[idx], axis=0) - vel[i]
+            out[1] = np.mean(pos[idx] - me, axis=0)
+            out[2] = np.sum(me - pos[idx], axis=0)
+        out[3] = pos[0] - me
+        a = np.zeros(3)
+        for d, body in obst:
+            if d > 0:
+                a += (me - self.obstacle_centre[body]) / d * (R - d) / R
+        out[4] = _unit_or(a, np.zeros(3))
+        return out, drones, obst
 
     def observation(self, approach, per: dict | None = None) -> np.ndarray:
         """Observation of ``approach`` (a value or a registered name) from

@@ -24,6 +24,7 @@ from typing import Callable
 import numpy as np
 
 from ..env import FlockEnv
+from ..rules import DEFAULT, Rules
 from .bullet_env import BulletFlockEnv
 from .engines import EngineRun, Event, ParityReport, _window_events, run_bullet, run_jax  # noqa: F401 (re-exported)
 
@@ -39,6 +40,7 @@ def replay(
     progress=None,
     on_step=None,
     step_kernel: bool = False,
+    rules: Rules = DEFAULT,
 ) -> ParityReport:
     """Run ``policy`` in both engines from the same start and compare.
 
@@ -51,15 +53,16 @@ def replay(
       progress: ``progress(done, total, seconds)`` after each PyBullet step.
       on_step: ``on_step(t)`` after each PyBullet step (camera, video frames).
       step_kernel: the JAX side with the CPU step kernel.
+      rules: the rule set both engines follow (:class:`~jaxflock.rules.Rules`).
     """
     import jax
 
-    env = FlockEnv(scene, path, step_kernel=step_kernel)
+    env = FlockEnv(scene, path, step_kernel=step_kernel, rules=rules)
     start = env.reset()
     key = jax.random.PRNGKey(0) if key is None else key
     jax_run = run_jax(env, policy, steps, key)
     own = bullet is None
-    bullet = bullet or BulletFlockEnv(scene, path, visuals=False)
+    bullet = bullet or BulletFlockEnv(scene, path, visuals=False, rules=rules)
     try:
         bullet.set_state(
             np.asarray(start.pos, np.float64),
@@ -146,6 +149,7 @@ def replay_windows(
     progress: Callable[[int, int, float], None] | None = None,
     on_step: Callable[[int], None] | None = None,
     step_kernel: bool = False,
+    rules: Rules = DEFAULT,
 ) -> WindowReport:
     """Run ``policy`` through a whole episode in JAX; every ``window`` steps
     restart PyBullet from the JAX snapshot and compare the next window.
@@ -158,7 +162,7 @@ def replay_windows(
 
     if isinstance(window, bool) or not isinstance(window, int) or window < 1:
         raise ValueError(f"window must be a positive integer, got {window!r}")
-    env = FlockEnv(scene, path, step_kernel=step_kernel)
+    env = FlockEnv(scene, path, step_kernel=step_kernel, rules=rules)
     state = env.reset()
     key = jax.random.PRNGKey(0) if key is None else key
     total = len(env.paths[0]) - int(state.t)
@@ -168,7 +172,7 @@ def replay_windows(
     window = max(1, min(window, total))
     chunk = env.compile_chunk(policy, window, state, key, record=True)
     own = bullet is None
-    bullet = bullet or BulletFlockEnv(scene, path, visuals=False)
+    bullet = bullet or BulletFlockEnv(scene, path, visuals=False, rules=rules)
     rows, jax_pos, jax_alive, seconds = [], [], [], []
     done_steps, t_start = 0, time.perf_counter()
     try:
@@ -291,6 +295,7 @@ def replay_statistical(
     key=None,
     progress: Callable[[int, int, float], None] | None = None,
     step_kernel: bool = False,
+    rules: Rules = DEFAULT,
 ) -> StatisticalReport:
     """SPEC 6.2's statistical check: the random scenes of ``suite`` in JAX (one
     vmapped rollout, in the current precision: float32 is the speed path) and
@@ -303,12 +308,12 @@ def replay_statistical(
 
     rand = dataclasses.replace(suite, reference=False)
     key = jax.random.PRNGKey(0) if key is None else key
-    ev = evaluate([("policy", policy)], rand, steps=steps, step_kernel=step_kernel)
+    ev = evaluate([("policy", policy)], rand, steps=steps, step_kernel=step_kernel, rules=rules)
     jax_rows = ev.results[0].per_scene
     scenes, paths = rand.build()
     rows, t_start = [], time.perf_counter()
     for k, (scene, path) in enumerate(zip(scenes, paths)):
-        with BulletFlockEnv(scene, path, visuals=False) as bullet:
+        with BulletFlockEnv(scene, path, visuals=False, rules=rules) as bullet:
             run = run_bullet(bullet, policy, steps if steps is not None else len(path), key)
         b = run.summary()
         j = jax_rows[k]

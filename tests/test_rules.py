@@ -1,0 +1,264 @@
+"""The rule sets (SPEC 7 beside SPEC 3): the box geometry against PyBullet's
+own broadphase, the removal rules on hand-built cases, both engines at a
+box's edge, and float64 windows of whole steps under the paper's rules."""
+
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pybullet
+import pytest
+
+import jaxflock
+from jaxflock import contacts, dynamics
+from jaxflock.parity import BulletFlockEnv
+from jaxflock.parity.bullet_paper import CONE_VERTICES, paper_quaternion
+from jaxflock.parity.compare import replay_windows
+from jaxflock.rules import FLOOR_BOXES, PAPER, QUERY_HALF, Rules
+from jaxflock.scene import Scene
+
+FAR = np.array([40.0, 45.0, 20.0])  # outside the field's y range: no obstacle near
+
+
+# ----------------------------------------------------------------- the value
+def test_rules_parse_name_and_refuse_bad_values():
+    assert Rules.parse("default") == Rules() and Rules().name == "default"
+    assert Rules.parse("paper") == PAPER and PAPER.name == "paper"
+    r = Rules.parse("contacts=boxes, update=sequential")
+    assert (r.contacts, r.removal, r.update, r.leader) == ("boxes", "both", "sequential", "protected")
+    assert Rules.parse(r.name) == r
+    with pytest.raises(ValueError, match="rules contacts must be one of spheres, boxes, got 'cubes'"):
+        Rules.parse("contacts=cubes")
+    with pytest.raises(ValueError, match="cannot read rules 'papers'"):
+        Rules.parse("papers")
+
+
+def test_combinations_that_cannot_run_are_refused():
+    scene = Scene.reference(0, n_drones=5)
+    with pytest.raises(ValueError, match="step kernel computes the default rules only"):
+        jaxflock.FlockEnv(scene, "test", rules=PAPER, step_kernel=True)
+    with pytest.raises(ValueError, match="sequential update needs all-pairs neighbours"):
+        jaxflock.FlockEnv(scene, "test", rules=PAPER, neighbour_list=True)
+    with pytest.raises(ValueError, match="rules must be a jaxflock.Rules"):
+        jaxflock.FlockEnv(scene, "test", rules="paper")
+    with pytest.raises(ValueError, match="default and paper rules"):
+        BulletFlockEnv(scene, "test", visuals=False, rules=Rules("boxes"))
+
+
+# ---------------------------------------------- the box against PyBullet itself
+def _paper_rotation(direction):
+    return np.array(pybullet.getMatrixFromQuaternion(paper_quaternion(direction))).reshape(3, 3)
+
+
+def test_drone_boxes_are_pybullets_broadphase_boxes():
+    """Points just inside and just outside each face of the JAX box, asked of
+    PyBullet's getOverlappingObjects around a moved cone body: the two agree
+    on all of them (the SPEC's 'box of the rotated vertices' does not)."""
+    client = pybullet.connect(pybullet.DIRECT)
+    try:
+        shape = pybullet.createCollisionShape(pybullet.GEOM_MESH, vertices=CONE_VERTICES, physicsClientId=client)
+        body = pybullet.createMultiBody(0, shape, basePosition=[0, 0, 5], physicsClientId=client)
+        rng = np.random.default_rng(3)
+        with jax.enable_x64(True):
+            for _ in range(12):
+                p = rng.uniform(-5, 5, 3) + [0, 0, 10]
+                d = rng.normal(size=3)
+                d /= np.linalg.norm(d)
+                pybullet.resetBasePositionAndOrientation(body, p.tolist(), paper_quaternion(d), physicsClientId=client)
+                a, b = contacts.body_angles(jnp.asarray(np.stack([d, d])), 0.0, 0.0)  # row 1: a member
+                centre, half = (np.asarray(x)[1] for x in contacts.drone_boxes(jnp.asarray(np.stack([p, p])), a, b))
+                # the body's axis is (cos b, sin b, 0), not the direction (SPEC 7)
+                assert np.allclose(_paper_rotation(d)[:, 0], [math.cos(b[1]), math.sin(b[1]), 0.0])
+                for axis in range(3):
+                    for sign in (-1, 1):
+                        for inside, gap in ((True, -1e-7), (False, 1e-7)):
+                            q = centre.copy()
+                            q[axis] += sign * (half[axis] + QUERY_HALF + gap)
+                            hits = pybullet.getOverlappingObjects(
+                                (q - QUERY_HALF).tolist(), (q + QUERY_HALF).tolist(), physicsClientId=client
+                            )
+                            found = any(h[0] == body for h in hits or ())
+                            jax_says = bool(
+                                contacts.point_in_boxes(jnp.asarray(q[None]), centre[None], half[None])[0, 0]
+                            )
+                            assert found == inside == jax_says, (axis, sign, inside)
+                # the vertex box plus 0.002 (SPEC 7's wording) is smaller than what PyBullet tests
+                w = p + np.asarray(CONE_VERTICES) @ _paper_rotation(d).T
+                assert np.all(centre + half > w.max(axis=0) + 0.002 + 0.019)
+    finally:
+        pybullet.disconnect(client)
+
+
+# --------------------------------------------- removal rules, hand-built cases
+def _pair_state(env, offset, lead_dir=(1.0, 0, 0), member_dir=(1.0, 0, 0), n=4):
+    """Leader at FAR, member 1 at FAR + (0, 0, 10), member 2 at member 1 + offset, the rest far apart."""
+    pos = np.array([FAR + [0, 0, 10.0 * (k > 0)] + [0, 0, 3.0 * k * (k > 2)] for k in range(n)])
+    pos[2] = pos[1] + np.asarray(offset)
+    dirs = np.tile(np.asarray(member_dir, float), (n, 1))
+    dirs[0] = lead_dir
+    return dynamics.make_state(env.params, pos, dirs, np.ones(n, bool), 0.0, 0.0, 0), pos, dirs
+
+
+@pytest.mark.parametrize(
+    "rules, removed",
+    [
+        (Rules(), {1, 2}),  # spheres 0.15 apart: both
+        (Rules(removal="one-sided"), {1}),  # the lower index, tested first
+        (Rules("boxes"), {1, 2}),  # 2's centre in 1's box: both
+        (Rules("boxes", "one-sided"), {2}),  # only the drone whose centre is in the other's box
+    ],
+)
+def test_synchronous_removal_of_a_touching_pair(rules, removed):
+    # member 2 sits 0.15 ahead of member 1 on 1's axis: inside 1's cone box, 1 not in 2's
+    env = jaxflock.FlockEnv(Scene.reference(0, n_drones=4), "test", rules=rules)
+    state, _, dirs = _pair_state(env, (0.15, 0, 0))
+    # nobody moves relative to the others (all fly +x): contacts at the new positions
+    _, kinds = env.step_directions(state, jnp.asarray(dirs, state.dir.dtype))
+    assert set(np.flatnonzero(np.asarray(kinds))) == removed
+    assert all(int(kinds[i]) == dynamics.DRONE for i in removed)
+
+
+@pytest.mark.parametrize("leader, removed", [("protected", {1}), ("exposed", {0})])
+def test_the_leader_under_one_sided_box_contacts(leader, removed):
+    # the leader's centre 0.2 ahead of member 1's base, inside 1's box: exposed, the leader goes
+    env = jaxflock.FlockEnv(Scene.reference(0, n_drones=4), "test", rules=Rules("boxes", "one-sided", leader=leader))
+    pos = np.array([FAR, FAR - [0.2, 0, 0], FAR + [0, 20, 0], FAR + [0, 40, 0]])
+    dirs = np.tile([1.0, 0, 0], (4, 1))
+    state = dynamics.make_state(env.params, pos, dirs, np.ones(4, bool), 0.0, 0.0, 0)
+    # all fly about +x: the leader stays 0.2 ahead of member 1's base, inside 1's box
+    new, kinds = env.step_directions(state, jnp.asarray(dirs, state.dir.dtype))
+    got = set(np.flatnonzero(np.asarray(kinds)))
+    if leader == "exposed":
+        assert got == {0} and bool(new.done)  # SPEC 7: the leader's removal ends the episode
+    else:
+        assert got == set() and not bool(new.done)  # protected, and the member's centre is in no box
+
+
+# ------------------------------------------------ both engines, at a box's edge
+def _one_step_both(scene, pos, dirs):
+    with jax.enable_x64(True):
+        env = jaxflock.FlockEnv(scene, "test", rules=PAPER)
+        state = dynamics.make_state(env.params, pos, dirs, np.ones(len(pos), bool), 0.0, 0.0, 0)
+        _, kinds = env.step_directions(state, jnp.asarray(dirs))
+    with BulletFlockEnv(scene, "test", visuals=False, rules=PAPER) as bullet:
+        bullet.set_state(pos, dirs, np.ones(len(pos), bool), 0.0, 0.0, 0)
+        b_kinds = bullet.step_directions(dirs)
+    return np.asarray(kinds), b_kinds
+
+
+@pytest.mark.parametrize("inside", [True, False])
+def test_a_member_just_inside_and_just_outside_anothers_box_in_both_engines(inside):
+    scene = Scene.reference(0, n_drones=4)
+    d = np.array([0.6, 0.3, 0.5])
+    d /= np.linalg.norm(d)
+    pos = np.array([FAR, FAR + [0, 0, 10], FAR + [0, 30, 0], FAR + [0, 60, 0]])
+    with jax.enable_x64(True):
+        a, b = contacts.body_angles(jnp.asarray(np.stack([d, d])), 0.0, 0.0)
+        centre, half = (np.asarray(x)[1] for x in contacts.drone_boxes(jnp.asarray(pos[:2]), a, b))
+    # member 2 is tested after member 1 has moved (sequential): place it at 1's new box
+    moved_centre = centre + scene.world.speed * d
+    pos[2] = moved_centre + [0, 0, half[2] + QUERY_HALF + (-1e-7 if inside else 1e-7)]
+    dirs = np.tile(d, (4, 1))
+    dirs[0] = [1.0, 0, 0]
+    kinds, b_kinds = _one_step_both(scene, pos, dirs)
+    np.testing.assert_array_equal(kinds, b_kinds)
+    assert (kinds[2] == dynamics.DRONE) == inside and kinds[1] == dynamics.NONE
+
+
+@pytest.mark.parametrize("dz, kind", [(-1e-7, dynamics.FLOOR), (1e-7, dynamics.NONE)])
+def test_the_floor_box_edge_in_both_engines(dz, kind):
+    scene = Scene.reference(0, n_drones=3)
+    top = FLOOR_BOXES[1][1][2]
+    pos = np.array([FAR, [200.0, 0.0, top + QUERY_HALF + dz], FAR + [0, 30, 0]])
+    dirs = np.tile([1.0, 0, 0], (3, 1))
+    kinds, b_kinds = _one_step_both(scene, pos, dirs)
+    np.testing.assert_array_equal(kinds, b_kinds)
+    assert kinds[1] == kind
+
+
+# ------------------------------------------------------- windows, whole steps
+def test_paper_rules_float64_windows_agree_with_pybullet():
+    """SPEC 6.2 under SPEC 7: 400 steps of option 2 in windows of 100, every
+    window event for event and to 1e-6 (whole episodes: docs/rules.md)."""
+    scene = Scene.reference(750)
+    with jax.enable_x64(True):
+        report = replay_windows(scene, "test", jaxflock.BoidsPolicy.option(2), window=100, steps=400, rules=PAPER)
+    assert report.windows == 4 and report.agree, report.to_json()["first_disagreeing_window"]
+    assert report.max_window_position_error < 1e-6
+
+
+def test_windows_catch_a_rule_mismatch():
+    # the JAX side on the default rules, PyBullet on the paper's: the windows must disagree
+    scene = Scene.reference(750)
+    with jax.enable_x64(True), BulletFlockEnv(scene, "test", visuals=False, rules=PAPER) as paper_bullet:
+        report = replay_windows(
+            scene, "test", jaxflock.BoidsPolicy.option(4), window=100, steps=400, bullet=paper_bullet
+        )
+    assert not report.agree
+
+
+def test_default_rules_are_the_default_step_bit_for_bit():
+    scene = Scene.reference(750)
+    a = jaxflock.FlockEnv(scene, "test").rollout(jaxflock.BoidsPolicy.option(4), steps=300)
+    b = jaxflock.FlockEnv(scene, "test", rules=Rules()).rollout(jaxflock.BoidsPolicy.option(4), steps=300)
+    np.testing.assert_array_equal(np.asarray(a.final_state.pos), np.asarray(b.final_state.pos))
+
+
+# -------------------------------------------------------------- the commands
+def _cli(capsys, *argv):
+    from jaxflock import cli
+
+    code = cli.main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_simulate_under_paper_rules_records_them_and_says_so(tmp_path, capsys):
+    small = ["--obstacles", "250", "--drones", "8", "--steps", "200", "--quiet", "--no-plots"]
+    code, out, err = _cli(capsys, "simulate", *small, "--rules", "paper", "--out", tmp_path / "p")
+    assert code == 0, err
+    summary = json.loads((tmp_path / "p" / "summary.json").read_text())
+    assert summary["rules"] == {**PAPER.as_dict()}
+    assert "rules: paper (boxes contacts, removal one-sided, sequential update, leader exposed)" in out
+    code, out, err = _cli(
+        capsys, "simulate", *small, "--rules", "paper", "--update", "synchronous", "--out", tmp_path / "s"
+    )
+    assert code == 0, err
+    assert json.loads((tmp_path / "s" / "summary.json").read_text())["rules"]["name"] == (
+        "contacts=boxes,removal=one-sided,leader=exposed"
+    )
+    code, out, err = _cli(capsys, "simulate", "--rules", "contacts=cubes", "--out", tmp_path / "x")
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "contacts" in err and "cubes" in err
+
+
+def test_the_default_table_says_where_the_paper_gap_comes_from(tmp_path, capsys):
+    code, out, err = _cli(capsys, "simulate", "--steps", "50", "--quiet", "--no-plots", "--out", tmp_path / "d")
+    assert code == 0, err
+    assert "paper (Table 2)" in out and "its own rules (one-sided box contacts" in out and "--rules paper" in out
+
+
+def test_train_under_paper_rules_records_them(tmp_path, capsys):
+    recipe = tmp_path / "tiny.toml"
+    recipe.write_text(
+        'name = "tiny"\n[train]\napproach = "vector1"\nnum_timesteps = 100\nnum_envs = 2\nbatch_size = 2\n'
+        "num_minibatches = 2\nunroll_length = 5\nepisode_length = 50\nn_drones = 6\n"
+        'policy_hidden_layer_sizes = [8, 8]\nvalue_hidden_layer_sizes = [8, 8]\nrules = "paper"\n'
+    )
+    code, _, err = _cli(capsys, "train", "--config", recipe, "--out", tmp_path / "run", "--quiet")
+    assert code == 0, err
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["rules"] == "paper"
+    code, _, err = _cli(
+        capsys, "train", "--config", recipe, "--update", "synchronous", "--out", tmp_path / "r2", "--quiet"
+    )
+    assert code == 0, err
+    saved = json.loads((tmp_path / "r2" / "config.json").read_text())
+    assert saved["rules"] == "contacts=boxes,removal=one-sided,leader=exposed"
+    assert "rules" not in json.loads(json.dumps(jaxflock_default_config()))
+
+
+def jaxflock_default_config():
+    from jaxflock.learning.ppo import PPOConfig
+
+    return PPOConfig(approach="vector1").to_json()
