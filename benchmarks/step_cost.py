@@ -213,14 +213,17 @@ def make_runner(
     steps: int | None = None,
     pkg=None,
     step_kernel: bool = False,
+    rules=None,
 ):
     """(time one call, info) for a compiled rollout of ``envs`` copies of ``scene``
     (with ``pkg``, another copy of the package: scene and policy from it too;
-    ``step_kernel`` explicit)."""
+    ``step_kernel`` explicit; ``rules`` a :class:`jaxflock.Rules`, default SPEC 3's)."""
     import jax
 
     jaxflock = pkg or __import__("jaxflock")
     kernel = {} if pkg is not None else {"step_kernel": step_kernel}  # older packages have no such option
+    if rules is not None:
+        kernel["rules"] = rules
     env = jaxflock.FlockEnv(scene, "test", num_envs=envs if envs > 1 else None, neighbour_list=neighbour_list, **kernel)
     n = scene.n_drones
     steps = steps or int(min(2000, max(10, TARGET_UPDATES // (envs * n))))
@@ -249,6 +252,7 @@ def make_runner(
         "grid_capacity": env.params.grid.capacity,
         "policy_flops": policy_flops(policy, n, approach),
         "code": "this tree" if pkg is None else f"baseline {pkg.COMMIT[:8]}",
+        "rules": "default" if rules is None else rules.name,
     }
     return once, info
 
@@ -441,6 +445,22 @@ def main(argv=None) -> int:
                 f"boids     envs {envs:5d} obstacles {r['obstacles']:5d} {r['ns_per_drone_update']:9.1f} ns (K={r['grid_capacity']})"
             )
     result["envs_obstacles"] = rows
+
+    # 1b. the rule sets (SPEC 7): boids option 4 under each, against the default, one round-robin
+    from jaxflock.rules import Rules
+
+    rule_sets = ("default", "contacts=boxes,removal=one-sided", "update=sequential", "paper")
+    rule_rows = []
+    for envs in sorted({1, max(approach_envs)}):
+        batch = time_interleaved([make_runner(scenes[750], envs, rules=Rules.parse(r)) for r in rule_sets], repeats)
+        base = next(r for r in batch if r["rules"] == "default")
+        for r in batch:
+            r["ratio_to_default_rules"] = r["ns_per_drone_update"] / base["ns_per_drone_update"]
+            log(
+                f"rules     envs {envs:5d} {r['rules']:34s} {r['ns_per_drone_update']:9.1f} ns ({r['ratio_to_default_rules']:.2f}x default)"
+            )
+        rule_rows += batch
+    result["rules"] = rule_rows
 
     # 2. every approach with its policy's inference, against boids at the same envs, beside the
     #    calibration kernels (the ceiling) and, with a baseline, the baseline's package: one round-robin

@@ -4,6 +4,7 @@ decomposition of the survivor gap, and the shipped models under the paper's rule
     python experiments/paper_rules.py            # the full run (test suite: reference + random-32)
     python experiments/paper_rules.py --quick    # a smoke run: 2 scenes, 300 steps
     python experiments/paper_rules.py --page-only
+    python experiments/paper_rules.py --train    # first: the model trained under the paper's rules
 
 Writes ``docs/results/paper_rules.json`` and ``docs/results/paper_rules.md``
 (the page section ``docs/rules.md`` links to), from the test suite only.
@@ -13,6 +14,8 @@ Writes ``docs/results/paper_rules.json`` and ``docs/results/paper_rules.md``
    set paired against the default on the same scenes.
 2. The 15 shipped models and the best boids option under ``paper`` rules
    (does the ranking of the approaches change?).
+3. ``vector1_small_paper`` (``experiments/paper_rules/``), movement vector I
+   trained and selected under the paper's rules, under both rule sets.
 """
 
 from __future__ import annotations
@@ -27,6 +30,8 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 OUT_JSON = os.path.join(ROOT, "docs", "results", "paper_rules.json")
 OUT_MD = os.path.join(ROOT, "docs", "results", "paper_rules.md")
+PAPER_DIR = os.path.join(HERE, "paper_rules")
+PAPER_MODEL = os.path.join(PAPER_DIR, "models", "vector1_small_paper")
 RULE_SETS = (
     "default",
     "contacts=boxes",
@@ -66,6 +71,14 @@ def run(quick: bool) -> dict:
         for b in BOIDS:
             block["policies"][b]["paired_vs_default"] = _paired(per_scene[name][b], base[b], suite.reference)
     models = [(m, evaluation.parse_policy(m)) for m in shipped.shipped_models()]
+    if os.path.isdir(PAPER_MODEL):
+        models.append(("vector1_small_paper", evaluation.parse_policy(PAPER_MODEL)))
+        ev = evaluation.evaluate(
+            [("boids:2", evaluation.parse_policy("boids:2")), models[-1]], suite, steps=steps, baseline="boids:2"
+        )
+        out["paper_model_default_rules"] = {
+            p["name"]: {**_summary(p), "paired_vs_baseline": p["paired_vs_baseline"]} for p in ev.to_json()["policies"]
+        }
     t0 = time.perf_counter()
     ev = evaluation.evaluate(
         [("boids:2", evaluation.parse_policy("boids:2"))] + models,
@@ -84,6 +97,15 @@ def run(quick: bool) -> dict:
         },
     }
     return out
+
+
+def train() -> None:
+    from jaxflock.learning.experiment import load_experiment, run_experiment
+
+    exp = load_experiment(os.path.join(PAPER_DIR, "vector1_small_paper.toml"))
+    run_experiment(
+        exp, os.path.join(HERE, "runs"), os.path.join(PAPER_DIR, "models"), os.path.join(PAPER_DIR, "results")
+    )
 
 
 def _summary(p: dict) -> dict:
@@ -192,6 +214,21 @@ def page(data: dict) -> str:
             f"| {name} | {_ci(p['alive_end'])} | {_ci(p['mean_leader_distance'], 2)} | {p['leader_removed_random']} | "
             f"{_ci(pv.get('alive_end'))} | {_ci(pv.get('mean_leader_distance'), 2)} |"
         )
+    extra = data.get("paper_model_default_rules")
+    if extra:
+        lines += [
+            "",
+            "### The model trained under the paper's rules, under the default rules",
+            "",
+            "| policy | alive | leader distance | paired alive | paired distance |",
+            "|---|---|---|---|---|",
+        ]
+        for name, p in extra.items():
+            pv = p.get("paired_vs_baseline") or {}
+            lines.append(
+                f"| {name} | {_ci(p['alive_end'])} | {_ci(p['mean_leader_distance'], 2)} | "
+                f"{_ci(pv.get('alive_end'))} | {_ci(pv.get('mean_leader_distance'), 2)} |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -199,9 +236,13 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--page-only", action="store_true")
+    ap.add_argument("--train", action="store_true", help="train, select and export vector1_small_paper, then stop")
     ap.add_argument("--out-json", default=OUT_JSON)
     ap.add_argument("--out-md", default=OUT_MD)
     args = ap.parse_args(argv)
+    if args.train:
+        train()
+        return 0
     if args.page_only:
         with open(args.out_json) as fh:
             data = json.load(fh)

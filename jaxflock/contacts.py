@@ -124,7 +124,7 @@ def contact_of_one(rules: Rules, params, i, sur, pos, dir, yaw, pitch, others) -
     (removal ``both`` only).
 
     Args:
-      sur: surroundings of the current positions (row i is used).
+      sur: drone i's one-row surroundings at the current positions.
       pos, dir: [N, 3] current positions and directions (earlier drones moved).
       yaw, pitch: the leader body's current angles.
       others: [N] bool, the drones present to be touched (not i, not parked).
@@ -150,7 +150,7 @@ def contact_of_one(rules: Rules, params, i, sur, pos, dir, yaw, pitch, others) -
     if rules.leader == "protected":
         drone = drone & (i > 0)
         partners = partners & (idx > 0)
-    obstacle = obstacle_hits(rules, jax.tree_util.tree_map(lambda x: x[i][None], sur), params.drone_radius)[0]
+    obstacle = obstacle_hits(rules, sur, params.drone_radius)[0]
     floor = floor_hits(rules, pos[i][None], params.drone_radius)[0]
     kind = jnp.where(drone, DRONE, jnp.where(obstacle, OBSTACLE, jnp.where(floor, FLOOR, NONE)))
     return kind.astype(jnp.int8), partners

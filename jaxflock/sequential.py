@@ -3,8 +3,8 @@ in index order, leader first, each seeing the earlier drones' new positions.
 
 One step is a ``lax.scan`` over the drones. Drone i, if alive:
 
-1. steers from the current positions of the others: its principle vectors
-   are recomputed there (removed drones of this step are parked at
+1. steers from the current positions of the others: its own principle
+   vectors are recomputed there (removed drones of this step are parked at
    :data:`jaxflock.rules.PARK` with zero velocity and still seen), and the
    approach's ``steer`` turns the step's action into its new direction (the
    leader turns by its path code);
@@ -17,8 +17,7 @@ Actions are chosen once per step, from the snapshot at its start (the
 observation a learner records); only steering, moves and contacts are
 sequential. For boids, whose actions do not depend on the observation, this
 is exactly the paper's loop. Removed drones leave the swarm at the step's end
-and are kept at the position where they were removed. Costs about N times a
-synchronous step (each drone recomputes the swarm's surroundings).
+and are kept at the position where they were removed.
 """
 
 from __future__ import annotations
@@ -28,11 +27,45 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from . import contacts
+from . import broadphase, contacts
 from .dynamics import DRONE, NONE, EnvParams, SwarmState, heading, leader_turn
-from .perception import sense
-from .principles import principle_vectors
+from .perception import Surroundings, sense
+from .principles import avoidance, principle_vectors
 from .rules import PARK
+
+
+def sense_one(params: EnvParams, pos: jax.Array, i) -> Surroundings:
+    """Drone i's surroundings as a one-row :class:`Surroundings` (row i of
+    :func:`~jaxflock.perception.sense`, without the other rows' work)."""
+    p = pos[i]
+    cand = broadphase.candidates(params.grid, p[None])  # [1, K]
+    rel = p[None, None, :] - params.centres[cand]
+    diff = (pos - p)[None]
+    return Surroundings(
+        diff=diff,
+        d2=jnp.sum(diff * diff, axis=-1),
+        obst_rel=rel,
+        obst_d2=jnp.sum(rel * rel, axis=-1),
+        obst_radius=params.radii[cand],
+        obst_valid=cand < params.centres.shape[0] - 1,
+    )
+
+
+def principles_of_one(params: EnvParams, sur: Surroundings, pos, vel, alive, i) -> jax.Array:
+    """Drone i's five principle vectors [5, 3] (SPEC 3.3) from its one-row
+    surroundings; zero for the leader and for a removed drone."""
+    idx = jnp.arange(pos.shape[0])
+    radius = params.perception_radius
+    mask = alive & (idx != i) & (sur.d2[0] < radius * radius)
+    maskf = mask.astype(vel.dtype)[:, None]
+    count = jnp.sum(maskf)
+    sum_diff = jnp.sum(maskf * sur.diff[0], axis=0)
+    sum_vel = jnp.sum(maskf * vel, axis=0)
+    has = count > 0
+    inv = jnp.where(has, 1.0 / jnp.where(has, count, 1.0), 0.0)
+    ali = jnp.where(has, sum_vel * inv - vel[i], 0.0)
+    out = jnp.stack([ali, sum_diff * inv, -sum_diff, pos[0] - pos[i], avoidance(sur, radius)[0]])
+    return jnp.where(alive[i] & (i > 0), out, 0.0)
 
 
 def step(params: EnvParams, state: SwarmState, steer: Callable[[SwarmState], jax.Array]):
@@ -59,8 +92,8 @@ def step(params: EnvParams, state: SwarmState, steer: Callable[[SwarmState], jax
     def one(carry, i):
         pos, dir, vel, removed, kind, removed_pos, body_yaw, body_pitch = carry
         moving = state.alive[i] & active & ~removed[i]
-        sur = sense(pos, params.grid, params.centres, params.radii)
-        principles = principle_vectors(sur, pos, vel, state.alive, params.perception_radius)
+        sur = sense_one(params, pos, i)
+        principles = state.principles.at[i].set(principles_of_one(params, sur, pos, vel, state.alive, i))
         work = state.replace(pos=pos, dir=dir, yaw=body_yaw, pitch=body_pitch, principles=principles)
         new_dir = jnp.where(i == 0, leader_dir, steer(work)[i].astype(dir.dtype))
         others = state.alive & ~removed & (idx != i)

@@ -38,6 +38,14 @@ def test_step_cost_smoke(tmp_path):
         ("boids", False),
     }
     assert len(result["baseline_commit"]) == 40
+    # the rule sets beside the default, one round-robin per environment count
+    assert {r["rules"] for r in result["rules"]} == {
+        "default",
+        "contacts=boxes,removal=one-sided",
+        "update=sequential",
+        "paper",
+    }
+    assert all(r["ratio_to_default_rules"] == 1.0 for r in result["rules"] if r["rules"] == "default")
     assert {r["kernel"] for r in result["ceiling"]} == {"fma", "matmul", "stream"}
     assert all(r["rate"] > 0 for r in result["ceiling"])
     for row in result["approaches"]:  # a floor below the measured time, from the counted work

@@ -212,7 +212,12 @@ def run_experiment(
             f"({exp.validation_scenes} scenes)\n"
         )
     t0 = time.perf_counter()
-    ev = evaluate([(str(end), shipped.load_model_dir(c)) for end, c in candidates], suite, steps=exp.validation_steps)
+    ev = evaluate(
+        [(str(end), shipped.load_model_dir(c)) for end, c in candidates],
+        suite,
+        steps=exp.validation_steps,
+        rules=exp.ppo.rules,
+    )
     rows = []
     for (end, _), res in zip(candidates, ev.results):
         summary = res.random_summary(suite)
