@@ -26,6 +26,7 @@ same-run ratio.
     python benchmarks/step_cost.py            # quick
     python benchmarks/step_cost.py --full     # the README table (a few minutes)
     python benchmarks/step_cost.py --smoke    # seconds; checks the script runs
+    python benchmarks/step_cost.py --rules-only   # the rule sets (SPEC 7) beside the default
 
 Writes benchmarks/results/step_cost.json (and step_cost.png).
 """
@@ -257,6 +258,28 @@ def make_runner(
     return once, info
 
 
+RULE_SETS = ("default", "contacts=boxes,removal=one-sided", "update=sequential", "paper")
+
+
+def time_rules(scene, envs_values, repeats: int, log) -> list[dict]:
+    """Boids option 4 under each of RULE_SETS, one round-robin per environment
+    count, with each rule set's cost as a ratio to the default's."""
+    from jaxflock.rules import Rules
+
+    rows = []
+    for envs in envs_values:
+        batch = time_interleaved([make_runner(scene, envs, rules=Rules.parse(r)) for r in RULE_SETS], repeats)
+        base = next(r for r in batch if r["rules"] == "default")
+        for r in batch:
+            r["ratio_to_default_rules"] = r["ns_per_drone_update"] / base["ns_per_drone_update"]
+            log(
+                f"rules     envs {envs:5d} {r['rules']:34s} {r['ns_per_drone_update']:9.1f} ns "
+                f"({r['ratio_to_default_rules']:.2f}x default)"
+            )
+        rows += batch
+    return rows
+
+
 def time_interleaved(runners: list, repeats: int) -> list[dict]:
     """Round-robin timing, in a fresh (seeded) order each round so that no
     configuration always follows the same one; median per runner."""
@@ -409,8 +432,15 @@ def main(argv=None) -> int:
         help=f"also time commit REV's package in the same round-robin (default with --full: "
         f"{SPEED_BASELINE}, the commit before the speed work; 'none' to skip)",
     )
-    parser.add_argument("--out", default=os.path.join(HERE, "results", "step_cost.json"))
+    parser.add_argument(
+        "--rules-only",
+        action="store_true",
+        help="only the rule sets beside the default (writes step_cost_rules.json unless --out)",
+    )
+    parser.add_argument("--out", default=None, help="result file (default benchmarks/results/step_cost.json)")
     args = parser.parse_args(argv)
+    if args.out is None:
+        args.out = os.path.join(HERE, "results", "step_cost_rules.json" if args.rules_only else "step_cost.json")
 
     from jaxflock.runtime import enable_compilation_cache, machine_info, quiet_cache_warnings
 
@@ -433,6 +463,13 @@ def main(argv=None) -> int:
         "method": __doc__.split("\n\n")[1].replace("\n", " "),
     }
 
+    if args.rules_only:
+        result["rules"] = time_rules(Scene.reference(750), (1, 64, 256), repeats, log)
+        os.makedirs(os.path.dirname(args.out), exist_ok=True)
+        write_json(args.out, result)
+        log(f"wrote {args.out}")
+        return 0
+
     # 1. boids against envs and obstacles (obstacle counts of one env count round-robin)
     obstacle_counts = (0, 750) if args.smoke else (0, 750, 1500)
     scenes = {m: Scene.reference(m) for m in obstacle_counts}
@@ -446,21 +483,8 @@ def main(argv=None) -> int:
             )
     result["envs_obstacles"] = rows
 
-    # 1b. the rule sets (SPEC 7): boids option 4 under each, against the default, one round-robin
-    from jaxflock.rules import Rules
-
-    rule_sets = ("default", "contacts=boxes,removal=one-sided", "update=sequential", "paper")
-    rule_rows = []
-    for envs in sorted({1, max(approach_envs)}):
-        batch = time_interleaved([make_runner(scenes[750], envs, rules=Rules.parse(r)) for r in rule_sets], repeats)
-        base = next(r for r in batch if r["rules"] == "default")
-        for r in batch:
-            r["ratio_to_default_rules"] = r["ns_per_drone_update"] / base["ns_per_drone_update"]
-            log(
-                f"rules     envs {envs:5d} {r['rules']:34s} {r['ns_per_drone_update']:9.1f} ns ({r['ratio_to_default_rules']:.2f}x default)"
-            )
-        rule_rows += batch
-    result["rules"] = rule_rows
+    # 1b. the rule sets (SPEC 7) beside the default
+    result["rules"] = time_rules(scenes[750], sorted({1, max(approach_envs)}), repeats, log)
 
     # 2. every approach with its policy's inference, against boids at the same envs, beside the
     #    calibration kernels (the ceiling) and, with a baseline, the baseline's package: one round-robin

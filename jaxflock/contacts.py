@@ -8,7 +8,20 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .rules import CONE_LENGTH, CONE_RADIUS, CONTACT_THRESHOLD, CONVEX_MARGIN, FLOOR_BOXES, FLOOR_Z, QUERY_HALF, Rules
+from .rules import (
+    CONE_LENGTH,
+    CONE_RADIUS,
+    CONTACT_THRESHOLD,
+    CONVEX_MARGIN,
+    DRONE,
+    FLOOR,
+    FLOOR_BOXES,
+    FLOOR_Z,
+    NONE,
+    OBSTACLE,
+    QUERY_HALF,
+    Rules,
+)
 
 
 def body_angles(dir: jax.Array, yaw, pitch) -> tuple[jax.Array, jax.Array]:
@@ -95,8 +108,6 @@ def removal_kinds(rules: Rules, params, sur, pos, dir, yaw, pitch, moving) -> ja
     Kinds: drone over obstacle over floor (SPEC 3.6); a box contact with
     another drone counts as kind drone (SPEC 7).
     """
-    from .dynamics import DRONE, FLOOR, NONE, OBSTACLE  # dynamics imports this module
-
     n = pos.shape[0]
     idx = jnp.arange(n)
     pairs = moving[:, None] & moving[None, :] & (idx[:, None] != idx[None, :])
@@ -129,8 +140,6 @@ def contact_of_one(rules: Rules, params, i, sur, pos, dir, yaw, pitch, others) -
       yaw, pitch: the leader body's current angles.
       others: [N] bool, the drones present to be touched (not i, not parked).
     """
-    from .dynamics import DRONE, FLOOR, NONE, OBSTACLE
-
     n = pos.shape[0]
     idx = jnp.arange(n)
     if rules.contacts == "boxes":

@@ -30,10 +30,10 @@ from .broadphase import ObstacleGrid
 from .neighbours import ListSpec, NeighbourList
 from .perception import Surroundings, pair_mask, sense
 from .principles import principle_vectors
+from .rules import DRONE, FLOOR, KIND_NAMES, NONE, OBSTACLE  # noqa: F401 (re-exported)
 
-#: Removal kinds, as recorded in ``SwarmState.removal_kind``.
-NONE, FLOOR, OBSTACLE, DRONE = 0, 1, 2, 3
-KIND_NAMES = ("none", "floor", "obstacle", "drone")
+#: Removal kinds, as recorded in ``SwarmState.removal_kind`` (defined with the rule sets).
+__all__ = ["DRONE", "FLOOR", "KIND_NAMES", "NONE", "OBSTACLE"]
 
 
 def collisions(params: "EnvParams", sur: Surroundings, pos: jax.Array, alive: jax.Array) -> jax.Array:
@@ -268,25 +268,8 @@ def member_terms_reference(params: EnvParams, pos, vel, alive, moving, nl=None):
     return kind, principle_vectors(sur, pos, vel, alive & ~(kind != NONE), params.perception_radius)
 
 
-def advance(params: EnvParams, state: SwarmState, steer: Callable[[SwarmState], jax.Array]):
-    """One step of one swarm under ``params.rules``: ``steer(state) -> [N, 3]``
-    gives the members' new directions from a state (row i for drone i).
-
-    Synchronous rules call it once on the snapshot (:func:`step`); the
-    sequential update calls it for each drone on the swarm as that drone
-    sees it (:mod:`jaxflock.sequential`).
-    Returns:
-      The state at t + 1 and the removal kinds [N] int8 of this step.
-    """
-    if params.rules.update == "sequential":
-        from . import sequential  # it builds on this module
-
-        return sequential.step(params, state, steer)
-    return step(params, state, steer(state))
-
-
 def step(params: EnvParams, state: SwarmState, member_dirs: jax.Array) -> tuple[SwarmState, jax.Array]:
-    """One synchronous step of one swarm (see :func:`advance` for any rules).
+    """One synchronous step of one swarm (:func:`jaxflock.update.advance` steps under any rules).
 
     Args:
       params: the scene, path and constants.
@@ -297,7 +280,7 @@ def step(params: EnvParams, state: SwarmState, member_dirs: jax.Array) -> tuple[
       The state at t + 1 and the removal kinds [N] int8 of this step.
     """
     if params.rules.update != "synchronous":
-        raise ValueError("a sequential update needs the steering, not directions: use dynamics.advance")
+        raise ValueError("a sequential update needs the steering, not directions: use jaxflock.update.advance")
     n = state.pos.shape[0]
     # A finished episode stays as it is: nobody moves, the leader does not
     # turn and the clock stops. Masking does this at the cost of a few

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import dynamics
+from . import dynamics, update
 from .dynamics import SwarmState
 from .metrics import Rollout, StepMetrics, step_metrics
 from .params import DEFAULT_CELL_SIZE, build_params
@@ -135,7 +135,7 @@ class FlockEnv:
         """One step with given member directions [N, 3] (or [E, N, 3])."""
 
         def fixed(params, state, dirs):
-            return dynamics.advance(params, state, lambda _: dirs)
+            return update.advance(params, state, lambda _: dirs)
 
         fn = self._cached("step_dirs", lambda: jax.jit(self._vmap(fixed, 2)))
         return fn(self.params, state, member_dirs)
@@ -150,7 +150,7 @@ class FlockEnv:
 
     def _policy_step_fn(self):
         def one(params, state, policy, key):
-            return dynamics.advance(params, state, steering(policy, params, state, key))
+            return update.advance(params, state, steering(policy, params, state, key))
 
         if not self.batched:
             return one

@@ -57,6 +57,10 @@ FLOOR_BOXES = (
 #: Where the sequential update parks a drone removed during the step.
 PARK = (-1.0, -1.0, -1.0)
 
+#: Removal kinds, as recorded in ``SwarmState.removal_kind``.
+NONE, FLOOR, OBSTACLE, DRONE = 0, 1, 2, 3
+KIND_NAMES = ("none", "floor", "obstacle", "drone")
+
 CONTACTS = ("spheres", "boxes")
 REMOVALS = ("both", "one-sided")
 UPDATES = ("synchronous", "sequential")

@@ -31,6 +31,7 @@ def summarise(per_env: list[dict], base: dict) -> dict:
         k: float(np.mean([e["collisions"][k] for e in per_env])) if len(per_env) > 1 else per_env[0]["collisions"][k]
         for k in per_env[0]["collisions"]
     }
+    out["leader_removed"] = int(sum(bool(e.get("leader_removed")) for e in per_env))
     if len(per_env) > 1:
         out["per_env"] = per_env
     return out

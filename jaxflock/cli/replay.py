@@ -232,6 +232,8 @@ def _print_windows(report, result, label, path, args, scene) -> int:
         f"{fmt(j['mean_leader_distance'])}, removals floor/obstacle/drone "
         + "/".join(str(j["collisions"][k]) for k in REMOVAL_KINDS)
     )
+    if report.jax.alive.size and not report.jax.alive[-1, 0]:
+        print(f"the leader was removed at step {int(report.jax.removed_at[0])}, which ended the episode (SPEC 7)")
     verdict = "agree" if report.agree else "DISAGREE"
     print(
         f"engines {verdict}: {report.windows_agree} of {report.windows} windows agree ({result['events']} removal "

@@ -71,6 +71,11 @@ def run(args) -> int:
     paper = PAPER_TABLE2.get(option) if args.approach == "boids" and args.drones == 30 else None
     print_table(summary, paper)
     print(f"rules: {rules.name} ({describe_rules(rules)})")
+    if summary["leader_removed"]:
+        print(
+            f"the leader was removed in {summary['leader_removed']} of {args.envs} episode(s), which ended there "
+            "(under these rules a member's box can remove it; SPEC 7)"
+        )
     if paper is not None:
         print(PAPER_GAP_NOTE if rules == DEFAULT else PAPER_PATH_NOTE)
     if args.envs == 1:

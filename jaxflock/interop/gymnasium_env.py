@@ -43,7 +43,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from .. import approaches, dynamics
+from .. import approaches, dynamics, update
 from ..dynamics import EnvParams, SwarmState
 from ..learning import rewards, training_env
 from ..params import build_params
@@ -100,7 +100,7 @@ def swarm_step(cfg: training_env.RLConfig, params: EnvParams, state: SwarmState,
       action: [N, A] per-drone actions ([1, A] for a per-swarm approach).
     """
     spec = cfg.approach
-    after, kinds = dynamics.advance(params, state, lambda seen: spec.steer(params, seen, action))
+    after, kinds = update.advance(params, state, lambda seen: spec.steer(params, seen, action))
     reward, valid = training_env.member_rewards(state, after, kinds, params, cfg.reward)
     lost = after.done & ~after.alive[0]
     ended = training_env.truncation(after, steps + 1, cfg, params) | after.done

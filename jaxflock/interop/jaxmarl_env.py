@@ -51,7 +51,7 @@ with contextlib.redirect_stdout(io.StringIO()):
     from jaxmarl.environments import spaces
     from jaxmarl.environments.multi_agent_env import MultiAgentEnv, State
 
-from .. import approaches, dynamics
+from .. import approaches, update
 from ..dynamics import EnvParams, SwarmState
 from ..learning import rewards, training_env
 from ..params import DEFAULT_CELL_SIZE, build_params
@@ -266,7 +266,7 @@ class FlockMultiAgentEnv(MultiAgentEnv):
         before = state.swarm
         act = jnp.stack([jnp.asarray(actions[a]) for a in self.agents])
         act = jnp.concatenate([jnp.zeros_like(act[:1]), act])  # the leader's row: the path steers it
-        after, kinds = dynamics.advance(params, before, lambda seen: self.approach.steer(params, seen, act))
+        after, kinds = update.advance(params, before, lambda seen: self.approach.steer(params, seen, act))
         reward, _ = training_env.member_rewards(before, after, kinds, params, self.cfg.reward)
         steps = state.step + 1
         terminated = after.done

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State
 
-from .. import approaches, dynamics, neighbours
+from .. import approaches, neighbours, update
 from ..dynamics import EnvParams
 from . import training_env
 from .networks import to_action_box
@@ -82,7 +82,7 @@ class CentralFlockEnv(Env):
         params = state.info["params"]
         before = state.pipeline_state
         weights = to_action_box(self.spec, jnp.clip(action, -1.0, 1.0))[None, :]
-        after, kinds = dynamics.advance(params, before, lambda seen: self.spec.steer(params, seen, weights))
+        after, kinds = update.advance(params, before, lambda seen: self.spec.steer(params, seen, weights))
         reward, valid = training_env.member_rewards(before, after, kinds, params, self.cfg.reward)
         reward = jnp.sum(reward) / jnp.maximum(jnp.sum(valid), 1) * self.cfg.reward_scaling
         steps = state.info["steps"] + 1

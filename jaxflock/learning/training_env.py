@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from .. import approaches, dynamics, neighbours
+from .. import approaches, dynamics, neighbours, update
 from ..dynamics import EnvParams, SwarmState
 from . import rewards
 
@@ -186,7 +186,7 @@ def step(params: EnvParams, state: RLState, action: jax.Array, cfg: RLConfig) ->
     """
     spec = cfg.approach
     before = state.swarm
-    after, kinds = dynamics.advance(params, before, lambda seen: spec.steer(params, seen, action))
+    after, kinds = update.advance(params, before, lambda seen: spec.steer(params, seen, action))
     reward, valid = member_rewards(before, after, kinds, params, cfg.reward)
     reward = reward * cfg.reward_scaling
     steps = state.steps + 1

@@ -7,5 +7,6 @@ with quiet_native_stdout((1, 2)):
     import pybullet  # noqa: F401  (its C code prints the build time to stderr on import)
 
 from .bullet_env import BulletFlockEnv  # noqa: E402
+from .bullet_paper import BulletPaperEnv  # noqa: E402 (registers the paper's rules)
 
-__all__ = ["BulletFlockEnv"]
+__all__ = ["BulletFlockEnv", "BulletPaperEnv"]

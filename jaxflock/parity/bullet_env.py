@@ -93,6 +93,11 @@ def _unit_or(v: np.ndarray, fallback: np.ndarray) -> np.ndarray:
     return v / n if n >= EPS else fallback
 
 
+#: Reference environments of other rule sets, by rule set (each module that
+#: defines one registers it; ``jaxflock.parity`` imports them all).
+RULE_ENVIRONMENTS: dict = {}
+
+
 class BulletFlockEnv:
     """SPEC 3 in PyBullet.
 
@@ -108,9 +113,7 @@ class BulletFlockEnv:
 
     def __new__(cls, scene: Scene, path="test", gui: bool = False, visuals: bool = True, rules: Rules = DEFAULT):
         if cls is BulletFlockEnv and rules != DEFAULT:
-            from .bullet_paper import BulletPaperEnv  # builds on this class
-
-            cls = BulletPaperEnv
+            cls = RULE_ENVIRONMENTS.get(rules, cls)  # the class's own check refuses the rest
         return super().__new__(cls)
 
     def __init__(self, scene: Scene, path="test", gui: bool = False, visuals: bool = True, rules: Rules = DEFAULT):

@@ -30,7 +30,7 @@ import pybullet
 import pybullet_data
 
 from ..rules import FLOOR_Z, PAPER, PARK, QUERY_HALF, Rules, check_rules
-from .bullet_env import DRONE, FLOOR, NONE, OBSTACLE, BulletFlockEnv, bullet_approaches
+from .bullet_env import DRONE, FLOOR, NONE, OBSTACLE, RULE_ENVIRONMENTS, BulletFlockEnv, bullet_approaches
 
 #: The cone of SPEC 7, vertex 0 the tip.
 CONE_VERTICES = [[0.5, 0.0, 0.0]] + [
@@ -171,3 +171,6 @@ class BulletPaperEnv(BulletFlockEnv):
         """One sequential step with fixed member directions [N, 3] (row 0 ignored)."""
         dirs = np.asarray(member_dirs, dtype=np.float64)
         return self.step_sequential(lambda i, view: dirs[i], leader_code)
+
+
+RULE_ENVIRONMENTS[PAPER] = BulletPaperEnv
