@@ -81,12 +81,18 @@ def marl_rollout(env, policy, keys, steps):
 
 
 @pytest.mark.parametrize(
-    "name, random_starts, n_envs", [("vector1", False, 2), ("vector2", True, 3)], ids=["layout", "random-starts"]
+    "name, random_starts, n_envs, rules",
+    [
+        ("vector1", False, 2, "default"),
+        ("vector2", True, 3, "default"),
+        ("weights", False, 2, "contacts=boxes,removal=one-sided,update=sequential"),
+    ],
+    ids=["layout", "random-starts", "sequential-boxes"],
 )
-def test_vmapped_rollout_equals_flockenv_bit_for_bit(small, name, random_starts, n_envs):
+def test_vmapped_rollout_equals_flockenv_bit_for_bit(small, name, random_starts, n_envs, rules):
     scene, path = small
     policy = linear_policy(name)
-    flock = jaxflock.FlockEnv(scene, path, num_envs=n_envs)
+    flock = jaxflock.FlockEnv(scene, path, num_envs=n_envs, rules=jaxflock.Rules.parse(rules))
     env = FlockMultiAgentEnv(
         flock.params, approach=name, random_starts=random_starts, episode_length=0, min_remaining=150
     )

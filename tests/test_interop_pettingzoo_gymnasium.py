@@ -16,6 +16,7 @@ pytest.importorskip("gymnasium")
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 from pettingzoo.test import parallel_api_test, parallel_seed_test  # noqa: E402
 
+import jaxflock  # noqa: E402
 from jaxflock import approaches, dynamics  # noqa: E402
 from jaxflock.interop import FlockCentralEnv, FlockParallelEnv, FlockVectorEnv  # noqa: E402
 from jaxflock.paths import LeaderPath  # noqa: E402
@@ -113,6 +114,12 @@ def test_parallel_api_test_passes(approach):
         box = env.action_space(agent)
         assert box.dtype == np.float32 and box.shape == (spec.action_size,)
         assert box.low[0] == np.float32(spec.action_low) and box.high[0] == np.float32(spec.action_high)
+
+
+def test_parallel_api_test_passes_under_the_papers_rules():
+    env = FlockParallelEnv("vector1", scene=SMALL, episode_length=30, rules=jaxflock.Rules.paper())
+    assert env.params.rules == jaxflock.Rules.paper()
+    parallel_api_test(env, num_cycles=40)
 
 
 def test_parallel_seed_test_passes_and_seeds_give_starts():

@@ -262,3 +262,40 @@ def jaxflock_default_config():
     from jaxflock.learning.ppo import PPOConfig
 
     return PPOConfig(approach="vector1").to_json()
+
+
+def test_training_under_paper_rules_is_deterministic(tmp_path):
+    from jaxflock.learning import checkpoint
+    from jaxflock.learning.ppo import PPOConfig
+    from jaxflock.learning.run import train
+
+    cfg = PPOConfig(
+        approach="vector1",
+        num_timesteps=200,
+        num_envs=2,
+        batch_size=2,
+        num_minibatches=2,
+        unroll_length=5,
+        episode_length=50,
+        n_drones=6,
+        policy_hidden_layer_sizes=(8, 8),
+        value_hidden_layer_sizes=(8, 8),
+        rules="paper",
+    )
+    assert cfg.rules == PAPER and PPOConfig.from_json(cfg.to_json()).rules == PAPER
+    params = []
+    for name in ("a", "b"):
+        train(cfg, str(tmp_path / name), quiet=True)
+        params.append(jax.tree_util.tree_leaves(checkpoint.load_policy(str(tmp_path / name))))
+    for x, y in zip(*params):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    default = dataclasses_replace(cfg, rules="default")
+    train(default, str(tmp_path / "d"), quiet=True)
+    other = jax.tree_util.tree_leaves(checkpoint.load_policy(str(tmp_path / "d")))
+    assert any(not np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(params[0], other))
+
+
+def dataclasses_replace(cfg, **changes):
+    import dataclasses
+
+    return dataclasses.replace(cfg, **changes)

@@ -48,6 +48,7 @@ from ..dynamics import EnvParams, SwarmState
 from ..learning import rewards, training_env
 from ..params import build_params
 from ..paths import LeaderPath
+from ..rules import DEFAULT, Rules
 from ..scene import Scene, check_count
 
 RENDER_MODES = ["rgb_array"]
@@ -68,12 +69,13 @@ def episode_config(approach, reward, episode_length, random_starts, reward_scali
     )
 
 
-def single_params(scene: Scene | None, path) -> EnvParams:
-    """Device parameters of one swarm (default scene: ``Scene.reference(750)``)."""
+def single_params(scene: Scene | None, path, rules: Rules = DEFAULT) -> EnvParams:
+    """Device parameters of one swarm (default scene: ``Scene.reference(750)``)
+    under ``rules`` (:class:`~jaxflock.rules.Rules`, SPEC 3's by default)."""
     scene = Scene.reference(750) if scene is None else scene
     if not isinstance(scene, Scene):
         raise ValueError(f"scene must be a jaxflock Scene, got {type(scene).__name__}")
-    return build_params(scene, LeaderPath.load(path))
+    return build_params(scene, LeaderPath.load(path), rules=rules)
 
 
 class StepOut(NamedTuple):
@@ -225,13 +227,14 @@ class FlockCentralEnv(gymnasium.Env):
         random_starts: bool = True,
         render_mode: str | None = None,
         reward_scaling: float = 1.0,
+        rules: Rules = DEFAULT,
     ):
         spec = approaches.get(approach)
         if spec.per_drone:
             raise ValueError(f"FlockCentralEnv needs a per-swarm approach, got {spec.name!r} (per drone)")
         self.cfg = episode_config(spec, reward, episode_length, random_starts, reward_scaling)
         self.approach = spec
-        self.params = single_params(scene, path)
+        self.params = single_params(scene, path, rules)
         self.observation_space = observation_box(spec.obs_size)
         self.action_space = action_box(spec)
         self.render_mode = check_render_mode(render_mode)
@@ -340,6 +343,7 @@ class FlockVectorEnv(VectorEnv):
         reward_scaling: float = 1.0,
         seed: int = 0,
         n_drones: int = 30,
+        rules: Rules = DEFAULT,
     ):
         from ..learning import training_sets
 
@@ -354,7 +358,9 @@ class FlockVectorEnv(VectorEnv):
         if scenes is None:
             e = check_count("num_swarms", 8 if num_swarms is None else num_swarms, minimum=1)
             plan = training_sets.plan_slots(training_set, e, seed)
-            self.params = training_sets.build_slot_params(plan, n_drones=check_count("n_drones", n_drones, 2))
+            self.params = training_sets.build_slot_params(
+                plan, n_drones=check_count("n_drones", n_drones, 2), rules=rules
+            )
         else:
             single = isinstance(scenes, Scene)
             scene_list = [scenes] * (num_swarms or 1) if single else list(scenes)
@@ -364,7 +370,7 @@ class FlockVectorEnv(VectorEnv):
             if any(not isinstance(s, Scene) for s in scene_list):
                 raise ValueError("scenes must be jaxflock Scene values")
             paths = [path] if isinstance(path, (str, LeaderPath)) else list(path)
-            self.params = build_params(scene_list, [LeaderPath.load(p) for p in paths])
+            self.params = build_params(scene_list, [LeaderPath.load(p) for p in paths], rules=rules)
         self.num_swarms, self.n_drones = e, int(self.params.starts.shape[-2])
         self.members = self.n_drones - 1
         self.num_envs = e * self.members

@@ -56,6 +56,7 @@ from ..dynamics import EnvParams, SwarmState
 from ..learning import rewards, training_env
 from ..params import DEFAULT_CELL_SIZE, build_params
 from ..paths import LeaderPath
+from ..rules import DEFAULT, Rules
 from ..scene import Scene
 
 OBS_DTYPE = jnp.float32
@@ -113,6 +114,8 @@ class FlockMultiAgentEnv(MultiAgentEnv):
         the scene's layout (what ``FlockEnv.reset()`` gives).
       truncation: ``(params, state) -> bool`` or a registered name (SPEC 5's).
       min_remaining: a random start leaves at least this many path steps.
+      rules: the rule set when ``source`` is a scene (:class:`~jaxflock.rules.Rules`;
+        an ``EnvParams`` carries its own).
     """
 
     def __init__(
@@ -128,6 +131,7 @@ class FlockMultiAgentEnv(MultiAgentEnv):
         min_remaining: int = 500,
         start_box: tuple[float, float, float] = (10.0, 10.0, 2.5),
         cell_size: float = DEFAULT_CELL_SIZE,
+        rules: Rules = DEFAULT,
     ):
         spec = approaches.get(approach)
         if not spec.per_drone:
@@ -140,7 +144,7 @@ class FlockMultiAgentEnv(MultiAgentEnv):
         if not isinstance(random_starts, bool):
             raise ValueError(f"random_starts must be True or False, got {random_starts!r}")
         if isinstance(source, Scene):
-            params = build_params(source, LeaderPath.load(path), cell_size)
+            params = build_params(source, LeaderPath.load(path), cell_size, rules=rules)
         elif isinstance(source, EnvParams):
             params = source
         else:

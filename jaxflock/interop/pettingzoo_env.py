@@ -24,6 +24,7 @@ from pettingzoo import ParallelEnv
 from .. import approaches, dynamics
 from ..dynamics import SwarmState
 from ..learning import rewards
+from ..rules import DEFAULT, Rules
 from ..scene import Scene
 from .gymnasium_env import (
     RENDER_MODES,
@@ -61,6 +62,8 @@ class FlockParallelEnv(ParallelEnv):
         members at random offsets around the leader, drawn from ``seed``;
         else the scene's layout at the path start.
       render_mode: None or ``"rgb_array"``.
+      rules: the rule set (:class:`~jaxflock.rules.Rules`; SPEC 3's by default,
+        ``Rules.paper()`` SPEC 7's).
     """
 
     metadata = {"name": "jaxflock_v0", "render_modes": RENDER_MODES, "is_parallelizable": True}
@@ -75,13 +78,14 @@ class FlockParallelEnv(ParallelEnv):
         random_starts: bool = True,
         render_mode: str | None = None,
         reward_scaling: float = 1.0,
+        rules: Rules = DEFAULT,
     ):
         spec = approaches.get(approach)
         if not spec.per_drone:
             raise ValueError(f"FlockParallelEnv needs a per-drone approach, got {spec.name!r} (one per swarm)")
         self.cfg = episode_config(spec, reward, episode_length, random_starts, reward_scaling)
         self.approach = spec
-        self.params = single_params(scene, path)
+        self.params = single_params(scene, path, rules)
         self.render_mode = check_render_mode(render_mode)
         n = self.params.n_drones
         self.possible_agents = [f"drone_{i}" for i in range(1, n)]
