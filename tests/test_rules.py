@@ -4,6 +4,7 @@ box's edge, and float64 windows of whole steps under the paper's rules."""
 
 import json
 import math
+import os
 
 import jax
 import jax.numpy as jnp
@@ -299,3 +300,15 @@ def dataclasses_replace(cfg, **changes):
     import dataclasses
 
     return dataclasses.replace(cfg, **changes)
+
+
+def test_a_model_run_under_other_rules_than_its_training_says_so(tmp_path, capsys):
+    model = os.path.join(os.path.dirname(__file__), "..", "experiments", "paper_rules", "models", "vector1_small_paper")
+    args = ["--scenes", "1", "--steps", "20", "--no-plots", "--quiet"]
+    code, out, err = _cli(capsys, "evaluate", model, *args, "--out", tmp_path / "a")
+    assert code == 0, err
+    assert "was trained under rules paper; this ran under rules default" in out
+    code, out, err = _cli(capsys, "evaluate", model, *args, "--rules", "paper", "--out", tmp_path / "b")
+    assert code == 0, err
+    assert "was trained under" not in out
+    assert json.loads((tmp_path / "b" / "evaluation.json").read_text())["rules"]["name"] == "paper"

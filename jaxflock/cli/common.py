@@ -100,3 +100,12 @@ def fmt(value, std=None, digits=2) -> str:
     if std is not None:
         text += f" +- {std:.{digits}f}"
     return text
+
+
+def print_rules_note(policy: str, rules) -> None:
+    """One line when a trained policy runs under rules other than its training's."""
+    from ..learning.shipped import trained_rules
+
+    trained = trained_rules(policy)
+    if trained is not None and trained != rules.name:
+        print(f"note: {policy} was trained under rules {trained}; this ran under rules {rules.name}")

@@ -11,7 +11,7 @@ from ..evaluation_plots import plot_evaluation
 from ..outputs import staged_output
 from ..runtime import machine_info, progress_printer
 from .args import rules_of
-from .common import check_result_dir, check_suite
+from .common import check_result_dir, check_suite, print_rules_note
 
 EVALUATE_FILES = ("evaluation.json", "survivors.png", "leader_distance.png", "survivors_per_scene.png")
 
@@ -50,6 +50,8 @@ def run(args) -> int:
         if not args.no_plots:
             plot_evaluation(ev, tmp)
     print(ev.table())
+    for name in names:
+        print_rules_note(name, ev.rules)
     print(
         f"wrote {args.out}/evaluation.json"
         + ("" if args.no_plots else ", survivors.png, leader_distance.png, survivors_per_scene.png")

@@ -20,7 +20,7 @@ from ..runtime import machine_info, progress_printer
 from ..summary import series_dict, summarise
 from ..viz import plot_series
 from .args import rules_of
-from .common import REMOVAL_KINDS, build_scenes, check_result_dir, fmt, resolve_policy
+from .common import REMOVAL_KINDS, build_scenes, check_result_dir, fmt, print_rules_note, resolve_policy
 
 SIMULATE_FILES = ("summary.json", "series.json", "alive.png", "update_time.png", "leader_distance.png")
 
@@ -71,6 +71,8 @@ def run(args) -> int:
     paper = PAPER_TABLE2.get(option) if args.approach == "boids" and args.drones == 30 else None
     print_table(summary, paper)
     print(f"rules: {rules.name} ({describe_rules(rules)})")
+    if args.policy is not None:
+        print_rules_note(args.policy, rules)
     if summary["leader_removed"]:
         print(
             f"the leader was removed in {summary['leader_removed']} of {args.envs} episode(s), which ended there "

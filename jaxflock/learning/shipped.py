@@ -105,6 +105,23 @@ def load_model_dir(path: str, approach=None, deterministic: bool = True, network
     return checkpoint.policy_of(config, restored, spec, network, deterministic, f"model {path!r}")
 
 
+def trained_rules(spec: str, models_dir: str = MODELS_DIR) -> str | None:
+    """The name of the rule set a trained policy was trained under (a model
+    directory, a shipped name or a run directory), or None if ``spec`` is not
+    one or its record is unreadable (loading it then says why)."""
+    text = str(spec)
+    try:
+        if os.path.isdir(text) and not is_model_dir(text):
+            with open(os.path.join(text, "config.json")) as fh:
+                config = json.load(fh)
+        else:
+            path = text if os.path.isdir(text) else os.path.join(models_dir, text)
+            config = read_meta(path)["config"] if is_model_dir(path) else None
+    except (OSError, ValueError, checkpoint.CheckpointError):
+        return None
+    return None if not isinstance(config, dict) else str(config.get("rules", "default"))
+
+
 def load(
     spec: str, approach=None, deterministic: bool = True, models_dir: str = MODELS_DIR, network_factory=None
 ) -> NetworkPolicy:
