@@ -2,7 +2,8 @@
 exactly as the committed results say: each policy's per-scene results
 (survivors, mean leader distance, steps, removals by kind, on the reference
 scene and random-32, the whole path) against ``docs/results/results.json``,
-bit for bit (the same machine kind: XLA's CPU code is deterministic there).
+bit for bit (the same machine kind: XLA's CPU code is deterministic there),
+on every field the committed record holds.
 
     python experiments/check_test_suite.py                  # all 19 policies (about 3 minutes)
     python experiments/check_test_suite.py boids:2 vector1_small
@@ -46,9 +47,11 @@ def main(argv=None) -> int:
     bad = 0
     for name in names:
         t0 = time.perf_counter()
-        got = evaluate([(name, parse_policy(name))], suite, steps=committed["steps_limit"]).results[0].per_scene
-        same = json.loads(json.dumps(got)) == expected[name]
-        first = next((i for i, (a, b) in enumerate(zip(json.loads(json.dumps(got)), expected[name])) if a != b), None)
+        rows = evaluate([(name, parse_policy(name))], suite, steps=committed["steps_limit"]).results[0].per_scene
+        # the fields the committed record has (fields added since, like leader_removed, are not in it)
+        got = [{k: r[k] for k in e if k in r} for r, e in zip(json.loads(json.dumps(rows)), expected[name])]
+        same = len(rows) == len(expected[name]) and got == expected[name]
+        first = next((i for i, (a, b) in enumerate(zip(got, expected[name])) if a != b), None)
         print(
             f"{name:16s} {len(got):3d} scenes  {'identical' if same else 'DIFFERS'}"
             + (
