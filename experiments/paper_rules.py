@@ -4,6 +4,7 @@ decomposition of the survivor gap, and the shipped models under the paper's rule
     python experiments/paper_rules.py            # the full run (test suite: reference + random-32)
     python experiments/paper_rules.py --quick    # a smoke run: 2 scenes, 300 steps
     python experiments/paper_rules.py --page-only
+    python experiments/paper_rules.py --parity-only    # only the PyBullet windows (about 3 minutes)
     python experiments/paper_rules.py --train    # first: the model trained under the paper's rules
 
 Writes ``docs/results/paper_rules.json`` and ``docs/results/paper_rules.md``
@@ -97,6 +98,41 @@ def run(quick: bool) -> dict:
         },
     }
     return out
+
+
+def parity() -> list[dict]:
+    """Whole episodes of boids options 1-4 on ``test`` at 750 and 1500 obstacles
+    under the paper's rules, float64, PyBullet re-synchronised every 100 steps."""
+    import jax
+
+    import jaxflock
+    from jaxflock.parity.compare import replay_windows
+
+    rows = []
+    with jax.enable_x64(True):
+        for m in (750, 1500):
+            scene = jaxflock.Scene.reference(m)
+            for k in (1, 2, 3, 4):
+                t0 = time.perf_counter()
+                rep = replay_windows(
+                    scene, "test", jaxflock.BoidsPolicy.option(k), window=100, rules=jaxflock.Rules.paper()
+                )
+                lost = not bool(rep.jax.alive[-1, 0])
+                rows.append(
+                    {
+                        "obstacles": m,
+                        "option": k,
+                        "windows": rep.windows,
+                        "windows_agree": rep.windows_agree,
+                        "max_window_position_error": rep.max_window_position_error,
+                        "removal_events": int(sum(len(r["events_jax"]) for r in rep.rows)),
+                        "steps": int(sum(r["steps"] for r in rep.rows)),
+                        "leader_removed_at": int(rep.jax.removed_at[0]) if lost else None,
+                        "seconds": time.perf_counter() - t0,
+                    }
+                )
+                print(f"parity {m} option {k}: {rows[-1]['windows_agree']}/{rows[-1]['windows']}", file=sys.stderr)
+    return rows
 
 
 def train() -> None:
@@ -214,6 +250,19 @@ def page(data: dict) -> str:
             f"| {name} | {_ci(p['alive_end'])} | {_ci(p['mean_leader_distance'], 2)} | {p['leader_removed_random']} | "
             f"{_ci(pv.get('alive_end'))} | {_ci(pv.get('mean_leader_distance'), 2)} |"
         )
+    if data.get("parity"):
+        lines += [
+            "",
+            "### PyBullet under the paper's rules: whole episodes, windows of 100 (float64)",
+            "",
+            "| obstacles | option | windows agree | removals | max error | steps | leader removed at |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for r in data["parity"]:
+            lines.append(
+                f"| {r['obstacles']} | {r['option']} | {r['windows_agree']} of {r['windows']} | {r['removal_events']} | "
+                f"{r['max_window_position_error']:.1e} | {r['steps']} | {r['leader_removed_at'] if r['leader_removed_at'] is not None else '-'} |"
+            )
     extra = data.get("paper_model_default_rules")
     if extra:
         lines += [
@@ -237,17 +286,24 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--page-only", action="store_true")
     ap.add_argument("--train", action="store_true", help="train, select and export vector1_small_paper, then stop")
+    ap.add_argument("--parity-only", action="store_true", help="rerun only the PyBullet windows (into the JSON)")
     ap.add_argument("--out-json", default=OUT_JSON)
     ap.add_argument("--out-md", default=OUT_MD)
     args = ap.parse_args(argv)
     if args.train:
         train()
         return 0
-    if args.page_only:
+    if args.page_only or args.parity_only:
         with open(args.out_json) as fh:
             data = json.load(fh)
+        if args.parity_only:
+            data["parity"] = parity()
+            with open(args.out_json, "w") as fh:
+                json.dump(data, fh, indent=1)
     else:
         data = run(args.quick)
+        if not args.quick:
+            data["parity"] = parity()
         with open(args.out_json, "w") as fh:
             json.dump(data, fh, indent=1)
     with open(args.out_md, "w") as fh:

@@ -15,7 +15,7 @@ import pytest
 import jaxflock
 from jaxflock import contacts, dynamics
 from jaxflock.parity import BulletFlockEnv
-from jaxflock.parity.bullet_paper import CONE_VERTICES, paper_quaternion
+from jaxflock.parity.bullet_paper import CONE_MESH, CONE_VERTICES, paper_quaternion
 from jaxflock.parity.compare import replay_windows
 from jaxflock.rules import FLOOR_BOXES, PAPER, QUERY_HALF, Rules
 from jaxflock.scene import Scene
@@ -59,7 +59,8 @@ def test_drone_boxes_are_pybullets_broadphase_boxes():
     on all of them (the SPEC's 'box of the rotated vertices' does not)."""
     client = pybullet.connect(pybullet.DIRECT)
     try:
-        shape = pybullet.createCollisionShape(pybullet.GEOM_MESH, vertices=CONE_VERTICES, physicsClientId=client)
+        # the mesh file the paper-rules environment loads, as PyBullet reads it
+        shape = pybullet.createCollisionShape(pybullet.GEOM_MESH, fileName=CONE_MESH, physicsClientId=client)
         body = pybullet.createMultiBody(0, shape, basePosition=[0, 0, 5], physicsClientId=client)
         rng = np.random.default_rng(3)
         with jax.enable_x64(True):

@@ -4,7 +4,8 @@ Built as the paper's code built its world, and deciding every contact by
 PyBullet's own broadphase query:
 
 - each drone's collision shape is the cone mesh of SPEC 7 (tip at body
-  (0.5, 0, 0), base a 16-gon of radius 0.1 at x = 0), posed by
+  (0.5, 0, 0), base a 16-gon of radius 0.1 at x = 0; ``data/meshes/paper_cone.obj``,
+  loaded by PyBullet as its convex hull), posed by
   ``getQuaternionFromEuler([a, 0, b])`` (members: ``b = atan2(d_z, d_x)``,
   ``a = atan2(d_y, hypot(d_x, d_z))``; the leader: its path yaw and pitch);
   the body's axis is therefore not the drone's direction, which this class
@@ -24,6 +25,7 @@ Actions come from the step's snapshot, as in :mod:`jaxflock.sequential`.
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 import pybullet
@@ -32,10 +34,19 @@ import pybullet_data
 from ..rules import FLOOR_Z, PAPER, PARK, QUERY_HALF, Rules, check_rules
 from .bullet_env import DRONE, FLOOR, NONE, OBSTACLE, RULE_ENVIRONMENTS, BulletFlockEnv, bullet_approaches
 
-#: The cone of SPEC 7, vertex 0 the tip.
-CONE_VERTICES = [[0.5, 0.0, 0.0]] + [
-    [0.0, 0.1 * math.sin(math.radians(22.5 * k)), 0.1 * math.cos(math.radians(22.5 * k))] for k in range(16)
-]
+#: The cone of SPEC 7 as a mesh file of ours (its vertices are SPEC 7's, vertex 0 the tip).
+CONE_MESH = os.path.join(
+    os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "data", "meshes", "paper_cone.obj"
+)
+
+
+def cone_vertices(path: str = CONE_MESH) -> list[list[float]]:
+    """The vertices [17, 3] of the mesh file."""
+    with open(path) as fh:
+        return [[float(x) for x in line.split()[1:4]] for line in fh if line.startswith("v ")]
+
+
+CONE_VERTICES = cone_vertices()
 
 
 def paper_quaternion(direction: np.ndarray) -> list[float]:
@@ -62,7 +73,7 @@ class BulletPaperEnv(BulletFlockEnv):
         box = pb.createCollisionShape(pybullet.GEOM_BOX, halfExtents=[800, 400, 0.1])
         self.floor_box = pb.createMultiBody(0, box, basePosition=[700, 0, 0])
         self.floor_bodies = {self.plane, self.floor_box}
-        self._drone_shape = pb.createCollisionShape(pybullet.GEOM_MESH, vertices=CONE_VERTICES)
+        self._drone_shape = pb.createCollisionShape(pybullet.GEOM_MESH, fileName=CONE_MESH)
 
     def _orientation(self, i: int, direction: np.ndarray) -> list[float]:
         if i == 0:
