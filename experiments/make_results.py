@@ -401,7 +401,14 @@ def write_page(res: dict, path: str, fig_rel: str):
             f"{p['reference']['mean_leader_distance']:.2f} | {_ci(p['random']['mean_leader_distance'], 2)} | "
             f"{paper.get('mean_leader_distance', '-')} | {res['boids_validation'][n]['score']:.2f} |"
         )
-    lines.append("")
+    lines += [
+        "",
+        "These are SPEC 3's rules; the paper's code had others (one-sided box contacts, a sequential "
+        "update, the leader exposed). Table 2 under both rule sets, the gap decomposed switch by switch, "
+        "and the shipped models under the paper's rules: [rules.md](rules.md#results) "
+        "(`python experiments/paper_rules.py`).",
+        "",
+    ]
     # one table per approach
     for approach, title in APPROACH_TITLES.items():
         names = [n for n, m in res["models"].items() if m["approach"] == approach]
