@@ -308,6 +308,9 @@ VARIANTS = {
     "sb3_value_loss_scale": lambda cfg: dataclasses.replace(
         cfg, step_kernel=True, sgd_kernel=True, vf_loss_coefficient=2 * cfg.vf_loss_coefficient
     ),
+    # SB3's data: a removed member's zero rows stay in the losses, the advantage normalisation
+    # and the observation statistics until its swarm resets ("black death" on FlockVectorEnv)
+    "dead_rows_kept": lambda cfg: dataclasses.replace(cfg, step_kernel=True, sgd_kernel=True, dead_rows="kept"),
     # SB3's parts together: its policy, GAE once per rollout, minibatches of single drones
     "sb3_parts_together": lambda cfg: dataclasses.replace(
         cfg, step_kernel=True, network_factory=sb3_mlp, advantages="rollout", minibatch_unit="drone"

@@ -524,3 +524,34 @@ def test_drone_minibatches_regroup_the_same_transitions(rollout_batch):
         np.testing.assert_allclose(float(drone[name]), float(swarm[name]), rtol=1e-5, atol=1e-7)
     with pytest.raises(ValueError, match="minibatch_unit must be one of swarm, drone, got 'agent'"):
         PPOConfig(minibatch_unit="agent")
+
+
+def test_dead_rows_kept_counts_a_removed_members_zero_rows():
+    """dead_rows="kept" (SB3's way on a vector of member slots) records the same
+    transitions as the default, but a removed member's later rows count: zero
+    observation, reward 0, not ended until the swarm's episode terminates."""
+    masked_cfg = tiny("vector2", iterations=1, unroll_length=40)
+    kept_cfg = dataclasses.replace(masked_cfg, dead_rows="kept")
+    runs = []
+    for cfg in (masked_cfg, kept_cfg):
+        trainer = make_train(cfg)
+        params = build_env_params(cfg)
+        state = jax.jit(trainer.init)(jax.random.PRNGKey(0), params)
+        _, data = jax.jit(trainer.unroll)(
+            state.params, state.normalizer, params, state.env_state, jax.random.PRNGKey(1)
+        )
+        runs.append([np.asarray(x) for x in data])
+    (obs, raw, _, reward, valid, term, _, done), (obs_k, raw_k, _, reward_k, valid_k, term_k, _, _) = runs
+    np.testing.assert_array_equal(obs, obs_k)  # the same flight
+    np.testing.assert_array_equal(raw, raw_k)
+    np.testing.assert_array_equal(reward, reward_k)
+    members = np.arange(valid.shape[-1]) > 0
+    assert np.all(valid_k == members) and not np.any(valid[..., 0])
+    dead = members & ~valid  # rows of members removed before the step
+    assert dead.sum() > 0  # removals happened in this unroll
+    assert np.all(obs[dead] == 0) and np.all(reward[dead] == 0)
+    np.testing.assert_array_equal(term_k[valid], term[valid])  # live rows end as before
+    assert term[dead].all() and not term_k[dead & ~done[..., None]].any()  # dead rows go on until the episode ends
+    with pytest.raises(ValueError, match="dead_rows must be one of masked, kept, got 'gone'"):
+        PPOConfig(dead_rows="gone")
+    assert "dead_rows" not in PPOConfig().to_json() and kept_cfg.to_json()["dead_rows"] == "kept"

@@ -30,9 +30,11 @@ _WRITTEN_WHEN_SET = {
     "minibatch_unit": "swarm",
     "advantages": "minibatch",
     "rules": "default",
+    "dead_rows": "masked",
 }
 MINIBATCH_UNITS = ("swarm", "drone")
 ADVANTAGES = ("minibatch", "rollout")
+DEAD_ROWS = ("masked", "kept")
 
 
 #: The largest loss coefficient or scale: the losses are float32 sums, and a
@@ -118,6 +120,7 @@ FIELD_CHECKS: dict[str, Callable] = {
     "seed": _training_seed,
     "minibatch_unit": lambda n, v: checks.choice(n, v, MINIBATCH_UNITS),
     "advantages": lambda n, v: checks.choice(n, v, ADVANTAGES),
+    "dead_rows": lambda n, v: checks.choice(n, v, DEAD_ROWS),
     "training_set": _training_set,
     "rules": _rules,
     **{
@@ -160,6 +163,12 @@ class PPOConfig:
         or ``"rollout"`` (once per iteration from the values before SGD, with
         GAE's own advantage ``target - v``: Stable-Baselines3's, CleanRL's
         and purejaxrl's way; docs/training.md).
+      dead_rows: a removed member's rows: ``"masked"`` (out of the losses and
+        the observation statistics from its removal on; jaxflock's way and the
+        shipped recipes') or ``"kept"`` (its slot goes on with zero observations
+        and reward 0 until the swarm's episode ends, counted in the losses, the
+        advantage normalisation and the statistics: Stable-Baselines3's way on
+        a vector of member slots; docs/training.md).
       rules: the rule set of the learning environment (a
         :class:`~jaxflock.rules.Rules` or its name: ``default``, ``paper``).
       step_kernel, sgd_kernel: the CPU kernels (:mod:`jaxflock.kernels`): the
@@ -199,6 +208,7 @@ class PPOConfig:
     minibatch_unit: str = "swarm"
     advantages: str = "minibatch"
     rules: Rules | str = "default"
+    dead_rows: str = "masked"
 
     def __post_init__(self):
         spec = approaches.get(self.approach)

@@ -277,10 +277,16 @@ def make_train(cfg: PPOConfig, **values) -> Trainer:
             key, k_act = jax.random.split(key)
             raw, log_prob, action = policy_sample(params, normalizer, state.obs, k_act)
             new = env_step(env_params, state, action)
+            valid, ended = new.valid, new.member_done | ~new.valid
+            if cfg.dead_rows == "kept":
+                # Stable-Baselines3's way on FlockVectorEnv: a removed member's slot goes on
+                # (its observation and reward 0) until its swarm's episode ends, and counts
+                valid = jnp.broadcast_to(jnp.arange(valid.shape[-1]) > 0, valid.shape)
+                ended = new.member_done | (~new.valid & (new.done & ~new.truncated)[:, None])
             # a drone's trajectory ends at its removal, at termination, and where it is not valid
-            term = (new.member_done | ~new.valid).astype(raw.dtype)
+            term = ended.astype(raw.dtype)
             trunc = (new.truncated[:, None] & ~new.member_done).astype(raw.dtype)
-            data = (state.obs, raw, log_prob, new.reward, new.valid, term, trunc, new.done)
+            data = (state.obs, raw, log_prob, new.reward, valid, term, trunc, new.done)
             return (new, key), data
 
         (env_state, _), data = jax.lax.scan(body, (env_state, key), None, length=cfg.unroll_length)
