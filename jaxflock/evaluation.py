@@ -36,7 +36,7 @@ import numpy as np
 from .dynamics import KIND_NAMES
 from .paths import TRAIN_PATHS, LeaderPath
 from .policies import BOIDS_OPTIONS, BoidsPolicy, check_weights
-from .rules import DEFAULT, Rules
+from .rules import DEFAULT, PAPER, Rules, check_rules
 from .scene import MAX_TRAINING_SEED, SUITE_KEY_BASE, Scene, check_count  # noqa: F401 (re-exported)
 from .statistics import mean_ci, paired, verdict  # noqa: F401 (the suite's statistics, used and re-exported)
 
@@ -198,6 +198,18 @@ PAPER_GAP_NOTE = (
     "leader exposed; --rules paper) and its own, unpublished path"
 )
 PAPER_PATH_NOTE = "the paper's figures come from its own, unpublished path: compare in distribution only"
+
+
+def paper_note(rules: Rules) -> str:
+    """The one line beside the paper's Table 2 under ``rules``."""
+    if rules == DEFAULT:
+        return PAPER_GAP_NOTE
+    if rules == PAPER:
+        return PAPER_PATH_NOTE
+    return (
+        f"the paper's figures come from all of its rules (--rules paper) and its own path; "
+        f"this run switches only {rules.name}"
+    )
 
 
 def describe_rules(rules: Rules) -> str:
@@ -364,7 +376,7 @@ class Evaluation:
             lines.append("  ".join([label.ljust(w0)] + [c.rjust(w) for c, w in zip(cells, widths)]))
         lines.append(f"rules: {self.rules.name} ({describe_rules(self.rules)})")
         if paper_rows:
-            lines.append(PAPER_GAP_NOTE if self.rules == DEFAULT else PAPER_PATH_NOTE)
+            lines.append(paper_note(self.rules))
         return "\n".join(lines)
 
 
@@ -412,6 +424,7 @@ def evaluate(
     from .env import FlockEnv
 
     suite = suite or Suite.named("test")
+    rules = check_rules(rules)
     names = [n for n, _ in policies]
     if not names:
         raise ValueError("no policies to evaluate")

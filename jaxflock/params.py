@@ -108,7 +108,7 @@ def build_params(
     for p in path_list:
         if len(p) == 0:
             raise ValueError(f"path {p.name!r} has no steps")
-    check_rules(rules)
+    rules = check_rules(rules)
     spec = _grid_spec(scene_list, cell_size, rules)
     unique = {id(s): s for s in scene_list}  # a scene repeated in a batch is gridded once
     grids = {key: broadphase.cell_lists(spec, s.centres)[0] for key, s in unique.items()}
@@ -120,7 +120,10 @@ def build_params(
     t_max = max(len(p) for p in path_list)
     dtype = float_dtype()
     n = scene_list[0].n_drones
-    use_list = n > neighbours.LIST_ABOVE if neighbour_list is None else bool(neighbour_list)
+    if neighbour_list is None:  # the sequential update sees each drone alone: all pairs at any size
+        use_list = n > neighbours.LIST_ABOVE and rules.update != "sequential"
+    else:
+        use_list = bool(neighbour_list)
     list_spec = size_neighbour_list(scene_list, path_list) if use_list else None
     if list_spec is not None:  # before the lists are allocated
         check_list_fits(list_spec, len(scene_list), n)
@@ -153,10 +156,7 @@ def _check_rules_apply(rules: Rules, contacts: ContactModel, kernel: bool, list_
     if kernel:
         raise ValueError(f"the step kernel computes the default rules only, not {rules.name!r}: leave it off")
     if list_spec is not None and rules.update == "sequential":
-        raise ValueError(
-            f"the sequential update needs all-pairs neighbours (at most {neighbours.LIST_ABOVE} drones, "
-            "or neighbour_list=False)"
-        )
+        raise ValueError("the sequential update needs all-pairs neighbours, not neighbour lists")
 
 
 def _one_params(scene, path, spec, lists, k, m_max, t_max, dtype) -> EnvParams:

@@ -81,7 +81,8 @@ class Rules:
         for name, allowed in _FIELDS.items():
             value = getattr(self, name)
             if value not in allowed:
-                raise ValueError(f"rules {name} must be one of {', '.join(allowed)}, got {value!r}")
+                shown = value if not isinstance(value, str) or len(value) <= 60 else value[:57] + "..."
+                raise ValueError(f"rules {name} must be one of {', '.join(allowed)}, got {shown!r}")
 
     @classmethod
     def paper(cls) -> "Rules":
@@ -91,21 +92,25 @@ class Rules:
     @classmethod
     def parse(cls, text: str) -> "Rules":
         """``default``, ``paper``, or ``field=value`` pairs joined by ``,``
-        (e.g. ``contacts=boxes,update=sequential``; unnamed fields default)."""
+        (e.g. ``contacts=boxes,update=sequential``; unnamed fields default;
+        each field at most once)."""
         text = str(text).strip()
-        if text in ("default", ""):
+        if text == "default":
             return cls()
         if text == "paper":
             return cls.paper()
+        shown = text if len(text) <= 60 else text[:57] + "..."
         values = {}
         for part in text.split(","):
             name, sep, value = part.partition("=")
             name, value = name.strip(), value.strip()
             if not sep or name not in _FIELDS:
                 raise ValueError(
-                    f"cannot read rules {text!r}: use default, paper, or field=value pairs of "
+                    f"cannot read rules {shown!r}: use default, paper, or field=value pairs of "
                     f"{', '.join(_FIELDS)} (e.g. contacts=boxes,update=sequential)"
                 )
+            if name in values:
+                raise ValueError(f"rules {shown!r} give {name} twice")
             values[name] = value
         return cls(**values)
 
@@ -138,6 +143,12 @@ PAPER = Rules.paper()
 
 
 def check_rules(rules) -> Rules:
+    """A :class:`Rules` value; its name (``"paper"``) is read by :meth:`Rules.parse`."""
+    if isinstance(rules, str):
+        return Rules.parse(rules)
     if not isinstance(rules, Rules):
-        raise ValueError(f"rules must be a jaxflock.Rules, got {type(rules).__name__}")
+        raise ValueError(
+            f"rules must be a jaxflock.Rules (Rules(), Rules.paper(), Rules.parse(...)) or its name, "
+            f"got {type(rules).__name__}"
+        )
     return rules

@@ -34,6 +34,35 @@ def test_rules_parse_name_and_refuse_bad_values():
         Rules.parse("contacts=cubes")
     with pytest.raises(ValueError, match="cannot read rules 'papers'"):
         Rules.parse("papers")
+    with pytest.raises(ValueError, match="cannot read rules ''"):
+        Rules.parse("")
+    with pytest.raises(ValueError, match="give contacts twice"):
+        Rules.parse("contacts=boxes,contacts=spheres")
+    long = "contacts=" + "x" * 10_000
+    with pytest.raises(ValueError) as err:
+        Rules.parse(long)
+    assert len(str(err.value)) < 300  # the value is shortened, not quoted whole
+
+
+def test_a_rule_sets_name_is_taken_where_a_value_is():
+    scene = Scene.reference(0, n_drones=4)
+    assert jaxflock.FlockEnv(scene, "test", rules="paper").params.rules == PAPER
+    from jaxflock.evaluation import paper_note
+
+    assert "its own rules (one-sided box contacts" in paper_note(Rules())
+    assert "own, unpublished path" in paper_note(PAPER)
+    assert "switches only contacts=boxes" in paper_note(Rules("boxes"))
+
+
+def test_jaxmarl_refuses_rules_that_contradict_its_parameters():
+    pytest.importorskip("jaxmarl")
+    from jaxflock.interop import FlockMultiAgentEnv
+    from jaxflock.params import build_params
+
+    params = build_params(Scene.reference(0, n_drones=4), jaxflock.load_path("test"))
+    with pytest.raises(ValueError, match="rules 'paper' given with parameters built under 'default'"):
+        FlockMultiAgentEnv(params, rules="paper")
+    assert FlockMultiAgentEnv(Scene.reference(0, n_drones=4), rules="paper").params.rules == PAPER
 
 
 def test_combinations_that_cannot_run_are_refused():
@@ -43,7 +72,7 @@ def test_combinations_that_cannot_run_are_refused():
     with pytest.raises(ValueError, match="sequential update needs all-pairs neighbours"):
         jaxflock.FlockEnv(scene, "test", rules=PAPER, neighbour_list=True)
     with pytest.raises(ValueError, match="rules must be a jaxflock.Rules"):
-        jaxflock.FlockEnv(scene, "test", rules="paper")
+        jaxflock.FlockEnv(scene, "test", rules=3)
     with pytest.raises(ValueError, match="default and paper rules"):
         BulletFlockEnv(scene, "test", visuals=False, rules=Rules("boxes"))
 

@@ -160,7 +160,7 @@ def _rules_flag(text: str) -> Rules:
     try:
         return Rules.parse(text)
     except ValueError as err:
-        raise argparse.ArgumentTypeError(f"--rules {text!r}: {err}") from None
+        raise argparse.ArgumentTypeError(str(err)) from None
 
 
 def add_rules_args(p: argparse.ArgumentParser, default: str | None = "default"):

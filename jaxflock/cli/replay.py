@@ -10,7 +10,7 @@ import sys
 
 import jax
 
-from ..evaluation import Suite
+from ..evaluation import Suite, describe_rules
 from ..outputs import check_output_file, staged_output
 from ..parity.bullet_env import BulletFlockEnv
 from ..parity.compare import replay, replay_statistical, replay_windows
@@ -19,7 +19,7 @@ from ..paths import LeaderPath
 from ..runtime import machine_info, progress_printer
 from ..viz import plot_per_scene, plot_position_error
 from .args import CliError, rules_of
-from .common import REMOVAL_KINDS, build_scenes, check_result_dir, check_suite, fmt, resolve_policy
+from .common import REMOVAL_KINDS, build_scenes, check_result_dir, check_suite, fmt, print_rules_note, resolve_policy
 
 REPLAY_FILES = ("parity_report.json", "position_error.png")
 STATISTICAL_FILES = ("parity_report.json", "parity_scenes.png")
@@ -106,6 +106,7 @@ def _replay_statistical(args) -> int:
         f"engines {'agree' if report.agree else 'DISAGREE'} statistically "
         f"(every 95 % interval of the paired differences {'contains' if report.agree else 'must contain'} 0)"
     )
+    print_rules_line(args)
     print(f"wrote {args.out}/parity_report.json and parity_scenes.png")
     return 0 if report.agree else 1
 
@@ -217,6 +218,7 @@ def _replay(args) -> int:
     )
     if not report.events_agree and report.first_disagreement():
         print(f"first difference: {report.first_disagreement()}")
+    print_rules_line(args)
     print(f"wrote {args.out}/parity_report.json and position_error.png")
     return 0 if report.agree else 1
 
@@ -246,6 +248,7 @@ def _print_windows(report, result, label, path, args, scene) -> int:
             f"first disagreeing window {bad['window']} (steps {bad['start']}-{bad['start'] + bad['steps'] - 1}): "
             f"jax {bad['events_jax']} pybullet {bad['events_pybullet']}, error {bad['max_position_error']:.3g}"
         )
+    print_rules_line(args)
     print(f"wrote {args.out}/parity_report.json and position_error.png")
     return 0 if report.agree else 1
 
@@ -268,3 +271,10 @@ def print_side_by_side(rows: list[tuple[str, str, str]], head: str, stream=None)
     print(f"{'':<{w0}}  {'jax':>{w1}}  pybullet", file=stream)
     for a, b, c in rows:
         print(f"{a:<{w0}}  {b:>{w1}}  {c}", file=stream)
+
+
+def print_rules_line(args) -> None:
+    rules = rules_of(args)
+    print(f"rules: {rules.name} ({describe_rules(rules)})")
+    if args.policy is not None:
+        print_rules_note(args.policy, rules)

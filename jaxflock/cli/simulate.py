@@ -12,10 +12,9 @@ import jax
 import numpy as np
 
 from ..env import FlockEnv
-from ..evaluation import PAPER_GAP_NOTE, PAPER_PATH_NOTE, PAPER_TABLE2, describe_rules
+from ..evaluation import PAPER_TABLE2, describe_rules, paper_note
 from ..outputs import staged_output
 from ..paths import LeaderPath
-from ..rules import DEFAULT
 from ..runtime import machine_info, progress_printer
 from ..summary import series_dict, summarise
 from ..viz import plot_series
@@ -79,7 +78,7 @@ def run(args) -> int:
             "(under these rules a member's box can remove it; SPEC 7)"
         )
     if paper is not None:
-        print(PAPER_GAP_NOTE if rules == DEFAULT else PAPER_PATH_NOTE)
+        print(paper_note(rules))
     if args.envs == 1:
         print("one scene is one draw of a chaotic flock: `jaxflock evaluate` gives means with 95 % intervals")
     print(f"wrote {args.out}/summary.json, series.json" + ("" if args.no_plots else " and 3 plots"))

@@ -56,7 +56,7 @@ from ..dynamics import EnvParams, SwarmState
 from ..learning import rewards, training_env
 from ..params import DEFAULT_CELL_SIZE, build_params
 from ..paths import LeaderPath
-from ..rules import DEFAULT, Rules
+from ..rules import DEFAULT, Rules, check_rules
 from ..scene import Scene
 
 OBS_DTYPE = jnp.float32
@@ -114,8 +114,9 @@ class FlockMultiAgentEnv(MultiAgentEnv):
         the scene's layout (what ``FlockEnv.reset()`` gives).
       truncation: ``(params, state) -> bool`` or a registered name (SPEC 5's).
       min_remaining: a random start leaves at least this many path steps.
-      rules: the rule set when ``source`` is a scene (:class:`~jaxflock.rules.Rules`;
-        an ``EnvParams`` carries its own).
+      rules: the rule set when ``source`` is a scene (:class:`~jaxflock.rules.Rules`
+        or its name; default SPEC 3's); an ``EnvParams`` carries its own, and a
+        different one given with it is refused.
     """
 
     def __init__(
@@ -131,7 +132,7 @@ class FlockMultiAgentEnv(MultiAgentEnv):
         min_remaining: int = 500,
         start_box: tuple[float, float, float] = (10.0, 10.0, 2.5),
         cell_size: float = DEFAULT_CELL_SIZE,
-        rules: Rules = DEFAULT,
+        rules: Rules | str | None = None,
     ):
         spec = approaches.get(approach)
         if not spec.per_drone:
@@ -144,9 +145,14 @@ class FlockMultiAgentEnv(MultiAgentEnv):
         if not isinstance(random_starts, bool):
             raise ValueError(f"random_starts must be True or False, got {random_starts!r}")
         if isinstance(source, Scene):
-            params = build_params(source, LeaderPath.load(path), cell_size, rules=rules)
+            params = build_params(source, LeaderPath.load(path), cell_size, rules=DEFAULT if rules is None else rules)
         elif isinstance(source, EnvParams):
             params = source
+            if rules is not None and check_rules(rules) != params.rules:
+                raise ValueError(
+                    f"rules {check_rules(rules).name!r} given with parameters built under {params.rules.name!r}: "
+                    "build the parameters under the rules you want (build_params(..., rules=...))"
+                )
         else:
             raise ValueError(f"source must be an EnvParams or a Scene, got {type(source).__name__}")
         if params.starts.ndim != 2:

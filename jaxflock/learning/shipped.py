@@ -19,6 +19,7 @@ import os
 import jax
 import numpy as np
 
+from ..rules import Rules
 from . import checkpoint
 from .network_policy import NetworkPolicy
 
@@ -119,7 +120,12 @@ def trained_rules(spec: str, models_dir: str = MODELS_DIR) -> str | None:
             config = read_meta(path)["config"] if is_model_dir(path) else None
     except (OSError, ValueError, checkpoint.CheckpointError):
         return None
-    return None if not isinstance(config, dict) else str(config.get("rules", "default"))
+    if not isinstance(config, dict):
+        return None
+    try:  # a record whose rules do not parse is not one to quote
+        return Rules.parse(str(config.get("rules", "default"))).name
+    except ValueError:
+        return None
 
 
 def load(

@@ -112,6 +112,7 @@ class BulletFlockEnv:
     """
 
     def __new__(cls, scene: Scene, path="test", gui: bool = False, visuals: bool = True, rules: Rules = DEFAULT):
+        rules = check_rules(rules)
         if cls is BulletFlockEnv and rules != DEFAULT:
             cls = RULE_ENVIRONMENTS.get(rules, cls)  # the class's own check refuses the rest
         return super().__new__(cls)
@@ -134,7 +135,8 @@ class BulletFlockEnv:
 
     @staticmethod
     def _check_rules(rules: Rules) -> Rules:
-        if check_rules(rules) != DEFAULT:
+        rules = check_rules(rules)
+        if rules != DEFAULT:
             raise ValueError(f"rules {rules.name!r}: the PyBullet reference implements the default and paper rules")
         return rules
 

@@ -60,7 +60,8 @@ class BulletPaperEnv(BulletFlockEnv):
 
     @staticmethod
     def _check_rules(rules: Rules) -> Rules:
-        if check_rules(rules) != PAPER:
+        rules = check_rules(rules)
+        if rules != PAPER:
             raise ValueError(f"rules {rules.name!r}: the PyBullet reference implements the default and paper rules")
         return rules
 
