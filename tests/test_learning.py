@@ -555,3 +555,22 @@ def test_dead_rows_kept_counts_a_removed_members_zero_rows():
     with pytest.raises(ValueError, match="dead_rows must be one of masked, kept, got 'gone'"):
         PPOConfig(dead_rows="gone")
     assert "dead_rows" not in PPOConfig().to_json() and kept_cfg.to_json()["dead_rows"] == "kept"
+
+
+def test_seeds_whose_slots_differ_in_shape_train_side_by_side(tmp_path):
+    """Two environments per seed: seeds 0 and 1 draw different obstacle counts, so their
+    parameters differ in shape; built together they share one padding (it used to fail
+    with numpy's 'All input arrays must have the same shape')."""
+    from jaxflock.learning.run import train
+    from jaxflock.learning.training_sets import build_seed_params, plan_slots
+
+    cfg = tiny("vector1", iterations=1, num_envs=2, batch_size=2, num_minibatches=1, n_drones=6)
+    plans = [plan_slots(cfg.training_set, 2, s) for s in (0, 1)]
+    assert max(plans[0].obstacles) != max(plans[1].obstacles)  # the case itself
+    params = build_seed_params([cfg, dataclasses.replace(cfg, seed=1)])
+    assert params.starts.shape == (2, 2, 6, 3)
+    for s, plan in enumerate(plans):
+        np.testing.assert_array_equal(np.asarray(params.n_obstacles[s]), plan.obstacles)
+    train(cfg, str(tmp_path / "many"), quiet=True, seeds=2)
+    for s in (0, 1):
+        assert checkpoint.load_policy(str(tmp_path / "many" / f"seed_{s}")).approach.name == "vector1"

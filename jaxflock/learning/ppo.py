@@ -58,7 +58,7 @@ from .config import PPOConfig
 from .losses import masked_gae, ppo_loss
 from .network_policy import NetworkPolicy
 from .networks import NetworkParams, kernel_fits, make_networks, to_action_box
-from .training_sets import build_slot_params, plan_slots
+from .training_sets import build_env_params, build_seed_params  # noqa: F401 (re-exported)
 
 
 @struct.dataclass
@@ -136,12 +136,6 @@ def check_trainable(cfg: PPOConfig) -> None:
             f"approach {cfg.approach.name!r} has one action per swarm: it trains through "
             "brax.training.agents.ppo.train (jaxflock.learning.run.train_central), not this trainer"
         )
-
-
-def build_env_params(cfg: PPOConfig) -> EnvParams:
-    """The stacked [E, ...] environments of ``cfg``'s training set and seed."""
-    plan = plan_slots(cfg.training_set, cfg.num_envs, cfg.seed, cfg.random_fields)
-    return build_slot_params(plan, cfg.n_drones, step_kernel=cfg.step_kernel, rules=cfg.rules)
 
 
 class Trainer(NamedTuple):

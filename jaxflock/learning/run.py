@@ -22,7 +22,7 @@ from ..scene import MAX_TRAINING_SEED
 from . import checkpoint, distributed
 from .config import PPOConfig
 from .loop import device_mesh, drone_steps, fit, init_state, iteration_of, seed_state, stack_states
-from .ppo import build_env_params, make_train, policy_from_state
+from .ppo import build_env_params, build_seed_params, make_train, policy_from_state
 
 METRICS_FILE = "metrics.csv"
 CURVE_FILE = "learning_curve.png"
@@ -303,8 +303,7 @@ def _train(
     mesh = device_mesh()
     if cfg.num_envs % mesh.size:
         raise ValueError(f"num_envs={cfg.num_envs} must be a multiple of the {mesh.size} devices it is sharded over")
-    params = [build_env_params(c) for c in cfgs]
-    env_params = stack_states(params) if many else params[0]
+    env_params = build_seed_params(cfgs) if many else build_env_params(cfg)
     keys = jnp.stack([jax.random.PRNGKey(c.seed) for c in cfgs]) if many else jax.random.PRNGKey(cfg.seed)
     state = init_state(train_fn, keys, env_params, mesh, seeds=many)
     if resume:

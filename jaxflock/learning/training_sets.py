@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ..dynamics import EnvParams
@@ -60,6 +61,13 @@ def build_slot_params(
 ) -> EnvParams:
     """Stacked [E, ...] parameters for the slots of a plan (stepped by the CPU
     step kernel where it applies, if ``step_kernel``)."""
+    scenes, paths = slot_scenes(plan, n_drones)
+    kwargs = {} if cell_size is None else {"cell_size": cell_size}
+    return build_params(scenes, paths, step_kernel=step_kernel, rules=rules, **kwargs)
+
+
+def slot_scenes(plan: SlotPlan, n_drones: int = 30) -> tuple[list[Scene], list[LeaderPath]]:
+    """The scene and path of every slot of a plan."""
     loaded = {name: LeaderPath.load(name) for name in set(plan.paths)}
     scenes = []
     if plan.random_fields:
@@ -72,5 +80,29 @@ def build_slot_params(
             if m not in cache:
                 cache[m] = Scene.reference(m, n_drones=n_drones)
             scenes.append(cache[m])
-    kwargs = {} if cell_size is None else {"cell_size": cell_size}
-    return build_params(scenes, [loaded[p] for p in plan.paths], step_kernel=step_kernel, rules=rules, **kwargs)
+    return scenes, [loaded[p] for p in plan.paths]
+
+
+def build_env_params(cfg) -> EnvParams:
+    """The stacked [E, ...] environments of ``cfg``'s training set and seed."""
+    plan = plan_slots(cfg.training_set, cfg.num_envs, cfg.seed, cfg.random_fields)
+    return build_slot_params(plan, cfg.n_drones, step_kernel=cfg.step_kernel, rules=cfg.rules)
+
+
+def build_seed_params(cfgs: list) -> EnvParams:
+    """[S, E, ...] environments of several seeds trained side by side: each
+    seed's own, or, where the seeds' slots differ in shape (another obstacle
+    count drawn for a small batch), all built together so they share one
+    padding and one grid."""
+    each = [build_env_params(c) for c in cfgs]
+    shapes = {(jax.tree_util.tree_structure(p), tuple(x.shape for x in jax.tree_util.tree_leaves(p))) for p in each}
+    if len(shapes) == 1:
+        return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *each)
+    scenes, paths = [], []
+    for c in cfgs:
+        sc, pa = slot_scenes(plan_slots(c.training_set, c.num_envs, c.seed, c.random_fields), c.n_drones)
+        scenes += sc
+        paths += pa
+    cfg = cfgs[0]
+    joint = build_params(scenes, paths, step_kernel=cfg.step_kernel, rules=cfg.rules)
+    return jax.tree_util.tree_map(lambda x: x.reshape((len(cfgs), cfg.num_envs) + x.shape[1:]), joint)
