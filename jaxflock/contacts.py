@@ -83,6 +83,16 @@ def obstacle_hits(rules: Rules, sur, drone_radius) -> jax.Array:
     return jnp.any(sur.obst_valid & (sur.obst_d2 < reach * reach), axis=-1)
 
 
+def kind_of(rules: Rules, pos: jax.Array, drone, obstacle, floor) -> jax.Array:
+    """Removal kinds from the contact masks: drone over obstacle over floor
+    (SPEC 3.6); under box contacts a centre below FLOOR_Z is kind floor first,
+    as the paper's code tests it before any box."""
+    kind = jnp.where(drone, DRONE, jnp.where(obstacle, OBSTACLE, jnp.where(floor, FLOOR, NONE)))
+    if rules.contacts == "boxes":
+        kind = jnp.where(pos[:, 2] < FLOOR_Z, FLOOR, kind)
+    return kind
+
+
 def floor_hits(rules: Rules, pos: jax.Array, drone_radius) -> jax.Array:
     if rules.contacts == "boxes":
         return on_floor_boxes(pos)
@@ -125,7 +135,7 @@ def removal_kinds(rules: Rules, params, sur, pos, dir, yaw, pitch, moving) -> ja
         drone = drone & (idx > 0)
     obstacle = obstacle_hits(rules, sur, params.drone_radius)
     floor = floor_hits(rules, pos, params.drone_radius)
-    kind = jnp.where(drone, DRONE, jnp.where(obstacle, OBSTACLE, jnp.where(floor, FLOOR, NONE)))
+    kind = kind_of(rules, pos, drone, obstacle, floor)
     return jnp.where(moving, kind, NONE).astype(jnp.int8)
 
 
@@ -153,13 +163,16 @@ def contact_of_one(rules: Rules, params, i, sur, pos, dir, yaw, pitch, others) -
     row, col = row & others, col & others
     if rules.removal == "both":
         partners = row | col
+    elif rules.contacts == "spheres" and rules.leader == "protected":
+        # the leader, tested first, is spared: the member it touches goes instead (as synchronously)
+        partners = row & (i == 0)
     else:
         partners = jnp.zeros(n, bool)  # the other drone is tested on its own turn (if at all)
     drone = jnp.any(row | partners)
     if rules.leader == "protected":
         drone = drone & (i > 0)
         partners = partners & (idx > 0)
-    obstacle = obstacle_hits(rules, sur, params.drone_radius)[0]
-    floor = floor_hits(rules, pos[i][None], params.drone_radius)[0]
-    kind = jnp.where(drone, DRONE, jnp.where(obstacle, OBSTACLE, jnp.where(floor, FLOOR, NONE)))
+    obstacle = obstacle_hits(rules, sur, params.drone_radius)
+    floor = floor_hits(rules, pos[i][None], params.drone_radius)
+    kind = kind_of(rules, pos[i][None], drone[None], obstacle, floor)[0]
     return kind.astype(jnp.int8), partners

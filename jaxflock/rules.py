@@ -10,7 +10,8 @@ be switched alone:
   ``getOverlappingObjects`` decides it; see :func:`drone_boxes`);
 - ``removal``: ``"both"`` (both drones of a touching pair are removed) or
   ``"one-sided"`` (only the drone whose centre lies in the other's box; for
-  spheres, the one of lower index, which a sequential update tests first);
+  spheres, the one tested first: of lower index in a synchronous step, the
+  one whose turn comes first in a sequential one);
 - ``update``: ``"synchronous"`` (SPEC 3: all from one snapshot, contacts at
   the new positions) or ``"sequential"`` (SPEC 7: index order, leader first,
   each drone steering from the others' current positions and tested at its

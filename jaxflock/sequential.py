@@ -94,7 +94,9 @@ def step(params: EnvParams, state: SwarmState, steer: Callable[[SwarmState], jax
         moving = state.alive[i] & active & ~removed[i]
         sur = sense_one(params, pos, i)
         principles = state.principles.at[i].set(principles_of_one(params, sur, pos, vel, state.alive, i))
-        work = state.replace(pos=pos, dir=dir, yaw=body_yaw, pitch=body_pitch, principles=principles)
+        # the state as drone i sees it: the leader's angles already turned (its body's, for the
+        # boxes, change when it moves); the other rows of the principles are the step's snapshot
+        work = state.replace(pos=pos, dir=dir, yaw=yaw, pitch=pitch, principles=principles)
         new_dir = jnp.where(i == 0, leader_dir, steer(work)[i].astype(dir.dtype))
         others = state.alive & ~removed & (idx != i)
         k, partners = contacts.contact_of_one(rules, params, i, sur, pos, dir, body_yaw, body_pitch, others)

@@ -209,6 +209,30 @@ def test_the_floor_box_edge_in_both_engines(dz, kind):
     assert kinds[1] == kind
 
 
+def test_below_the_floor_height_is_kind_floor_first_in_both_engines():
+    # member 2 sits below z = 0.0001 inside member 1's box, past the floor bodies (x > 1500):
+    # the paper's code tests the height first, so it is kind floor, not drone, in both engines
+    scene = Scene.reference(0, n_drones=4)
+    pos = np.array([FAR, [1600.0, 0.0, 0.05], [1600.2, 0.0, 0.00005], FAR + [0, 30, 0]])
+    dirs = np.tile([1.0, 0, 0], (4, 1))
+    kinds, b_kinds = _one_step_both(scene, pos, dirs)
+    np.testing.assert_array_equal(kinds, b_kinds)
+    assert kinds[2] == dynamics.FLOOR and kinds[1] == dynamics.NONE
+
+
+@pytest.mark.parametrize("update", ["synchronous", "sequential"])
+def test_a_protected_leader_spares_itself_under_one_sided_spheres(update):
+    # member 1 0.15 behind the leader: the leader would go first (one-sided, lower index /
+    # first turn); protected, the member it touches is removed instead, in both updates
+    env = jaxflock.FlockEnv(Scene.reference(0, n_drones=4), "test", rules=Rules(removal="one-sided", update=update))
+    pos = np.array([FAR, FAR - [0.15, 0, 0], FAR + [0, 20, 0], FAR + [0, 40, 0]])
+    dirs = np.tile([1.0, 0, 0], (4, 1))
+    state = dynamics.make_state(env.params, pos, dirs, np.ones(4, bool), 0.0, 0.0, 0)
+    new, kinds = env.step_directions(state, jnp.asarray(dirs, state.dir.dtype))
+    assert set(np.flatnonzero(np.asarray(kinds))) == {1} and int(kinds[1]) == dynamics.DRONE
+    assert bool(new.alive[0]) and not bool(new.done)
+
+
 # ------------------------------------------------------- windows, whole steps
 def test_paper_rules_float64_windows_agree_with_pybullet():
     """SPEC 6.2 under SPEC 7: 400 steps of option 2 in windows of 100, every

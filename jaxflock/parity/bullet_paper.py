@@ -113,11 +113,14 @@ class BulletPaperEnv(BulletFlockEnv):
             return FLOOR
         return NONE
 
-    def step_sequential(self, steer_row, leader_code: int | None = None) -> np.ndarray:
+    def step_sequential(self, steer_row, leader_code: int | None = None, snapshot: dict | None = None) -> np.ndarray:
         """One sequential step; ``steer_row(i, per_i) -> [3]`` gives member i's
-        new direction from its view ``per_i``. Returns removal kinds [N]."""
+        new direction from its view ``per_i`` (``snapshot``: the step's
+        perception, whose principle vectors fill the other rows). Returns
+        removal kinds [N]."""
         if self.done:
             return np.zeros(self.n, np.int8)
+        snapshot_principles = (snapshot or self.perceive())["principles"]
         speed = self.world.speed
         pos, _ = self.poses()
         vel = speed * self._dirs
@@ -131,11 +134,11 @@ class BulletPaperEnv(BulletFlockEnv):
             if i == 0:
                 new_dir = self._leader_direction(leader_code)
             else:
-                principles = np.zeros((self.n, 5, 3))
+                # as the JAX step: drone i's own principle vectors now, the others' from the snapshot
+                principles = snapshot_principles.copy()
                 principles[i] = self._principles_of(i, pos, vel)[0]
-                new_dir = steer_row(
-                    i, {"pos": pos, "dir": self._dirs, "alive": np.arange(self.n) == i, "principles": principles}
-                )
+                view = {"pos": pos, "dir": self._dirs, "alive": start_alive, "principles": principles}
+                new_dir = steer_row(i, view)
             kind = self._contact_kind(i, body, pos[i])
             if kind != NONE:
                 kinds[i] = kind
@@ -177,12 +180,12 @@ class BulletPaperEnv(BulletFlockEnv):
         def steer_row(i, view):
             return bullet_approaches.steer(self, policy.approach, action, view)[i]
 
-        return self.step_sequential(steer_row, leader_code)
+        return self.step_sequential(steer_row, leader_code, per)
 
     def step_directions(self, member_dirs: np.ndarray, per: dict | None = None, leader_code: int | None = None):
         """One sequential step with fixed member directions [N, 3] (row 0 ignored)."""
         dirs = np.asarray(member_dirs, dtype=np.float64)
-        return self.step_sequential(lambda i, view: dirs[i], leader_code)
+        return self.step_sequential(lambda i, view: dirs[i], leader_code, per)
 
 
 RULE_ENVIRONMENTS[PAPER] = BulletPaperEnv
