@@ -1,6 +1,7 @@
 """A first probe for issue 23: does a comfort-radius penalty pull movement vector I closer?
 
-    python experiments/shaping_probe.py            # 2 runs x 16 M drone-steps, validation suite (about 6 minutes)
+    python experiments/shaping_probe.py                  # K = 2, comfort 6: 2 runs x 16 M drone-steps (about 4 minutes)
+    python experiments/shaping_probe.py --k 0.5          # writes shaping_probe_k0.5.json
 
 Trains movement vector I on set ``small`` (the ``vector1_small`` recipe's
 hyperparameters, seed 0) twice for the same drone-steps: with SPEC 5's reward,
@@ -23,7 +24,7 @@ COMFORT, K = 6.0, 2.0
 STEPS = 16_000_000
 
 
-def comfort_reward(before, after, kinds, params):
+def comfort_reward(before, after, kinds, params):  # K and COMFORT as set by main()
     import jax.numpy as jnp
 
     from jaxflock.learning.rewards import spec5_reward
@@ -33,8 +34,16 @@ def comfort_reward(before, after, kinds, params):
     return spec5_reward(before, after, kinds, params) - jnp.where(kinds == 0, penalty, 0.0)
 
 
-def main() -> int:
+def main(argv=None) -> int:
+    import argparse
     import tempfile
+
+    global K, COMFORT
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--k", type=float, default=K, help="penalty per unit of leader distance beyond --comfort")
+    ap.add_argument("--comfort", type=float, default=COMFORT, help="comfort radius (units)")
+    args = ap.parse_args(argv)
+    K, COMFORT = args.k, args.comfort
 
     import jaxflock
     from jaxflock import evaluation
@@ -69,7 +78,8 @@ def main() -> int:
             "paired_vs_spec5": p["paired_vs_baseline"],
         }
         print(p["name"], json.dumps(out["runs"][p["name"]], default=str)[:300])
-    path = os.path.join(HERE, "results", "shaping_probe.json")
+    suffix = "" if (K, COMFORT) == (2.0, 6.0) else f"_k{K:g}" + ("" if COMFORT == 6.0 else f"_c{COMFORT:g}")
+    path = os.path.join(HERE, "results", f"shaping_probe{suffix}.json")
     with open(path, "w") as fh:
         json.dump(out, fh, indent=1)
     print(f"wrote {path}")
