@@ -2,6 +2,7 @@
 own broadphase, the removal rules on hand-built cases, both engines at a
 box's edge, and float64 windows of whole steps under the paper's rules."""
 
+import dataclasses
 import json
 import math
 import os
@@ -310,13 +311,9 @@ def test_train_under_paper_rules_records_them(tmp_path, capsys):
     assert code == 0, err
     saved = json.loads((tmp_path / "r2" / "config.json").read_text())
     assert saved["rules"] == "contacts=boxes,removal=one-sided,leader=exposed"
-    assert "rules" not in json.loads(json.dumps(jaxflock_default_config()))
-
-
-def jaxflock_default_config():
     from jaxflock.learning.ppo import PPOConfig
 
-    return PPOConfig(approach="vector1").to_json()
+    assert "rules" not in PPOConfig(approach="vector1").to_json()
 
 
 def test_training_under_paper_rules_is_deterministic(tmp_path):
@@ -344,16 +341,10 @@ def test_training_under_paper_rules_is_deterministic(tmp_path):
         params.append(jax.tree_util.tree_leaves(checkpoint.load_policy(str(tmp_path / name))))
     for x, y in zip(*params):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    default = dataclasses_replace(cfg, rules="default")
+    default = dataclasses.replace(cfg, rules="default")
     train(default, str(tmp_path / "d"), quiet=True)
     other = jax.tree_util.tree_leaves(checkpoint.load_policy(str(tmp_path / "d")))
     assert any(not np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(params[0], other))
-
-
-def dataclasses_replace(cfg, **changes):
-    import dataclasses
-
-    return dataclasses.replace(cfg, **changes)
 
 
 def test_a_model_run_under_other_rules_than_its_training_says_so(tmp_path, capsys):

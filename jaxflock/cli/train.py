@@ -32,28 +32,22 @@ def train_config(args) -> PPOConfig:
     """The PPOConfig of ``jaxflock train``: the experiment file's (if any),
     then every flag given on the command line."""
     changes = {k: getattr(args, k) for k in PPO_FLAGS if getattr(args, k) is not None}
+    exp = load_experiment(args.config) if args.config is not None else None
     if args.rules is not None or args.update is not None:
-        changes["rules"] = None  # resolved below, over the recipe's
+        changes["rules"] = rules_of(args, exp.ppo.rules if exp is not None else None)  # over the recipe's
     if args.no_random_starts:
         changes["random_starts"] = False
     if args.hidden is not None:
         changes["policy_hidden_layer_sizes"] = changes["value_hidden_layer_sizes"] = args.hidden
-    if args.config is not None:
-        exp = load_experiment(args.config)
+    if exp is not None:
         if args.out is None:
             args.out = os.path.join("runs", exp.name)
-        return dataclasses.replace(exp.ppo, **_with_rules(changes, args, exp.ppo.rules))
+        return dataclasses.replace(exp.ppo, **changes)
     if args.approach is None:
         raise CliError("give --approach (or --config FILE)")
     if args.out is None:
         raise CliError("give --out RUN_DIR")
-    return PPOConfig(**_with_rules(changes, args, None))
-
-
-def _with_rules(changes: dict, args, base) -> dict:
-    if "rules" in changes:
-        changes["rules"] = rules_of(args, base)
-    return changes
+    return PPOConfig(**changes)
 
 
 def join_processes(args) -> bool:

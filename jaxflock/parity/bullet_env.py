@@ -133,10 +133,13 @@ class BulletFlockEnv:
         self._build(visuals)
         self.reset()
 
-    @staticmethod
-    def _check_rules(rules: Rules) -> Rules:
+    #: The rule set this class implements (a subclass per other rule set).
+    RULES = DEFAULT
+
+    @classmethod
+    def _check_rules(cls, rules: Rules) -> Rules:
         rules = check_rules(rules)
-        if rules != DEFAULT:
+        if rules != cls.RULES:
             raise ValueError(f"rules {rules.name!r}: the PyBullet reference implements the default and paper rules")
         return rules
 
@@ -362,6 +365,11 @@ class BulletFlockEnv:
         """
         if self.done:
             return np.zeros(self.n, np.int8)
+        per, action = self._snapshot_action(policy, key)
+        return self.step_directions(self._member_directions(policy.approach, action, per), per, leader_code)
+
+    def _snapshot_action(self, policy, key) -> tuple[dict, np.ndarray]:
+        """The perception of the current state and the policy's actions [N, A] on it."""
         import jax
         import jax.numpy as jnp
 
@@ -370,8 +378,7 @@ class BulletFlockEnv:
         per = self.perceive()
         obs = jnp.asarray(self.observation(policy.approach, per), dtype=float_dtype())
         key = jax.random.PRNGKey(0) if key is None else key
-        action = np.asarray(policy.act(obs, key), dtype=np.float64)
-        return self.step_directions(self._member_directions(policy.approach, action, per), per, leader_code)
+        return per, np.asarray(policy.act(obs, key), dtype=np.float64)
 
     def step_directions(
         self, member_dirs: np.ndarray, per: dict | None = None, leader_code: int | None = None

@@ -31,7 +31,7 @@ import numpy as np
 import pybullet
 import pybullet_data
 
-from ..rules import FLOOR_Z, PAPER, PARK, QUERY_HALF, Rules, check_rules
+from ..rules import FLOOR_Z, PAPER, PARK, QUERY_HALF
 from .bullet_env import DRONE, FLOOR, NONE, OBSTACLE, RULE_ENVIRONMENTS, BulletFlockEnv, bullet_approaches
 
 #: The cone of SPEC 7 as a mesh file of ours (its vertices are SPEC 7's, vertex 0 the tip).
@@ -58,12 +58,7 @@ def paper_quaternion(direction: np.ndarray) -> list[float]:
 class BulletPaperEnv(BulletFlockEnv):
     """SPEC 7 in PyBullet (returned by ``BulletFlockEnv(..., rules=Rules.paper())``)."""
 
-    @staticmethod
-    def _check_rules(rules: Rules) -> Rules:
-        rules = check_rules(rules)
-        if rules != PAPER:
-            raise ValueError(f"rules {rules.name!r}: the PyBullet reference implements the default and paper rules")
-        return rules
+    RULES = PAPER
 
     def _build(self, visuals: bool):
         super()._build(visuals)
@@ -167,15 +162,7 @@ class BulletPaperEnv(BulletFlockEnv):
         """One sequential step with a policy object: actions from the snapshot."""
         if self.done:
             return np.zeros(self.n, np.int8)
-        import jax
-        import jax.numpy as jnp
-
-        from ..params import float_dtype
-
-        per = self.perceive()
-        obs = jnp.asarray(self.observation(policy.approach, per), dtype=float_dtype())
-        key = jax.random.PRNGKey(0) if key is None else key
-        action = np.asarray(policy.act(obs, key), dtype=np.float64)
+        per, action = self._snapshot_action(policy, key)
 
         def steer_row(i, view):
             return bullet_approaches.steer(self, policy.approach, action, view)[i]
