@@ -368,8 +368,9 @@ BOIDS, WEIGHTS, CENTRAL, VECTOR1, VECTOR2, YAWPITCH = (
     ),
 )
 
-#: The names of the approaches jaxflock ships, in table order.
-SHIPPED = tuple(a.name for a in (BOIDS, WEIGHTS, CENTRAL, VECTOR1, VECTOR2, YAWPITCH))
+#: The names of the approaches jaxflock ships, in table order (the last two,
+#: the formation rule and the hybrid approach, live in :mod:`jaxflock.formation`).
+SHIPPED = tuple(a.name for a in (BOIDS, WEIGHTS, CENTRAL, VECTOR1, VECTOR2, YAWPITCH)) + ("formation", "hybrid")
 
 #: The registry: the command line's handles (name -> Approach). Add to it with
 #: :func:`register_approach`; code that has a value passes the value.
@@ -406,3 +407,8 @@ def get(approach: "Approach | str") -> Approach:
         f"unknown approach {approach!r}: use one of {', '.join(APPROACHES)} "
         "(or register your own with jaxflock.register_approach)"
     )
+
+
+# The formation rule and the hybrid approach live in their own module, which
+# registers them; importing it here lets a name find them whatever was imported first.
+from . import formation  # noqa: E402,F401

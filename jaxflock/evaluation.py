@@ -158,7 +158,8 @@ def parse_policy(spec: str, approach: str | None = None):
     """A policy from its name on the command line.
 
     ``boids:1`` .. ``boids:4`` (SPEC 4), ``weights:a,b,c,d,e`` (fixed boids
-    weights), a shipped model's name (``weights_small``), an exported model
+    weights), ``formation`` or ``formation:name=value,...`` (the formation
+    rule, :mod:`jaxflock.formation`), a shipped model's name (``weights_small``), an exported model
     directory or a training run directory.
 
     Raises:
@@ -179,6 +180,13 @@ def parse_policy(spec: str, approach: str | None = None):
             return BoidsPolicy.custom(check_weights(values))
         except ValueError as err:
             raise ValueError(f"policy {text!r}: {err}") from None
+    if kind == "formation":
+        from .formation import Formation, FormationPolicy
+
+        try:
+            return FormationPolicy.of(Formation.parse(rest))
+        except ValueError as err:
+            raise ValueError(f"policy {text!r}: {err}") from None
     from .learning.shipped import load
 
     try:
@@ -187,7 +195,7 @@ def parse_policy(spec: str, approach: str | None = None):
         if os.path.isdir(text):
             raise ValueError(f"policy {text!r} is not a training run: {err}") from None
         raise ValueError(
-            f"unknown policy {text!r}: use boids:1..boids:4, weights:a,b,c,d,e, a shipped model's "
+            f"unknown policy {text!r}: use boids:1..boids:4, weights:a,b,c,d,e, formation[:gains], a shipped model's "
             f"name or a training run directory ({err})"
         ) from None
 

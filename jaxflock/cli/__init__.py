@@ -177,7 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
         "policies",
         nargs="+",
         metavar="POLICY",
-        help="boids:1 .. boids:4, weights:a,b,c,d,e, or a training run directory",
+        help="boids:1 .. boids:4, weights:a,b,c,d,e, formation[:gains], a shipped model or a training run directory",
     )
     ev.add_argument("--baseline", default=None, help="compare every other policy with this one, paired")
     ev.add_argument(
@@ -237,10 +237,10 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument(
         "--approach",
         default=None,
-        choices=("weights", "central", "vector1", "vector2", "yawpitch"),
+        choices=("weights", "central", "vector1", "vector2", "yawpitch", "hybrid"),
         help="weights: decentralised weights; central: centralised weights (brax ppo.train); "
-        "vector1 / vector2: movement vector I / II; yawpitch: yaw/pitch rates (required "
-        "without --config)",
+        "vector1 / vector2: movement vector I / II; yawpitch: yaw/pitch rates; hybrid: the "
+        "formation rule plus a learned correction (docs/formation.md) (required without --config)",
     )
     tr.add_argument(
         "--set", dest="training_set", default=None, help="training set: small, big or combi (default small)"

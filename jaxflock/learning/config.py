@@ -11,6 +11,7 @@ observation and action sizes, so a saved run says what it was trained with.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Callable
 
 from .. import approaches, checks
@@ -215,6 +216,11 @@ class PPOConfig:
         object.__setattr__(self, "approach", spec)
         if spec == approaches.BOIDS:
             raise ValueError("boids has fixed weights and nothing to learn: pick another approach")
+        if not (math.isfinite(spec.action_low) and math.isfinite(spec.action_high)):
+            raise ValueError(
+                f"approach {spec.name!r} has an unbounded action box [{spec.action_low:g}, {spec.action_high:g}]: "
+                "a policy's squashed output cannot cover it; pick another approach"
+            )
         object.__setattr__(self, "reward", rewards.resolve(self.reward, "reward"))
         object.__setattr__(self, "truncation", rewards.resolve(self.truncation, "truncation"))
         if self.network_factory is not None and not callable(self.network_factory):

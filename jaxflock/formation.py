@@ -1,0 +1,206 @@
+"""A formation rule built from the five principles, and the hybrid approach
+that learns a bounded correction on top of it (issue 23).
+
+Boids (SPEC 3.4) add the five principle vectors to a member's direction.
+Two things keep boids' members from flying close *and* surviving: the
+separation vector pushes at every neighbour within R = 5 (so a close flock
+is pushed apart, and a spread flock meets obstacles outside the leader's
+cleared corridor), and the leader-following vector points at the leader
+(so members converge on the leader's wake and meet each other there).
+The formation rule replaces both:
+
+    d' = normalise(d_i + heading * ali / speed + pursuit * lead
+                   + lateral * (lead - (lead . d_i) d_i) + avoidance * avo
+                   + repulsion * sum_{j: r_ij < spacing} (spacing - r_ij) / r_ij * unit(p_i - p_j))
+
+- ``d_i + ali / speed`` is the neighbours' mean direction (ali is their mean
+  velocity less the member's own), so with ``heading = 1`` a member copies
+  its neighbours' heading: a flock flying one heading keeps its shape;
+- the leader offset across the member's own direction closes the gap
+  sideways, which costs no ground; ``pursuit`` is a weak pull along the
+  whole offset so that a member heading away from the leader turns back;
+- repulsion acts only on the (at most 10) nearest neighbours inside
+  ``spacing``: a short-range push, not boids' long-range one.
+
+Everything in it is what a member already senses in SPEC 3 (its principle
+vectors and its nearest neighbours within R); the leader's heading is not
+used. :class:`Formation` holds the six gains; ``FormationPolicy`` runs the
+rule with fixed gains (a baseline, like boids), and :func:`hybrid_approach`
+builds an approach whose network adds ``residual * action`` (action in
+[-1, 1]^3) to the rule's direction before it is normalised.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from .approaches import APPROACHES, VECTOR1, Approach, Feature, nearest_features
+from .dynamics import EnvParams, SwarmState
+from .neighbours import alive_members
+from .perception import unit_or
+from .principles import ALIGNMENT, AVOIDANCE, LEADER
+
+#: The gains, in the order of a formation action's columns.
+GAIN_NAMES = ("heading", "pursuit", "lateral", "avoidance", "spacing", "repulsion")
+
+
+@dataclasses.dataclass(frozen=True)
+class Formation:
+    """The gains of the formation rule (module docstring).
+
+    Attributes:
+      heading: weight of the neighbours' mean direction (1: copy it).
+      pursuit: per unit of leader offset, along the whole offset.
+      lateral: per unit of leader offset across the member's direction.
+      avoidance: weight of SPEC 3's unit obstacle-avoidance vector.
+      spacing: radius (units) inside which neighbours repel.
+      repulsion: weight of the short-range push.
+
+    The defaults were chosen on the validation suite (``docs/formation.md``).
+    """
+
+    heading: float = 1.0
+    pursuit: float = 0.03
+    lateral: float = 0.05
+    avoidance: float = 0.6
+    spacing: float = 1.0
+    repulsion: float = 1.0
+
+    def __post_init__(self):
+        for name in GAIN_NAMES:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not 0 <= v <= 1e6:
+                raise ValueError(f"formation gain {name} must be a finite number in [0, 1e6], got {v!r}")
+            object.__setattr__(self, name, float(v))
+
+    def as_array(self) -> jax.Array:
+        return jnp.asarray([getattr(self, n) for n in GAIN_NAMES])
+
+    @classmethod
+    def parse(cls, text: str) -> "Formation":
+        """``"name=value,..."`` over the defaults (``""``: the defaults)."""
+        values = {}
+        for part in filter(None, (p.strip() for p in str(text).split(","))):
+            name, eq, value = part.partition("=")
+            name = name.strip()
+            if not eq or name not in GAIN_NAMES:
+                raise ValueError(f"formation gain {part!r}: use name=value with a name from {', '.join(GAIN_NAMES)}")
+            if name in values:
+                raise ValueError(f"formation gain {name} given twice in {text!r}")
+            try:
+                values[name] = float(value)
+            except ValueError:
+                raise ValueError(f"formation gain {name}={value!r} is not a number") from None
+        return cls(**values)
+
+
+def formation_directions(params: EnvParams, state: SwarmState, gains: jax.Array) -> jax.Array:
+    """The formation rule's unit directions [N, 3] from one swarm's state.
+
+    Args:
+      gains: [6] for every member, or [N, 6] per drone, in ``GAIN_NAMES`` order.
+    """
+    dt = state.dir.dtype
+    g = jnp.broadcast_to(jnp.asarray(gains, dt), state.pos.shape[:1] + (len(GAIN_NAMES),))
+    heading, pursuit, lateral, avoid, spacing, repulse = (g[:, k : k + 1] for k in range(len(GAIN_NAMES)))
+    d = state.dir
+    p = state.principles
+    lead = p[:, LEADER]
+    across = lead - jnp.sum(lead * d, axis=1, keepdims=True) * d
+    u = heading * p[:, ALIGNMENT] / params.speed + pursuit * lead + lateral * across + avoid * p[:, AVOIDANCE]
+    return unit_or(d + u + repulse * _short_push(params, state, spacing), d)
+
+
+def _short_push(params: EnvParams, state: SwarmState, spacing: jax.Array) -> jax.Array:
+    """[N, 3] sum over the nearest neighbours inside ``spacing`` ([N, 1]) of
+    ``(spacing - r) / r`` times the unit vector away from each."""
+    drones, _ = nearest_features(params, state)
+    r, towards = drones[..., 0], drones[..., 1:]
+    inside = (r > 0) & (r < spacing)
+    push = jnp.where(inside, (spacing - r) / jnp.where(inside, r, 1.0), 0.0)
+    return -jnp.sum(towards * push[..., None], axis=1)
+
+
+def _no_features(params, state):
+    return jnp.zeros((state.pos.shape[0], 0), state.pos.dtype)
+
+
+def _steer_formation(params, state, action):
+    return formation_directions(params, state, action)
+
+
+FORMATION = Approach(
+    "formation",
+    "a fixed formation rule from the five principles (not learned; jaxflock.formation)",
+    (),
+    len(GAIN_NAMES),
+    0.0,
+    float("inf"),
+    _no_features,
+    _steer_formation,
+)
+
+
+@struct.dataclass
+class FormationPolicy:
+    """The formation rule with fixed gains for every member (a baseline).
+
+    Attributes:
+      gains: [6] in ``GAIN_NAMES`` order.
+    """
+
+    gains: jax.Array
+    approach: Approach = struct.field(pytree_node=False, default=FORMATION)
+
+    @classmethod
+    def of(cls, formation: Formation | None = None) -> "FormationPolicy":
+        return cls((formation or Formation()).as_array())
+
+    def act(self, obs: jax.Array, key: jax.Array) -> jax.Array:
+        return jnp.broadcast_to(self.gains, obs.shape[:1] + (len(GAIN_NAMES),))
+
+
+def hybrid_approach(formation: Formation | None = None, residual: float = 0.5, name: str = "hybrid") -> Approach:
+    """An approach that learns a correction to the formation rule.
+
+    Observation: movement vector I's 64 features, then the rule's unit
+    direction (3). Action: 3 in [-1, 1]; direction
+    ``normalise(rule + residual * action)``, so with ``residual < 1`` the
+    network can bend the rule's direction by at most ``asin(residual *
+    sqrt(3))`` (60 degrees at 0.5) but never reverse it.
+    """
+    formation = formation or Formation()
+    if isinstance(residual, bool) or not isinstance(residual, (int, float)) or not 0 < residual <= 10:
+        raise ValueError(f"hybrid residual must be a number in (0, 10], got {residual!r}")
+    gains = formation.as_array()
+    scale = float(residual)
+
+    def observe(params, state):
+        base = formation_directions(params, state, gains)
+        member = alive_members(state.alive)[:, None]  # the leader's and the dead's rows are 0, as vector1's
+        return jnp.concatenate([VECTOR1.observe(params, state), jnp.where(member, base, 0.0)], axis=1)
+
+    def steer(params, state, action):
+        base = formation_directions(params, state, gains)
+        a = jnp.clip(action, -1.0, 1.0).astype(state.dir.dtype)
+        return unit_or(base + scale * a, base)
+
+    return Approach(
+        name,
+        f"the formation rule plus a learned correction of at most {scale:g} per axis",
+        VECTOR1.features + (Feature("formation", 3, "the formation rule's unit direction", "1"),),
+        3,
+        -1.0,
+        1.0,
+        observe,
+        steer,
+    )
+
+
+HYBRID = hybrid_approach()
+APPROACHES.update({FORMATION.name: FORMATION, HYBRID.name: HYBRID})
