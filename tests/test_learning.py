@@ -12,7 +12,7 @@ import pytest
 
 import jaxflock
 from jaxflock import approaches, cli, dynamics
-from jaxflock.learning import checkpoint, training_env
+from jaxflock.learning import checkpoint, rewards, training_env
 from jaxflock.learning.ppo import Batch, PPOConfig, build_env_params, make_train, policy_from_state
 from jaxflock.learning.run import train
 from jaxflock.learning.training_sets import TRAINING_SETS, build_slot_params, plan_slots
@@ -108,6 +108,20 @@ def test_rewards_by_hand():
     assert float(reward[1]) == pytest.approx(20 - 5.0, abs=1e-5)  # 5 units behind, both moved +0.1 x
     assert float(reward[2]) == -500.0  # the floor
     assert float(reward[0]) == 0.0 and float(reward[3]) == 0.0  # leader, and a drone already removed
+
+
+def test_the_comfort_shaping_by_hand():
+    params = _params()
+    pos = np.array([[0, 0, 10], [3, 4, 10], [10, 0, 10], [80, 0, 0.05]])
+    before = dynamics.make_state(params, pos, np.tile([1.0, 0, 0], (4, 1)), np.ones(4, bool), 0.0, 0.0, 0)
+    after, kinds = dynamics.step(params, before, before.dir)
+    shaped = rewards.comfort_reward(k=2.0, radius=6.0)(before, after, kinds, params)
+    assert float(shaped[1]) == pytest.approx(20 - 5.0, abs=1e-5)  # inside the radius: SPEC 5's
+    assert float(shaped[2]) == pytest.approx(20 - 10 - 2 * (10 - 6), abs=1e-5)  # 4 units beyond, 2 each
+    assert float(shaped[3]) == -500.0  # a removed member keeps SPEC 5's penalty, nothing more
+    assert rewards.resolve("comfort").__name__ == "comfort_k0.5_r6"
+    with pytest.raises(ValueError, match="k must be a finite number"):
+        rewards.comfort_reward(k=-1)
 
 
 def test_truncation_rules():

@@ -45,7 +45,29 @@ def spec5_truncation(params, state):
     return jnp.sum(state.alive) < state.pos.shape[0] / 2
 
 
-REWARDS: dict[str, Reward] = {"spec5": spec5_reward}
+def comfort_reward(k: float = 0.5, radius: float = 6.0) -> Reward:
+    """A shaping option (issue 23): SPEC 5's reward less ``k`` per unit of
+    leader distance beyond ``radius`` for a member that was not removed.
+
+    Registered as ``comfort`` with its defaults. A shaped model is still
+    scored with SPEC 5's metrics; the probe that measured it
+    (``experiments/shaping_probe.py``) found it does not pull members closer.
+    """
+    for name, v in (("k", k), ("radius", radius)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < float("inf"):
+            raise ValueError(f"comfort reward: {name} must be a finite number >= 0, got {v!r}")
+    k, radius = float(k), float(radius)
+
+    def reward(before, after, kinds, params):
+        dist = jnp.sqrt(jnp.sum((after.pos - after.pos[0]) ** 2, axis=-1))
+        penalty = k * jnp.maximum(dist - radius, 0.0)
+        return spec5_reward(before, after, kinds, params) - jnp.where(kinds == dynamics.NONE, penalty, 0.0)
+
+    reward.__name__ = f"comfort_k{k:g}_r{radius:g}"
+    return reward
+
+
+REWARDS: dict[str, Reward] = {"spec5": spec5_reward, "comfort": comfort_reward()}
 TRUNCATIONS: dict[str, Truncation] = {"spec5": spec5_truncation}
 
 
