@@ -1,6 +1,8 @@
 """The formation rule and the hybrid approach (issue 23) against hand-computed
 directions, their bounds, their errors and PyBullet's replay."""
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -136,3 +138,17 @@ def test_pybullet_replays_the_formation_rule_window_by_window():
     report = replay_windows(scene, "test", FormationPolicy.of(), window=50, steps=200, tolerance=1e-3)
     assert report.windows == 4
     assert report.agree, report.to_json()["first_disagreeing_window"]
+
+
+def test_the_command_line_runs_the_rule_and_refuses_bad_gains(tmp_path, capsys):
+    from jaxflock import cli
+
+    out = tmp_path / "sim"
+    code = cli.main(["simulate", "--policy", "formation:spacing=0.5", "--steps", "60", "--out", str(out), "--no-plots"])
+    printed = capsys.readouterr().out
+    assert code == 0 and "formation rule formation:spacing=0.5" in printed
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["steps"] == 60 and summary["alive_end"] == 30
+    code = cli.main(["simulate", "--policy", "formation:spacing=-2", "--steps", "60", "--out", str(tmp_path / "x")])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and err.count("\n") == 0 and "spacing must be a finite number" in err

@@ -198,7 +198,11 @@ def add_policy_args(p: argparse.ArgumentParser):
         default=None,
         help="custom boids weights ali,coh,sep,lead,avo (e.g. 0.4,0.8,0.2,0.5,0.6)",
     )
-    g.add_argument("--policy", default=None, help="a trained policy: a run directory or checkpoint")
+    g.add_argument(
+        "--policy",
+        default=None,
+        help="a trained policy (a shipped model, a run directory or checkpoint), or formation[:gains] (the formation rule)",
+    )
 
 
 def attach_dash_values(parser: argparse.ArgumentParser, argv: list[str]) -> list[str]:

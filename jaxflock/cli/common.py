@@ -41,6 +41,15 @@ def resolve_policy(args):
     if args.policy is not None:
         if args.option is not None or args.weights is not None:
             raise CliError("--policy runs a trained network: drop --option/--weights")
+        if args.policy.partition(":")[0] == "formation":  # the rule, not a trained network
+            from ..evaluation import parse_policy
+
+            try:
+                policy = parse_policy(args.policy)
+            except ValueError as err:
+                raise CliError(str(err)) from None
+            args.approach = policy.approach.name
+            return policy, f"formation rule {args.policy}"
         # only here: the trained-policy loader imports orbax (about a second), which a boids run never needs
         from ..learning.shipped import load
 
