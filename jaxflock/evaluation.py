@@ -184,7 +184,7 @@ def parse_policy(spec: str, approach: str | None = None):
         from .formation import Formation, FormationPolicy
 
         try:
-            return FormationPolicy.of(Formation.parse(rest))
+            return FormationPolicy.of(Formation.parse(rest) if sep else None)
         except ValueError as err:
             raise ValueError(f"policy {text!r}: {err}") from None
     from .learning.shipped import load

@@ -34,12 +34,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
-from .approaches import APPROACHES, VECTOR1, Approach, Feature, nearest_features
+from .approaches import APPROACHES, SHIPPED, VECTOR1, Approach, Feature, nearest_features
 from .dynamics import EnvParams, SwarmState
 from .neighbours import alive_members
 from .perception import unit_or
@@ -74,18 +75,23 @@ class Formation:
     def __post_init__(self):
         for name in GAIN_NAMES:
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not 0 <= v <= 1e6:
+            if not _is_number(v) or not math.isfinite(v) or not 0 <= v <= 1e6:
                 raise ValueError(f"formation gain {name} must be a finite number in [0, 1e6], got {v!r}")
-            object.__setattr__(self, name, float(v))
+            object.__setattr__(self, name, float(v) + 0.0)  # + 0.0: no -0.0
 
     def as_array(self) -> jax.Array:
         return jnp.asarray([getattr(self, n) for n in GAIN_NAMES])
 
     @classmethod
     def parse(cls, text: str) -> "Formation":
-        """``"name=value,..."`` over the defaults (``""``: the defaults)."""
+        """``"name=value,..."`` over the defaults."""
         values = {}
-        for part in filter(None, (p.strip() for p in str(text).split(","))):
+        parts = [p.strip() for p in str(text).split(",")]
+        if not any(parts):
+            raise ValueError("no formation gains given: name=value,... (or no colon for the defaults)")
+        for part in parts:
+            if not part:
+                raise ValueError(f"empty formation gain in {text!r}: name=value separated by commas")
             name, eq, value = part.partition("=")
             name = name.strip()
             if not eq or name not in GAIN_NAMES:
@@ -99,14 +105,25 @@ class Formation:
         return cls(**values)
 
 
+def _is_number(v) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, (bool, jnp.bool_))
+
+
 def formation_directions(params: EnvParams, state: SwarmState, gains: jax.Array) -> jax.Array:
     """The formation rule's unit directions [N, 3] from one swarm's state.
 
     Args:
-      gains: [6] for every member, or [N, 6] per drone, in ``GAIN_NAMES`` order.
+      gains: [6] for every member, or [N, 6] per drone, in ``GAIN_NAMES``
+        order (checked values come from :class:`Formation`).
     """
     dt = state.dir.dtype
-    g = jnp.broadcast_to(jnp.asarray(gains, dt), state.pos.shape[:1] + (len(GAIN_NAMES),))
+    gains = jnp.asarray(gains, dt)
+    n, k = state.pos.shape[0], len(GAIN_NAMES)
+    if gains.shape not in ((k,), (n, k)):
+        raise ValueError(
+            f"formation gains must have shape ({k},) or ({n}, {k}) ({', '.join(GAIN_NAMES)}), got {gains.shape}"
+        )
+    g = jnp.broadcast_to(gains, (n, k))
     heading, pursuit, lateral, avoid, spacing, repulse = (g[:, k : k + 1] for k in range(len(GAIN_NAMES)))
     d = state.dir
     p = state.principles
@@ -159,24 +176,49 @@ class FormationPolicy:
 
     @classmethod
     def of(cls, formation: Formation | None = None) -> "FormationPolicy":
-        return cls((formation or Formation()).as_array())
+        """The policy of checked gains (build it this way, not from a raw array)."""
+        return cls(_formation(formation).as_array())
 
     def act(self, obs: jax.Array, key: jax.Array) -> jax.Array:
         return jnp.broadcast_to(self.gains, obs.shape[:1] + (len(GAIN_NAMES),))
 
 
-def hybrid_approach(formation: Formation | None = None, residual: float = 0.5, name: str = "hybrid") -> Approach:
+def _formation(formation) -> Formation:
+    if formation is None:
+        return Formation()
+    if not isinstance(formation, Formation):
+        raise ValueError(f"formation must be a Formation (or None for the defaults), got {formation!r}")
+    return formation
+
+
+#: The hybrid approach's defaults; the name ``hybrid`` (and the shipped model
+#: ``hybrid_small``) means exactly these.
+DEFAULT_RESIDUAL = 0.5
+
+
+def hybrid_approach(
+    formation: Formation | None = None, residual: float = DEFAULT_RESIDUAL, name: str | None = None
+) -> Approach:
     """An approach that learns a correction to the formation rule.
 
-    Observation: movement vector I's 64 features, then the rule's unit
+    Observation: movement vector I's 67 values, then the rule's unit
     direction (3). Action: 3 in [-1, 1]; direction
     ``normalise(rule + residual * action)``, so with ``residual < 1`` the
     network can bend the rule's direction by at most ``asin(residual *
     sqrt(3))`` (60 degrees at 0.5) but never reverse it.
+
+    A run records an approach by its name, so only the defaults may be called
+    ``hybrid``: other gains or another residual need a name of their own.
     """
-    formation = formation or Formation()
-    if isinstance(residual, bool) or not isinstance(residual, (int, float)) or not 0 < residual <= 10:
+    formation = _formation(formation)
+    if not _is_number(residual) or not 0 < residual <= 10:
         raise ValueError(f"hybrid residual must be a number in (0, 10], got {residual!r}")
+    default = formation == Formation() and float(residual) == DEFAULT_RESIDUAL
+    name = ("hybrid" if default else None) if name is None else name
+    if name is None:
+        raise ValueError("a hybrid with other gains or another residual needs a name of its own (name=...)")
+    if name in SHIPPED and not (name == "hybrid" and default):
+        raise ValueError(f"approach name {name!r} belongs to a shipped approach; choose another name")
     gains = formation.as_array()
     scale = float(residual)
 

@@ -152,3 +152,36 @@ def test_the_command_line_runs_the_rule_and_refuses_bad_gains(tmp_path, capsys):
     code = cli.main(["simulate", "--policy", "formation:spacing=-2", "--steps", "60", "--out", str(tmp_path / "x")])
     err = capsys.readouterr().err.strip()
     assert code == 2 and err.count("\n") == 0 and "spacing must be a finite number" in err
+
+
+def test_a_hybrid_of_other_gains_needs_its_own_name():
+    """A run records its approach by name: 'hybrid' must always mean the defaults,
+    or a custom hybrid would reload as the default one."""
+    with pytest.raises(ValueError, match="needs a name of its own"):
+        hybrid_approach(Formation(spacing=2.0))
+    with pytest.raises(ValueError, match="needs a name of its own"):
+        hybrid_approach(residual=0.2)
+    for taken in ("hybrid", "formation", "vector1"):
+        with pytest.raises(ValueError, match="belongs to a shipped approach"):
+            hybrid_approach(residual=0.2, name=taken)
+    mine = hybrid_approach(Formation(spacing=2.0), residual=0.2, name="wide_hybrid")
+    assert mine.name == "wide_hybrid" and mine.obs_size == HYBRID.obs_size
+    assert hybrid_approach().name == "hybrid"
+    with pytest.raises(ValueError, match="formation must be a Formation"):
+        hybrid_approach(formation={"spacing": 1.0})
+
+
+def test_gains_of_numpy_scalars_are_numbers_and_bad_shapes_are_named():
+    f = Formation(spacing=np.float32(0.5), heading=np.int64(1))
+    assert f.spacing == 0.5 and isinstance(f.spacing, float) and f.heading == 1.0
+    with pytest.raises(ValueError, match="heading must be a finite number"):
+        Formation(heading=True)
+    params, state = swarm([[0, 0, 0], [0, 2, 0]], [[1, 0, 0], [1, 0, 0]])
+    with pytest.raises(ValueError, match=r"formation gains must have shape \(6,\) or \(2, 6\)"):
+        formation_directions(params, state, jnp.ones(5))
+
+
+@pytest.mark.parametrize("text", ["formation:", "formation:,", "formation:lateral=0.02,,spacing=0.5"])
+def test_empty_gain_lists_are_refused(text):
+    with pytest.raises(ValueError, match="formation gain|no formation gains"):
+        parse_policy(text)

@@ -120,7 +120,7 @@ def test_the_comfort_shaping_by_hand():
     assert float(shaped[2]) == pytest.approx(20 - 10 - 2 * (10 - 6), abs=1e-5)  # 4 units beyond, 2 each
     assert float(shaped[3]) == -500.0  # a removed member keeps SPEC 5's penalty, nothing more
     assert rewards.resolve("comfort").__name__ == "comfort_k0.5_r6"
-    with pytest.raises(ValueError, match="k must be a finite number"):
+    with pytest.raises(ValueError, match="k must be a number in"):
         rewards.comfort_reward(k=-1)
 
 

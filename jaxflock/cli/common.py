@@ -40,9 +40,14 @@ def resolve_policy(args):
         approaches.get(args.approach)  # names an unknown approach
     if args.policy is not None:
         if args.option is not None or args.weights is not None:
-            raise CliError("--policy runs a trained network: drop --option/--weights")
+            raise CliError(
+                "--policy names the policy (a trained network or the formation rule): drop --option/--weights"
+            )
         if args.policy.partition(":")[0] == "formation":  # the rule, not a trained network
             from ..evaluation import parse_policy
+
+            if args.approach not in (None, "formation"):
+                raise CliError(f"--policy {args.policy} is the formation rule: drop --approach {args.approach}")
 
             try:
                 policy = parse_policy(args.policy)
@@ -57,6 +62,8 @@ def resolve_policy(args):
         args.approach = policy.approach.name
         return policy, f"{policy.approach} policy {os.path.basename(os.path.normpath(args.policy))}"
     args.approach = args.approach or "boids"
+    if args.approach == "formation":
+        raise CliError("the formation rule runs as --policy formation[:gains], not --approach formation")
     if args.approach != "boids":
         raise CliError(f"approach {args.approach!r} needs a trained policy: pass --policy RUN_DIR")
     if args.weights is not None and args.option is not None:

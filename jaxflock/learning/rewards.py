@@ -18,6 +18,7 @@ name of the value it used (a function's ``__name__``, or its ``name``).
 
 from __future__ import annotations
 
+import numbers
 from typing import Callable
 
 import jax
@@ -54,8 +55,8 @@ def comfort_reward(k: float = 0.5, radius: float = 6.0) -> Reward:
     (``experiments/shaping_probe.py``) found it does not pull members closer.
     """
     for name, v in (("k", k), ("radius", radius)):
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < float("inf"):
-            raise ValueError(f"comfort reward: {name} must be a finite number >= 0, got {v!r}")
+        if isinstance(v, bool) or not isinstance(v, numbers.Real) or not 0 <= v <= 1e6:
+            raise ValueError(f"comfort reward: {name} must be a number in [0, 1e6], got {v!r}")
     k, radius = float(k), float(radius)
 
     def reward(before, after, kinds, params):
