@@ -33,10 +33,10 @@ def main(argv=None) -> int:
 
     quiet_cache_warnings()  # before jax loads
     from jaxflock.learning.experiment import load_experiment, run_experiment
-    from jaxflock.learning.shipped import MODEL_NAMES, MODELS_DIR, is_model_dir
+    from jaxflock.learning.shipped import MODELS_DIR, SHIPPED_NAMES, is_model_dir
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("names", nargs="*", help=f"models to train (default all: {', '.join(MODEL_NAMES)})")
+    p.add_argument("names", nargs="*", help=f"models to train (default all: {', '.join(SHIPPED_NAMES)})")
     p.add_argument("--runs", default=os.path.join(HERE, "runs"), help="training run directories")
     p.add_argument("--models", default=MODELS_DIR, help="where the selected models are exported")
     p.add_argument("--results", default=os.path.join(HERE, "results"), help="training and selection records")
@@ -49,7 +49,7 @@ def main(argv=None) -> int:
     enable_compilation_cache()
     if args.spread:
         return spread(args)
-    names = args.names or list(MODEL_NAMES)
+    names = args.names or list(SHIPPED_NAMES)
     try:
         experiments = [load_experiment(os.path.join(HERE, f"{n}.toml")) for n in names]
     except ValueError as err:

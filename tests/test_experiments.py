@@ -79,7 +79,7 @@ def test_missing_experiment_file_is_named(tmp_path):
 
 
 def test_every_shipped_model_has_an_experiment_file():
-    for name in shipped.MODEL_NAMES:
+    for name in shipped.SHIPPED_NAMES:
         exp = load_experiment(os.path.join(EXPERIMENTS, f"{name}.toml"))
         approach, training_set = name.rsplit("_", 1)
         assert (exp.name, exp.ppo.approach.name, exp.ppo.training_set) == (name, approach, training_set)
@@ -199,9 +199,9 @@ def test_export_round_trip_and_corruption(tmp_path):
 
 
 # --------------------------------------------------------------- shipped models
-def test_all_fifteen_models_ship_small_and_load_by_name():
+def test_all_shipped_models_ship_small_and_load_by_name():
     names = jaxflock.shipped_models()
-    assert names == list(shipped.MODEL_NAMES)
+    assert names == list(shipped.SHIPPED_NAMES) and len(shipped.MODEL_NAMES) == 15
     total = sum(
         os.path.getsize(os.path.join(shipped.MODELS_DIR, n, f))
         for n in names
@@ -296,11 +296,17 @@ def test_results_page_script_runs_on_the_shipped_models(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     text = page.read_text()
     res = json.loads((tmp_path / "results" / "results.json").read_text())
-    assert [p["name"] for p in res["test"]["policies"]] == ["boids:1", "boids:2", "boids:3", "boids:4"] + list(
-        shipped.MODEL_NAMES
-    )
-    for name in shipped.MODEL_NAMES:  # one row per model in its approach's table
+    sys.path.insert(0, EXPERIMENTS)
+    import pareto
+
+    sweep = [n for n, _ in pareto.sweep_policies()]
+    assert [p["name"] for p in res["test"]["policies"]] == ["boids:1", "boids:2", "boids:3", "boids:4"] + sweep + [
+        "formation"
+    ] + list(shipped.SHIPPED_NAMES)
+    for name in shipped.SHIPPED_NAMES:  # one row per model in its approach's table
         assert f"| {name}" in text
     assert "## Headline" in text and res["best_model"] in text
-    for fig in ("survivors_vs_obstacles.png", "paper_figures_4_7.png", "learning_curves.png"):
+    assert res["pareto"]["front"] and set(res["pareto"]["target"]["checks"]) >= {"reference: at least 28 alive"}
+    assert "## Survivors against leader distance" in text and "Issue 23's target" in text
+    for fig in ("survivors_vs_obstacles.png", "paper_figures_4_7.png", "learning_curves.png", "pareto.png"):
         assert (tmp_path / "results" / fig).stat().st_size > 10_000

@@ -30,6 +30,9 @@ MODELS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file
 APPROACH_NAMES = ("weights", "vector1", "vector2", "central", "yawpitch")
 SET_NAMES = ("small", "big", "combi")
 MODEL_NAMES = tuple(f"{a}_{s}" for a in APPROACH_NAMES for s in SET_NAMES)
+#: Models beyond the paper's tables (issue 23: closer flocks), shipped after them.
+BEYOND_PAPER = ("hybrid_small",)
+SHIPPED_NAMES = MODEL_NAMES + BEYOND_PAPER
 
 
 def shipped_models(models_dir: str = MODELS_DIR) -> list[str]:
@@ -37,7 +40,7 @@ def shipped_models(models_dir: str = MODELS_DIR) -> list[str]:
     if not os.path.isdir(models_dir):
         return []
     present = {n for n in os.listdir(models_dir) if is_model_dir(os.path.join(models_dir, n))}
-    return [n for n in MODEL_NAMES if n in present] + sorted(present - set(MODEL_NAMES))
+    return [n for n in SHIPPED_NAMES if n in present] + sorted(present - set(SHIPPED_NAMES))
 
 
 def is_model_dir(path: str) -> bool:
