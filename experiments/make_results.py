@@ -16,7 +16,11 @@ records in ``experiments/results``:
 5. every shipped model replayed in PyBullet on the reference test scene in
    windows of 100 steps, the first 2,000 steps by default (``jaxflock replay``,
    one process per model; a whole episode takes about 2 minutes per model);
-6. learning curves of every model.
+6. learning curves of every model;
+7. survivors against leader distance (``experiments/pareto.py``): the
+   boids options, a sweep of fixed boids weights, the formation rule and
+   every model on the test suite, the Pareto front, issue 23's target for
+   the best model, and that model on a fresh autopilot path.
 
 Everything lands in ``results.json`` beside the figures; the page is
 written from that file alone (``--page-only`` rewrites it without running).
@@ -32,6 +36,8 @@ import sys
 import tempfile
 import time
 
+import pareto
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 APPROACH_TITLES = {
@@ -40,6 +46,7 @@ APPROACH_TITLES = {
     "vector2": "Movement vector II (paper Table 5)",
     "central": "Centralised weights (brax ppo.train; the paper has no table)",
     "yawpitch": "Yaw/pitch rates (the paper's future work; no table)",
+    "hybrid": "The formation rule plus a learned correction (issue 23; beyond the paper)",
 }
 #: The paper's figures (SPEC 6): approach -> set -> (alive of 30, leader distance or a range text).
 PAPER = {
@@ -61,6 +68,7 @@ def run_all(args) -> dict:
 
     from jaxflock.env import FlockEnv
     from jaxflock.evaluation import Suite, evaluate, paired, parse_policy
+    from jaxflock.formation import FormationPolicy
     from jaxflock.learning.experiment import selection_score
     from jaxflock.learning.shipped import MODELS_DIR, load, read_meta, shipped_models
     from jaxflock.runtime import machine_info
@@ -114,7 +122,9 @@ def run_all(args) -> dict:
 
     # 2. the test suite
     suite = Suite.named("test", scenes=args.scenes)
-    policies = boids + [(n, load(n)) for n in models]
+    sweep_policies = pareto.sweep_policies()
+    rules = [("formation", FormationPolicy.of())]
+    policies = boids + sweep_policies + rules + [(n, load(n)) for n in models]
     log(f"test suite: {len(policies)} policies x {suite.scenes + 1} scenes")
     ev = evaluate(policies, suite, baseline=best_boids, steps=steps, progress=None if args.quiet else _progress())
     out["test"] = ev.to_json()
@@ -162,6 +172,38 @@ def run_all(args) -> dict:
                 }
             )
     out["sweep"] = {"counts": list(counts), "policies": sweep}
+
+    # 7. survivors against leader distance; the best model on a path nobody trained or chose on
+    names = [p["name"] for p in out["test"]["policies"]]
+    front = pareto.pareto_front(pareto.points_of(out["test"], names))
+    at_1500 = next((r for r in sweep[overall] if r["obstacles"] == 1500), None)
+    path = pareto.fresh_path()
+    log(f"fresh path {path.name!r}: {overall}, formation, {best_boids} x {args.sweep_scenes} scenes")
+    fresh = evaluate(
+        [(overall, by_name[overall]), rules[0], (best_boids, by_name[best_boids])],
+        Suite(name="test", paths=(path,), obstacles=750, scenes=args.sweep_scenes, reference=False),
+        baseline=best_boids,
+        steps=steps,
+    )
+    out["pareto"] = {
+        "sweep": [n for n, _ in sweep_policies],
+        "sweep_of": "boids option 2 with its separation weight times "
+        + ", ".join(f"{x:g}" for x in pareto.SEPARATION_SCALES),
+        "boids": [n for n, _ in boids],
+        "rules": [n for n, _ in rules],
+        "models": list(models),
+        "front": front,
+        "target": pareto.verdicts(_policy(out, overall), at_1500),
+        "fresh_path": {
+            "name": path.name,
+            "description": path.description,
+            "steps": len(path),
+            "policies": {
+                r.name: {**r.random_summary(fresh.suite), "paired_vs_baseline": fresh.paired_vs_baseline(r.name)}
+                for r in fresh.results
+            },
+        },
+    }
 
     # 4. the paper's figures: one reference run each (update time timed per chunk)
     log("reference runs for the figures")
@@ -236,6 +278,8 @@ def make_figures(res: dict, series: dict, fig_dir: str):
     from jaxflock.viz import plot_obstacle_sweep, plot_paper_panels, plot_training_grid
 
     os.makedirs(fig_dir, exist_ok=True)
+    if res.get("pareto"):
+        pareto.make_figure(res, os.path.join(fig_dir, "pareto.png"))
     sw = res["sweep"]
     plot_obstacle_sweep(
         sw["counts"],
@@ -371,19 +415,35 @@ def write_page(res: dict, path: str, fig_rel: str):
     bp = _policy(res, best)
     ref = bp["reference"]
     paired = bp["paired_vs_baseline"]
-    met = ref["alive_end"] >= TARGET_ALIVE and ref["mean_leader_distance"] <= TARGET_DISTANCE
     beats = paired and paired["alive_end"]["ci_low"] is not None and paired["alive_end"]["ci_low"] > 0
     lines += [
         "## Headline",
         "",
         f"Best learned model (validation score): **{best}**. Reference test scene: {ref['alive_end']} of 30 alive "
-        f"at a mean leader distance of {ref['mean_leader_distance']:.2f} (target: at least {TARGET_ALIVE} at "
-        f"at most {TARGET_DISTANCE:g}: **{'met' if met else 'not met'}**). Random-{k}: "
+        f"at a mean leader distance of {ref['mean_leader_distance']:.2f}. Random-{k}: "
         f"{_ci(bp['random']['alive_end'])} alive, leader distance {_ci(bp['random']['mean_leader_distance'], 2)}; "
         f"paired against {best_boids}: survivors {_ci(paired['alive_end'])} (**{'above zero' if beats else 'not above zero'}**), "
         f"leader distance {_ci(paired['mean_leader_distance'], 2)}.",
         "",
     ]
+    if res.get("pareto"):
+        pr = res["pareto"]
+        target = pr["target"]
+        missed = [c for c, ok in target["checks"].items() if not ok]
+        learned = [n for n in pr["front"] if n in pr["models"]]
+        lines += [
+            f"Issue 23's target (at least {TARGET_ALIVE} of 30 alive within a mean leader distance of "
+            f"{TARGET_DISTANCE:g} on the reference scene, at least 27 within 8 on random-{k}, both paired "
+            f"intervals on the good side of {best_boids}, at least 25 alive at 1500 obstacles): "
+            + (f"**met** by {best}." if target["met"] else f"**not met** by {best} ({'; '.join(missed)})."),
+            "",
+            "On the Pareto front of survivors against leader distance (random means): "
+            + ", ".join(f"`{n}`" for n in pr["front"])
+            + (
+                f"; learned models on it: {', '.join(f'`{n}`' for n in learned)}." if learned else "; no learned model."
+            ),
+            "",
+        ]
     # Table 2
     lines += [
         "## Boids options (paper Table 2)",
@@ -456,6 +516,8 @@ def write_page(res: dict, path: str, fig_rel: str):
                 f"{_ci(d['mean_leader_distance'], 2)} **{_verdict(d['mean_leader_distance'], False)}** |"
             )
         lines.append("")
+    if res.get("pareto"):
+        lines += _pareto_section(res, fig_rel)
     # sweep
     sw = res["sweep"]
     lines += [
@@ -508,9 +570,83 @@ def write_page(res: dict, path: str, fig_rel: str):
             for c in m.get("candidates") or []
         )
         lines.append(f"| {n} | {cells or '-'} |")
+    lines += _seeds_section()
     lines += ["", "What was tried, and what happened: [experiments/NOTES.md](../experiments/NOTES.md).", ""]
     with open(path, "w") as fh:
         fh.write("\n".join(lines))
+
+
+def _seeds_section(records: str = os.path.join(HERE, "results")) -> list[str]:
+    """The spread over seeds of every recipe run by ``experiments/seeds.py``."""
+    import glob
+
+    files = sorted(glob.glob(os.path.join(records, "*_seeds.json")))
+    if not files:
+        return []
+    lines = [
+        "",
+        "## Seeds: the spread of a recipe",
+        "",
+        "Each recipe trained again with only its seed changed, chosen on validation as the shipped model was "
+        "(`python experiments/seeds.py NAME`; `experiments/results/NAME_seeds.json`). Per seed: alive, leader distance.",
+        "",
+        "| recipe | seed | validation (random-16) | test, reference | test, random-32 |",
+        "|---|---|---|---|---|",
+    ]
+    for file in files:
+        with open(file) as fh:
+            rec = json.load(fh)
+        for row in rec["seeds"]:
+            note = " (shipped)" if row.get("shipped_model") else ""
+            if row.get("reproduces_shipped_model_bit_for_bit"):
+                note = " (retrained: the shipped model, bit for bit)"
+            cells = [
+                f"{row[w]['alive_end']:.1f} at {row[w]['mean_leader_distance']:.2f}"
+                for w in ("validation", "test_reference", "test_random")
+            ]
+            lines.append(f"| {rec['experiment']} | {row['seed']}{note} | " + " | ".join(cells) + " |")
+        sp = rec["spread"]
+        cells = [
+            f"{sp[w + '.alive_end']['min']:.1f}-{sp[w + '.alive_end']['max']:.1f} at "
+            f"{sp[w + '.mean_leader_distance']['min']:.2f}-{sp[w + '.mean_leader_distance']['max']:.2f}"
+            for w in ("validation", "test_reference", "test_random")
+        ]
+        lines.append(f"| {rec['experiment']} | range of {len(rec['seeds'])} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _pareto_section(res: dict, fig_rel: str) -> list[str]:
+    pr = res["pareto"]
+    fp = pr["fresh_path"]
+    lines = [
+        "## Survivors against leader distance",
+        "",
+        f"![survivors against leader distance]({fig_rel}/pareto.png)",
+        "",
+        f"Every policy of the test suite above (random-{res['scenes']} means, 95 % intervals both ways). Grey: "
+        f"{pr['sweep_of']}, the trade-off fixed weights can buy. Blue: the paper's options. Green: the formation "
+        "rule (`jaxflock.formation`, hand-set gains, nothing learned; [formation.md](formation.md)). Orange: the "
+        "shipped models; red star: the best by validation score. The shaded band is a leader distance of at most 8.",
+        "",
+        "| condition of issue 23 for " + res["best_model"] + " | met |",
+        "|---|---|",
+    ]
+    lines += [f"| {c} | {'yes' if ok else '**no**'} |" for c, ok in pr["target"]["checks"].items()]
+    lines += ["", "| policy | alive, random | leader distance, random |", "|---|---|---|"]
+    for n in pr["sweep"] + pr["rules"]:
+        p = _policy(res, n)
+        lines.append(f"| {n} | {_ci(p['random']['alive_end'])} | {_ci(p['random']['mean_leader_distance'], 2)} |")
+    lines += [
+        "",
+        f"A path no model was trained or selected on: `{fp['name']}` ({fp['steps']} steps, {fp['description']}; "
+        f"made by the autopilot in `experiments/pareto.py`), 750 obstacles, random-{res['sweep_scenes']}:",
+        "",
+        "| policy | alive | leader distance |",
+        "|---|---|---|",
+    ]
+    for n, v in fp["policies"].items():
+        lines.append(f"| {n} | {_ci(v['alive_end'])} | {_ci(v['mean_leader_distance'], 2)} |")
+    return lines + [""]
 
 
 def main(argv=None) -> int:
@@ -540,6 +676,8 @@ def main(argv=None) -> int:
     data_file = os.path.join(fig_dir, "results.json")
     if args.page_only:
         res = json.load(open(data_file))
+        if res.get("pareto"):  # drawn from results.json alone
+            pareto.make_figure(res, os.path.join(fig_dir, "pareto.png"))
     else:
         from jaxflock.runtime import enable_compilation_cache
 
