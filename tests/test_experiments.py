@@ -1,5 +1,6 @@
 """Experiment files, model selection, exported and shipped models."""
 
+import dataclasses
 import json
 import os
 
@@ -149,6 +150,26 @@ def test_a_model_reproduces_bit_for_bit_from_its_file_and_seed(tmp_path):
     # a rerun finds its candidates and trains nothing more
     again = run_experiment(exp, str(tmp_path / "runs1"), str(tmp_path / "models3"), None, quiet=True)
     assert again["validation"]["candidates"] == records[0]["validation"]["candidates"]
+
+
+def test_the_hybrid_recipe_reproduces_bit_for_bit_on_a_short_run(tmp_path):
+    """experiments/hybrid_small.toml, cut to two iterations of four swarms: the same
+    file and seed give the same exported network twice."""
+    exp = load_experiment(os.path.join(EXPERIMENTS, "hybrid_small.toml"))
+    assert exp.ppo.approach.name == "hybrid" and exp.ppo.seed == 0
+    short = dataclasses.replace(
+        exp,
+        ppo=dataclasses.replace(exp.ppo, num_envs=4, batch_size=4, num_minibatches=2, num_timesteps=1),
+        candidates=1,
+        validation_scenes=1,
+        validation_steps=30,
+    )
+    for k in (1, 2):
+        run_experiment(short, str(tmp_path / f"runs{k}"), str(tmp_path / f"models{k}"), None, quiet=True)
+    a, b = _arrays(tmp_path / "models1" / "hybrid_small"), _arrays(tmp_path / "models2" / "hybrid_small")
+    assert a.keys() == b.keys() and len(a) > 4
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
 
 
 def test_a_run_directory_of_another_experiment_is_refused(tmp_path):
