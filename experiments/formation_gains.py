@@ -36,8 +36,9 @@ def main(argv=None) -> int:
     quiet_cache_warnings()
     enable_compilation_cache()
     from jaxflock.evaluation import Suite, evaluate
-    from jaxflock.formation import Formation, FormationPolicy
+    from jaxflock.formation import Formation
     from jaxflock.learning.experiment import selection_score
+    from jaxflock.policies import FormationPolicy
 
     t0 = time.perf_counter()
     default = Formation()

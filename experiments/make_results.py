@@ -68,9 +68,9 @@ def run_all(args) -> dict:
 
     from jaxflock.env import FlockEnv
     from jaxflock.evaluation import Suite, evaluate, paired, parse_policy
-    from jaxflock.formation import FormationPolicy
     from jaxflock.learning.experiment import selection_score
     from jaxflock.learning.shipped import MODELS_DIR, load, read_meta, shipped_models
+    from jaxflock.policies import FormationPolicy
     from jaxflock.runtime import machine_info
     from jaxflock.scene import Scene
     from jaxflock.summary import series_dict

@@ -23,13 +23,13 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from . import kernels, neighbours
+from . import formation, neighbours
 from .dynamics import EnvParams, SwarmState, heading, mean_leader_distance
-from .perception import pair_mask, safe_norm, sense, unit_or
+from .nearest import N_NEIGHBOURS, N_OBSTACLES, nearest_features, nearest_features_reference  # noqa: F401
+from .perception import safe_norm, unit_or
 from .principles import AVOIDANCE, COHESION, LEADER, SEPARATION
 
 WEIGHT_LOW, WEIGHT_HIGH = 1e-4, 1.0
-N_NEIGHBOURS, N_OBSTACLES = 10, 5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -202,39 +202,6 @@ def _obs_yawpitch(params, state):
     return jnp.concatenate([_obs_vector2(params, state), _masked(state, state.dir)], axis=1)
 
 
-def nearest_features(params: EnvParams, state: SwarmState):
-    """(distance, unit direction) of the 10 nearest drones and 5 nearest
-    obstacle centres within R of each drone, nearest first, zero-padded.
-
-    Returns:
-      drones [N, 10, 4] and obstacles [N, 5, 4].
-    """
-    return kernels.nearest_features(
-        params, state, N_NEIGHBOURS, N_OBSTACLES, reference=lambda: nearest_features_reference(params, state)
-    )
-
-
-def nearest_features_reference(params: EnvParams, state: SwarmState):
-    """:func:`nearest_features` in JAX (any device, dtype and neighbour mode)."""
-    sur = sense(state.pos, params.grid, params.centres, params.radii, state.neighbours)
-    r = params.perception_radius
-
-    def pack(d2, offsets, mask, k):
-        index, valid = neighbours.nearest(d2, mask, k)
-        d2_k = jnp.take_along_axis(d2, index, axis=1)
-        off = jnp.take_along_axis(offsets, index[..., None], axis=1)
-        dist = jnp.sqrt(jnp.where(valid, d2_k, 1.0))
-        unit = off / dist[..., None]
-        feat = jnp.concatenate([dist[..., None], unit], axis=-1)
-        return jnp.where(valid[..., None], feat, 0.0)
-
-    nb_mask = neighbours.within(sur.d2, pair_mask(sur, state.alive), r)
-    drones = pack(sur.d2, sur.diff, nb_mask, N_NEIGHBOURS)
-    ob_mask = sur.obst_valid & (sur.obst_d2 < r * r) & (sur.obst_d2 > 0)
-    obstacles = pack(sur.obst_d2, -sur.obst_rel, ob_mask, N_OBSTACLES)
-    return drones, obstacles
-
-
 def _obs_vector1(params, state):
     off, dist = _leader_offset(state)
     unit = jnp.where(dist > 0, off / jnp.where(dist > 0, dist, 1.0), 0.0)
@@ -368,13 +335,84 @@ BOIDS, WEIGHTS, CENTRAL, VECTOR1, VECTOR2, YAWPITCH = (
     ),
 )
 
-#: The names of the approaches jaxflock ships, in table order (the last two,
-#: the formation rule and the hybrid approach, live in :mod:`jaxflock.formation`).
-SHIPPED = tuple(a.name for a in (BOIDS, WEIGHTS, CENTRAL, VECTOR1, VECTOR2, YAWPITCH)) + ("formation", "hybrid")
+
+# --------------------------------------- the formation rule and the hybrid (issue 23)
+def _steer_formation(params, state, action):
+    return formation.formation_directions(params, state, action)
+
+
+FORMATION = Approach(
+    "formation",
+    "a fixed formation rule from the five principles (not learned; jaxflock.formation)",
+    (),
+    len(formation.GAIN_NAMES),
+    0.0,
+    float("inf"),
+    BOIDS.observe,
+    _steer_formation,
+)
+
+#: The hybrid approach's residual; the name ``hybrid`` (and the shipped model
+#: ``hybrid_small``) means exactly it and the default gains.
+DEFAULT_RESIDUAL = 0.5
+
+
+def hybrid_approach(
+    gains: "formation.Formation | None" = None, residual: float = DEFAULT_RESIDUAL, name: str | None = None
+) -> Approach:
+    """An approach that learns a correction to the formation rule.
+
+    Observation: movement vector I's 67 values, then the rule's unit
+    direction (3). Action: 3 in [-1, 1]; direction
+    ``normalise(rule + residual * action)``, so with ``residual < 1`` the
+    network can bend the rule's direction by at most ``asin(residual *
+    sqrt(3))`` (60 degrees at 0.5) but never reverse it.
+
+    A run records an approach by its name, so only the defaults may be called
+    ``hybrid``: other gains or another residual need a name of their own.
+    """
+    gains = formation.check_formation(gains)
+    if not formation.is_number(residual) or not 0 < residual <= 10:
+        raise ValueError(f"hybrid residual must be a number in (0, 10], got {residual!r}")
+    default = gains == formation.Formation() and float(residual) == DEFAULT_RESIDUAL
+    name = ("hybrid" if default else None) if name is None else name
+    if name is None:
+        raise ValueError("a hybrid with other gains or another residual needs a name of its own (name=...)")
+    if name in SHIPPED and not (name == "hybrid" and default):
+        raise ValueError(f"approach name {name!r} belongs to a shipped approach; choose another name")
+    values = tuple(getattr(gains, n) for n in formation.GAIN_NAMES)  # an array only when traced
+    scale = float(residual)
+
+    def observe(params, state):
+        rule = formation.formation_directions(params, state, jnp.asarray(values))
+        return jnp.concatenate([_obs_vector1(params, state), _masked(state, rule)], axis=1)
+
+    def steer(params, state, action):
+        rule = formation.formation_directions(params, state, jnp.asarray(values))
+        a = jnp.clip(action, -1.0, 1.0).astype(state.dir.dtype)
+        return unit_or(rule + scale * a, rule)
+
+    return Approach(
+        name,
+        f"the formation rule plus a learned correction of at most {scale:g} per axis",
+        VECTOR1.features + (Feature("formation", 3, "the formation rule's unit direction", "1"),),
+        3,
+        -1.0,
+        1.0,
+        observe,
+        steer,
+    )
+
+
+#: The names of the approaches jaxflock ships, in table order.
+SHIPPED = tuple(a.name for a in (BOIDS, WEIGHTS, CENTRAL, VECTOR1, VECTOR2, YAWPITCH, FORMATION)) + ("hybrid",)
+HYBRID = hybrid_approach()
 
 #: The registry: the command line's handles (name -> Approach). Add to it with
 #: :func:`register_approach`; code that has a value passes the value.
-APPROACHES: dict[str, Approach] = {a.name: a for a in (BOIDS, WEIGHTS, CENTRAL, VECTOR1, VECTOR2, YAWPITCH)}
+APPROACHES: dict[str, Approach] = {
+    a.name: a for a in (BOIDS, WEIGHTS, CENTRAL, VECTOR1, VECTOR2, YAWPITCH, FORMATION, HYBRID)
+}
 
 
 def register_approach(approach: Approach, replace: bool = False) -> Approach:
@@ -407,8 +445,3 @@ def get(approach: "Approach | str") -> Approach:
         f"unknown approach {approach!r}: use one of {', '.join(APPROACHES)} "
         "(or register your own with jaxflock.register_approach)"
     )
-
-
-# The formation rule and the hybrid approach live in their own module, which
-# registers them; importing it here lets a name find them whatever was imported first.
-from . import formation  # noqa: E402,F401

@@ -181,7 +181,8 @@ def parse_policy(spec: str, approach: str | None = None):
         except ValueError as err:
             raise ValueError(f"policy {text!r}: {err}") from None
     if kind == "formation":
-        from .formation import Formation, FormationPolicy
+        from .formation import Formation
+        from .policies import FormationPolicy
 
         try:
             return FormationPolicy.of(Formation.parse(rest) if sep else None)

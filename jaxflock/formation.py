@@ -24,10 +24,14 @@ The formation rule replaces both:
 
 Everything in it is what a member already senses in SPEC 3 (its principle
 vectors and its nearest neighbours within R); the leader's heading is not
-used. :class:`Formation` holds the six gains; ``FormationPolicy`` runs the
-rule with fixed gains (a baseline, like boids), and :func:`hybrid_approach`
-builds an approach whose network adds ``residual * action`` (action in
-[-1, 1]^3) to the rule's direction before it is normalised.
+used. This module holds the maths: :class:`Formation` (the six gains) and
+:func:`formation_directions`. The values built on it live where their kind
+lives: the ``formation`` and ``hybrid`` approaches and
+:func:`~jaxflock.approaches.hybrid_approach` (whose network adds
+``residual * action``, action in [-1, 1]^3, to the rule's direction) in
+:mod:`jaxflock.approaches`, and
+:class:`~jaxflock.policies.FormationPolicy` (the rule with fixed gains, a
+baseline like boids) in :mod:`jaxflock.policies`.
 """
 
 from __future__ import annotations
@@ -38,11 +42,9 @@ import numbers
 
 import jax
 import jax.numpy as jnp
-from flax import struct
 
-from .approaches import APPROACHES, SHIPPED, VECTOR1, Approach, Feature, nearest_features
 from .dynamics import EnvParams, SwarmState
-from .neighbours import alive_members
+from .nearest import nearest_features
 from .perception import unit_or
 from .principles import ALIGNMENT, AVOIDANCE, LEADER
 
@@ -75,7 +77,7 @@ class Formation:
     def __post_init__(self):
         for name in GAIN_NAMES:
             v = getattr(self, name)
-            if not _is_number(v) or not math.isfinite(v) or not 0 <= v <= 1e6:
+            if not is_number(v) or not math.isfinite(v) or not 0 <= v <= 1e6:
                 raise ValueError(f"formation gain {name} must be a finite number in [0, 1e6], got {v!r}")
             object.__setattr__(self, name, float(v) + 0.0)  # + 0.0: no -0.0
 
@@ -103,10 +105,6 @@ class Formation:
             except ValueError:
                 raise ValueError(f"formation gain {name}={value!r} is not a number") from None
         return cls(**values)
-
-
-def _is_number(v) -> bool:
-    return isinstance(v, numbers.Real) and not isinstance(v, (bool, jnp.bool_))
 
 
 def formation_directions(params: EnvParams, state: SwarmState, gains: jax.Array) -> jax.Array:
@@ -143,47 +141,8 @@ def _short_push(params: EnvParams, state: SwarmState, spacing: jax.Array) -> jax
     return -jnp.sum(towards * push[..., None], axis=1)
 
 
-def _no_features(params, state):
-    return jnp.zeros((state.pos.shape[0], 0), state.pos.dtype)
-
-
-def _steer_formation(params, state, action):
-    return formation_directions(params, state, action)
-
-
-FORMATION = Approach(
-    "formation",
-    "a fixed formation rule from the five principles (not learned; jaxflock.formation)",
-    (),
-    len(GAIN_NAMES),
-    0.0,
-    float("inf"),
-    _no_features,
-    _steer_formation,
-)
-
-
-@struct.dataclass
-class FormationPolicy:
-    """The formation rule with fixed gains for every member (a baseline).
-
-    Attributes:
-      gains: [6] in ``GAIN_NAMES`` order.
-    """
-
-    gains: jax.Array
-    approach: Approach = struct.field(pytree_node=False, default=FORMATION)
-
-    @classmethod
-    def of(cls, formation: Formation | None = None) -> "FormationPolicy":
-        """The policy of checked gains (build it this way, not from a raw array)."""
-        return cls(_formation(formation).as_array())
-
-    def act(self, obs: jax.Array, key: jax.Array) -> jax.Array:
-        return jnp.broadcast_to(self.gains, obs.shape[:1] + (len(GAIN_NAMES),))
-
-
-def _formation(formation) -> Formation:
+def check_formation(formation) -> "Formation":
+    """``formation`` itself, or the defaults for None; anything else is refused."""
     if formation is None:
         return Formation()
     if not isinstance(formation, Formation):
@@ -191,58 +150,6 @@ def _formation(formation) -> Formation:
     return formation
 
 
-#: The hybrid approach's defaults; the name ``hybrid`` (and the shipped model
-#: ``hybrid_small``) means exactly these.
-DEFAULT_RESIDUAL = 0.5
-
-
-def hybrid_approach(
-    formation: Formation | None = None, residual: float = DEFAULT_RESIDUAL, name: str | None = None
-) -> Approach:
-    """An approach that learns a correction to the formation rule.
-
-    Observation: movement vector I's 67 values, then the rule's unit
-    direction (3). Action: 3 in [-1, 1]; direction
-    ``normalise(rule + residual * action)``, so with ``residual < 1`` the
-    network can bend the rule's direction by at most ``asin(residual *
-    sqrt(3))`` (60 degrees at 0.5) but never reverse it.
-
-    A run records an approach by its name, so only the defaults may be called
-    ``hybrid``: other gains or another residual need a name of their own.
-    """
-    formation = _formation(formation)
-    if not _is_number(residual) or not 0 < residual <= 10:
-        raise ValueError(f"hybrid residual must be a number in (0, 10], got {residual!r}")
-    default = formation == Formation() and float(residual) == DEFAULT_RESIDUAL
-    name = ("hybrid" if default else None) if name is None else name
-    if name is None:
-        raise ValueError("a hybrid with other gains or another residual needs a name of its own (name=...)")
-    if name in SHIPPED and not (name == "hybrid" and default):
-        raise ValueError(f"approach name {name!r} belongs to a shipped approach; choose another name")
-    gains = formation.as_array()
-    scale = float(residual)
-
-    def observe(params, state):
-        base = formation_directions(params, state, gains)
-        member = alive_members(state.alive)[:, None]  # the leader's and the dead's rows are 0, as vector1's
-        return jnp.concatenate([VECTOR1.observe(params, state), jnp.where(member, base, 0.0)], axis=1)
-
-    def steer(params, state, action):
-        base = formation_directions(params, state, gains)
-        a = jnp.clip(action, -1.0, 1.0).astype(state.dir.dtype)
-        return unit_or(base + scale * a, base)
-
-    return Approach(
-        name,
-        f"the formation rule plus a learned correction of at most {scale:g} per axis",
-        VECTOR1.features + (Feature("formation", 3, "the formation rule's unit direction", "1"),),
-        3,
-        -1.0,
-        1.0,
-        observe,
-        steer,
-    )
-
-
-HYBRID = hybrid_approach()
-APPROACHES.update({FORMATION.name: FORMATION, HYBRID.name: HYBRID})
+def is_number(v) -> bool:
+    """A real number that is not a bool (numpy and JAX scalars included)."""
+    return isinstance(v, numbers.Real) and not isinstance(v, (bool, jnp.bool_))

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from . import approaches, kernels
+from . import approaches, formation, kernels
 from .dynamics import EnvParams, SwarmState
 from .principles import NAMES as PRINCIPLE_NAMES
 
@@ -102,3 +102,23 @@ class BoidsPolicy:
     def act(self, obs: jax.Array, key: jax.Array) -> jax.Array:
         """The same five weights for every row of ``obs`` ([N, 0] for boids)."""
         return jnp.broadcast_to(self.weights, obs.shape[:1] + (5,))
+
+
+@struct.dataclass
+class FormationPolicy:
+    """The formation rule with fixed gains for every member (a baseline).
+
+    Attributes:
+      gains: [6] in ``GAIN_NAMES`` order.
+    """
+
+    gains: jax.Array
+    approach: approaches.Approach = struct.field(pytree_node=False, default=approaches.FORMATION)
+
+    @classmethod
+    def of(cls, gains: "formation.Formation | None" = None) -> "FormationPolicy":
+        """The policy of checked gains (build it this way, not from a raw array)."""
+        return cls(formation.check_formation(gains).as_array())
+
+    def act(self, obs: jax.Array, key: jax.Array) -> jax.Array:
+        return jnp.broadcast_to(self.gains, obs.shape[:1] + (len(formation.GAIN_NAMES),))

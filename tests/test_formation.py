@@ -10,11 +10,13 @@ import pytest
 
 import jaxflock
 from jaxflock import approaches, dynamics
+from jaxflock.approaches import FORMATION, HYBRID, hybrid_approach
 from jaxflock.evaluation import parse_policy
-from jaxflock.formation import FORMATION, HYBRID, Formation, FormationPolicy, formation_directions, hybrid_approach
+from jaxflock.formation import Formation, formation_directions
 from jaxflock.params import build_params
 from jaxflock.parity.compare import replay_windows
 from jaxflock.paths import LeaderPath
+from jaxflock.policies import FormationPolicy
 from jaxflock.scene import Scene
 
 
@@ -168,7 +170,7 @@ def test_a_hybrid_of_other_gains_needs_its_own_name():
     assert mine.name == "wide_hybrid" and mine.obs_size == HYBRID.obs_size
     assert hybrid_approach().name == "hybrid"
     with pytest.raises(ValueError, match="formation must be a Formation"):
-        hybrid_approach(formation={"spacing": 1.0})
+        hybrid_approach({"spacing": 1.0})
 
 
 def test_gains_of_numpy_scalars_are_numbers_and_bad_shapes_are_named():
