@@ -6,7 +6,7 @@ calls, built on first use with the machine's C++ compiler):
 - the member part of a step, :func:`jaxflock.dynamics.member_terms_reference`
   (:mod:`jaxflock.step_kernel`);
 - movement vector I's nearest drones and obstacles,
-  :func:`jaxflock.approaches.nearest_features_reference` (the same module);
+  :func:`jaxflock.nearest.nearest_features_reference` (the same module);
 - a brax network's apply, forward (and backward in PPO's SGD)
   (:mod:`jaxflock.learning.mlp_kernel`).
 

@@ -126,7 +126,7 @@ def nearest_features(
     """Movement vector I's (distance, unit direction) of the ``k_drones`` nearest
     drones [N, k_drones, 4] and ``k_obstacles`` nearest obstacle centres
     [N, k_obstacles, 4] within R, by the kernel on CPU devices and by
-    ``reference()`` (:func:`jaxflock.approaches.nearest_features`) elsewhere.
+    ``reference()`` (:func:`jaxflock.nearest.nearest_features`) elsewhere.
     The same selection as ``lax.top_k`` (ties to the lower index) and the same
     arithmetic, so equal to the JAX code bit for bit (tested)."""
     if not applies(pos):
