@@ -55,7 +55,6 @@ PAPER = {
     "vector2": {"small": (1, "-"), "big": (1, "-"), "combi": (1, "-")},
 }
 SWEEP_COUNTS = (0, 250, 500, 750, 1000, 1250, 1500)
-TARGET_ALIVE, TARGET_DISTANCE = 28, 8.0
 
 
 def log(msg: str):
@@ -430,11 +429,13 @@ def write_page(res: dict, path: str, fig_rel: str):
         pr = res["pareto"]
         target = pr["target"]
         missed = [c for c, ok in target["checks"].items() if not ok]
+        t = pareto.TARGET
         learned = [n for n in pr["front"] if n in pr["models"]]
         lines += [
-            f"Issue 23's target (at least {TARGET_ALIVE} of 30 alive within a mean leader distance of "
-            f"{TARGET_DISTANCE:g} on the reference scene, at least 27 within 8 on random-{k}, both paired "
-            f"intervals on the good side of {best_boids}, at least 25 alive at 1500 obstacles): "
+            f"Issue 23's target (at least {t['reference_alive']} of 30 alive within a mean leader distance of "
+            f"{t['distance']:g} on the reference scene, at least {t['random_alive']} within {t['distance']:g} on "
+            f"random-{k}, both paired "
+            f"intervals on the good side of {best_boids}, at least {t['alive_1500']} alive at 1500 obstacles): "
             + (f"**met** by {best}." if target["met"] else f"**not met** by {best} ({'; '.join(missed)})."),
             "",
             "On the Pareto front of survivors against leader distance (random means): "

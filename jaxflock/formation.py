@@ -64,7 +64,8 @@ class Formation:
       spacing: radius (units) inside which neighbours repel.
       repulsion: weight of the short-range push.
 
-    The defaults were chosen on the validation suite (``docs/formation.md``).
+    The defaults were set in exploratory probes and then checked one gain at
+    a time on the validation suite (``docs/formation.md``).
     """
 
     heading: float = 1.0
@@ -122,7 +123,7 @@ def formation_directions(params: EnvParams, state: SwarmState, gains: jax.Array)
             f"formation gains must have shape ({k},) or ({n}, {k}) ({', '.join(GAIN_NAMES)}), got {gains.shape}"
         )
     g = jnp.broadcast_to(gains, (n, k))
-    heading, pursuit, lateral, avoid, spacing, repulse = (g[:, k : k + 1] for k in range(len(GAIN_NAMES)))
+    heading, pursuit, lateral, avoid, spacing, repulse = (g[:, j : j + 1] for j in range(k))
     d = state.dir
     p = state.principles
     lead = p[:, LEADER]
