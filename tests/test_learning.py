@@ -159,7 +159,7 @@ def rollout_batch():
     trainer = make_train(cfg)
     params = build_env_params(cfg)
     state = jax.jit(trainer.init)(jax.random.PRNGKey(0), params)
-    env_state, data = jax.jit(trainer.unroll)(
+    env_state, _, data = jax.jit(trainer.unroll)(
         state.params, state.normalizer, params, state.env_state, jax.random.PRNGKey(1)
     )
     obs, raw, log_prob, reward, valid, term, trunc, done = data
@@ -551,7 +551,7 @@ def test_dead_rows_kept_counts_a_removed_members_zero_rows():
         trainer = make_train(cfg)
         params = build_env_params(cfg)
         state = jax.jit(trainer.init)(jax.random.PRNGKey(0), params)
-        _, data = jax.jit(trainer.unroll)(
+        _, _, data = jax.jit(trainer.unroll)(
             state.params, state.normalizer, params, state.env_state, jax.random.PRNGKey(1)
         )
         runs.append([np.asarray(x) for x in data])
@@ -588,3 +588,90 @@ def test_seeds_whose_slots_differ_in_shape_train_side_by_side(tmp_path):
     train(cfg, str(tmp_path / "many"), quiet=True, seeds=2)
     for s in (0, 1):
         assert checkpoint.load_policy(str(tmp_path / "many" / f"seed_{s}")).approach.name == "vector1"
+
+
+def _step_at(params, cfg, pos, dirs, t):
+    state = training_env.reset(params, jax.random.PRNGKey(0), cfg)
+    swarm = dynamics.make_state(params, pos, dirs, np.ones(len(pos), bool), 0.0, 0.0, t)
+    state = state.replace(swarm=swarm, obs=cfg.approach.observe(params, swarm))
+    return training_env.step(params, state, jnp.asarray(dirs, jnp.float32), cfg)
+
+
+def test_the_paths_end_is_a_termination_or_a_bootstrapped_time_limit():
+    """SPEC 5 ends an episode that uses up the path by termination; path_end="truncation"
+    (the interop adapters' way) makes it a time limit, so the members' values are
+    bootstrapped there; a leader's removal terminates either way."""
+    params = _params(n=4)
+    last = int(params.path_len) - 1
+    pos = np.array([[0, 0, 10], [-3, 0, 10], [-6, 0, 10], [-9, 0, 10.0]])
+    dirs = np.tile([1.0, 0, 0], (4, 1))
+    spec5 = training_env.RLConfig(approach="vector2", random_starts=False, episode_length=0)
+    limit = dataclasses.replace(spec5, path_end="truncation")
+    ended, cut = _step_at(params, spec5, pos, dirs, last), _step_at(params, limit, pos, dirs, last)
+    assert bool(ended.done) and not bool(ended.truncated)
+    np.testing.assert_array_equal(np.asarray(ended.member_done), [False, True, True, True])
+    assert bool(cut.done) and bool(cut.truncated)
+    np.testing.assert_array_equal(np.asarray(cut.member_done), [False, False, False, False])
+    np.testing.assert_array_equal(np.asarray(cut.reward), np.asarray(ended.reward))  # the same last step
+    # one step before the end nothing ends in either
+    assert not bool(_step_at(params, limit, pos, dirs, last - 1).done)
+    # the leader, flying its path this low, touches the floor: a termination under both
+    low = pos.copy()
+    low[0] = [0, 0, 0.05]
+    for cfg in (spec5, limit):
+        lost = _step_at(params, cfg, low, dirs, 3)
+        assert bool(lost.done) and not bool(lost.truncated) and bool(np.all(np.asarray(lost.member_done)[1:]))
+    with pytest.raises(ValueError, match="path_end must be one of termination, truncation, got 'wall'"):
+        PPOConfig(path_end="wall")
+    with pytest.raises(ValueError, match="path_end='truncation' is for the per-drone trainer"):
+        PPOConfig(approach="central", path_end="truncation")
+    assert "path_end" not in PPOConfig().to_json()
+    assert PPOConfig(path_end="truncation").to_json()["path_end"] == "truncation"
+
+
+def _pooled(mean0, var0, count0, rows):
+    """Mean and variance of a sample of ``count0`` values with ``mean0`` and ``var0``
+    together with ``rows`` [k, d]: the exact pooled formulas, in float64."""
+    count = count0 + len(rows)
+    mean = (count0 * mean0 + rows.sum(0)) / count
+    m2 = count0 * (var0 + (mean0 - mean) ** 2) + ((rows - mean) ** 2).sum(0)
+    return mean, m2 / count
+
+
+def test_per_step_statistics_normalise_each_step_by_the_statistics_so_far():
+    """observation_statistics="step" (SB3's VecNormalize): before each step the
+    statistics take in the live members' observations, and the batch keeps that
+    step's normalised observation. The oracle replays the flight with the actions the
+    unroll took, in plain training_env steps, and pools the statistics in numpy."""
+    cfg = tiny("vector2", iterations=1, observation_statistics="step")
+    trainer = make_train(cfg)
+    params = build_env_params(cfg)
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(0), params)
+    end, norm, data = jax.jit(trainer.unroll)(
+        state.params, state.normalizer, params, state.env_state, jax.random.PRNGKey(1)
+    )
+    obs, raw = np.asarray(data[0], np.float64), data[1]
+    step = jax.jit(jax.vmap(functools.partial(training_env.step, cfg=cfg.rl_config())))
+    n0 = state.normalizer
+    mean, var, count = np.asarray(n0.mean, np.float64), np.asarray(n0.std, np.float64) ** 2, int(n0.count)
+    env = state.env_state
+    for t in range(cfg.unroll_length):
+        rows = np.asarray(env.obs, np.float64)
+        alive = np.asarray(env.swarm.alive) & (np.arange(rows.shape[1]) > 0)
+        mean, var = _pooled(mean, var, count, rows[alive])
+        count += alive.sum()
+        expected = (rows - mean) / np.clip(np.sqrt(var), 1e-6, 1e6)
+        np.testing.assert_allclose(obs[t], expected, rtol=1e-4, atol=2e-4)
+        env = step(params, env, jnp.tanh(raw[t]))  # vector2's box is [-1, 1]
+    assert int(norm.count) == count
+    np.testing.assert_allclose(np.asarray(norm.mean), mean, rtol=1e-4, atol=1e-4)
+    np.testing.assert_array_equal(np.asarray(end.obs), np.asarray(env.obs))  # the replay is the same flight
+    # brax's way keeps the raw observations and leaves the statistics to the iteration
+    brax_way = make_train(dataclasses.replace(cfg, observation_statistics="iteration"))
+    _, same, raw_data = jax.jit(brax_way.unroll)(
+        state.params, state.normalizer, params, state.env_state, jax.random.PRNGKey(1)
+    )
+    np.testing.assert_array_equal(np.asarray(raw_data[0][0]), np.asarray(state.env_state.obs))
+    assert int(same.count) == int(n0.count)
+    with pytest.raises(ValueError, match="observation_statistics must be one of iteration, step, got 'epoch'"):
+        PPOConfig(observation_statistics="epoch")

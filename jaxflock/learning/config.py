@@ -32,10 +32,13 @@ _WRITTEN_WHEN_SET = {
     "advantages": "minibatch",
     "rules": "default",
     "dead_rows": "masked",
+    "path_end": "termination",
+    "observation_statistics": "iteration",
 }
 MINIBATCH_UNITS = ("swarm", "drone")
 ADVANTAGES = ("minibatch", "rollout")
 DEAD_ROWS = ("masked", "kept")
+OBSERVATION_STATISTICS = ("iteration", "step")
 
 
 #: The largest loss coefficient or scale: the losses are float32 sums, and a
@@ -122,6 +125,8 @@ FIELD_CHECKS: dict[str, Callable] = {
     "minibatch_unit": lambda n, v: checks.choice(n, v, MINIBATCH_UNITS),
     "advantages": lambda n, v: checks.choice(n, v, ADVANTAGES),
     "dead_rows": lambda n, v: checks.choice(n, v, DEAD_ROWS),
+    "path_end": lambda n, v: checks.choice(n, v, training_env.PATH_ENDS),
+    "observation_statistics": lambda n, v: checks.choice(n, v, OBSERVATION_STATISTICS),
     "training_set": _training_set,
     "rules": _rules,
     **{
@@ -170,6 +175,16 @@ class PPOConfig:
         and reward 0 until the swarm's episode ends, counted in the losses, the
         advantage normalisation and the statistics: Stable-Baselines3's way on
         a vector of member slots; docs/training.md).
+      path_end: an episode that uses up the leader's path ends by
+        ``"termination"`` (SPEC 5; the shipped recipes') or by
+        ``"truncation"`` (bootstrapped, as a time limit; the interop adapters'
+        way; :attr:`~jaxflock.learning.training_env.RLConfig.path_end`).
+      observation_statistics: when the observation normaliser learns:
+        ``"iteration"`` (brax's way and the shipped recipes': once per
+        iteration from the whole batch, before SGD, which then normalises by
+        the new statistics) or ``"step"`` (Stable-Baselines3's
+        ``VecNormalize``: every environment step, before acting; the batch
+        keeps each step's normalised observation and SGD learns from those).
       rules: the rule set of the learning environment (a
         :class:`~jaxflock.rules.Rules` or its name: ``default``, ``paper``).
       step_kernel, sgd_kernel: the CPU kernels (:mod:`jaxflock.kernels`): the
@@ -210,6 +225,8 @@ class PPOConfig:
     advantages: str = "minibatch"
     rules: Rules | str = "default"
     dead_rows: str = "masked"
+    path_end: str = "termination"
+    observation_statistics: str = "iteration"
 
     def __post_init__(self):
         spec = approaches.get(self.approach)
@@ -227,6 +244,11 @@ class PPOConfig:
             raise ValueError(f"network_factory must be a function, got {self.network_factory!r}")
         for name, check in FIELD_CHECKS.items():
             object.__setattr__(self, name, check(name, getattr(self, name)))
+        if self.path_end != "termination" and not spec.per_drone:
+            raise ValueError(
+                f"path_end={self.path_end!r} is for the per-drone trainer: approach {spec.name!r} trains through "
+                "brax's own PPO, which ends every episode at the path's end by termination"
+            )
         if (self.batch_size * self.num_minibatches) % self.num_envs:
             raise ValueError(
                 f"batch_size * num_minibatches ({self.batch_size} * {self.num_minibatches} = "
@@ -267,6 +289,7 @@ class PPOConfig:
             reward_scaling=self.reward_scaling,
             reward=self.reward,
             truncation=self.truncation,
+            path_end=self.path_end,
         )
 
     def to_json(self) -> dict:

@@ -148,7 +148,7 @@ class Trainer(NamedTuple):
     networks: Any  # brax PPONetworks
     cfg: PPOConfig
     loss: Callable  # (params, normalizer, batch, key, noise=None) -> (loss, aux)
-    unroll: Callable  # (params, normalizer, env_params, env_state, key) -> (env_state, data)
+    unroll: Callable  # (params, normalizer, env_params, env_state, key) -> (env_state, normalizer, data)
 
 
 def entropy_given_noise(dist, logits: jax.Array, noise: jax.Array) -> jax.Array:
@@ -263,13 +263,28 @@ def make_train(cfg: PPOConfig, **values) -> Trainer:
         raw = dist.sample_no_postprocessing(logits, key)
         return raw, dist.log_prob(logits, raw), to_action_box(spec, dist.postprocess(raw))
 
+    per_step_statistics = cfg.normalize_observations and cfg.observation_statistics == "step"
+    # with per-step statistics the batch holds normalised observations, so SGD normalises by nothing
+    identity = running_statistics.init_state(specs.Array((spec.obs_size,), float_dtype()))
+
+    def counted_rows(state) -> jax.Array:
+        """[E, N] rows of ``state.obs`` the observation statistics count."""
+        if cfg.dead_rows == "kept":
+            return jnp.broadcast_to(jnp.arange(state.obs.shape[-2]) > 0, state.obs.shape[:-1])
+        return jax.vmap(neighbours.alive_members)(state.swarm.alive)
+
     def unroll(params, normalizer, env_params, env_state, key):
-        """``unroll_length`` steps of every environment: data [T, E, N, ...]."""
+        """``unroll_length`` steps of every environment: (env_state, normalizer,
+        data [T, E, N, ...]); the normaliser changes only with per-step statistics."""
 
         def body(carry, _):
-            state, key = carry
+            state, norm, key = carry
             key, k_act = jax.random.split(key)
-            raw, log_prob, action = policy_sample(params, normalizer, state.obs, k_act)
+            obs, act_norm = state.obs, norm
+            if per_step_statistics:  # Stable-Baselines3's VecNormalize: update, then normalise, every step
+                norm = running_statistics.update(norm, obs, weights=counted_rows(state).astype(obs.dtype))
+                obs, act_norm = running_statistics.normalize(obs, norm), identity
+            raw, log_prob, action = policy_sample(params, act_norm, obs, k_act)
             new = env_step(env_params, state, action)
             valid, ended = new.valid, new.member_done | ~new.valid
             if cfg.dead_rows == "kept":
@@ -280,11 +295,13 @@ def make_train(cfg: PPOConfig, **values) -> Trainer:
             # a drone's trajectory ends at its removal, at termination, and where it is not valid
             term = ended.astype(raw.dtype)
             trunc = (new.truncated[:, None] & ~new.member_done).astype(raw.dtype)
-            data = (state.obs, raw, log_prob, new.reward, valid, term, trunc, new.done)
-            return (new, key), data
+            data = (obs, raw, log_prob, new.reward, valid, term, trunc, new.done)
+            return (new, norm, key), data
 
-        (env_state, _), data = jax.lax.scan(body, (env_state, key), None, length=cfg.unroll_length)
-        return env_state, data
+        (env_state, normalizer, _), data = jax.lax.scan(
+            body, (env_state, normalizer, key), None, length=cfg.unroll_length
+        )
+        return env_state, normalizer, data
 
     # ---------------------------------------------------------------- loss
     # the entropy's normal draws made before the minibatch loop (see entropy_given_noise)
@@ -381,12 +398,14 @@ def make_train(cfg: PPOConfig, **values) -> Trainer:
         key, k_unroll, k_sgd = jax.random.split(state.key, 3)
         env_state = jax.vmap(functools.partial(training_env.refresh_start, cfg=rl_cfg))(env_params, state.env_state)
 
-        def collect(env_state, k):
-            env_state, data = unroll(state.params, state.normalizer, env_params, env_state, k)
-            return env_state, (data, env_state.obs)
+        def collect(carry, k):
+            env_state, norm = carry
+            env_state, norm, data = unroll(state.params, norm, env_params, env_state, k)
+            last = running_statistics.normalize(env_state.obs, norm) if per_step_statistics else env_state.obs
+            return (env_state, norm), (data, last)
 
-        env_state, (data, last_obs) = jax.lax.scan(
-            collect, env_state, jax.random.split(k_unroll, cfg.unrolls_per_iteration)
+        (env_state, normalizer), (data, last_obs) = jax.lax.scan(
+            collect, (env_state, state.normalizer), jax.random.split(k_unroll, cfg.unrolls_per_iteration)
         )
         obs, raw, log_prob, reward, valid, term, trunc, done = data  # each [U, T, E, N, ...]
 
@@ -404,13 +423,17 @@ def make_train(cfg: PPOConfig, **values) -> Trainer:
             truncation=trajectories(trunc),
             next_obs=last_obs.reshape((-1,) + last_obs.shape[2:]),
         )
-        normalizer = state.normalizer
-        if cfg.normalize_observations:
-            # statistics of valid member observations only
+        if per_step_statistics:  # the batch is normalised already, each step by the statistics of its time
+            sgd_normalizer = identity
+        elif cfg.normalize_observations:
+            # brax's way: once per iteration, before SGD; statistics of valid member observations only
             normalizer = running_statistics.update(normalizer, batch.obs, weights=batch.valid.astype(obs.dtype))
+            sgd_normalizer = normalizer
+        else:
+            sgd_normalizer = normalizer
         if cfg.advantages == "rollout":
-            batch = rollout_advantages(state.params, normalizer, batch)
-        params, opt_state, losses = sgd(state.params, state.opt_state, normalizer, batch, k_sgd)
+            batch = rollout_advantages(state.params, sgd_normalizer, batch)
+        params, opt_state, losses = sgd(state.params, state.opt_state, sgd_normalizer, batch, k_sgd)
         n_valid = jnp.maximum(jnp.sum(batch.valid), 1)
         metrics = dict(losses)
         metrics.update(

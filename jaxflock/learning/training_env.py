@@ -32,6 +32,9 @@ from .. import approaches, dynamics, neighbours, update
 from ..dynamics import EnvParams, SwarmState
 from . import rewards
 
+#: How an episode that uses up the path ends (:attr:`RLConfig.path_end`).
+PATH_ENDS = ("termination", "truncation")
+
 
 @dataclasses.dataclass(frozen=True)
 class RLConfig:
@@ -51,6 +54,13 @@ class RLConfig:
       reward: ``(before, after, kinds, params) -> [N]`` (SPEC 5's by default).
       truncation: ``(params, state) -> bool`` (SPEC 5's by default); the
         approach's own rule and the time limit are added to it.
+      path_end: how an episode that uses up the leader's path ends:
+        ``"termination"`` (SPEC 5: the episode ended, nothing is bootstrapped)
+        or ``"truncation"`` (a time limit: the swarm could fly on, so its
+        value is bootstrapped; the interop adapters' way, as Stable-Baselines3
+        trains on them). No observation says how much path is left, so under
+        ``"termination"`` the values near the end are not a function of what a
+        member sees (docs/training.md).
     """
 
     approach: approaches.Approach | str = "vector2"
@@ -61,12 +71,15 @@ class RLConfig:
     reward_scaling: float = 1.0
     reward: Callable = rewards.spec5_reward
     truncation: Callable = rewards.spec5_truncation
+    path_end: str = "termination"
 
     def __post_init__(self):
         spec = approaches.get(self.approach)
         object.__setattr__(self, "approach", spec)
         object.__setattr__(self, "reward", rewards.resolve(self.reward, "reward"))
         object.__setattr__(self, "truncation", rewards.resolve(self.truncation, "truncation"))
+        if self.path_end not in PATH_ENDS:
+            raise ValueError(f"path_end must be one of {', '.join(PATH_ENDS)}, got {self.path_end!r}")
         if spec == approaches.BOIDS:
             raise ValueError(
                 "boids has fixed weights and nothing to learn: pick weights, central, vector1, vector2 or yawpitch"
@@ -191,7 +204,9 @@ def step(params: EnvParams, state: RLState, action: jax.Array, cfg: RLConfig) ->
     reward = reward * cfg.reward_scaling
     steps = state.steps + 1
     terminated = after.done
-    truncated = truncation(after, steps, cfg, params) & ~terminated
+    if cfg.path_end == "truncation":  # only the leader's removal terminates; the path's end is a time limit
+        terminated = after.done & ~after.alive[0]
+    truncated = (truncation(after, steps, cfg, params) | after.done) & ~terminated
     done = terminated | truncated
     member_done = valid & ((kinds != dynamics.NONE) | terminated)
     swarm = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), state.start, after)
