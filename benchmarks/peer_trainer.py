@@ -315,7 +315,48 @@ VARIANTS = {
     "sb3_parts_together": lambda cfg: dataclasses.replace(
         cfg, step_kernel=True, network_factory=sb3_mlp, advantages="rollout", minibatch_unit="drone"
     ),
+    # SB3's episode end at the path's end: a time limit, bootstrapped (FlockVectorEnv's way)
+    "path_end_truncation": lambda cfg: dataclasses.replace(
+        cfg, step_kernel=True, sgd_kernel=True, path_end="truncation"
+    ),
+    # SB3's observation normalisation: VecNormalize's statistics, updated every step before acting
+    "step_statistics": lambda cfg: dataclasses.replace(
+        cfg, step_kernel=True, sgd_kernel=True, observation_statistics="step"
+    ),
+    # every difference this trainer can switch at once: SB3's policy, GAE once per rollout,
+    # single-drone minibatches, removed members' rows kept, SB3's value-loss scale and its
+    # 40-step rollouts (one unroll of 40 steps per iteration: the same transitions)
+    "sb3_all": lambda cfg: dataclasses.replace(
+        cfg,
+        step_kernel=True,
+        network_factory=sb3_mlp,
+        advantages="rollout",
+        minibatch_unit="drone",
+        dead_rows="kept",
+        vf_loss_coefficient=2 * cfg.vf_loss_coefficient,
+        unroll_length=2 * cfg.unroll_length,
+        batch_size=cfg.batch_size // 2,
+    ),
 }
+# the default with the kernels again (peer_trainer.json's jaxflock_kernels runs), for its training returns
+VARIANTS["kernels_again"] = lambda cfg: dataclasses.replace(cfg, step_kernel=True, sgd_kernel=True)
+# SB3's parts with its per-step observation statistics, but SPEC 5's end of the path
+VARIANTS["sb3_all_step_statistics"] = lambda cfg: dataclasses.replace(
+    VARIANTS["sb3_all"](cfg), observation_statistics="step"
+)
+# jaxflock's own trainer (with its kernels) with SB3's two data differences only: the
+# per-step observation statistics and the end of the path as a bootstrapped time limit
+VARIANTS["sb3_data"] = lambda cfg: dataclasses.replace(
+    cfg, step_kernel=True, sgd_kernel=True, observation_statistics="step", path_end="truncation"
+)
+# SB3's policy parametrisation with its per-step observation statistics, nothing else
+VARIANTS["sb3_networks_step_statistics"] = lambda cfg: dataclasses.replace(
+    VARIANTS["sb3_networks"](cfg), observation_statistics="step"
+)
+# and with SB3's episode end at the path's end and its per-step observation statistics too
+VARIANTS["sb3_all_data"] = lambda cfg: dataclasses.replace(
+    VARIANTS["sb3_all"](cfg), path_end="truncation", observation_statistics="step"
+)
 
 
 def _adam_eps(kwargs: dict) -> dict:
@@ -329,7 +370,12 @@ def _value_loss_as_ours(kwargs: dict) -> dict:
 
 
 #: SB3 moved toward jaxflock, one difference at a time (``--variant sb3_...``).
-SB3_VARIANTS = {"sb3_adam_eps": _adam_eps, "sb3_value_loss": _value_loss_as_ours}
+SB3_VARIANTS = {
+    "sb3_adam_eps": _adam_eps,
+    "sb3_value_loss": _value_loss_as_ours,
+    # SB3 as it is, again: its training returns, and whether its runs repeat
+    "sb3_again": lambda kwargs: kwargs,
+}
 
 
 def run_variant(name: str, seeds, iterations: int, every: int, scenes: int, out: str) -> int:
@@ -352,7 +398,8 @@ def run_variant(name: str, seeds, iterations: int, every: int, scenes: int, out:
             kept = train_jaxflock(VARIANTS[name](jaxflock_config(seed, iterations, False)), every)
         print(f"seed {seed}: {name} done in {kept[-1][1]:.0f} s", file=sys.stderr, flush=True)
         vals = validate([p for _, _, p in kept], scenes, None)
-        runs.append([{"drone_steps": d, "seconds": s, **v} for (d, s, _), v in zip(kept, vals)])
+        rets = training_returns([p for _, _, p in kept], jaxflock_config(seed, iterations, False))
+        runs.append([{"drone_steps": d, "seconds": s, **v, **r} for (d, s, _), v, r in zip(kept, vals, rets)])
     curve = summarise_curve(runs)
     each = [
         {
@@ -412,6 +459,51 @@ def validate(policies, scenes: int, steps: int | None) -> list[dict]:
     return out
 
 
+TRAINING_RETURN_KEYS = ("reward_per_member_step", "training_leader_distance", "removals_per_1000_member_steps")
+
+
+def training_returns(policies, cfg, steps: int = 1000, seed: int = 12345) -> list[dict]:
+    """What both trainers maximise, measured where they learn it: each policy
+    (deterministic) flies ``cfg``'s training environment (its scenes, random
+    starts, SPEC 5's episode ends, auto-reset) in ``cfg.num_envs`` swarms for
+    ``steps`` steps from one fixed key, so every policy meets the same starts.
+    Per policy: SPEC 5's reward per member-step (unscaled), the removals per
+    1000 member-steps and the mean leader distance of the members flying."""
+    import functools
+
+    from jaxflock.learning import training_env
+    from jaxflock.learning.ppo import build_env_params
+
+    rl = cfg.rl_config()
+    params = build_env_params(cfg)
+    reset = jax.vmap(functools.partial(training_env.reset, cfg=rl))
+    step = jax.vmap(functools.partial(training_env.step, cfg=rl))
+
+    @jax.jit
+    def fly(policy, key):
+        def body(state, _):
+            new = step(params, state, policy.act(state.obs, None))
+            dist = jnp.linalg.norm(state.swarm.pos - state.swarm.pos[:, :1], axis=-1)
+            removed = new.member_done & ~(new.done & ~new.truncated)[:, None]  # not the episode's own end
+            sums = (jnp.sum(new.reward), jnp.sum(new.valid), jnp.sum(removed), jnp.sum(jnp.where(new.valid, dist, 0.0)))
+            return new, sums
+
+        _, sums = jax.lax.scan(body, reset(params, jax.random.split(key, cfg.num_envs)), None, length=steps)
+        return tuple(jnp.sum(x) for x in sums)
+
+    out = []
+    for policy in policies:
+        reward, valid, removed, dist = (float(x) for x in fly(policy, jax.random.PRNGKey(seed)))
+        out.append(
+            {
+                "reward_per_member_step": reward / valid / cfg.reward_scaling,
+                "removals_per_1000_member_steps": 1000.0 * removed / valid,
+                "training_leader_distance": dist / valid,
+            }
+        )
+    return out
+
+
 def summarise_curve(runs: list[list[dict]]) -> list[dict]:
     """Per kept point: drone-steps, seconds (mean of seeds) and the seeds' scores."""
     points = []
@@ -427,6 +519,11 @@ def summarise_curve(runs: list[list[dict]]) -> list[dict]:
                 "scores": scores,
                 "alive_mean": float(np.mean([np.mean(r[k]["alive"]) for r in runs])),
                 "distance_mean": float(np.mean([np.mean(r[k]["distance"]) for r in runs])),
+                **{
+                    f"{key}_mean": float(np.mean([r[k][key] for r in runs]))
+                    for key in TRAINING_RETURN_KEYS
+                    if key in runs[0][k]
+                },
             }
         )
     return points
@@ -471,11 +568,76 @@ def plot(result, out_png):
     plt.close(fig)
 
 
+def _same_machine_sb3(data: dict, results_dir: str) -> tuple[str, list] | None:
+    """The SB3 runs recorded on the CPU ``data`` was: the SB3 rerun
+    (``peer_trainer_sb3_again.json``) or a whole comparison's (``peer_trainer.json``,
+    or an earlier one kept as ``peer_trainer_<when>.json``). XLA compiles for the host,
+    so runs on another CPU are other draws of the chaotic flock; they are not paired."""
+    import glob
+    import json
+
+    # the SB3 rerun first: the variants of a round are paired with the SB3 runs made beside them
+    paths = [os.path.join(results_dir, "peer_trainer_sb3_again.json"), os.path.join(results_dir, "peer_trainer.json")]
+    paths += sorted(glob.glob(os.path.join(results_dir, "peer_trainer_*.json")))
+    for path in paths:
+        if not os.path.exists(path):
+            continue
+        with open(path) as fh:
+            ref = json.load(fh)
+        if ref["machine"]["cpu"] != data["machine"]["cpu"]:
+            continue
+        if "variant" not in ref:
+            return os.path.basename(path), ref["raw"]["sb3"]
+        if ref["variant"] == "sb3_again":
+            return os.path.basename(path), ref["raw"]
+    return None
+
+
+def variant_table(results_dir: str = RESULTS) -> str:
+    """The markdown table of every ``peer_trainer_<variant>.json``: the CPU it ran
+    on, the final kept point's validation score, survivors and distance, the paired
+    difference from the SB3 runs of the same CPU, and, where recorded, the training
+    returns (:func:`training_returns`)."""
+    import glob
+    import json
+
+    from jaxflock.statistics import paired
+
+    rows = [
+        "| variant | CPU | validation score at 16 M | alive | distance | paired - SB3 (same CPU) "
+        "| reward per member-step (training env) | its leader distance | removals per 1000 member-steps |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for path in sorted(glob.glob(os.path.join(results_dir, "peer_trainer_*.json"))):
+        with open(path) as fh:
+            data = json.load(fh)
+        if "variant" not in data:  # an earlier whole comparison, kept beside this one
+            continue
+        last = data["curve"][-1]
+        ref = _same_machine_sb3(data, results_dir)
+        if ref is None or ref[0] == os.path.basename(path):
+            pair = "-"
+        else:
+            mine = [x for r in data["raw"] for x in r[-1]["scores"]]
+            theirs = [x for r in ref[1] for x in r[-1]["scores"]]
+            p = paired(mine, theirs)
+            pair = f"{p['mean']:+.2f} [{p['ci_low']:+.2f}, {p['ci_high']:+.2f}]"
+        returns = [last.get(f"{k}_mean") for k in TRAINING_RETURN_KEYS]
+        rows.append(
+            f"| `{data['variant']}` | {data['machine']['cpu'].split(' ')[0].replace('(R)', '')} | {last['score_mean']:.2f} | "
+            f"{last['alive_mean']:.1f} | {last['distance_mean']:.1f} | {pair} | "
+            + " | ".join("-" if v is None else f"{v:.{d}f}" for v, d in zip(returns, (2, 2, 3)))
+            + " |"
+        )
+    return "\n".join(rows)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     mode = parser.add_mutually_exclusive_group(required=True)
     mode.add_argument("--smoke", action="store_true", help="tiny sizes, one seed: checks that the script works")
     mode.add_argument("--full", action="store_true", help="3 seeds per trainer, --iterations each")
+    mode.add_argument("--table", action="store_true", help="print the variants' table (docs/training.md) and stop")
     parser.add_argument("--iterations", type=int, default=216, help="with --full: 74,240 drone-steps each (216)")
     parser.add_argument("--every", type=int, default=27, help="with --full: keep a policy every this many (27)")
     parser.add_argument(
@@ -486,6 +648,9 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--out", default=None, help="default benchmarks/results/peer_trainer[_VARIANT].json")
     args = parser.parse_args(argv)
+    if args.table:
+        print(variant_table())
+        return 0
     if args.out is None:
         args.out = os.path.join(RESULTS, "peer_trainer" + (f"_{args.variant}" if args.variant else "") + ".json")
     from jaxflock.outputs import write_json
@@ -525,7 +690,8 @@ def main(argv=None) -> int:
                 flush=True,
             )
             vals = validate([p for _, _, p in kept], scenes, steps)
-            raw[name].append([{"drone_steps": d, "seconds": s, **v} for (d, s, _), v in zip(kept, vals)])
+            rets = training_returns([p for _, _, p in kept], cfg, steps=steps or 1000)
+            raw[name].append([{"drone_steps": d, "seconds": s, **v, **r} for (d, s, _), v, r in zip(kept, vals, rets)])
     curves = {name: summarise_curve(runs) for name, runs in raw.items()}
     # paired at equal drone-steps (the last kept point): per seed and scene
     last = {name: [r[-1] for r in runs] for name, runs in raw.items()}

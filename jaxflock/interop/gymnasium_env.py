@@ -8,7 +8,8 @@ is removed (floor or obstacle), for one member when it is removed (SPEC 5
 reward -500 floor/obstacle, -1000 drone); **truncated** by
 :func:`jaxflock.learning.training_env.truncation` (SPEC 5's rule, the
 approach's own, the time limit ``episode_length``) and at the end of the
-path (``training_env`` counts that as a termination; the swarm could fly on).
+path (the swarm could fly on; ``training_env`` counts it as a termination, as SPEC 5
+says, unless ``RLConfig.path_end="truncation"``, docs/peer_trainer.md).
 
 ``FlockVectorEnv`` autoreset is gymnasium's ``AutoresetMode.SAME_STEP``
 (``metadata["autoreset_mode"]``). Slot ``k = e * (N - 1) + (i - 1)`` is
