@@ -138,3 +138,34 @@ def test_step_kernel_agreement_smoke(tmp_path, monkeypatch):
     wrong = module.compare(["boids:4"], scenes=2, steps=200)
     assert all(wrong["kernel_in_program"].values())
     assert not _agrees_over_a_short_flight(wrong)
+
+
+def test_peer_variants_pair_only_with_sb3_runs_of_the_same_cpu(tmp_path, monkeypatch):
+    """The variants' table pairs a variant with the SB3 runs recorded on its own CPU
+    (XLA compiles for the host: another CPU is another draw), prefers the SB3 rerun,
+    and pairs nothing across CPUs. Synthetic results, paired differences by hand."""
+    monkeypatch.syspath_prepend(os.path.join(ROOT, "benchmarks"))
+    import peer_trainer
+
+    def point(scores):
+        return {"drone_steps": 1, "seconds": 1.0, "scores": scores, "alive": [1.0], "distance": [1.0]}
+
+    def write(name, cpu, runs, variant=None):
+        data = {"machine": {"cpu": cpu}, "curve": [{"score_mean": 0.0, "alive_mean": 0.0, "distance_mean": 0.0}]}
+        if variant is None:
+            data["raw"] = {"sb3": [[point(s)] for s in runs]}
+        else:
+            data.update(variant=variant, raw=[[point(s)] for s in runs])
+        (tmp_path / name).write_text(json.dumps(data))
+
+    write("peer_trainer.json", "Intel(R) Xeon(R) Processor", [[1.0, 2.0]])
+    write("peer_trainer_sb3_again.json", "AMD EPYC", [[10.0, 10.0]], variant="sb3_again")
+    write("peer_trainer_a.json", "AMD EPYC", [[13.0, 11.0]], variant="a")  # +3, +1 against the rerun
+    write("peer_trainer_b.json", "Intel(R) Xeon(R) Processor", [[2.0, 2.0]], variant="b")  # +1, 0
+    write("peer_trainer_c.json", "Some other CPU", [[5.0, 5.0]], variant="c")
+    rows = {
+        line.split("|")[1].strip(): line.split("|") for line in peer_trainer.variant_table(str(tmp_path)).splitlines()
+    }
+    assert rows["`a`"][2].strip() == "AMD" and rows["`a`"][6].strip().startswith("+2.00")
+    assert rows["`b`"][2].strip() == "Intel" and rows["`b`"][6].strip().startswith("+0.50")
+    assert rows["`c`"][6].strip() == "-" and rows["`sb3_again`"][6].strip() == "-"
