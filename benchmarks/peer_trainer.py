@@ -384,7 +384,6 @@ def run_variant(name: str, seeds, iterations: int, every: int, scenes: int, out:
 
     from jaxflock.outputs import write_json
     from jaxflock.runtime import machine_info
-    from jaxflock.statistics import paired
 
     with open(os.path.join(RESULTS, "peer_trainer.json")) as fh:
         base = json.load(fh)
@@ -401,13 +400,6 @@ def run_variant(name: str, seeds, iterations: int, every: int, scenes: int, out:
         rets = training_returns([p for _, _, p in kept], jaxflock_config(seed, iterations, False))
         runs.append([{"drone_steps": d, "seconds": s, **v, **r} for (d, s, _), v, r in zip(kept, vals, rets)])
     curve = summarise_curve(runs)
-    each = [
-        {
-            "drone_steps": a[0]["drone_steps"],
-            **paired([x for r in a for x in r["scores"]], [x for r in b for x in r["scores"]]),
-        }
-        for a, b in zip(zip(*runs), zip(*base["raw"]["sb3"]))
-    ]
     result = {
         "benchmark": "peer_trainer",
         "variant": name,
@@ -422,16 +414,40 @@ def run_variant(name: str, seeds, iterations: int, every: int, scenes: int, out:
             else VARIANTS[name](jaxflock_config(0, iterations, False)).to_json()
         ),
         "curve": curve,
-        "paired_variant_minus_sb3_at_each_point": each,
         "raw": runs,
     }
+    result = pair_with_same_cpu(result, RESULTS)
     write_json(out, result)
+    each = result["paired_variant_minus_sb3_at_each_point"]
+    pair = (
+        "no SB3 runs on this CPU to pair with"
+        if each is None
+        else (f"paired - sb3 {each[-1]['mean']:+.2f} [{each[-1]['ci_low']:+.2f}, {each[-1]['ci_high']:+.2f}]")
+    )
     print(
         f"{name}: final score {curve[-1]['score_mean']:.2f} (alive {curve[-1]['alive_mean']:.1f}, distance "
-        f"{curve[-1]['distance_mean']:.1f}); paired - sb3 {each[-1]['mean']:+.2f} "
-        f"[{each[-1]['ci_low']:+.2f}, {each[-1]['ci_high']:+.2f}]; wrote {out}"
+        f"{curve[-1]['distance_mean']:.1f}); {pair}; wrote {out}"
     )
     return 0
+
+
+def pair_with_same_cpu(result: dict, results_dir: str) -> dict:
+    """``result`` (a variant's) with its paired difference from SB3 at every kept point,
+    over seeds and scenes, against the SB3 runs recorded on its own CPU
+    (``paired_with`` names them; None and None where there are none)."""
+    from jaxflock.statistics import paired
+
+    ref = _same_machine_sb3(result, results_dir)
+    if ref is None or result.get("variant") == "sb3_again":
+        return dict(result, paired_with=None, paired_variant_minus_sb3_at_each_point=None)
+    each = [
+        {
+            "drone_steps": a[0]["drone_steps"],
+            **paired([x for r in a for x in r["scores"]], [x for r in b for x in r["scores"]]),
+        }
+        for a, b in zip(zip(*result["raw"]), zip(*ref[1]))
+    ]
+    return dict(result, paired_with=ref[0], paired_variant_minus_sb3_at_each_point=each)
 
 
 # ---------------------------------------------------------------- evaluation
@@ -601,7 +617,6 @@ def variant_table(results_dir: str = RESULTS) -> str:
     import glob
     import json
 
-    from jaxflock.statistics import paired
 
     rows = [
         "| variant | CPU | validation score at 16 M | alive | distance | paired - SB3 (same CPU) "
@@ -614,13 +629,11 @@ def variant_table(results_dir: str = RESULTS) -> str:
         if "variant" not in data:  # an earlier whole comparison, kept beside this one
             continue
         last = data["curve"][-1]
-        ref = _same_machine_sb3(data, results_dir)
-        if ref is None or ref[0] == os.path.basename(path):
+        each = pair_with_same_cpu(data, results_dir)["paired_variant_minus_sb3_at_each_point"]
+        if each is None:
             pair = "-"
         else:
-            mine = [x for r in data["raw"] for x in r[-1]["scores"]]
-            theirs = [x for r in ref[1] for x in r[-1]["scores"]]
-            p = paired(mine, theirs)
+            p = each[-1]
             pair = f"{p['mean']:+.2f} [{p['ci_low']:+.2f}, {p['ci_high']:+.2f}]"
         returns = [last.get(f"{k}_mean") for k in TRAINING_RETURN_KEYS]
         rows.append(
