@@ -617,7 +617,6 @@ def variant_table(results_dir: str = RESULTS) -> str:
     import glob
     import json
 
-
     rows = [
         "| variant | CPU | validation score at 16 M | alive | distance | paired - SB3 (same CPU) "
         "| reward per member-step (training env) | its leader distance | removals per 1000 member-steps |",
