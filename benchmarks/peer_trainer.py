@@ -595,7 +595,7 @@ def _same_machine_sb3(data: dict, results_dir: str) -> tuple[str, list] | None:
     # the SB3 rerun first: the variants of a round are paired with the SB3 runs made beside them
     paths = [os.path.join(results_dir, "peer_trainer_sb3_again.json"), os.path.join(results_dir, "peer_trainer.json")]
     paths += sorted(glob.glob(os.path.join(results_dir, "peer_trainer_*.json")))
-    for path in paths:
+    for path in dict.fromkeys(paths):  # each file once, in that order
         if not os.path.exists(path):
             continue
         with open(path) as fh:
@@ -649,7 +649,7 @@ def main(argv=None) -> int:
     mode = parser.add_mutually_exclusive_group(required=True)
     mode.add_argument("--smoke", action="store_true", help="tiny sizes, one seed: checks that the script works")
     mode.add_argument("--full", action="store_true", help="3 seeds per trainer, --iterations each")
-    mode.add_argument("--table", action="store_true", help="print the variants' table (docs/training.md) and stop")
+    mode.add_argument("--table", action="store_true", help="print the variants' table (docs/peer_trainer.md) and stop")
     parser.add_argument("--iterations", type=int, default=216, help="with --full: 74,240 drone-steps each (216)")
     parser.add_argument("--every", type=int, default=27, help="with --full: keep a policy every this many (27)")
     parser.add_argument(

@@ -267,10 +267,14 @@ def make_train(cfg: PPOConfig, **values) -> Trainer:
     # with per-step statistics the batch holds normalised observations, so SGD normalises by nothing
     identity = running_statistics.init_state(specs.Array((spec.obs_size,), float_dtype()))
 
+    def member_slots(shape) -> jax.Array:
+        """Every member's row of an [E, N] array, alive or not (``dead_rows="kept"``)."""
+        return jnp.broadcast_to(jnp.arange(shape[-1]) > 0, shape)
+
     def counted_rows(state) -> jax.Array:
         """[E, N] rows of ``state.obs`` the observation statistics count."""
         if cfg.dead_rows == "kept":
-            return jnp.broadcast_to(jnp.arange(state.obs.shape[-2]) > 0, state.obs.shape[:-1])
+            return member_slots(state.obs.shape[:-1])
         return jax.vmap(neighbours.alive_members)(state.swarm.alive)
 
     def unroll(params, normalizer, env_params, env_state, key):
@@ -290,7 +294,7 @@ def make_train(cfg: PPOConfig, **values) -> Trainer:
             if cfg.dead_rows == "kept":
                 # Stable-Baselines3's way on FlockVectorEnv: a removed member's slot goes on
                 # (its observation and reward 0) until its swarm's episode ends, and counts
-                valid = jnp.broadcast_to(jnp.arange(valid.shape[-1]) > 0, valid.shape)
+                valid = member_slots(valid.shape)
                 ended = new.member_done | (~new.valid & (new.done & ~new.truncated)[:, None])
             # a drone's trajectory ends at its removal, at termination, and where it is not valid
             term = ended.astype(raw.dtype)
@@ -423,14 +427,11 @@ def make_train(cfg: PPOConfig, **values) -> Trainer:
             truncation=trajectories(trunc),
             next_obs=last_obs.reshape((-1,) + last_obs.shape[2:]),
         )
-        if per_step_statistics:  # the batch is normalised already, each step by the statistics of its time
-            sgd_normalizer = identity
-        elif cfg.normalize_observations:
+        if cfg.normalize_observations and not per_step_statistics:
             # brax's way: once per iteration, before SGD; statistics of valid member observations only
             normalizer = running_statistics.update(normalizer, batch.obs, weights=batch.valid.astype(obs.dtype))
-            sgd_normalizer = normalizer
-        else:
-            sgd_normalizer = normalizer
+        # with per-step statistics the batch is normalised already, each step by the statistics of its time
+        sgd_normalizer = identity if per_step_statistics else normalizer
         if cfg.advantages == "rollout":
             batch = rollout_advantages(state.params, sgd_normalizer, batch)
         params, opt_state, losses = sgd(state.params, state.opt_state, sgd_normalizer, batch, k_sgd)

@@ -60,7 +60,7 @@ class RLConfig:
         value is bootstrapped; the interop adapters' way, as Stable-Baselines3
         trains on them). No observation says how much path is left, so under
         ``"termination"`` the values near the end are not a function of what a
-        member sees (docs/training.md).
+        member sees (docs/peer_trainer.md).
     """
 
     approach: approaches.Approach | str = "vector2"
