@@ -84,7 +84,7 @@ def policy_flops(policy, drones: int, approach: str) -> int:
 
 def kernel_runners(scene, envs: int, names) -> list:
     """The same rollouts with the CPU step kernel, where it builds."""
-    from jaxflock import step_kernel
+    from jaxflock.native import step_kernel
 
     if not step_kernel.available():
         return []
@@ -264,7 +264,7 @@ RULE_SETS = ("default", "contacts=boxes,removal=one-sided", "update=sequential",
 def time_rules(scene, envs_values, repeats: int, log) -> list[dict]:
     """Boids option 4 under each of RULE_SETS, one round-robin per environment
     count, with each rule set's cost as a ratio to the default's."""
-    from jaxflock.rules import Rules
+    from jaxflock.sim.rules import Rules
 
     rows = []
     for envs in envs_values:
@@ -446,7 +446,7 @@ def main(argv=None) -> int:
 
     quiet_cache_warnings()
     enable_compilation_cache()
-    from jaxflock.scene import Scene
+    from jaxflock.sim.scene import Scene
 
     if args.full:
         envs_list, drones_list, approach_envs, repeats = (1, 64, 256, 1024), (30, 100, 300, 1000, 4096), (1, 256), 9

@@ -35,7 +35,7 @@ METRICS = ("alive_end", "mean_leader_distance")
 
 def evaluate(policies, kernel: bool, scenes: int, steps: int | None) -> dict:
     """``jaxflock evaluate`` of ``policies`` on the test suite, in this process."""
-    from jaxflock import evaluation
+    from jaxflock.results import evaluation
 
     suite = evaluation.Suite.named("test", scenes=scenes)
     parsed = [(name, evaluation.parse_policy(name)) for name in policies]
@@ -47,7 +47,8 @@ def kernel_in_program(policy_name: str) -> bool:
     import jax
 
     import jaxflock
-    from jaxflock import evaluation, step_kernel
+    from jaxflock.native import step_kernel
+    from jaxflock.results import evaluation
 
     env = jaxflock.FlockEnv(jaxflock.Scene.reference(750), "test", num_envs=2, step_kernel=True)
     state, policy = env.reset(), evaluation.parse_policy(policy_name)
@@ -110,7 +111,7 @@ def main(argv=None) -> int:
     parser.add_argument("--smoke", action="store_true", help="2 scenes, 200 steps: checks that the script works")
     parser.add_argument("--out", default=os.path.join(HERE, "results", "step_kernel_agreement.json"))
     args = parser.parse_args(argv)
-    from jaxflock import step_kernel
+    from jaxflock.native import step_kernel
 
     if not step_kernel.available():
         raise SystemExit("step_kernel_agreement: the CPU step kernel does not build here")

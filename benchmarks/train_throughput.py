@@ -208,8 +208,7 @@ def time_cli(approach: str, envs: int, chunks: int = 4, chunk: int = 10, kernels
 
 
 def kernels_available() -> bool:
-    from jaxflock import step_kernel
-    from jaxflock.learning import mlp_kernel
+    from jaxflock.native import mlp_kernel, step_kernel
 
     return step_kernel.available() and mlp_kernel.available()
 

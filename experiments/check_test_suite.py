@@ -28,7 +28,7 @@ def main(argv=None) -> int:
     parser.add_argument("policies", nargs="*", help="policy names (default: every policy of results.json)")
     parser.add_argument("--results", default=RESULTS)
     args = parser.parse_args(argv)
-    from jaxflock.evaluation import Suite, evaluate, parse_policy
+    from jaxflock.results.evaluation import Suite, evaluate, parse_policy
     from jaxflock.runtime import enable_compilation_cache, quiet_cache_warnings
 
     quiet_cache_warnings()

@@ -2,7 +2,7 @@
 
     python experiments/formation_gains.py      # about 1 minute on 2 cores
 
-Each row changes one gain of ``jaxflock.formation.Formation()`` and runs the
+Each row changes one gain of ``jaxflock.task.formation.Formation()`` and runs the
 rule on the validation suite (16 random scenes on the training paths, keys
 ``PRNGKey(20000 + k)``, 750 obstacles; never the test suite). The default
 gains are the ones this table was used to choose. Writes
@@ -35,10 +35,10 @@ def main(argv=None) -> int:
 
     quiet_cache_warnings()
     enable_compilation_cache()
-    from jaxflock.evaluation import Suite, evaluate
-    from jaxflock.formation import Formation
-    from jaxflock.learning.experiment import selection_score
-    from jaxflock.policies import FormationPolicy
+    from jaxflock.results.evaluation import Suite, evaluate
+    from jaxflock.results.experiment import selection_score
+    from jaxflock.task.formation import Formation
+    from jaxflock.task.policies import FormationPolicy
 
     t0 = time.perf_counter()
     default = Formation()

@@ -65,14 +65,14 @@ def log(msg: str):
 def run_all(args) -> dict:
     import jax
 
-    from jaxflock.env import FlockEnv
-    from jaxflock.evaluation import Suite, evaluate, paired, parse_policy
-    from jaxflock.learning.experiment import selection_score
     from jaxflock.learning.shipped import MODELS_DIR, load, read_meta, shipped_models
-    from jaxflock.policies import FormationPolicy
+    from jaxflock.results.evaluation import Suite, evaluate, paired, parse_policy
+    from jaxflock.results.experiment import selection_score
+    from jaxflock.results.summary import series_dict
     from jaxflock.runtime import machine_info
-    from jaxflock.scene import Scene
-    from jaxflock.summary import series_dict
+    from jaxflock.sim.scene import Scene
+    from jaxflock.task.env import FlockEnv
+    from jaxflock.task.policies import FormationPolicy
 
     t_all = time.perf_counter()
     steps = args.steps
@@ -626,7 +626,7 @@ def _pareto_section(res: dict, fig_rel: str) -> list[str]:
         "",
         f"Every policy of the test suite above (random-{res['scenes']} means, 95 % intervals both ways). Grey: "
         f"{pr['sweep_of']}, the trade-off fixed weights can buy. Blue: the paper's options. Green: the formation "
-        "rule (`jaxflock.formation`, hand-set gains, nothing learned; [formation.md](formation.md)). Orange: the "
+        "rule (`jaxflock.task.formation`, hand-set gains, nothing learned; [formation.md](formation.md)). Orange: the "
         "shipped models; red star: the best by validation score. The shaded band is a leader distance of at most 8.",
         "",
         "| condition of issue 23 for " + res["best_model"] + " | met |",

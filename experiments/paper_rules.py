@@ -47,8 +47,8 @@ BOIDS = ("boids:1", "boids:2", "boids:3", "boids:4")
 
 def run(quick: bool) -> dict:
     import jaxflock
-    from jaxflock import evaluation
     from jaxflock.learning import shipped
+    from jaxflock.results import evaluation
     from jaxflock.runtime import machine_info
 
     suite = evaluation.Suite.named("test", scenes=2 if quick else 32)
@@ -136,7 +136,7 @@ def parity() -> list[dict]:
 
 
 def train() -> None:
-    from jaxflock.learning.experiment import load_experiment, run_experiment
+    from jaxflock.results.experiment import load_experiment, run_experiment
 
     exp = load_experiment(os.path.join(PAPER_DIR, "vector1_small_paper.toml"))
     run_experiment(
@@ -161,7 +161,7 @@ def _summary(p: dict) -> dict:
 
 
 def _paired(rows, base_rows, reference: bool) -> dict:
-    from jaxflock.statistics import paired
+    from jaxflock.results.statistics import paired
 
     rows = [r for r in rows if r["scene"] != "reference"]
     base_rows = [r for r in base_rows if r["scene"] != "reference"]

@@ -16,7 +16,7 @@ TARGET = {"reference_alive": 28, "random_alive": 27, "distance": 8.0, "alive_150
 
 def sweep_policies() -> list[tuple[str, object]]:
     """Boids option 2 with its separation weight scaled: what fixed weights trade."""
-    from jaxflock.policies import BOIDS_OPTIONS, BoidsPolicy
+    from jaxflock.task.policies import BOIDS_OPTIONS, BoidsPolicy
 
     base = BOIDS_OPTIONS[2]
     out = []
@@ -30,7 +30,7 @@ def fresh_path():
     """A leader path in a style no shipped path has, planned like the shipped ones."""
     import numpy as np
 
-    from jaxflock.autopilot import SHIPPED_MARGIN, AutopilotConfig, Style, autopilot, shipped_clearance_scene
+    from jaxflock.sim.autopilot import SHIPPED_MARGIN, AutopilotConfig, Style, autopilot, shipped_clearance_scene
 
     style = Style(
         "swoop",

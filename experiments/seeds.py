@@ -59,9 +59,9 @@ def main(argv=None) -> int:
         print(f"seeds: --seeds must be at least 1, got {args.seeds}", file=sys.stderr)
         return 2
     enable_compilation_cache()
-    from jaxflock.evaluation import Suite, evaluate
-    from jaxflock.learning.experiment import load_experiment, run_experiment
     from jaxflock.learning.shipped import MODELS_DIR, is_model_dir, load
+    from jaxflock.results.evaluation import Suite, evaluate
+    from jaxflock.results.experiment import load_experiment, run_experiment
 
     try:
         exp = load_experiment(os.path.join(HERE, f"{args.name}.toml"))

@@ -46,11 +46,11 @@ def main(argv=None) -> int:
     K, COMFORT = args.k, args.comfort
 
     import jaxflock
-    from jaxflock import evaluation
-    from jaxflock.learning.experiment import selection_score
     from jaxflock.learning.ppo import PPOConfig
     from jaxflock.learning.rewards import register_reward
     from jaxflock.learning.run import train
+    from jaxflock.results import evaluation
+    from jaxflock.results.experiment import selection_score
     from jaxflock.runtime import machine_info
 
     register_reward(f"comfort{COMFORT:g}_k{K:g}", comfort_reward)

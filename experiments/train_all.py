@@ -4,7 +4,7 @@
     python experiments/train_all.py weights_small vector1_big
 
 Each model is one file ``experiments/<name>.toml`` (see
-``jaxflock.learning.experiment``). Training runs go to ``experiments/runs/``
+``jaxflock.results.experiment``). Training runs go to ``experiments/runs/``
 (not committed; rerunning resumes them), the selected policy of each model to
 ``jaxflock/data/models/<name>/`` and its training and validation record to
 ``experiments/results/<name>.json`` (with ``<name>_metrics.csv``). A model
@@ -32,8 +32,8 @@ def main(argv=None) -> int:
     from jaxflock.runtime import enable_compilation_cache, quiet_cache_warnings
 
     quiet_cache_warnings()  # before jax loads
-    from jaxflock.learning.experiment import load_experiment, run_experiment
     from jaxflock.learning.shipped import MODELS_DIR, SHIPPED_NAMES, is_model_dir
+    from jaxflock.results.experiment import load_experiment, run_experiment
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("names", nargs="*", help=f"models to train (default all: {', '.join(SHIPPED_NAMES)})")
@@ -78,8 +78,8 @@ def spread(args) -> int:
     import dataclasses
     import json
 
-    from jaxflock.learning.experiment import load_experiment
     from jaxflock.learning.run import train
+    from jaxflock.results.experiment import load_experiment
 
     exp = load_experiment(os.path.join(HERE, f"{args.spread}.toml"))
     cfg = dataclasses.replace(exp.ppo, num_timesteps=int(args.steps))

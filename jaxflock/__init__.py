@@ -21,48 +21,37 @@ import importlib
 __version__ = "0.1.0"
 
 _EXPORTS = {
-    "Approach": "approaches",
-    "Feature": "approaches",
-    "BOIDS_OPTIONS": "policies",
-    "BoidsPolicy": "policies",
-    "EnvParams": "dynamics",
-    "SwarmState": "dynamics",
-    "FlockEnv": "env",
-    "Rollout": "metrics",
-    "build_params": "params",
-    "LeaderPath": "paths",
-    "load_path": "paths",
-    "Scene": "scene",
-    "WorldConfig": "scene",
-    "Rules": "rules",
-    "Suite": "evaluation",
-    "evaluate": "evaluation",
+    "Approach": "task.approaches",
+    "Feature": "task.approaches",
+    "BOIDS_OPTIONS": "task.policies",
+    "BoidsPolicy": "task.policies",
+    "EnvParams": "sim.dynamics",
+    "SwarmState": "sim.dynamics",
+    "FlockEnv": "task.env",
+    "Rollout": "sim.metrics",
+    "build_params": "sim.params",
+    "LeaderPath": "sim.paths",
+    "load_path": "sim.paths",
+    "Scene": "sim.scene",
+    "WorldConfig": "sim.scene",
+    "Rules": "sim.rules",
+    "Suite": "results.evaluation",
+    "evaluate": "results.evaluation",
 }
+# the layers, bottom up: base modules (checks, runtime, outputs, viz) -> native -> sim -> task
+# -> learning -> results -> parity, interop -> cli (tests/test_imports.py holds the order)
 _SUBMODULES = {
-    "approaches",
-    "autopilot",
-    "broadphase",
+    "checks",
     "cli",
-    "dynamics",
-    "env",
-    "evaluation",
-    "evaluation_plots",
+    "interop",
     "learning",
-    "metrics",
-    "neighbours",
+    "native",
     "outputs",
-    "params",
     "parity",
-    "paths",
-    "perception",
-    "policies",
-    "principles",
+    "results",
     "runtime",
-    "scene",
-    "statistics",
-    "kernels",
-    "step_kernel",
-    "summary",
+    "sim",
+    "task",
     "viz",
 }
 
@@ -94,11 +83,22 @@ def load_policy(name_or_dir: str, approach=None, deterministic: bool = True, net
 
 
 def register_approach(approach, replace: bool = False):
-    """Give an :class:`~jaxflock.approaches.Approach` value a command-line
-    handle (its name); see :func:`jaxflock.approaches.register_approach`."""
-    from .approaches import register_approach as register
+    """Give an :class:`~jaxflock.task.approaches.Approach` value a command-line
+    handle (its name); see :func:`jaxflock.task.approaches.register_approach`."""
+    from .task.approaches import register_approach as register
 
     return register(approach, replace=replace)
+
+
+def approach(name: str):
+    """The registered :class:`~jaxflock.task.approaches.Approach` of ``name``
+    (a shipped one, ``"vector1"``, or one given a handle by
+    :func:`register_approach`); a ValueError names the known ones."""
+    from .task.approaches import get
+
+    if not isinstance(name, str):
+        raise ValueError(f"approach() takes a registered name, got {type(name).__name__}")
+    return get(name)
 
 
 def shipped_models() -> list[str]:
@@ -108,4 +108,4 @@ def shipped_models() -> list[str]:
     return names()
 
 
-__all__ = sorted(_EXPORTS) + ["load_policy", "register_approach", "shipped_models"]
+__all__ = sorted(_EXPORTS) + ["approach", "load_policy", "register_approach", "shipped_models"]

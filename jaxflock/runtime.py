@@ -312,3 +312,17 @@ def progress_printer(label: str = "", stream=None, min_interval: float = 1.0):
         stream.flush()
 
     return show
+
+
+def quiet_mujoco_import() -> None:
+    """Import ``mujoco.mjx`` (brax imports it) with its stdout muted: it prints
+    two lines when its optional GPU package 'warp' is absent. Call before the
+    first brax import; a missing mujoco is brax's concern, not ours."""
+    import contextlib
+    import io
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        try:
+            import mujoco.mjx  # noqa: F401
+        except ImportError:
+            pass

@@ -22,8 +22,8 @@ jax.config.update("jax_enable_x64", True)
 
 from jaxflock import BoidsPolicy, Scene  # noqa: E402
 from jaxflock.parity.compare import replay_windows  # noqa: E402
-from jaxflock.paths import SHIPPED  # noqa: E402
 from jaxflock.runtime import enable_compilation_cache, machine_info  # noqa: E402
+from jaxflock.sim.paths import SHIPPED  # noqa: E402
 
 
 def main(argv=None) -> int:

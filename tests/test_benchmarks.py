@@ -53,7 +53,7 @@ def test_step_cost_smoke(tmp_path):
     mine = {r["approach"]: r for r in result["approaches"] if r["code"] == "this tree"}
     assert mine["vector2"]["policy_flops"] > 0 and mine["boids"]["policy_flops"] == 0
     assert mine["boids"]["ratio_to_baseline"] > 0
-    from jaxflock import step_kernel
+    from jaxflock.native import step_kernel
 
     if step_kernel.available() or os.environ.get("CI"):  # the kernel's rows, timed in the same round-robin
         kernel = [r for r in result["approaches"] if r["code"] == "this tree + step kernel"]
@@ -66,8 +66,7 @@ def test_step_cost_smoke(tmp_path):
 
 
 def test_train_throughput_smoke(tmp_path):
-    from jaxflock import step_kernel
-    from jaxflock.learning import mlp_kernel
+    from jaxflock.native import mlp_kernel, step_kernel
 
     kernels = step_kernel.available() and mlp_kernel.available()
     result = run_script("train_throughput.py", tmp_path / "train_throughput.json")
@@ -110,7 +109,7 @@ def _agrees_over_a_short_flight(result) -> bool:
 
 
 def test_step_kernel_agreement_smoke(tmp_path, monkeypatch):
-    from jaxflock import step_kernel
+    from jaxflock.native import step_kernel
 
     if not step_kernel.available() and not os.environ.get("CI"):
         pytest.skip("no C++ compiler on this machine")

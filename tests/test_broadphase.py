@@ -5,13 +5,13 @@ import numpy as np
 import pytest
 from helpers import brute_nearest_obstacles, brute_obstacle_hits, near_threshold
 
-from jaxflock import broadphase, dynamics
-from jaxflock.approaches import nearest_features
-from jaxflock.params import build_params
-from jaxflock.paths import LeaderPath
-from jaxflock.perception import sense
-from jaxflock.principles import avoidance
-from jaxflock.scene import Scene, WorldConfig
+from jaxflock.sim import broadphase, dynamics
+from jaxflock.sim.params import build_params
+from jaxflock.sim.paths import LeaderPath
+from jaxflock.sim.perception import sense
+from jaxflock.sim.principles import avoidance
+from jaxflock.sim.scene import Scene, WorldConfig
+from jaxflock.task.approaches import nearest_features
 
 R, RD = 5.0, 0.1
 

@@ -55,7 +55,7 @@ def test_simulate_many_envs_reports_mean_and_std(tmp_path, capsys):
 
 
 def test_custom_weights_and_path_file(tmp_path, capsys):
-    from jaxflock.paths import LeaderPath
+    from jaxflock.sim.paths import LeaderPath
 
     f = tmp_path / "p.json"
     LeaderPath([4] * 50 + [0] * 50, [0, 0, 8], name="mine").save(f)

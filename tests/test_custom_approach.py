@@ -12,12 +12,12 @@ import pytest
 from brax.training.agents.ppo import networks as ppo_networks
 
 import jaxflock
-from jaxflock import approaches
 from jaxflock.learning import rewards
 from jaxflock.learning.config import PPOConfig
 from jaxflock.learning.run import train
 from jaxflock.parity.compare import replay_windows
-from jaxflock.perception import unit_or
+from jaxflock.sim.perception import unit_or
+from jaxflock.task import approaches
 
 pytestmark = pytest.mark.slow
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -42,17 +42,17 @@ def steer(params, state, action):
 
 
 RESIDUAL = jaxflock.Approach(
-    NAME,
-    "boids option 2 plus a learned residual in [-0.3, 0.3]",
-    (
+    name=NAME,
+    description="boids option 2 plus a learned residual in [-0.3, 0.3]",
+    features=(
         approaches.Feature("leader_distance", 1, "|p_L - p_i|", "units"),
         approaches.Feature("principles", 15, "the five principle vectors", "as SPEC 3"),
     ),
-    3,
-    -1.0,
-    1.0,
-    observe,
-    steer,
+    action_size=3,
+    action_low=-1.0,
+    action_high=1.0,
+    observe=observe,
+    steer=steer,
 )
 
 
@@ -119,9 +119,9 @@ def test_training_records_the_values_by_name(trained):
 def test_the_learning_environment_pays_the_users_reward():
     """On a swarm whose members trail the leader by 12, the shaped reward is SPEC 5's
     less 0.5 * (12 - 8) per member, times the run's reward scaling."""
-    from jaxflock import dynamics
     from jaxflock.learning import training_env
-    from jaxflock.params import build_params
+    from jaxflock.sim import dynamics
+    from jaxflock.sim.params import build_params
 
     scene = jaxflock.Scene.reference(0, n_drones=4)
     params = build_params(scene, jaxflock.LeaderPath.load("test"))
@@ -230,7 +230,8 @@ def test_the_contact_model_is_a_value_the_step_reads():
     """SPEC 3's sphere contacts are the default; a user's model replaces them (here
     one that removes nobody), and the step kernel, which computes sphere contacts,
     then stands aside."""
-    from jaxflock import dynamics, step_kernel
+    from jaxflock.native import step_kernel
+    from jaxflock.sim import dynamics
 
     def nobody(params, sur, pos, moving):
         return jnp.zeros(pos.shape[0], jnp.int8)

@@ -7,10 +7,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxflock import dynamics
-from jaxflock.params import build_params
-from jaxflock.paths import LeaderPath
-from jaxflock.scene import Scene
+from jaxflock.sim import dynamics
+from jaxflock.sim.params import build_params
+from jaxflock.sim.paths import LeaderPath
+from jaxflock.sim.scene import Scene
 
 X = np.array([1.0, 0, 0])
 
@@ -103,7 +103,7 @@ def test_update_is_synchronous_and_order_free():
     dirs = np.tile(X, (10, 1))
     params, state = setup(pos, dirs)
     w = jnp.array([0.4, 0.8, 0.2, 0.5, 0.6])
-    from jaxflock.approaches import weighted_directions
+    from jaxflock.task.approaches import weighted_directions
 
     new, _ = step(params, state, weighted_directions(state, w))
     perm = np.concatenate([[0], rng.permutation(np.arange(1, 10))])
@@ -120,7 +120,7 @@ def test_update_is_synchronous_and_order_free():
 def test_direction_below_threshold_keeps_old_heading():
     pos = [[0, 0, 10], [0, 20, 10]]
     params, state = setup(pos, [X, [0, 1, 0]])
-    from jaxflock.approaches import _steer_vector
+    from jaxflock.task.approaches import _steer_vector
 
     dirs = _steer_vector(params, state, jnp.zeros((2, 3)))
     np.testing.assert_allclose(np.asarray(dirs[1]), [0, 1, 0])

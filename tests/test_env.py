@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 
 import jaxflock
-from jaxflock import dynamics
-from jaxflock.paths import LeaderPath
-from jaxflock.policies import member_directions
-from jaxflock.scene import Scene
+from jaxflock.sim import dynamics
+from jaxflock.sim.paths import LeaderPath
+from jaxflock.sim.scene import Scene
+from jaxflock.task.policies import member_directions
 
 SHORT = 400
 

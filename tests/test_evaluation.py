@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 import jaxflock
-from jaxflock import evaluation
-from jaxflock.evaluation import Suite, mean_ci, paired, parse_policy
-from jaxflock.paths import SHIPPED
+from jaxflock.results import evaluation
+from jaxflock.results.evaluation import Suite, mean_ci, paired, parse_policy
+from jaxflock.sim.paths import SHIPPED
 
 
 def test_mean_ci_by_hand():
@@ -109,7 +109,7 @@ def test_parse_policy_fixed_weights():
 def test_leader_flies_every_shipped_path_to_its_end_in_every_field(option):
     # SPEC 3.7-3.8: members never end an episode; the shipped paths are clear of every reference field
     scenes, paths = [], []
-    for m in jaxflock.scene.PAPER_OBSTACLE_COUNTS:
+    for m in jaxflock.sim.scene.PAPER_OBSTACLE_COUNTS:
         for name in SHIPPED:
             scenes.append(jaxflock.Scene.reference(m))
             paths.append(jaxflock.load_path(name))

@@ -11,8 +11,8 @@ import pytest
 import jaxflock
 from jaxflock import cli
 from jaxflock.learning import checkpoint, shipped
-from jaxflock.learning.experiment import Experiment, load_experiment, run_experiment, selection_score
 from jaxflock.learning.ppo import PPOConfig
+from jaxflock.results.experiment import Experiment, load_experiment, run_experiment, selection_score
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 EXPERIMENTS = os.path.join(HERE, "..", "experiments")

@@ -17,7 +17,7 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from jaxflock import cli
-from jaxflock.paths import LeaderPath
+from jaxflock.sim.paths import LeaderPath
 
 ENV = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3")
 TINY_TRAIN = [
@@ -376,7 +376,7 @@ def test_new_run_into_a_used_directory_is_refused_unless_overwrite(trained_run, 
 
 # ------------------------------------------------------------ 9. unsafe paths
 def test_path_start_under_the_floor_or_inside_an_obstacle(tmp_path, capsys):
-    from jaxflock.scene import Scene
+    from jaxflock.sim.scene import Scene
 
     under = tmp_path / "under.json"
     LeaderPath([0] * 10, [0, 0, 0.05], name="under").save(under)
@@ -755,9 +755,9 @@ def test_train_memory_is_estimated_before_anything(tmp_path, capsys):
 
 def test_memory_estimate_follows_the_measured_crowd():
     # the estimate was 1.6 GB where 100,000 drones used over 6.4 GB: the start crowd sizes the lists
-    from jaxflock import memory, neighbours
-    from jaxflock.params import size_neighbour_list
-    from jaxflock.scene import Scene
+    from jaxflock.sim import memory, neighbours
+    from jaxflock.sim.params import size_neighbour_list
+    from jaxflock.sim.scene import Scene
 
     assert memory.LIST_ABOVE == neighbours.LIST_ABOVE
     n = 2000
@@ -858,7 +858,7 @@ def test_a_model_with_non_finite_parameters_is_refused(tmp_path, capsys):
 
 
 def test_api_scene_of_a_billion_obstacles_is_refused_at_once():
-    from jaxflock.scene import Scene
+    from jaxflock.sim.scene import Scene
 
     t0 = time.perf_counter()
     with pytest.raises(ValueError, match="1,000,000,000 obstacles need about"):
@@ -934,7 +934,7 @@ def test_random_recipes_are_typed_or_one_line(tmp_path_factory, items):
     import dataclasses
     import math
 
-    from jaxflock.learning.experiment import load_experiment
+    from jaxflock.results.experiment import load_experiment
 
     root = tmp_path_factory.mktemp("toml")
     recipe = root / "r.toml"
@@ -960,7 +960,7 @@ def test_random_recipes_are_typed_or_one_line(tmp_path_factory, items):
 
 def test_a_kernel_that_cannot_be_built_is_recorded_as_off(tmp_path, capsys, monkeypatch):
     # doubtful case: --sgd-kernel without a compiler recorded sgd_kernel: true though JAX code ran
-    from jaxflock.learning import mlp_kernel
+    from jaxflock.native import mlp_kernel
 
     monkeypatch.setattr(mlp_kernel, "available", lambda: False)
     out = tmp_path / "run"

@@ -9,15 +9,16 @@ import numpy as np
 import pytest
 
 import jaxflock
-from jaxflock import approaches, dynamics
-from jaxflock.approaches import FORMATION, HYBRID, hybrid_approach
-from jaxflock.evaluation import parse_policy
-from jaxflock.formation import Formation, formation_directions
-from jaxflock.params import build_params
 from jaxflock.parity.compare import replay_windows
-from jaxflock.paths import LeaderPath
-from jaxflock.policies import FormationPolicy
-from jaxflock.scene import Scene
+from jaxflock.results.evaluation import parse_policy
+from jaxflock.sim import dynamics
+from jaxflock.sim.params import build_params
+from jaxflock.sim.paths import LeaderPath
+from jaxflock.sim.scene import Scene
+from jaxflock.task import approaches
+from jaxflock.task.approaches import FORMATION, HYBRID, hybrid_approach
+from jaxflock.task.formation import Formation, formation_directions
+from jaxflock.task.policies import FormationPolicy
 
 
 def swarm(pos, dirs, alive=None):
@@ -76,7 +77,7 @@ def test_the_leader_flies_its_path_and_the_dead_keep_their_direction():
     dirs = [[1, 0, 0], [0, 1, 0], [0, 0, 1]]
     params, state = swarm(pos, dirs, alive=[True, True, False])
     env_dirs = np.asarray(
-        jaxflock.policies.member_directions(FormationPolicy.of(), params, state, jax.random.PRNGKey(0))
+        jaxflock.task.policies.member_directions(FormationPolicy.of(), params, state, jax.random.PRNGKey(0))
     )
     assert np.isfinite(env_dirs).all()
     np.testing.assert_allclose(np.linalg.norm(env_dirs, axis=1), 1.0, atol=1e-6)

@@ -64,12 +64,79 @@ def find_cycle(graph):
 
 def test_the_walker_sees_real_edges_and_would_see_a_cycle():
     graph = import_graph()
-    assert "jaxflock.dynamics" in graph["jaxflock.env"]
+    assert "jaxflock.sim.dynamics" in graph["jaxflock.task.env"]
     assert "jaxflock.learning.networks" in graph["jaxflock.learning.network_policy"]
-    assert "jaxflock.learning.shipped" in graph["jaxflock.evaluation"]  # a lazy import counts too
+    assert "jaxflock.learning.shipped" in graph["jaxflock.results.policy_specs"]  # a lazy import counts too
     broken = {k: set(v) for k, v in graph.items()}
-    broken["jaxflock.scene"].add("jaxflock.env")
+    broken["jaxflock.sim.scene"].add("jaxflock.task.env")
     assert find_cycle(broken) is not None
+
+
+#: The layers, bottom up. A module may import its own layer and those below;
+#: the package's own ``__init__`` (the public API's lazy names) is above all.
+LAYERS = (
+    ("base", {"jaxflock.checks", "jaxflock.runtime", "jaxflock.outputs", "jaxflock.viz"}),
+    ("native", "jaxflock.native"),
+    ("sim", "jaxflock.sim"),
+    ("task", "jaxflock.task"),
+    ("learning", "jaxflock.learning"),
+    ("results", "jaxflock.results"),
+    ("parity", "jaxflock.parity"),
+    ("interop", "jaxflock.interop"),
+    ("cli", "jaxflock.cli"),
+    ("entry", {"jaxflock._console", "jaxflock.__main__", "jaxflock.cli.__main__", "jaxflock"}),
+)
+#: modules at the package's top, beside the subpackages (issue: at most about 12)
+TOP_LEVEL_LIMIT = 12
+#: lines a module may have (about 450)
+MODULE_LINE_LIMIT = 460
+
+
+def layer_of(module: str) -> int:
+    for index, (_, where) in enumerate(LAYERS):  # a named module first, then a subpackage
+        if isinstance(where, set) and module in where:
+            return index
+    for index, (_, where) in enumerate(LAYERS):
+        if isinstance(where, str) and (module == where or module.startswith(where + ".")):
+            return index
+    raise AssertionError(f"{module} belongs to no layer: add it to LAYERS")
+
+
+def climbs(graph) -> list[str]:
+    """Every import that reaches a layer above its own, lazy ones included.
+    ``parity`` and ``interop`` are siblings: neither may import the other."""
+    found = []
+    siblings = {layer_of("jaxflock.parity"), layer_of("jaxflock.interop")}
+    for mod, targets in graph.items():
+        for target in targets:
+            a, b = layer_of(mod), layer_of(target)
+            if b > a or (a != b and {a, b} == siblings):
+                found.append(f"{mod} ({LAYERS[a][0]}) -> {target} ({LAYERS[b][0]})")
+    return sorted(found)
+
+
+def test_imports_flow_down_the_layers():
+    assert climbs(import_graph()) == []
+
+
+def test_the_layer_check_sees_a_climb_even_a_lazy_one():
+    graph = {k: set(v) for k, v in import_graph().items()}
+    assert "jaxflock.native.kernels" in graph["jaxflock.sim.dynamics"]  # a real edge downwards
+    graph["jaxflock.native.kernels"].add("jaxflock.learning.networks")  # the old lazy climb
+    graph["jaxflock.results.evaluation"].add("jaxflock.cli.common")
+    graph["jaxflock.parity.compare"].add("jaxflock.interop.gymnasium_env")
+    assert len(climbs(graph)) == 3
+
+
+def test_the_top_level_is_small_and_no_module_is_long():
+    top = sorted(p.name for p in ROOT.glob("*.py"))
+    assert len(top) <= TOP_LEVEL_LIMIT, top
+    long = {
+        str(p.relative_to(ROOT)): n
+        for p in ROOT.rglob("*.py")
+        if (n := len(p.read_text().splitlines())) > MODULE_LINE_LIMIT
+    }
+    assert long == {}
 
 
 def test_the_package_has_no_import_cycle():

@@ -9,9 +9,10 @@ import pytest
 from flax import struct
 
 import jaxflock
-from jaxflock import approaches, dynamics
-from jaxflock.paths import LeaderPath
-from jaxflock.scene import Scene, WorldConfig
+from jaxflock.sim import dynamics
+from jaxflock.sim.paths import LeaderPath
+from jaxflock.sim.scene import Scene, WorldConfig
+from jaxflock.task import approaches
 
 jaxmarl_env = pytest.importorskip("jaxflock.interop.jaxmarl_env")
 FlockMultiAgentEnv = jaxmarl_env.FlockMultiAgentEnv

@@ -1,6 +1,6 @@
 """The PettingZoo and Gymnasium adapters (jaxflock.interop): the libraries'
 own API checkers, removals and episode ends at the step JAX makes them,
-trajectories equal to jaxflock.dynamics driven directly, the vector env's
+trajectories equal to jaxflock.sim.dynamics driven directly, the vector env's
 dead slots and SAME_STEP autoreset, and one-line errors for bad input."""
 
 import subprocess
@@ -17,10 +17,11 @@ from gymnasium.utils.env_checker import check_env  # noqa: E402
 from pettingzoo.test import parallel_api_test, parallel_seed_test  # noqa: E402
 
 import jaxflock  # noqa: E402
-from jaxflock import approaches, dynamics  # noqa: E402
 from jaxflock.interop import FlockCentralEnv, FlockParallelEnv, FlockVectorEnv  # noqa: E402
-from jaxflock.paths import LeaderPath  # noqa: E402
-from jaxflock.scene import Scene  # noqa: E402
+from jaxflock.sim import dynamics  # noqa: E402
+from jaxflock.sim.paths import LeaderPath  # noqa: E402
+from jaxflock.sim.scene import Scene  # noqa: E402
+from jaxflock.task import approaches
 
 SMALL = Scene.reference(250, n_drones=6)
 # members 1 and 2 are 0.5 apart on a line (x); flown at each other at 0.1/step they touch at step 2

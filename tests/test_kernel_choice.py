@@ -12,10 +12,10 @@ import pytest
 from jax import export
 
 import jaxflock
-from jaxflock import cli, step_kernel
-from jaxflock.learning import mlp_kernel
+from jaxflock import cli
 from jaxflock.learning.network_policy import NetworkPolicy
 from jaxflock.learning.ppo import PPOConfig, build_env_params, make_train
+from jaxflock.native import mlp_kernel, step_kernel
 
 TARGETS = (step_kernel.TARGET, step_kernel.NEAREST_TARGET, mlp_kernel.FORWARD, mlp_kernel.INFER, mlp_kernel.BACKWARD)
 TINY = dict(
@@ -167,7 +167,7 @@ def test_network_policies_of_other_activations_never_run_in_the_kernel():
 
     from jaxflock.learning.networks import MLPNetworks, make_networks
 
-    spec = jaxflock.approaches.get("vector2")
+    spec = jaxflock.task.approaches.get("vector2")
     net = MLPNetworks((16, 16), (16, 16), activation="tanh")
     nets = make_networks(spec, net)
     policy = NetworkPolicy(

@@ -11,13 +11,15 @@ import numpy as np
 import pytest
 
 import jaxflock
-from jaxflock import approaches, cli, dynamics
+from jaxflock import cli
 from jaxflock.learning import checkpoint, rewards, training_env
 from jaxflock.learning.ppo import Batch, PPOConfig, build_env_params, make_train, policy_from_state
 from jaxflock.learning.run import train
 from jaxflock.learning.training_sets import TRAINING_SETS, build_slot_params, plan_slots
-from jaxflock.paths import TRAIN_PATHS
-from jaxflock.scene import Scene
+from jaxflock.sim import dynamics
+from jaxflock.sim.paths import TRAIN_PATHS
+from jaxflock.sim.scene import Scene
+from jaxflock.task import approaches
 
 pytestmark = pytest.mark.slow
 

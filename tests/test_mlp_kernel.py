@@ -12,9 +12,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxflock.learning import mlp_kernel
 from jaxflock.learning.networks import make_networks
 from jaxflock.learning.ppo import PPOConfig, build_env_params, entropy_given_noise, make_train
+from jaxflock.native import mlp_kernel
 
 # CI machines have a compiler: there a missing kernel is a failure, not a skip
 pytestmark = pytest.mark.skipif(
@@ -324,7 +324,7 @@ def test_cli_flag_sets_the_config():
 def test_a_missing_compiler_falls_back_to_brax_networks(tmp_path):
     script = (
         "import jax\n"
-        "from jaxflock.learning import mlp_kernel\n"
+        "from jaxflock.native import mlp_kernel\n"
         "from jaxflock.learning.ppo import PPOConfig, build_env_params, entropy_given_noise, make_train\n"
         f"cfg = PPOConfig(**{TINY!r}, sgd_kernel=True)\n"
         "train = make_train(cfg)\n"

@@ -9,10 +9,10 @@ import pytest
 from helpers import brute_principles
 
 import jaxflock
-from jaxflock import dynamics, neighbours
-from jaxflock.env import NeighbourOverflowError
-from jaxflock.policies import member_directions
-from jaxflock.scene import Scene
+from jaxflock.sim import dynamics, neighbours
+from jaxflock.sim.scene import Scene
+from jaxflock.task.env import NeighbourOverflowError
+from jaxflock.task.policies import member_directions
 
 
 def brute_pairs(pos, alive, cutoff):

@@ -14,12 +14,13 @@ import pytest
 from flax import struct
 
 import jaxflock
-from jaxflock import approaches, dynamics
-from jaxflock.evaluation import Suite
 from jaxflock.parity import BulletFlockEnv
 from jaxflock.parity.compare import replay, replay_statistical, replay_windows
-from jaxflock.policies import member_directions
-from jaxflock.scene import Scene
+from jaxflock.results.evaluation import Suite
+from jaxflock.sim import dynamics
+from jaxflock.sim.scene import Scene
+from jaxflock.task import approaches
+from jaxflock.task.policies import member_directions
 
 pytestmark = pytest.mark.parity
 

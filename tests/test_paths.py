@@ -9,9 +9,9 @@ import pytest
 from scipy.spatial import cKDTree
 
 import jaxflock
-from jaxflock import autopilot, paths
-from jaxflock.paths import LeaderPath, PathError
-from jaxflock.scene import Scene
+from jaxflock.sim import autopilot, paths
+from jaxflock.sim.paths import LeaderPath, PathError
+from jaxflock.sim.scene import Scene
 
 
 def test_round_trip(tmp_path):

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 from helpers import brute_principles
 
-from jaxflock import dynamics
-from jaxflock.approaches import weighted_directions
-from jaxflock.params import build_params
-from jaxflock.paths import LeaderPath
-from jaxflock.scene import Scene
+from jaxflock.sim import dynamics
+from jaxflock.sim.params import build_params
+from jaxflock.sim.paths import LeaderPath
+from jaxflock.sim.scene import Scene
+from jaxflock.task.approaches import weighted_directions
 
 
 def params_for(starts, centres=np.zeros((0, 3)), radii=np.zeros(0)):

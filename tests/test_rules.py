@@ -14,12 +14,12 @@ import pybullet
 import pytest
 
 import jaxflock
-from jaxflock import contacts, dynamics
 from jaxflock.parity import BulletFlockEnv
 from jaxflock.parity.bullet_paper import CONE_MESH, CONE_VERTICES, paper_quaternion
 from jaxflock.parity.compare import replay_windows
-from jaxflock.rules import FLOOR_BOXES, PAPER, QUERY_HALF, Rules
-from jaxflock.scene import Scene
+from jaxflock.sim import contacts, dynamics
+from jaxflock.sim.rules import FLOOR_BOXES, PAPER, QUERY_HALF, Rules
+from jaxflock.sim.scene import Scene
 
 FAR = np.array([40.0, 45.0, 20.0])  # outside the field's y range: no obstacle near
 
@@ -48,7 +48,7 @@ def test_rules_parse_name_and_refuse_bad_values():
 def test_a_rule_sets_name_is_taken_where_a_value_is():
     scene = Scene.reference(0, n_drones=4)
     assert jaxflock.FlockEnv(scene, "test", rules="paper").params.rules == PAPER
-    from jaxflock.evaluation import paper_note
+    from jaxflock.results.evaluation import paper_note
 
     assert "its own rules (one-sided box contacts" in paper_note(Rules())
     assert "own, unpublished path" in paper_note(PAPER)
@@ -58,7 +58,7 @@ def test_a_rule_sets_name_is_taken_where_a_value_is():
 def test_jaxmarl_refuses_rules_that_contradict_its_parameters():
     pytest.importorskip("jaxmarl")
     from jaxflock.interop import FlockMultiAgentEnv
-    from jaxflock.params import build_params
+    from jaxflock.sim.params import build_params
 
     params = build_params(Scene.reference(0, n_drones=4), jaxflock.load_path("test"))
     with pytest.raises(ValueError, match="rules 'paper' given with parameters built under 'default'"):

@@ -4,7 +4,7 @@ import jax
 import numpy as np
 import pytest
 
-from jaxflock.scene import Scene, WorldConfig
+from jaxflock.sim.scene import Scene, WorldConfig
 
 
 def test_reference_leader_start_matches_the_paper():

@@ -14,9 +14,10 @@ import numpy as np
 import pytest
 
 import jaxflock
-from jaxflock import approaches, dynamics, policies, step_kernel
-from jaxflock.learning import mlp_kernel
-from jaxflock.params import build_params
+from jaxflock.native import mlp_kernel, step_kernel
+from jaxflock.sim import dynamics
+from jaxflock.sim.params import build_params
+from jaxflock.task import approaches, policies
 
 # CI machines have a compiler: there a missing kernel is a failure, not a skip
 pytestmark = pytest.mark.skipif(
@@ -262,7 +263,7 @@ def test_float64_positions_do_not_use_the_kernel():
 def test_a_missing_compiler_falls_back_to_the_jax_step(tmp_path):
     script = (
         "import jaxflock\n"
-        "from jaxflock import step_kernel\n"
+        "from jaxflock.native import step_kernel\n"
         "assert not step_kernel.available()\n"
         "env = jaxflock.FlockEnv(jaxflock.Scene.reference(750), 'test', num_envs=2, step_kernel=True)\n"
         "run = env.rollout(jaxflock.BoidsPolicy.option(4), steps=50, state=env.reset(start_step=3000))\n"
@@ -382,7 +383,7 @@ def test_several_devices_use_the_jax_step_with_one_line():
     """With a mesh XLA would gather every environment onto each device for the custom call."""
     script = (
         "import jax, jaxflock\n"
-        "from jaxflock import step_kernel\n"
+        "from jaxflock.native import step_kernel\n"
         "env = jaxflock.FlockEnv(jaxflock.Scene.reference(0), 'test', num_envs=2, step_kernel=True)\n"
         "state = env.reset()\n"
         "text = env._chunk_fn(2).lower(env.params, state, jaxflock.BoidsPolicy.option(4), jax.random.PRNGKey(0), 2)"
@@ -395,3 +396,15 @@ def test_several_devices_use_the_jax_step_with_one_line():
     assert proc.stdout.split() == ["2", "False"]
     notes = [line for line in proc.stderr.splitlines() if "step kernel" in line]
     assert len(notes) == 1 and "one device" in notes[0]
+
+
+def test_the_kernels_build_with_warnings_as_errors(tmp_path):
+    from jaxflock.native import build
+
+    source = tmp_path / "warns.cc"
+    source.write_text('extern "C" int f(int x) { int unused = 1; return x; }\n')
+    with pytest.raises(RuntimeError, match="warnings being treated as errors"):
+        build._build(str(source), build.COMMON_FLAGS, str(tmp_path / "warns.so"))
+    relaxed = tuple(f for f in build.COMMON_FLAGS if f != "-Werror")  # the same source builds without the flag
+    build._build(str(source), relaxed, str(tmp_path / "warns.so"))
+    assert (tmp_path / "warns.so").exists()

@@ -10,7 +10,7 @@ import jaxflock
 from jaxflock import cli
 from jaxflock.parity import BulletFlockEnv
 from jaxflock.parity.viewer import KeyboardLeader, VideoWriter, record_flight
-from jaxflock.scene import Scene
+from jaxflock.sim.scene import Scene
 
 DOWN, TRIGGERED, RELEASED = pybullet.KEY_IS_DOWN, pybullet.KEY_WAS_TRIGGERED, pybullet.KEY_WAS_RELEASED
 L, R, U, D = pybullet.B3G_LEFT_ARROW, pybullet.B3G_RIGHT_ARROW, pybullet.B3G_UP_ARROW, pybullet.B3G_DOWN_ARROW

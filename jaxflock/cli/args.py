@@ -13,7 +13,7 @@ import argparse
 import re
 
 from .. import checks
-from ..rules import UPDATES, Rules
+from ..sim.rules import UPDATES, Rules
 
 
 class CliError(Exception):
@@ -70,7 +70,7 @@ def length(what: str):
     """A world length flag (--speed, --radius): the scene's own check."""
 
     def parse(text: str):
-        from ..scene import check_length  # at parse time: scene imports jax
+        from ..sim.scene import check_length  # at parse time: scene imports jax
 
         return checks.flag(what, check_length)(text)
 
@@ -78,7 +78,7 @@ def length(what: str):
 
 
 def weight_list(text: str) -> tuple[float, ...]:
-    from ..policies import check_weights  # at parse time: policies imports jax
+    from ..task.policies import check_weights  # at parse time: policies imports jax
 
     try:
         values = [float(v) for v in text.split(",")]

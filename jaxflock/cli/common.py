@@ -11,13 +11,13 @@ import os
 
 import jax
 
-from .. import approaches
-from ..dynamics import KIND_NAMES
-from ..memory import check_fits
 from ..outputs import check_output_dir
-from ..paths import LeaderPath, check_path_safety
-from ..policies import BoidsPolicy
-from ..scene import Scene, WorldConfig
+from ..sim.dynamics import KIND_NAMES
+from ..sim.memory import check_fits
+from ..sim.paths import LeaderPath, check_path_safety
+from ..sim.scene import Scene, WorldConfig
+from ..task import approaches
+from ..task.policies import BoidsPolicy
 from .args import CliError
 
 #: The removal kinds in the order the tables print them (floor/obstacle/drone).
@@ -44,7 +44,7 @@ def resolve_policy(args):
                 "--policy names the policy (a trained network or the formation rule): drop --option/--weights"
             )
         if args.policy.partition(":")[0] == "formation":  # the rule, not a trained network
-            from ..evaluation import parse_policy
+            from ..results.evaluation import parse_policy
 
             if args.approach not in (None, "formation"):
                 raise CliError(f"--policy {args.policy} is the formation rule: drop --approach {args.approach}")

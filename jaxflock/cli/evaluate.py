@@ -6,9 +6,9 @@ import json
 import os
 import time
 
-from .. import evaluation
-from ..evaluation_plots import plot_evaluation
 from ..outputs import staged_output
+from ..results import evaluation
+from ..results.evaluation_plots import plot_evaluation
 from ..runtime import machine_info, progress_printer
 from .args import rules_of
 from .common import check_result_dir, check_suite, print_rules_note

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-from ..approaches import observation_tables
 from ..outputs import atomic_file, check_output_file
+from ..task.approaches import observation_tables
 
 LAYOUTS_HEADER = """# Observation layouts
 
-Generated from `jaxflock/approaches.py` by `jaxflock layouts --write docs/observations.md`
+Generated from `jaxflock/task/approaches.py` by `jaxflock layouts --write docs/observations.md`
 (a test checks that this file matches the code). Rows of the leader and of removed drones
 are zero; the learner masks them out. Units: world units, steps, radians.
 

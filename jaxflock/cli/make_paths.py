@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ..autopilot import make_shipped_paths
+from ..sim.autopilot import make_shipped_paths
 
 
 def run(args) -> int:

@@ -9,9 +9,9 @@ import numpy as np
 
 from ..parity.bullet_env import BulletFlockEnv
 from ..parity.viewer import display_problem, gui_key_events, record_flight
-from ..paths import LeaderPath
-from ..policies import BoidsPolicy
-from ..scene import Scene
+from ..sim.paths import LeaderPath
+from ..sim.scene import Scene
+from ..task.policies import BoidsPolicy
 from .args import CliError
 
 

@@ -10,13 +10,13 @@ import sys
 
 import jax
 
-from ..evaluation import Suite, describe_rules
 from ..outputs import check_output_file, staged_output
 from ..parity.bullet_env import BulletFlockEnv
 from ..parity.compare import replay, replay_statistical, replay_windows
 from ..parity.viewer import VideoWriter, display_problem
-from ..paths import LeaderPath
+from ..results.evaluation import Suite, describe_rules
 from ..runtime import machine_info, progress_printer
+from ..sim.paths import LeaderPath
 from ..viz import plot_per_scene, plot_position_error
 from .args import CliError, rules_of
 from .common import REMOVAL_KINDS, build_scenes, check_result_dir, check_suite, fmt, print_rules_note, resolve_policy

@@ -11,12 +11,12 @@ import warnings
 import jax
 import numpy as np
 
-from ..env import FlockEnv
-from ..evaluation import PAPER_TABLE2, describe_rules, paper_note
 from ..outputs import staged_output
-from ..paths import LeaderPath
+from ..results.evaluation import PAPER_TABLE2, describe_rules, paper_note
+from ..results.summary import series_dict, summarise
 from ..runtime import machine_info, progress_printer
-from ..summary import series_dict, summarise
+from ..sim.paths import LeaderPath
+from ..task.env import FlockEnv
 from ..viz import plot_series
 from .args import rules_of
 from .common import REMOVAL_KINDS, build_scenes, check_result_dir, fmt, print_rules_note, resolve_policy

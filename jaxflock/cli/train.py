@@ -9,9 +9,9 @@ import sys
 import jax
 
 from ..learning import distributed
-from ..learning.experiment import load_experiment
 from ..learning.ppo import PPOConfig
 from ..learning.run import train
+from ..results.experiment import load_experiment
 from .args import HYPERPARAMETER_FLAGS, CliError, rules_of
 
 PPO_FLAGS = (
@@ -74,6 +74,7 @@ def run(args) -> int:
         quiet=args.quiet,
         overwrite=args.overwrite,
         seeds=args.seeds,
+        tensorboard=args.tensorboard,
     )
     if multi and jax.process_index() > 0:
         print(f"process {jax.process_index()} of {jax.process_count()}: done ({args.out} is written by process 0)")

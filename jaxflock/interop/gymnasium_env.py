@@ -29,7 +29,7 @@ member ``i`` of swarm ``e``; one ``step`` is one jitted, vmapped device call:
 - ``infos["alive"]`` (bool [num_envs]): the slot's member is alive in the
   returned observation (True again after its swarm reset);
   ``infos["removal_kind"]`` (int8 [num_envs]): the slot's removal at this
-  step (``jaxflock.dynamics.NONE/FLOOR/OBSTACLE/DRONE``).
+  step (``jaxflock.sim.dynamics.NONE/FLOOR/OBSTACLE/DRONE``).
 """
 
 from __future__ import annotations
@@ -44,13 +44,14 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from .. import approaches, dynamics, update
-from ..dynamics import EnvParams, SwarmState
 from ..learning import rewards, training_env
-from ..params import build_params
-from ..paths import LeaderPath
-from ..rules import DEFAULT, Rules
-from ..scene import Scene, check_count
+from ..sim import dynamics, update
+from ..sim.dynamics import EnvParams, SwarmState
+from ..sim.params import build_params
+from ..sim.paths import LeaderPath
+from ..sim.rules import DEFAULT, Rules
+from ..sim.scene import Scene, check_count
+from ..task import approaches
 
 RENDER_MODES = ["rgb_array"]
 
@@ -72,7 +73,7 @@ def episode_config(approach, reward, episode_length, random_starts, reward_scali
 
 def single_params(scene: Scene | None, path, rules: Rules = DEFAULT) -> EnvParams:
     """Device parameters of one swarm (default scene: ``Scene.reference(750)``)
-    under ``rules`` (:class:`~jaxflock.rules.Rules`, SPEC 3's by default)."""
+    under ``rules`` (:class:`~jaxflock.sim.rules.Rules`, SPEC 3's by default)."""
     scene = Scene.reference(750) if scene is None else scene
     if not isinstance(scene, Scene):
         raise ValueError(f"scene must be a jaxflock Scene, got {type(scene).__name__}")

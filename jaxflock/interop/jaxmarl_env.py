@@ -4,7 +4,7 @@ The agents are the members ``drone_1 .. drone_{N-1}``; the leader (drone 0)
 is part of the environment and flies its path. Every agent observes its row of
 the approach's observation (``[obs_size]`` float32, zero once it is removed)
 and acts in the approach's box (``[action_size]``). One step is
-:func:`jaxflock.dynamics.step` on the directions the approach's ``steer``
+:func:`jaxflock.sim.dynamics.step` on the directions the approach's ``steer``
 makes of the actions, so a rollout through this interface is the rollout of
 :class:`jaxflock.FlockEnv` under the same policy, bit for bit (given actions
 computed as FlockEnv computes them: the policy on the [N, obs] rows). Under
@@ -17,7 +17,7 @@ from the agent's removal on, and for everyone when the episode ends:
 termination (the path used up, or the leader hit something; SPEC 3.7) or
 truncation (SPEC 5's rule, the approach's own rule, ``episode_length``).
 ``infos`` holds ``terminated`` and ``truncated`` (scalars) and ``removal_kind``
-([N - 1] int8, :data:`jaxflock.dynamics.KIND_NAMES`). Auto-reset is jaxmarl's
+([N - 1] int8, :data:`jaxflock.sim.dynamics.KIND_NAMES`). Auto-reset is jaxmarl's
 own ``step``; ``step_env`` never resets.
 
 Everything is pure and jittable; vmap ``reset`` over keys and ``step_env`` /
@@ -51,13 +51,14 @@ with contextlib.redirect_stdout(io.StringIO()):
     from jaxmarl.environments import spaces
     from jaxmarl.environments.multi_agent_env import MultiAgentEnv, State
 
-from .. import approaches, update
-from ..dynamics import EnvParams, SwarmState
 from ..learning import rewards, training_env
-from ..params import DEFAULT_CELL_SIZE, build_params
-from ..paths import LeaderPath
-from ..rules import DEFAULT, Rules, check_rules
-from ..scene import Scene
+from ..sim import update
+from ..sim.dynamics import EnvParams, SwarmState
+from ..sim.params import DEFAULT_CELL_SIZE, build_params
+from ..sim.paths import LeaderPath
+from ..sim.rules import DEFAULT, Rules, check_rules
+from ..sim.scene import Scene
+from ..task import approaches
 
 OBS_DTYPE = jnp.float32
 
@@ -105,7 +106,7 @@ class FlockMultiAgentEnv(MultiAgentEnv):
         with ``path`` and ``cell_size``).
       path: the leader's path when ``source`` is a scene (shipped name, file
         or :class:`LeaderPath`).
-      approach: a per-drone :class:`~jaxflock.approaches.Approach` or its
+      approach: a per-drone :class:`~jaxflock.task.approaches.Approach` or its
         registered name (not boids, which has nothing to act on).
       reward: ``(before, after, kinds, params) -> [N]`` or a registered name.
       episode_length: truncate after this many steps (0: no limit).
@@ -114,7 +115,7 @@ class FlockMultiAgentEnv(MultiAgentEnv):
         the scene's layout (what ``FlockEnv.reset()`` gives).
       truncation: ``(params, state) -> bool`` or a registered name (SPEC 5's).
       min_remaining: a random start leaves at least this many path steps.
-      rules: the rule set when ``source`` is a scene (:class:`~jaxflock.rules.Rules`
+      rules: the rule set when ``source`` is a scene (:class:`~jaxflock.sim.rules.Rules`
         or its name; default SPEC 3's); an ``EnvParams`` carries its own, and a
         different one given with it is refused.
     """

@@ -3,7 +3,7 @@
 The agents are the members, ``drone_1`` .. ``drone_{N-1}`` (row ``i`` of the
 swarm); the leader (row 0) is part of the environment, steered by its path.
 Each step is one jitted call (:func:`jaxflock.interop.gymnasium_env.swarm_step`:
-the approach's steering, one :func:`jaxflock.dynamics.step`, SPEC 5
+the approach's steering, one :func:`jaxflock.sim.dynamics.step`, SPEC 5
 rewards, episode ends), compiled once per configuration.
 
 Episode ends, per agent: a removed member gets its final (penalty) reward and
@@ -21,11 +21,12 @@ import jax
 import numpy as np
 from pettingzoo import ParallelEnv
 
-from .. import approaches, dynamics
-from ..dynamics import SwarmState
 from ..learning import rewards
-from ..rules import DEFAULT, Rules
-from ..scene import Scene
+from ..sim import dynamics
+from ..sim.dynamics import SwarmState
+from ..sim.rules import DEFAULT, Rules
+from ..sim.scene import Scene
+from ..task import approaches
 from .gymnasium_env import (
     RENDER_MODES,
     action_box,
@@ -52,9 +53,9 @@ class FlockParallelEnv(ParallelEnv):
     ``20 - |p_L - p_i|`` in units), times ``reward_scaling``.
 
     Args:
-      approach: a per-drone :class:`~jaxflock.approaches.Approach` value or a
+      approach: a per-drone :class:`~jaxflock.task.approaches.Approach` value or a
         registered name.
-      scene: a :class:`~jaxflock.scene.Scene` (default ``Scene.reference(750)``).
+      scene: a :class:`~jaxflock.sim.scene.Scene` (default ``Scene.reference(750)``).
       path: a shipped path name, a path file or a ``LeaderPath``.
       reward: a reward function value (or a registered name).
       episode_length: time limit in steps (0: none).
@@ -62,7 +63,7 @@ class FlockParallelEnv(ParallelEnv):
         members at random offsets around the leader, drawn from ``seed``;
         else the scene's layout at the path start.
       render_mode: None or ``"rgb_array"``.
-      rules: the rule set (:class:`~jaxflock.rules.Rules`; SPEC 3's by default,
+      rules: the rule set (:class:`~jaxflock.sim.rules.Rules`; SPEC 3's by default,
         ``Rules.paper()`` SPEC 7's).
     """
 
@@ -124,7 +125,7 @@ class FlockParallelEnv(ParallelEnv):
 
     def set_state(self, state: SwarmState, steps: int = 0) -> None:
         """Continue from ``state`` (a documented hook for tests and custom
-        starts, e.g. from :func:`jaxflock.dynamics.make_state`), as if
+        starts, e.g. from :func:`jaxflock.sim.dynamics.make_state`), as if
         ``steps`` steps of the episode had been flown; the live agents are its
         alive members (none if it is done)."""
         if not isinstance(state, SwarmState):

@@ -2,7 +2,7 @@
 ``brax.training.agents.ppo.train`` unchanged.
 
 One observation per swarm (the ``central`` layout of
-:mod:`jaxflock.approaches`), one action per swarm: five numbers in [-1, 1]
+:mod:`jaxflock.task.approaches`), one action per swarm: five numbers in [-1, 1]
 (brax's tanh policy) mapped to the weights' box [1e-4, 1]. The reward is the
 mean SPEC 5 reward of the members alive before the step; the episode ends on
 termination or SPEC truncation (brax's own wrappers add the time limit and
@@ -20,8 +20,9 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State
 
-from .. import approaches, neighbours, update
-from ..dynamics import EnvParams
+from ..sim import neighbours, update
+from ..sim.dynamics import EnvParams
+from ..task import approaches
 from . import training_env
 from .networks import to_action_box
 

@@ -22,10 +22,10 @@ import orbax.checkpoint as ocp
 from brax.training.acme import running_statistics, specs
 from brax.training.types import UInt64
 
-from .. import approaches
 from ..runtime import deferred_interrupt, worker_threads_muted
+from ..task import approaches
 from .network_policy import NetworkPolicy
-from .networks import MLPNetworks, make_networks
+from .networks import MLPNetworks, factory_name, make_networks, recorded_mlp
 
 CHECKPOINT_DIR = "checkpoints"
 
@@ -197,7 +197,8 @@ def resolve_approach(config: dict, approach=None, where: str = "checkpoint"):
         if name not in approaches.APPROACHES:
             raise ValueError(
                 f"{where} is for approach {name!r}, which is not registered: pass its Approach value "
-                "(approach=...) or register it with jaxflock.register_approach"
+                "(approach=...) or register it with jaxflock.register_approach (on the command line: "
+                "--import FILE, the file that registers it)"
             )
         spec = approaches.get(name)
     else:
@@ -218,15 +219,32 @@ def check_compatible(config: dict, expect_approach=None, where: str = "checkpoin
     resolve_approach(config, expect_approach, where)
 
 
+def _describe(net) -> str:
+    if isinstance(net, MLPNetworks):
+        return f"MLPNetworks({net.policy_hidden}, {net.value_hidden}, {net.activation!r})"
+    return repr(net)
+
+
 def network_of(config: dict, network_factory=None, where: str = "checkpoint"):
-    """The network factory of a saved run: its hidden sizes' MLP, or the
-    user's factory a run recorded by name (which must then be given)."""
+    """The network factory of a saved run, rebuilt from its record (an
+    :class:`MLPNetworks` of its sizes and activation) or, for a user's
+    factory the run recorded by name, the one given, which must carry that
+    name. A factory other than the recorded one is refused in one line."""
     recorded = config.get("network")
-    if network_factory is not None:
-        return network_factory
-    if recorded is not None:
+    mlp = recorded_mlp(recorded, config["policy_hidden_layer_sizes"], config["value_hidden_layer_sizes"])
+    if mlp is not None:
+        if network_factory is not None and network_factory != mlp:
+            raise ValueError(
+                f"{where} was trained with {_describe(mlp)}; network_factory={_describe(network_factory)} is "
+                "another network: leave it out (the run's record rebuilds it)"
+            )
+        return mlp
+    if network_factory is None:
         raise ValueError(f"{where} was trained with network factory {recorded!r}: pass it (network_factory=...)")
-    return MLPNetworks(tuple(config["policy_hidden_layer_sizes"]), tuple(config["value_hidden_layer_sizes"]))
+    given = factory_name(network_factory)
+    if given != recorded:
+        raise ValueError(f"{where} was trained with network factory {recorded!r}, not {given!r}")
+    return network_factory
 
 
 def _policy_target(config: dict, spec=None, network=None):
@@ -283,6 +301,9 @@ def load_policy(directory: str, approach=None, deterministic: bool = True, netwo
     spec = resolve_approach(config, approach, where=where)
     try:
         network = network_of(config, network_factory, where)
+    except KeyError as err:
+        raise CheckpointError(f"checkpoint {directory!r} has an unusable configuration (no {err})") from None
+    try:
         target = _policy_target(config, spec, network)
     except (KeyError, TypeError, ValueError) as err:
         raise CheckpointError(f"checkpoint {directory!r} has an unusable configuration ({_first_line(err)})") from None

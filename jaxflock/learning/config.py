@@ -14,11 +14,12 @@ import dataclasses
 import math
 from typing import Callable
 
-from .. import approaches, checks
-from ..rules import Rules
-from ..scene import MAX_TRAINING_SEED
+from .. import checks
+from ..sim.rules import Rules
+from ..sim.scene import MAX_TRAINING_SEED
+from ..task import approaches
 from . import rewards, training_env
-from .networks import MLPNetworks, factory_name
+from .networks import MLP_RECORD, MLPNetworks, factory_name
 from .training_sets import TRAINING_SETS
 
 #: Fields written to config.json only when not at their default, so every
@@ -150,7 +151,7 @@ class PPOConfig:
     PPO hyperparameters are named as in ``brax.training.agents.ppo.train``.
 
     Attributes (beyond brax's):
-      approach: the :class:`~jaxflock.approaches.Approach` to learn (a value,
+      approach: the :class:`~jaxflock.task.approaches.Approach` to learn (a value,
         or a registered name, stored as its value).
       reward, truncation: functions of :mod:`jaxflock.learning.rewards` (values
         or registered names; SPEC 5's by default).
@@ -186,8 +187,8 @@ class PPOConfig:
         ``VecNormalize``: every environment step, before acting; the batch
         keeps each step's normalised observation and SGD learns from those).
       rules: the rule set of the learning environment (a
-        :class:`~jaxflock.rules.Rules` or its name: ``default``, ``paper``).
-      step_kernel, sgd_kernel: the CPU kernels (:mod:`jaxflock.kernels`): the
+        :class:`~jaxflock.sim.rules.Rules` or its name: ``default``, ``paper``).
+      step_kernel, sgd_kernel: the CPU kernels (:mod:`jaxflock.native.kernels`): the
         same functions to float32 rounding, so another draw of the same recipe.
     """
 
@@ -244,6 +245,8 @@ class PPOConfig:
             raise ValueError(f"network_factory must be a function, got {self.network_factory!r}")
         for name, check in FIELD_CHECKS.items():
             object.__setattr__(self, name, check(name, getattr(self, name)))
+        if isinstance(self.network_factory, MLPNetworks):
+            self._take_mlp_sizes(self.network_factory)
         if self.path_end != "termination" and not spec.per_drone:
             raise ValueError(
                 f"path_end={self.path_end!r} is for the per-drone trainer: approach {spec.name!r} trains through "
@@ -255,6 +258,26 @@ class PPOConfig:
                 f"{self.batch_size * self.num_minibatches}) must be divisible by num_envs "
                 f"({self.num_envs})"
             )
+
+    def _take_mlp_sizes(self, net: MLPNetworks) -> None:
+        """An :class:`MLPNetworks` factory's sizes become the two hidden-size
+        fields, so the record states the networks that ran and a run reloads
+        without the factory; a SiLU one is the default and is kept as None."""
+        default = dataclasses.fields(self)
+        defaults = {f.name: f.default for f in default}
+        for field, sizes in (
+            ("policy_hidden_layer_sizes", net.policy_hidden),
+            ("value_hidden_layer_sizes", net.value_hidden),
+        ):
+            given = getattr(self, field)
+            if given != defaults[field] and given != sizes:
+                raise ValueError(
+                    f"network_factory={net!r} has {field.split('_')[0]} hidden sizes {sizes}, "
+                    f"but {field}={given}: give one of them"
+                )
+            object.__setattr__(self, field, sizes)
+        if net.activation == "silu":
+            object.__setattr__(self, "network_factory", None)
 
     @property
     def trainer(self) -> str:
@@ -300,7 +323,9 @@ class PPOConfig:
         data["truncation"] = rewards.name_of(self.truncation, "truncation")
         data["rules"] = self.rules.name
         del data["network_factory"]
-        if self.network_factory is not None:
+        if isinstance(self.network_factory, MLPNetworks):  # sizes are in the two fields
+            data["network"] = f"{MLP_RECORD}:{self.network_factory.activation}"
+        elif self.network_factory is not None:
             data["network"] = factory_name(self.network_factory)
         for name, default in _WRITTEN_WHEN_SET.items():
             if data[name] == default:
@@ -314,3 +339,9 @@ class PPOConfig:
         if unknown:
             raise ValueError(f"unknown config keys {sorted(unknown)}")
         return cls(**data)
+
+
+def config_json(cfg: PPOConfig, trainer: str = "jaxflock") -> dict:
+    """The run's record (``config.json``): the configuration, the trainer and the sizes."""
+    spec = cfg.approach
+    return dict(cfg.to_json(), trainer=trainer, obs_size=spec.obs_size, action_size=spec.action_size)

@@ -19,8 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from ..dynamics import EnvParams
-from ..env import NeighbourOverflowError
+from ..sim.dynamics import EnvParams
+from ..task.env import NeighbourOverflowError
 from . import distributed
 from .config import PPOConfig
 from .ppo import Trainer, TrainState

@@ -8,7 +8,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from .. import approaches, kernels
+from ..native import kernels
+from ..task import approaches
 from .networks import MLPNetworks, kernel_fits, make_networks, to_action_box
 
 
@@ -19,12 +20,12 @@ class NetworkPolicy:
     ``act(obs, key)`` returns actions in the approach's box: the mode of the
     tanh-Gaussian when ``deterministic`` (the default, for evaluation), a
     sample otherwise. With ``kernel`` the network runs by the CPU kernel's
-    inference call where it applies (:mod:`jaxflock.kernels`; the JAX
+    inference call where it applies (:mod:`jaxflock.native.kernels`; the JAX
     environment asks for it with its step kernel): the same function to
     float32 rounding, not bit for bit.
 
     Attributes:
-      approach: the :class:`~jaxflock.approaches.Approach` it steers (a
+      approach: the :class:`~jaxflock.task.approaches.Approach` it steers (a
         registered name is taken too and stored as its value).
       network: the network factory that built it (default
         :class:`~jaxflock.learning.networks.MLPNetworks` of

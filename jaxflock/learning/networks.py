@@ -21,7 +21,12 @@ from brax.training.acme import running_statistics
 from brax.training.agents.ppo import networks as ppo_networks
 from flax import linen, struct
 
-from .. import approaches, checks
+from .. import checks
+from ..task import approaches
+
+#: How a run records an :class:`MLPNetworks` of another activation
+#: (``"mlp:relu"``); the sizes are the run's two hidden-size fields.
+MLP_RECORD = "mlp"
 
 #: Activations an :class:`MLPNetworks` may name (None: brax's default, SiLU).
 ACTIVATIONS = {"silu": None, "relu": linen.relu, "tanh": linen.tanh, "elu": linen.elu}
@@ -84,7 +89,7 @@ def make_networks(
     """brax PPO networks for an approach's observation and action sizes.
 
     Args:
-      approach: an :class:`~jaxflock.approaches.Approach` (or a registered name).
+      approach: an :class:`~jaxflock.task.approaches.Approach` (or a registered name).
       factory: a network factory (default :class:`MLPNetworks`); for the old
         call ``make_networks(approach, policy_hidden, value_hidden)`` the two
         size tuples.
@@ -106,6 +111,17 @@ def kernel_fits(factory: Callable) -> bool:
     """Whether networks of ``factory`` are the kind the SGD kernel computes
     (brax's MLP with SiLU between layers)."""
     return isinstance(factory, MLPNetworks) and factory.activation == "silu"
+
+
+def recorded_mlp(recorded, policy_hidden, value_hidden) -> MLPNetworks | None:
+    """The :class:`MLPNetworks` a run's record names (none recorded: the
+    default SiLU MLP of its sizes), or None for a user's factory."""
+    if recorded is None:
+        return MLPNetworks(tuple(policy_hidden), tuple(value_hidden))
+    kind, _, activation = str(recorded).partition(":")
+    if kind == MLP_RECORD and activation in ACTIVATIONS:
+        return MLPNetworks(tuple(policy_hidden), tuple(value_hidden), activation)
+    return None
 
 
 def factory_name(factory: Callable) -> str:

@@ -48,81 +48,18 @@ import jax.numpy as jnp
 import optax
 from brax.training import distribution
 from brax.training.acme import running_statistics, specs
-from flax import struct
 
-from .. import kernels, neighbours
-from ..dynamics import EnvParams
-from ..params import float_dtype
+from ..native import kernels
+from ..sim import neighbours
+from ..sim.dynamics import EnvParams
+from ..sim.params import float_dtype
 from . import training_env
 from .config import PPOConfig
-from .losses import masked_gae, ppo_loss
+from .losses import entropy_given_noise, masked_gae, ppo_loss  # noqa: F401 (re-exported)
 from .network_policy import NetworkPolicy
 from .networks import NetworkParams, kernel_fits, make_networks, to_action_box
+from .state import Batch, TrainState, _expand, drone_columns, time_major  # noqa: F401 (re-exported)
 from .training_sets import build_env_params, build_seed_params  # noqa: F401 (re-exported)
-
-
-@struct.dataclass
-class TrainState:
-    """Everything that evolves during training (checkpointed whole).
-
-    ``overflow`` is sticky: some neighbour list overflowed since the start.
-    Drone-steps so far are ``iteration * cfg.drone_steps_per_iteration``
-    (computed on the host, so no counter can wrap).
-    """
-
-    params: NetworkParams
-    normalizer: running_statistics.RunningStatisticsState
-    opt_state: Any
-    env_state: training_env.RLState
-    key: jax.Array
-    iteration: jax.Array
-    overflow: jax.Array
-
-
-@struct.dataclass
-class Batch:
-    """Rollout data, [U * E, T, N, ...] (trajectories, time, drones)."""
-
-    obs: jax.Array
-    raw_action: jax.Array
-    log_prob: jax.Array
-    reward: jax.Array
-    valid: jax.Array
-    termination: jax.Array
-    truncation: jax.Array
-    next_obs: jax.Array  # [U * E, N, obs]: the observation after the last step
-    # advantages and value targets [U * E, T, N] computed once from the rollout
-    # (``advantages="rollout"``); None: each minibatch's loss computes its own
-    advantage: jax.Array | None = None
-    target: jax.Array | None = None
-
-
-def time_major(x: jax.Array) -> jax.Array:
-    """[B, T, N] -> [T, B * N]: the losses' layout (time first, every drone-trajectory a column)."""
-    return jnp.swapaxes(x, 0, 1).reshape(x.shape[1], x.shape[0] * x.shape[2])
-
-
-def drone_columns(batch: Batch) -> Batch:
-    """[B, T, N, ...] -> [B * N, T, 1, ...]: every drone's trajectory a row of its
-    own, so minibatches draw drones from many swarms (``minibatch_unit="drone"``);
-    GAE stays per drone trajectory, as before."""
-
-    def split(x):
-        x = jnp.swapaxes(x, 1, 2)  # [B, N, T, ...]
-        return x.reshape((-1, x.shape[2], 1) + x.shape[3:])
-
-    rows = {
-        f.name: split(getattr(batch, f.name))
-        for f in dataclasses.fields(batch)
-        if f.name != "next_obs" and getattr(batch, f.name) is not None
-    }
-    nxt = batch.next_obs
-    return Batch(**rows, next_obs=nxt.reshape((-1, 1) + nxt.shape[2:]))
-
-
-def _expand(mask: jax.Array, like: jax.Array) -> jax.Array:
-    """[E] mask broadcast against an [E, ...] array."""
-    return mask.reshape(mask.shape + (1,) * (like.ndim - mask.ndim))
 
 
 def _optimizer(cfg: PPOConfig):
@@ -149,19 +86,6 @@ class Trainer(NamedTuple):
     cfg: PPOConfig
     loss: Callable  # (params, normalizer, batch, key, noise=None) -> (loss, aux)
     unroll: Callable  # (params, normalizer, env_params, env_state, key) -> (env_state, normalizer, data)
-
-
-def entropy_given_noise(dist, logits: jax.Array, noise: jax.Array) -> jax.Array:
-    """brax's ``NormalTanhDistribution.entropy(logits, key)``, its own terms,
-    with its normal draw ``noise = jax.random.normal(key, [..., action_size])``
-    passed in. Drawn inside the gradient, XLA recomputes the inverse-erf
-    sampling in every fusion of the backward pass (a tenth of an SGD step);
-    drawn ahead, before the minibatch loop, it is read from memory. The same
-    function and the same draw; the order of its rounding may differ, so it
-    goes with the SGD kernel."""
-    normal = dist.create_dist(logits)
-    tanh_jacobian = distribution.TanhBijector().forward_log_det_jacobian(noise * normal.scale + normal.loc)
-    return jnp.sum(normal.entropy() + tanh_jacobian, axis=-1)
 
 
 def make_train(cfg: PPOConfig, **values) -> Trainer:

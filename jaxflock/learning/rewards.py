@@ -24,7 +24,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from .. import dynamics
+from ..sim import dynamics
 
 Reward = Callable[[dynamics.SwarmState, dynamics.SwarmState, jax.Array, dynamics.EnvParams], jax.Array]
 Truncation = Callable[[dynamics.EnvParams, dynamics.SwarmState], jax.Array]

@@ -4,7 +4,6 @@ checkpoints and resuming. Used by ``jaxflock train`` and the notebooks."""
 from __future__ import annotations
 
 import contextlib
-import csv
 import dataclasses
 import math
 import os
@@ -16,71 +15,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..outputs import RunLock, atomic_file, atomic_path, check_output_dir, listing_without_lock, write_json
+from ..outputs import RunLock, check_output_dir, listing_without_lock, write_json
 from ..runtime import GracefulInterrupt, deferred_interrupt
-from ..scene import MAX_TRAINING_SEED
+from ..sim.scene import MAX_TRAINING_SEED
 from . import checkpoint, distributed
-from .config import PPOConfig
+from .config import PPOConfig, config_json
+from .logs import (
+    CURVE_FILE,
+    METRICS_FILE,
+    MetricsLog,
+    SeedTable,
+    TensorBoardLog,
+    check_progress_fn,
+    plot_learning_curve,
+    progress_line,
+)
 from .loop import device_mesh, drone_steps, fit, init_state, iteration_of, seed_state, stack_states
 from .ppo import build_env_params, build_seed_params, make_train, policy_from_state
-
-METRICS_FILE = "metrics.csv"
-CURVE_FILE = "learning_curve.png"
-
-
-def _fmt_seconds(s: float) -> str:
-    if not math.isfinite(s):
-        return "?"
-    s = int(round(s))
-    return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
-
-
-def progress_line(row: dict, total: int, seeds: int = 1) -> str:
-    which = f" x {seeds} seeds" if seeds > 1 else ""
-    mean = " (mean of seeds)" if seeds > 1 else ""
-    return (
-        f"steps {row['drone_steps']:,}/{total:,}{which} | {row['drone_steps_per_s']:,.0f} drone-steps/s | "
-        f"mean reward {row['mean_reward']:.2f}{mean} | alive {row['alive_fraction']:.2f} | "
-        f"left {_fmt_seconds(row['seconds_left'])}"
-    )
-
-
-class MetricsLog:
-    """Appends rows to ``metrics.csv`` (the header from the first row).
-
-    On resume, rows past ``resume_iteration`` (logged after the checkpoint
-    that is resumed, so about to be logged again) are dropped first.
-    """
-
-    def __init__(self, path: str, resume: bool, resume_iteration: int | None = None):
-        self.path = path
-        self.fields: list[str] | None = None
-        if resume and os.path.exists(path):
-            with open(path, newline="") as fh:
-                rows = list(csv.reader(fh))
-            self.fields = rows[0] if rows else None
-            if self.fields and resume_iteration is not None and "iteration" in self.fields:
-                col = self.fields.index("iteration")
-                kept = [r for r in rows[1:] if len(r) > col and _as_int(r[col]) <= resume_iteration]
-                with atomic_file(path, newline="") as fh:
-                    csv.writer(fh).writerows([self.fields] + kept)
-        elif os.path.exists(path):
-            os.remove(path)
-
-    def write(self, row: dict):
-        if self.fields is None:
-            self.fields = list(row)
-            with open(self.path, "w", newline="") as fh:
-                csv.writer(fh).writerow(self.fields)
-        with open(self.path, "a", newline="") as fh:
-            csv.writer(fh).writerow([row.get(k, "") for k in self.fields])
-
-
-def _as_int(text: str) -> float:
-    try:
-        return int(float(text))
-    except ValueError:
-        return math.inf
 
 
 def is_run_dir(path: str) -> bool:
@@ -116,25 +67,6 @@ def _primary_agrees(ok: bool) -> bool:
     return bool(distributed.from_primary(np.asarray(ok, np.int32))) if distributed.multi_process() else ok
 
 
-def plot_learning_curve(metrics_csv: str, out_png: str, title: str = ""):
-    from ..viz import plot_learning_curve as plot
-
-    with open(metrics_csv) as fh:
-        rows = list(csv.DictReader(fh))
-    if not rows:
-        return
-    x = np.array([float(r["drone_steps"]) for r in rows])
-    y = np.array([float(r["mean_reward"]) for r in rows])
-    alive = np.array([float(r["alive_fraction"]) for r in rows])
-    with atomic_path(out_png) as tmp:
-        plot(x, y, alive, tmp, title)
-
-
-def config_json(cfg: PPOConfig, trainer: str = "jaxflock") -> dict:
-    spec = cfg.approach
-    return dict(cfg.to_json(), trainer=trainer, obs_size=spec.obs_size, action_size=spec.action_size)
-
-
 def train(
     cfg: PPOConfig,
     out: str,
@@ -145,6 +77,8 @@ def train(
     min_interval: float = 2.0,
     overwrite: bool = False,
     seeds: int = 1,
+    progress_fn=None,
+    tensorboard: str | None = None,
 ) -> dict:
     """Train ``cfg`` into ``out``; returns a summary dict.
 
@@ -160,31 +94,50 @@ def train(
     ``out/seed_<s>/`` (each a run directory of its own); ``out/metrics.csv``
     has every metric once per seed and ``out/learning_curve.png`` shows their
     mean and spread. ``checkpoint_every`` iterations run per host call.
+
+    ``progress_fn(step, metrics)`` (brax's convention) is called after every
+    iteration, in order, with the member drone-steps so far and that
+    iteration's row of ``out/metrics.csv`` as a dict of floats (a many-seed
+    run: the metrics once per seed, ``mean_reward_seed3``). ``tensorboard``
+    names a directory for TensorBoard event files of the same rows
+    (tensorboardX).
     """
+    progress_fn = check_progress_fn(progress_fn)
     check_memory(cfg, seeds)
     cfg = kernels_that_run(cfg)
-    with GracefulInterrupt() as interrupt, _writing(out, resume) as lock:
-        return _train(
-            cfg,
-            out,
-            resume,
-            checkpoint_every,
-            quiet,
-            stream or sys.stderr,
-            min_interval,
-            overwrite,
-            interrupt,
-            seeds,
-            lock,
-        )
+    board = TensorBoardLog(tensorboard) if tensorboard is not None and distributed.is_primary() else None
+    hooks = [f for f in (progress_fn, board) if f is not None]
+
+    def report(step, metrics):
+        for hook in hooks:
+            hook(step, metrics)
+
+    try:
+        with GracefulInterrupt() as interrupt, _writing(out, resume) as lock:
+            return _train(
+                cfg,
+                out,
+                resume,
+                checkpoint_every,
+                quiet,
+                stream or sys.stderr,
+                min_interval,
+                overwrite,
+                interrupt,
+                seeds,
+                lock,
+                report,
+            )
+    finally:
+        if board is not None:
+            board.close()
 
 
 def kernels_that_run(cfg: PPOConfig) -> PPOConfig:
     """``cfg`` with a CPU kernel that cannot be built here (no compiler) turned
     off, so that config.json records what ran, not what was asked for (the
     kernel's loader has said why on stderr)."""
-    from .. import step_kernel
-    from . import mlp_kernel
+    from ..native import mlp_kernel, step_kernel
 
     if cfg.sgd_kernel and not mlp_kernel.available():
         cfg = dataclasses.replace(cfg, sgd_kernel=False)
@@ -195,7 +148,7 @@ def kernels_that_run(cfg: PPOConfig) -> PPOConfig:
 
 def check_memory(cfg: PPOConfig, seeds: int = 1) -> None:
     """Refuse a run that will not fit in memory, before anything is written."""
-    from ..memory import check_train_fits
+    from ..sim.memory import check_train_fits
     from .training_sets import TRAINING_SETS
 
     rows = cfg.unrolls_per_iteration * cfg.unroll_length * cfg.num_envs * cfg.n_drones
@@ -246,7 +199,18 @@ def _remove_new_entries(out: str, before: set) -> None:
 
 
 def _train(
-    cfg, out, resume, checkpoint_every, quiet, stream, min_interval, overwrite, interrupt, seeds=1, lock=None
+    cfg,
+    out,
+    resume,
+    checkpoint_every,
+    quiet,
+    stream,
+    min_interval,
+    overwrite,
+    interrupt,
+    seeds=1,
+    lock=None,
+    report=None,
 ) -> dict:
     central = cfg.trainer == "brax"
     if central and resume:
@@ -298,7 +262,9 @@ def _train(
         for c, d in zip(cfgs, dirs):
             check_resumable(c, d)
     if central:
-        return train_central(cfg, out, quiet=quiet, stream=stream, interrupt=interrupt)
+        from .central import train_central
+
+        return train_central(cfg, out, quiet=quiet, stream=stream, interrupt=interrupt, report=report)
     train_fn = make_train(cfg)
     mesh = device_mesh()
     if cfg.num_envs % mesh.size:
@@ -355,6 +321,9 @@ def _train(
                 logs[k].write(row)
         if combined is not None:
             combined.write(rows_by_seed)
+        for i in range(n) if primary and report is not None else ():
+            row = combined.row(rows_by_seed, i) if many else rows_by_seed[0][i]
+            report(row["drone_steps"], row)
         last = it >= cfg.num_iterations
         if it % checkpoint_every == 0 or last:
             host = distributed.to_host(st)  # every process: gathering is a collective
@@ -410,109 +379,3 @@ def check_resumable(cfg: PPOConfig, run_dir: str) -> None:
             diff.append(f"{k} was {old!r}, now {new!r}")
     if diff:
         raise ValueError(f"cannot resume {run_dir!r} with a different configuration: {'; '.join(diff)}")
-
-
-class SeedTable:
-    """``metrics.csv`` of a many-seed run: one row per iteration, the shared
-    columns once and every metric once per seed (``mean_reward_seed3``)."""
-
-    SHARED = ("iteration", "drone_steps", "seconds", "drone_steps_per_s", "seconds_left")
-
-    def __init__(self, path: str, seeds: list[int], resume: bool, resume_iteration: int):
-        self.seeds = seeds
-        self.log = MetricsLog(path, resume, resume_iteration if resume else None)
-
-    def write(self, rows_by_seed: list[list[dict]]):
-        for i in range(len(rows_by_seed[0])):
-            row = {k: rows_by_seed[0][i][k] for k in self.SHARED}
-            for s, rows in zip(self.seeds, rows_by_seed):
-                row.update({f"{k}_seed{s}": v for k, v in rows[i].items() if k not in self.SHARED})
-            self.log.write(row)
-
-    def plot(self, out_png: str, title: str):
-        from ..viz import plot_seed_curves
-
-        with open(self.log.path, newline="") as fh:
-            rows = list(csv.DictReader(fh))
-        if not rows:
-            return
-        x = np.array([float(r["drone_steps"]) for r in rows])
-        reward = np.array([[float(r[f"mean_reward_seed{s}"]) for s in self.seeds] for r in rows])
-        alive = np.array([[float(r[f"alive_fraction_seed{s}"]) for s in self.seeds] for r in rows])
-        with atomic_path(out_png) as tmp:
-            plot_seed_curves(x, reward, alive, tmp, title)
-
-
-def train_central(
-    cfg: PPOConfig, out: str, quiet: bool = False, stream=None, interrupt: GracefulInterrupt | None = None
-) -> dict:
-    """The centralised approach through ``brax.training.agents.ppo.train``."""
-    from brax.training.agents.ppo import train as brax_ppo
-
-    from .brax_central_env import CentralFlockEnv
-    from .training_sets import build_slot_params, plan_slots
-
-    stream = stream or sys.stderr
-    plan = plan_slots(cfg.training_set, max(cfg.num_envs, 21), cfg.seed, cfg.random_fields)
-    pool = build_slot_params(plan, cfg.n_drones, step_kernel=cfg.step_kernel, rules=cfg.rules)
-    env = CentralFlockEnv(pool, cfg.rl_config())
-    members = cfg.n_drones - 1
-    env_steps = max(1, cfg.num_timesteps // members)  # --steps counts member drone-steps, as for the others
-    log = MetricsLog(os.path.join(out, METRICS_FILE), resume=False)
-    t0 = time.perf_counter()
-
-    def progress(step, metrics):
-        elapsed = time.perf_counter() - t0
-        reward = float(metrics.get("eval/episode_reward", float("nan")))
-        length = max(float(metrics.get("eval/avg_episode_length", 1.0)), 1.0)
-        alive = float(metrics.get("eval/episode_alive_fraction", float("nan"))) / length
-        row = {
-            "iteration": step,
-            "drone_steps": int(step) * members,
-            "seconds": elapsed,
-            "drone_steps_per_s": int(step) * members / elapsed if elapsed > 0 else 0.0,
-            "seconds_left": elapsed / max(step, 1) * (env_steps - step),
-            "mean_reward": reward / length / cfg.reward_scaling,
-            "alive_fraction": alive,
-        }
-        log.write(row)
-        if not quiet:
-            stream.write(progress_line(row, env_steps * members) + "\n")
-            stream.flush()
-        if interrupt is not None:
-            interrupt.check()
-
-    network_factory = cfg.networks
-    _, params, _ = brax_ppo.train(
-        env,
-        num_timesteps=env_steps,
-        episode_length=cfg.episode_length,
-        num_envs=cfg.num_envs,
-        unroll_length=cfg.unroll_length,
-        batch_size=cfg.batch_size,
-        num_minibatches=cfg.num_minibatches,
-        num_updates_per_batch=cfg.num_updates_per_batch,
-        learning_rate=cfg.learning_rate,
-        entropy_cost=cfg.entropy_cost,
-        discounting=cfg.discounting,
-        gae_lambda=cfg.gae_lambda,
-        clipping_epsilon=cfg.clipping_epsilon,
-        normalize_observations=cfg.normalize_observations,
-        reward_scaling=1.0,
-        max_grad_norm=cfg.max_grad_norm,
-        num_evals=16,
-        num_eval_envs=8,
-        network_factory=network_factory,
-        progress_fn=progress,
-        seed=cfg.seed,
-    )
-    normalizer, policy_params = params[0], params[1]
-    config = config_json(cfg, trainer="brax")
-    write_json(os.path.join(out, "config.json"), config)
-    checkpoint.save(out, env_steps, config, jax.device_get(normalizer), jax.device_get(policy_params))
-    plot_learning_curve(
-        os.path.join(out, METRICS_FILE),
-        os.path.join(out, CURVE_FILE),
-        f"{cfg.approach.name} (brax ppo.train), set {cfg.training_set}",
-    )
-    return {"out": out, "drone_steps": env_steps * members, "seconds": time.perf_counter() - t0}

@@ -19,7 +19,7 @@ import os
 import jax
 import numpy as np
 
-from ..rules import Rules
+from ..sim.rules import Rules
 from . import checkpoint
 from .network_policy import NetworkPolicy
 
@@ -85,6 +85,9 @@ def load_model_dir(path: str, approach=None, deterministic: bool = True, network
     spec = checkpoint.resolve_approach(config, approach, where=f"model {path!r}")
     try:
         network = checkpoint.network_of(config, network_factory, where=f"model {path!r}")
+    except KeyError as err:
+        raise checkpoint.CheckpointError(f"model {path!r} has an unusable configuration (no {err})") from None
+    try:
         target = checkpoint._policy_target(config, spec, network)
     except (KeyError, TypeError, ValueError) as err:
         raise checkpoint.CheckpointError(f"model {path!r} has an unusable configuration ({err})") from None

@@ -1,7 +1,7 @@
 """The learning environment of SPEC 5: observations, rewards and episode ends
 for one swarm, with resets that start part-way along the path.
 
-Functional, like :mod:`jaxflock.dynamics`: ``reset(params, key, cfg)`` and
+Functional, like :mod:`jaxflock.sim.dynamics`: ``reset(params, key, cfg)`` and
 ``step(params, state, action, cfg)`` for one swarm; the trainer vmaps them
 over environments. ``step`` replaces an ended episode by a prepared start
 state (auto-reset), so the batch never stops. Preparing a start costs about
@@ -28,8 +28,9 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from .. import approaches, dynamics, neighbours, update
-from ..dynamics import EnvParams, SwarmState
+from ..sim import dynamics, neighbours, update
+from ..sim.dynamics import EnvParams, SwarmState
+from ..task import approaches
 from . import rewards
 
 #: How an episode that uses up the path ends (:attr:`RLConfig.path_end`).
@@ -41,7 +42,7 @@ class RLConfig:
     """Episode rules of the learning environment.
 
     Attributes:
-      approach: the :class:`~jaxflock.approaches.Approach` learned (a value, or
+      approach: the :class:`~jaxflock.task.approaches.Approach` learned (a value, or
         a registered name); not boids.
       random_starts: start each episode at a random step of the path, with
         the members at random offsets around the leader (SPEC 6's "random

@@ -17,11 +17,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..dynamics import EnvParams
-from ..params import build_params
-from ..paths import TRAIN_PATHS, LeaderPath
-from ..rules import DEFAULT, Rules
-from ..scene import Scene
+from ..sim.dynamics import EnvParams
+from ..sim.params import build_params
+from ..sim.paths import TRAIN_PATHS, LeaderPath
+from ..sim.rules import DEFAULT, Rules
+from ..sim.scene import Scene
 
 TRAINING_SETS = {"small": (0, 250, 500), "big": (1000, 1250, 1500), "combi": (0, 250, 500, 750, 1000, 1250, 1500)}
 

@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from .. import approaches as approach_defs
+from ..task import approaches as approach_defs
 
 EPS = 1e-12
 
@@ -138,8 +138,8 @@ def snapshot(env, per):
     vectors PyBullet's broadphase gave (no JAX geometry)."""
     import jax.numpy as jnp
 
-    from ..dynamics import SwarmState
-    from ..params import build_params, float_dtype
+    from ..sim.dynamics import SwarmState
+    from ..sim.params import build_params, float_dtype
 
     if getattr(env, "_jax_params", None) is None:
         env._jax_params = build_params(env.scene, env.path, neighbour_list=False)

@@ -1,7 +1,7 @@
 """The PyBullet reference environment: SPEC 3 on real PyBullet bodies.
 
-Built from the same :class:`~jaxflock.scene.Scene` and
-:class:`~jaxflock.paths.LeaderPath` as the JAX environment, but independent of
+Built from the same :class:`~jaxflock.sim.scene.Scene` and
+:class:`~jaxflock.sim.paths.LeaderPath` as the JAX environment, but independent of
 its maths: it never calls the JAX step, geometry or observation functions.
 
 - The floor is a plane body; each obstacle a static body with a sphere
@@ -37,11 +37,11 @@ import numpy as np
 import pybullet
 from pybullet_utils import bullet_client
 
-from .. import approaches as approach_defs
-from ..paths import LeaderPath
-from ..rules import DEFAULT, Rules, check_rules
 from ..runtime import quiet_native_stdout
-from ..scene import Scene
+from ..sim.paths import LeaderPath
+from ..sim.rules import DEFAULT, Rules, check_rules
+from ..sim.scene import Scene
+from ..task import approaches as approach_defs
 from . import bullet_approaches
 
 NONE, FLOOR, OBSTACLE, DRONE = 0, 1, 2, 3
@@ -106,7 +106,7 @@ class BulletFlockEnv:
       path: a path name, file or :class:`LeaderPath`.
       gui: open PyBullet's window (needs a display) instead of DIRECT mode.
       visuals: give bodies their visual shapes (needed for GUI and video).
-      rules: :data:`jaxflock.rules.DEFAULT` (SPEC 3, this class) or
+      rules: :data:`jaxflock.sim.rules.DEFAULT` (SPEC 3, this class) or
         ``Rules.paper()`` (SPEC 7: :class:`~jaxflock.parity.bullet_paper.BulletPaperEnv`,
         which the constructor then returns).
     """
@@ -373,7 +373,7 @@ class BulletFlockEnv:
         import jax
         import jax.numpy as jnp
 
-        from ..params import float_dtype
+        from ..sim.params import float_dtype
 
         per = self.perceive()
         obs = jnp.asarray(self.observation(policy.approach, per), dtype=float_dtype())

@@ -19,7 +19,7 @@ PyBullet's own broadphase query:
   kind floor, obstacles kind obstacle, drones kind drone), and is parked at
   (-1, -1, -1) if removed, else moved with ``resetBasePositionAndOrientation``.
 
-Actions come from the step's snapshot, as in :mod:`jaxflock.sequential`.
+Actions come from the step's snapshot, as in :mod:`jaxflock.sim.sequential`.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ import numpy as np
 import pybullet
 import pybullet_data
 
-from ..rules import FLOOR_Z, PAPER, PARK, QUERY_HALF
+from ..sim.rules import FLOOR_Z, PAPER, PARK, QUERY_HALF
 from .bullet_env import DRONE, FLOOR, NONE, OBSTACLE, RULE_ENVIRONMENTS, BulletFlockEnv, bullet_approaches
 
 #: The cone of SPEC 7 as a mesh file of ours (its vertices are SPEC 7's, vertex 0 the tip).

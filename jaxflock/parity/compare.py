@@ -23,8 +23,8 @@ from typing import Callable
 
 import numpy as np
 
-from ..env import FlockEnv
-from ..rules import DEFAULT, Rules
+from ..sim.rules import DEFAULT, Rules
+from ..task.env import FlockEnv
 from .bullet_env import BulletFlockEnv
 from .engines import EngineRun, Event, ParityReport, _window_events, run_bullet, run_jax  # noqa: F401 (re-exported)
 
@@ -53,7 +53,7 @@ def replay(
       progress: ``progress(done, total, seconds)`` after each PyBullet step.
       on_step: ``on_step(t)`` after each PyBullet step (camera, video frames).
       step_kernel: the JAX side with the CPU step kernel.
-      rules: the rule set both engines follow (:class:`~jaxflock.rules.Rules`).
+      rules: the rule set both engines follow (:class:`~jaxflock.sim.rules.Rules`).
     """
     import jax
 
@@ -304,7 +304,7 @@ def replay_statistical(
     intervals. The engines agree when every interval contains zero."""
     import jax
 
-    from ..evaluation import evaluate, paired
+    from ..results.evaluation import evaluate, paired
 
     rand = dataclasses.replace(suite, reference=False)
     key = jax.random.PRNGKey(0) if key is None else key

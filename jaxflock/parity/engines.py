@@ -10,8 +10,8 @@ from typing import Callable
 
 import numpy as np
 
-from ..dynamics import KIND_NAMES
-from ..env import FlockEnv
+from ..sim.dynamics import KIND_NAMES
+from ..task.env import FlockEnv
 from .bullet_env import BulletFlockEnv
 
 Event = tuple[int, int, str]

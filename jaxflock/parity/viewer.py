@@ -12,7 +12,7 @@ import numpy as np
 import pybullet
 
 from ..outputs import atomic_path
-from ..paths import CODE_NONE, CODE_PITCH_DOWN, CODE_PITCH_UP, CODE_YAW_LEFT, CODE_YAW_RIGHT, LeaderPath
+from ..sim.paths import CODE_NONE, CODE_PITCH_DOWN, CODE_PITCH_UP, CODE_YAW_LEFT, CODE_YAW_RIGHT, LeaderPath
 
 #: PyBullet key codes of the arrow keys, and which action each gives (SPEC 3.1).
 ARROW_CODES = {
