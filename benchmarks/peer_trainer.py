@@ -7,11 +7,11 @@ member drone-steps and three seeds each (jaxflock also with its CPU
 kernels, ``--step-kernel --sgd-kernel``, where they build). SB3 steps the flock through
 ``jaxflock.interop.FlockVectorEnv`` (E swarms x 29 member slots, one jitted
 call per step; parameter sharing: one policy for every slot, as the paper's
-SuperSuit vector did) behind an SB3 ``VecEnv`` (:class:`SB3VecEnv`). Every
+SuperSuit vector did) behind an SB3 ``VecEnv`` (``jaxflock.interop.sb3.SB3VecEnv``). Every
 ``--every`` iterations each trainer's policy is kept; afterwards every kept
 policy flies the validation suite in jaxflock's evaluator (an SB3 policy as a
 jaxflock policy: its network's forward re-written in JAX with its weights,
-checked against torch, :class:`SB3Policy`) and is scored like the shipped
+checked against torch, ``jaxflock.interop.sb3.from_sb3``) and is scored like the shipped
 models (survivors less one per unit of leader distance beyond 8).
 
     python benchmarks/peer_trainer.py --smoke    # seconds: checks that the script works
@@ -42,9 +42,6 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
-
-from jaxflock import approaches
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "results")
@@ -93,56 +90,11 @@ def sb3_arguments(cfg) -> dict:
 
 # ------------------------------------------------- SB3's side of the flock
 def sb3_vec_env(cfg):
-    """``FlockVectorEnv`` of the run's scenes as an SB3 ``VecEnv``."""
-    from stable_baselines3.common.vec_env import VecEnv
+    """``FlockVectorEnv`` of the run's scenes as an SB3 ``VecEnv``
+    (:class:`jaxflock.interop.sb3.SB3VecEnv`), seeded by the run's seed."""
+    from jaxflock.interop import sb3
 
-    from jaxflock.interop import FlockVectorEnv
-
-    class SB3VecEnv(VecEnv):
-        """SB3's ``VecEnv`` over a gymnasium ``VectorEnv`` with SAME_STEP autoreset
-        (the final observation of an ended episode goes to
-        ``infos[i]["terminal_observation"]``, a truncation is marked
-        ``TimeLimit.truncated`` so SB3 bootstraps it)."""
-
-        def __init__(self, vec):
-            self.vec = vec
-            super().__init__(vec.num_envs, vec.single_observation_space, vec.single_action_space)
-            self._actions = None
-
-        def reset(self):
-            obs, _ = self.vec.reset(seed=cfg.seed)
-            return obs
-
-        def step_async(self, actions):
-            self._actions = np.asarray(actions, np.float32)
-
-        def step_wait(self):
-            obs, rewards, terminated, truncated, infos = self.vec.step(self._actions)
-            done = terminated | truncated
-            final, has_final = infos.get("final_obs"), infos.get("_final_obs")
-            out = [{} for _ in range(self.num_envs)]
-            for i in np.flatnonzero(done):
-                if has_final is not None and has_final[i]:
-                    out[i]["terminal_observation"] = final[i]
-                out[i]["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
-            return obs, rewards.astype(np.float32), done, out
-
-        def close(self):
-            self.vec.close()
-
-        def get_attr(self, attr_name, indices=None):
-            return [getattr(self.vec, attr_name)] * len(self._get_indices(indices))
-
-        def set_attr(self, attr_name, value, indices=None):
-            setattr(self.vec, attr_name, value)
-
-        def env_method(self, method_name, *args, indices=None, **kwargs):
-            return [getattr(self.vec, method_name)(*args, **kwargs)] * len(self._get_indices(indices))
-
-        def env_is_wrapped(self, wrapper_class, indices=None):
-            return [False] * len(self._get_indices(indices))
-
-    vec = FlockVectorEnv(
+    return sb3.vec_env(
         approach=cfg.approach,
         num_swarms=cfg.num_envs,
         training_set=cfg.training_set,
@@ -151,57 +103,6 @@ def sb3_vec_env(cfg):
         reward_scaling=cfg.reward_scaling,
         seed=cfg.seed,
     )
-    return SB3VecEnv(vec)
-
-
-@struct.dataclass
-class SB3Policy:
-    """SB3's deterministic action (the Gaussian's mean of its MLP with SiLU
-    between layers, on VecNormalize's normalised observation) in JAX, so
-    jaxflock's evaluator can jit and vmap it; the approach's steering clips
-    it to the box, as SB3 clips its actions."""
-
-    params: tuple
-    obs_mean: jax.Array
-    obs_var: jax.Array
-    clip_obs: float = struct.field(pytree_node=False)
-    epsilon: float = struct.field(pytree_node=False)
-    approach: approaches.Approach = struct.field(pytree_node=False)
-
-    def act(self, obs, key):
-        x = jnp.clip((obs - self.obs_mean) / jnp.sqrt(self.obs_var + self.epsilon), -self.clip_obs, self.clip_obs)
-        for w, b in self.params[:-1]:
-            x = jax.nn.silu(x @ w + b)
-        w, b = self.params[-1]
-        return x @ w + b
-
-
-def sb3_policy(model, normalizer) -> SB3Policy:
-    """An SB3 policy (and its VecNormalize statistics) as a jaxflock policy."""
-    policy = model.policy
-    layers = [m for m in policy.mlp_extractor.policy_net if hasattr(m, "weight")] + [policy.action_net]
-    params = tuple((jnp.asarray(m.weight.detach().numpy().T), jnp.asarray(m.bias.detach().numpy())) for m in layers)
-    return SB3Policy(
-        params=params,
-        obs_mean=jnp.asarray(normalizer.obs_rms.mean, jnp.float32),
-        obs_var=jnp.asarray(normalizer.obs_rms.var, jnp.float32),
-        clip_obs=float(normalizer.clip_obs),
-        epsilon=float(normalizer.epsilon),
-        approach=approaches.get("vector1"),
-    )
-
-
-def check_against_torch(model, normalizer, policy, obs) -> float:
-    """Largest difference of the JAX policy's actions from SB3's own
-    deterministic actions before clipping, on observations ``obs``."""
-    import torch
-
-    with torch.no_grad():
-        normed = torch.as_tensor(normalizer.normalize_obs(obs), dtype=torch.float32)
-        latent = model.policy.mlp_extractor.forward_actor(model.policy.extract_features(normed))
-        theirs = model.policy.action_net(latent).numpy()
-    mine = np.asarray(policy.act(obs, None))
-    return float(np.max(np.abs(mine - theirs)))
 
 
 # ------------------------------------------------------------------ training
@@ -235,6 +136,8 @@ def train_sb3(cfg, every: int, change=None):
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecNormalize
 
+    from jaxflock.interop.sb3 import from_sb3, max_abs_difference
+
     torch.set_num_threads(os.cpu_count() or 1)
     t0 = time.perf_counter()
     env = VecNormalize(sb3_vec_env(cfg), norm_obs=True, norm_reward=False, clip_obs=1e6, gamma=cfg.discounting)
@@ -244,9 +147,9 @@ def train_sb3(cfg, every: int, change=None):
     kept = []
     while model.num_timesteps < cfg.num_timesteps:
         model.learn(total_timesteps=per_call, reset_num_timesteps=False)
-        kept.append((int(model.num_timesteps), time.perf_counter() - t0, sb3_policy(model, env)))
-    obs = env.get_original_obs() if hasattr(env, "get_original_obs") else None
-    error = check_against_torch(model, env, kept[-1][2], obs) if obs is not None else float("nan")
+        kept.append((int(model.num_timesteps), time.perf_counter() - t0, from_sb3(model, env)))
+    # the JAX copy against torch on the last rollout's observations: how exactly the kept policies fly SB3's
+    error = max_abs_difference(model, kept[-1][2], env.get_original_obs(), env)
     env.close()
     return kept, error
 
@@ -435,7 +338,7 @@ def pair_with_same_cpu(result: dict, results_dir: str) -> dict:
     """``result`` (a variant's) with its paired difference from SB3 at every kept point,
     over seeds and scenes, against the SB3 runs recorded on its own CPU
     (``paired_with`` names them; None and None where there are none)."""
-    from jaxflock.statistics import paired
+    from jaxflock.results.statistics import paired
 
     ref = _same_machine_sb3(result, results_dir)
     if ref is None or result.get("variant") == "sb3_again":
@@ -452,7 +355,7 @@ def pair_with_same_cpu(result: dict, results_dir: str) -> dict:
 
 # ---------------------------------------------------------------- evaluation
 def score_rows(per_scene) -> list[float]:
-    from jaxflock.learning.experiment import selection_score
+    from jaxflock.results.experiment import selection_score
 
     return [selection_score(r["alive_end"], r["mean_leader_distance"]) for r in per_scene]
 
@@ -666,8 +569,8 @@ def main(argv=None) -> int:
     if args.out is None:
         args.out = os.path.join(RESULTS, "peer_trainer" + (f"_{args.variant}" if args.variant else "") + ".json")
     from jaxflock.outputs import write_json
+    from jaxflock.results.statistics import paired
     from jaxflock.runtime import enable_compilation_cache, machine_info, quiet_cache_warnings
-    from jaxflock.statistics import paired
 
     quiet_cache_warnings()
     enable_compilation_cache()
@@ -675,8 +578,7 @@ def main(argv=None) -> int:
         if args.smoke:
             raise SystemExit("peer_trainer: --variant runs with --full")
         return run_variant(args.variant, (0, 1, 2), args.iterations, args.every, 16, args.out)
-    from jaxflock import step_kernel
-    from jaxflock.learning import mlp_kernel
+    from jaxflock.native import mlp_kernel, step_kernel
 
     seeds, iterations, every = ((0,), 2, 1) if args.smoke else ((0, 1, 2), args.iterations, args.every)
     scenes, steps = (2, 200) if args.smoke else (16, None)

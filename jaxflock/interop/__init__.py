@@ -8,6 +8,9 @@
 - :class:`FlockVectorEnv` (``gymnasium_env``): E swarms x (N - 1) member slots
   as a ``gymnasium.vector.VectorEnv``, stepped by one jitted, vmapped call.
 - :class:`FlockMultiAgentEnv` (``jaxmarl_env``): the JaxMARL interface.
+- ``sb3`` (``from jaxflock.interop import sb3``; the ``sb3`` extra):
+  Stable-Baselines3's ``VecEnv`` over :class:`FlockVectorEnv` and
+  ``from_sb3(model, vecnormalize=None)``, an SB3 policy as a jaxflock policy.
 
 Importing this package imports none of pettingzoo, gymnasium or jaxmarl: a
 name loads its module on first use.
