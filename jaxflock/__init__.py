@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import importlib
 
+from . import runtime  # noqa: F401  (light, no JAX: notes whether the user chose XLA's log level before jax sets one)
+
 __version__ = "0.1.0"
 
 _EXPORTS = {

@@ -54,6 +54,33 @@ def quiet_cache_warnings() -> None:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
 
+#: Whether the user chose XLA's C++ log level: the variable as it was when
+#: jaxflock was first imported (jax's import sets it to "1" itself, so a "1"
+#: found after jax was imported is jax's, not the user's).
+USER_CHOSE_XLA_LOG_LEVEL = "TF_CPP_MIN_LOG_LEVEL" in os.environ and not (
+    "jax" in sys.modules and os.environ.get("TF_CPP_MIN_LOG_LEVEL") == "1"
+)
+
+
+def quiet_xla_logs() -> None:
+    """The library's version of :func:`quiet_cache_warnings`, for a process
+    where JAX is already imported (a notebook, a script): XLA's C++ logging
+    is set to fatal-only at run time, unless the user chose a level with
+    ``TF_CPP_MIN_LOG_LEVEL``. jaxlib logs four ~3 KB ERROR lines ("... could
+    lead to SIGILL") on every program it loads from a persistent compilation
+    cache; the loaded program is the one compiled, the lines are noise.
+    Python-level errors are unaffected. Changes no environment variable."""
+    if USER_CHOSE_XLA_LOG_LEVEL:
+        return
+    try:
+        from jax._src.lib import utils  # jax's own hook for its jax_logging_level setting
+    except ImportError:
+        return
+    setter = getattr(utils, "absl_set_min_log_level", None)
+    if setter is not None:
+        setter(3)
+
+
 def quiet_library_logs() -> None:
     """Keep orbax's and absl's log lines (INFO chatter, ERROR lines when a
     write fails) off the terminal: jaxflock reports faults in its own one

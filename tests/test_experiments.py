@@ -108,6 +108,7 @@ def _arrays(model_dir):
         return {k: data[k] for k in data.files}
 
 
+@pytest.mark.slow  # minutes: the full suite's, not the fast lane's
 def test_a_model_reproduces_bit_for_bit_from_its_file_and_seed(tmp_path):
     cfg_file = write(tmp_path, TINY_TOML.format(steps=4 * PER_ITERATION))
     exp = load_experiment(cfg_file)
@@ -303,6 +304,7 @@ def test_models_command_lists_every_shipped_model(capsys):
     assert listed == jaxflock.shipped_models()
 
 
+@pytest.mark.slow  # minutes: the full suite's, not the fast lane's
 def test_results_page_script_runs_on_the_shipped_models(tmp_path):
     import subprocess
     import sys

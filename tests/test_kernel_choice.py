@@ -111,6 +111,7 @@ def test_simulate_and_evaluate_record_the_step_kernel(tmp_path, capsys):
     capsys.readouterr()
 
 
+@pytest.mark.slow  # minutes: the full suite's, not the fast lane's
 def test_train_records_the_kernels_and_refuses_to_resume_with_others(tmp_path, capsys):
     out = tmp_path / "run"
     base = [

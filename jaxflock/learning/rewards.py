@@ -47,7 +47,7 @@ def spec5_truncation(params, state):
 
 
 def comfort_reward(k: float = 0.5, radius: float = 6.0) -> Reward:
-    """A shaping option (issue 23): SPEC 5's reward less ``k`` per unit of
+    """A shaping option: SPEC 5's reward less ``k`` per unit of
     leader distance beyond ``radius`` for a member that was not removed.
 
     Registered as ``comfort`` with its defaults. A shaped model is still

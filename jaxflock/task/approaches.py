@@ -337,7 +337,7 @@ BOIDS, WEIGHTS, CENTRAL, VECTOR1, VECTOR2, YAWPITCH = (
 )
 
 
-# --------------------------------------- the formation rule and the hybrid (issue 23)
+# ----------------------------------------------- the formation rule and the hybrid
 def _steer_formation(params, state, action):
     return formation.formation_directions(params, state, action)
 
