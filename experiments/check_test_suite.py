@@ -30,24 +30,31 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     from jaxflock.results.evaluation import Suite, evaluate, parse_policy
     from jaxflock.runtime import enable_compilation_cache, quiet_cache_warnings
+    from jaxflock.sim.rules import Rules
 
     quiet_cache_warnings()
     enable_compilation_cache()
-    with open(args.results) as fh:
-        committed = json.load(fh)
+    try:
+        with open(args.results) as fh:
+            committed = json.load(fh)
+    except (OSError, ValueError) as err:
+        raise SystemExit(f"check_test_suite: cannot read {args.results}: {err}") from None
     test = committed["test"]
     expected = {p["name"]: p["per_scene"] for p in test["policies"]}
     names = args.policies or list(expected)
     unknown = [n for n in names if n not in expected]
     if unknown:
         raise SystemExit(f"check_test_suite: {unknown} are not in {args.results}")
+    # the rules the record ran under (one written before SPEC 3.3's amendment: obstacles-only avoidance)
+    rules = Rules.from_record(test.get("rules"))
     suite = Suite.named("test", scenes=test["scenes"])
     if suite.describe() != test["suite"]:
         raise SystemExit(f"check_test_suite: the test suite changed: {suite.describe()} vs {test['suite']}")
     bad = 0
     for name in names:
         t0 = time.perf_counter()
-        rows = evaluate([(name, parse_policy(name))], suite, steps=committed["steps_limit"]).results[0].per_scene
+        run = evaluate([(name, parse_policy(name))], suite, steps=committed["steps_limit"], rules=rules)
+        rows = run.results[0].per_scene
         # the fields the committed record has (fields added since, like leader_removed, are not in it)
         got = [{k: r[k] for k in e if k in r} for r, e in zip(json.loads(json.dumps(rows)), expected[name])]
         same = len(rows) == len(expected[name]) and got == expected[name]
@@ -65,7 +72,10 @@ def main(argv=None) -> int:
             flush=True,
         )
         bad += not same
-    print(f"{len(names) - bad} of {len(names)} policies identical to {os.path.relpath(args.results, ROOT)}")
+    print(
+        f"{len(names) - bad} of {len(names)} policies identical to {os.path.relpath(args.results, ROOT)} "
+        f"(rules {rules.name})"
+    )
     return 1 if bad else 0
 
 

@@ -10,9 +10,10 @@ decomposition of the survivor gap, and the shipped models under the paper's rule
 Writes ``docs/results/paper_rules.json`` and ``docs/results/paper_rules.md``
 (the page section ``docs/rules.md`` links to), from the test suite only.
 
-1. Boids options 1-4 under the default rules, each of the four switches of
-   :class:`jaxflock.Rules` alone, and all together (``paper``); each rule
-   set paired against the default on the same scenes.
+1. Boids options 1-4 under the default rules, each of the five switches of
+   :class:`jaxflock.Rules` alone, all together (``paper``), and the two rule
+   sets as they were before SPEC 3.3's amendment (avoidance of obstacles
+   only); each rule set paired against the default on the same scenes.
 2. The 15 shipped models and the best boids option under ``paper`` rules
    (does the ranking of the approaches change?).
 3. ``vector1_small_paper`` (``experiments/paper_rules/``), movement vector I
@@ -34,13 +35,16 @@ OUT_MD = os.path.join(ROOT, "docs", "results", "paper_rules.md")
 PAPER_DIR = os.path.join(HERE, "paper_rules")
 PAPER_MODEL = os.path.join(PAPER_DIR, "models", "vector1_small_paper")
 RULE_SETS = (
-    "default",
+    "default",  # avoidance of obstacles and drones (SPEC 3.3 as amended on 2026-12-20)
+    "avoidance=obstacles",  # the default before the amendment
+    "avoidance=bodies",
     "contacts=boxes",
     "removal=one-sided",
     "update=sequential",
     "leader=exposed",
     "contacts=boxes,removal=one-sided",
-    "paper",
+    "paper",  # all five switches
+    "contacts=boxes,removal=one-sided,update=sequential,leader=exposed,avoidance=obstacles",  # the paper's, before
 )
 BOIDS = ("boids:1", "boids:2", "boids:3", "boids:4")
 

@@ -3,9 +3,13 @@ independent oracles by the tests."""
 
 import numpy as np
 
+FLOOR_BASES = ((0.0, 0.0, 0.0), (700.0, 0.0, 0.0))  # the paper's floor bodies' base positions (SPEC 7)
 
-def brute_principles(pos, dirs, alive, speed, radius, centres):
-    """SPEC 3.3 by explicit loops: returns [N, 5, 3]."""
+
+def brute_principles(pos, dirs, alive, speed, radius, centres, avoidance="drones"):
+    """SPEC 3.3 by explicit loops: returns [N, 5, 3]. ``avoidance``: which bodies
+    the avoidance vector steers from: obstacles; and the other alive drones
+    ("drones", the default since 2026-12-20); and the two floor bodies ("bodies")."""
     n = len(pos)
     out = np.zeros((n, 5, 3))
     vel = speed * np.asarray(dirs, float)
@@ -19,7 +23,12 @@ def brute_principles(pos, dirs, alive, speed, radius, centres):
             out[i, 2] = np.sum([pos[i] - pos[j] for j in nb], axis=0)
         out[i, 3] = pos[0] - pos[i]
         a = np.zeros(3)
-        for c in centres:
+        bodies = list(centres)
+        if avoidance in ("drones", "bodies"):
+            bodies += [pos[j] for j in range(n) if j != i and alive[j]]
+        if avoidance == "bodies":
+            bodies += [np.asarray(b) for b in FLOOR_BASES]
+        for c in bodies:
             d = np.linalg.norm(pos[i] - c)
             if 0 < d < radius:
                 a += (pos[i] - c) / d * (radius - d) / radius

@@ -224,30 +224,3 @@ def test_networks_are_cached_by_value_not_by_name():
     b = make_networks(wider, MLPNetworks((16, 16), (16, 16)))
     params = b.policy_network.init(jax.random.PRNGKey(0))
     assert params["params"]["hidden_0"]["kernel"].shape[0] == 18
-
-
-def test_the_contact_model_is_a_value_the_step_reads():
-    """SPEC 3's sphere contacts are the default; a user's model replaces them (here
-    one that removes nobody), and the step kernel, which computes sphere contacts,
-    then stands aside."""
-    from jaxflock.native import step_kernel
-    from jaxflock.sim import dynamics
-
-    def nobody(params, sur, pos, moving):
-        return jnp.zeros(pos.shape[0], jnp.int8)
-
-    ghosts = dynamics.ContactModel("ghosts", nobody)
-    scene = jaxflock.Scene.reference(750)
-    spheres_env = jaxflock.FlockEnv(scene, "test")
-    assert spheres_env.params.contacts is dynamics.SPHERES
-    run = spheres_env.rollout(jaxflock.BoidsPolicy.option(4), steps=1500)
-    assert run.per_env()[0]["alive_end"] < 30  # boids option 4 loses drones to contacts early on
-    ghost_env = jaxflock.FlockEnv(scene, "test", contacts=ghosts)
-    assert ghost_env.rollout(jaxflock.BoidsPolicy.option(4), steps=1500).per_env()[0]["alive_end"] == 30
-    with pytest.raises(ValueError, match="contacts must be a ContactModel"):
-        jaxflock.FlockEnv(scene, "test", contacts=nobody)
-    if step_kernel.available():
-        both = jaxflock.FlockEnv(scene, "test", num_envs=2, step_kernel=True, contacts=ghosts)
-        state, policy = both.reset(), jaxflock.BoidsPolicy.option(4)
-        text = both._chunk_fn(2).lower(both.params, state, policy, jax.random.PRNGKey(0), 2).as_text()
-        assert step_kernel.TARGET not in text

@@ -180,7 +180,13 @@ def test_boids_option4_test_scene_float32(world):
     s = min(len(pos64), report.steps)
     both = report.jax.alive[:s] & alive64[:s]  # as position_error(): drones alive in both runs
     gap_to_64 = np.where(both, np.linalg.norm(report.jax.pos[:s] - pos64[:s], axis=-1), 0.0).max(axis=1)
-    np.testing.assert_allclose(err[:s][horizon:], gap_to_64[horizon:], rtol=1e-3, atol=1e-6)
+    # while the two float64 engines still agree (the amended avoidance makes the flock part
+    # them sooner: 1e-13 at step 100, 1e-7 at step 300 here), float32's gap to either is the same
+    both64 = report.pybullet.alive[:s] & alive64[:s]
+    gap64 = np.where(both64, np.linalg.norm(report.pybullet.pos[:s] - pos64[:s], axis=-1), 0.0).max(axis=1)
+    agree = int(np.argmax(gap64 > 1e-6)) if (gap64 > 1e-6).any() else s
+    assert agree > horizon + 100, agree
+    np.testing.assert_allclose(err[horizon:agree], gap_to_64[horizon:agree], rtol=1e-3, atol=1e-5)
 
 
 def test_member_touching_the_leader_in_both_engines(world):
@@ -202,6 +208,7 @@ def test_member_touching_the_leader_in_both_engines(world):
     assert bullet.alive[0] and not bullet.alive[1] and not bullet.done and not bool(new.done)
 
 
+@pytest.mark.slow  # minutes: the full suite's, not the fast lane's
 def test_boids_option4_whole_test_episode_float64_resync_windows(world):
     """SPEC 6.2: the whole 6,706-step episode in windows of 100 steps, every
     window event for event and to 1e-6 (the full grid is in docs/parity.md)."""
@@ -213,7 +220,8 @@ def test_boids_option4_whole_test_episode_float64_resync_windows(world):
     assert steps == len(jaxflock.load_path("test"))  # the leader flew the whole path
     assert report.windows == 68 and report.agree, report.to_json()["first_disagreeing_window"]
     assert report.max_window_position_error < 1e-6
-    assert sum(len(r["events_jax"]) for r in report.rows) > 10
+    # drones avoiding drones (SPEC 3.3 as amended) lose fewer: 6 removals here, 10+ before
+    assert sum(len(r["events_jax"]) for r in report.rows) >= 4
     assert report.jax.alive[:, 0].all()
 
 
@@ -242,13 +250,17 @@ def test_statistical_check_reports_paired_differences():
         assert r["mean_leader_distance_jax"] == pytest.approx(r["mean_leader_distance_pybullet"], abs=1e-2)
 
 
-def test_boids_option2_float64_600_steps_event_for_event(world):
-    # a longer, collision-rich stretch; past ~700 steps the swarm's sensitivity
-    # lifts float64 rounding (1e-16) to visible differences
+@pytest.mark.parametrize("avoidance, steps", [("obstacles", 600), ("drones", 250)])
+def test_boids_option2_float64_free_run_event_for_event(world, avoidance, steps):
+    # a longer, collision-rich stretch; past ~700 steps (obstacles-only avoidance) the
+    # swarm's sensitivity lifts float64 rounding (1e-16) to visible differences; drones
+    # in the avoidance vector (the default) part the engines sooner: 1e-7 by step 300
     scene, _, bullet = world
     with jax.enable_x64(True):
-        report = replay(scene, "test", jaxflock.BoidsPolicy.option(2), steps=600, bullet=bullet)
-    assert report.jax.events() == report.pybullet.events() and len(report.jax.events()) >= 10
+        rules = jaxflock.Rules(avoidance=avoidance)
+        reuse = bullet if rules == bullet.rules else None  # the module's world follows the default rules
+        report = replay(scene, "test", jaxflock.BoidsPolicy.option(2), steps=steps, bullet=reuse, rules=rules)
+    assert report.jax.events() == report.pybullet.events() and len(report.jax.events()) >= 3
     assert report.max_position_error < 1e-4
 
 

@@ -9,13 +9,14 @@ from helpers import brute_principles
 from jaxflock.sim import dynamics
 from jaxflock.sim.params import build_params
 from jaxflock.sim.paths import LeaderPath
+from jaxflock.sim.rules import Rules
 from jaxflock.sim.scene import Scene
 from jaxflock.task.approaches import weighted_directions
 
 
-def params_for(starts, centres=np.zeros((0, 3)), radii=np.zeros(0)):
+def params_for(starts, centres=np.zeros((0, 3)), radii=np.zeros(0), avoidance="drones"):
     scene = Scene(np.asarray(starts, float), np.asarray(centres, float).reshape(-1, 3), np.asarray(radii, float))
-    return build_params(scene, LeaderPath([0] * 5, scene.starts[0]))
+    return build_params(scene, LeaderPath([0] * 5, scene.starts[0]), rules=Rules(avoidance=avoidance))
 
 
 def state_for(params, pos, dirs, alive=None):
@@ -30,7 +31,7 @@ def test_three_drones_by_hand():
     # one obstacle at (1,0,3), radius 0.5
     pos = [[0, 0, 0], [1, 0, 0], [0, 2, 0]]
     dirs = [[1, 0, 0], [0, 1, 0], [0, 0, 1]]
-    params = params_for(pos, [[1, 0, 3]], [0.5])
+    params = params_for(pos, [[1, 0, 3]], [0.5], avoidance="obstacles")  # the pre-amendment vector
     p = np.asarray(state_for(params, pos, dirs).principles)
     # member 1: neighbours are the leader (d=1) and member 2 (d=sqrt 5), both < R=5
     np.testing.assert_allclose(p[1, 0], [0.05, -0.1, 0.05], atol=1e-7)  # mean v (0.05,0,0.05) - v_1 (0,0.1,0)
@@ -45,6 +46,38 @@ def test_three_drones_by_hand():
     np.testing.assert_allclose(p[2, 3], [0, -2, 0], atol=1e-7)
     np.testing.assert_allclose(p[2, 4], np.array([-1, 2, -3]) / np.sqrt(14), atol=1e-6)
     np.testing.assert_array_equal(p[0], 0)  # the leader has no principle vectors
+
+
+@pytest.mark.parametrize("avoidance", ["drones", "bodies"])
+def test_the_amended_avoidance_by_hand(avoidance):
+    """SPEC 3.3 as amended: member 1 at (1,0,0) steers away from the obstacle (1,0,3)
+    at d = 3, the leader at d = 1 and member 2 at d = sqrt 5; with ``bodies`` also
+    from the plane's base (0,0,0), at d = 1 (the floor box's, at (700,0,0), is far)."""
+    pos = [[0, 0, 0], [1, 0, 0], [0, 2, 0]]
+    dirs = [[1, 0, 0], [0, 1, 0], [0, 0, 1]]
+    p = np.asarray(state_for(params_for(pos, [[1, 0, 3]], [0.5], avoidance), pos, dirs).principles)
+    r5 = np.sqrt(5.0)
+    a = (
+        np.array([0, 0, -3]) / 3 * (5 - 3) / 5  # the obstacle
+        + np.array([1, 0, 0]) / 1 * (5 - 1) / 5  # the leader
+        + np.array([1, -2, 0]) / r5 * (5 - r5) / 5  # member 2
+    )
+    if avoidance == "bodies":
+        a = a + np.array([1, 0, 0]) / 1 * (5 - 1) / 5  # plane.urdf's base at the origin
+    np.testing.assert_allclose(p[1, 4], a / np.linalg.norm(a), atol=1e-6)
+    np.testing.assert_allclose(
+        p[1, :4],
+        np.asarray(state_for(params_for(pos, [[1, 0, 3]], [0.5], "obstacles"), pos, dirs).principles)[1, :4],
+        atol=0,
+    )
+    assert np.all(p[0] == 0)  # the leader has no principle vectors
+
+
+def test_a_drone_on_top_of_another_adds_nothing_to_avoidance():
+    pos = [[0, 0, 0], [5.0, 0, 9], [5.0, 0, 9]]  # members 1 and 2 coincide, nothing else within R
+    dirs = [[1, 0, 0]] * 3
+    p = np.asarray(state_for(params_for(pos), pos, dirs).principles)
+    assert np.all(np.isfinite(p)) and np.all(p[1:, 4] == 0)
 
 
 def test_boids_direction_by_hand():
@@ -94,20 +127,25 @@ def test_coincident_drones_and_zero_vectors_give_no_nan():
     assert np.all(np.isfinite(np.asarray(g)))
 
 
+@pytest.mark.parametrize("avoidance", ["obstacles", "drones", "bodies"])
 @pytest.mark.parametrize("seed", range(8))
-def test_random_swarms_match_brute_force_loop(seed):
+def test_random_swarms_match_brute_force_loop(seed, avoidance):
     rng = np.random.default_rng(seed)
     n = 12
-    pos = rng.uniform([40, -4, 5], [48, 4, 12], size=(n, 3))
+    low = [-3, -4, 0.5] if avoidance == "bodies" else [40, -4, 5]  # around plane.urdf's base, for the bodies
+    pos = rng.uniform(low, np.asarray(low) + [8, 8, 7], size=(n, 3))
     dirs = rng.normal(size=(n, 3))
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     alive = rng.random(n) < 0.8
     alive[0] = True
-    centres = rng.uniform([38, -8, 2], [52, 8, 16], size=(25, 3))
+    centres = rng.uniform(np.asarray(low) - [2, 4, 3], np.asarray(low) + [12, 12, 11], size=(25, 3))
     radii = rng.uniform(0.5, 3.0, 25)
-    params = params_for(pos, centres, radii)
+    params = params_for(pos, centres, radii, avoidance)
     pos32 = np.asarray(jnp.asarray(pos, jnp.float32), float)
     dirs32 = np.asarray(jnp.asarray(dirs, jnp.float32), float)
     got = np.asarray(state_for(params, pos32, dirs32, alive).principles)
-    expect = brute_principles(pos32, dirs32, alive, 0.1, 5.0, centres.astype(np.float32).astype(float))
+    expect = brute_principles(pos32, dirs32, alive, 0.1, 5.0, centres.astype(np.float32).astype(float), avoidance)
     np.testing.assert_allclose(got, expect, atol=2e-5)
+    if avoidance != "obstacles":  # the modes differ here, so each match is the mode's own
+        other = brute_principles(pos32, dirs32, alive, 0.1, 5.0, centres.astype(np.float32).astype(float), "obstacles")
+        assert np.abs(other[:, 4] - expect[:, 4]).max() > 1e-3

@@ -68,14 +68,22 @@ def test_jaxmarl_refuses_rules_that_contradict_its_parameters():
 
 def test_combinations_that_cannot_run_are_refused():
     scene = Scene.reference(0, n_drones=5)
-    with pytest.raises(ValueError, match="step kernel computes the default rules only"):
+    with pytest.raises(
+        ValueError, match="step kernel computes SPEC 3's contacts with avoidance of drones or obstacles"
+    ):
         jaxflock.FlockEnv(scene, "test", rules=PAPER, step_kernel=True)
+    with pytest.raises(ValueError, match="not rules 'avoidance=bodies'"):
+        jaxflock.FlockEnv(scene, "test", rules=Rules(avoidance="bodies"), step_kernel=True)
+    for avoidance in ("drones", "obstacles"):  # the two the kernel computes
+        jaxflock.FlockEnv(scene, "test", rules=Rules(avoidance=avoidance), step_kernel=True)
     with pytest.raises(ValueError, match="sequential update needs all-pairs neighbours"):
         jaxflock.FlockEnv(scene, "test", rules=PAPER, neighbour_list=True)
     with pytest.raises(ValueError, match="rules must be a jaxflock.Rules"):
         jaxflock.FlockEnv(scene, "test", rules=3)
-    with pytest.raises(ValueError, match="default and paper rules"):
+    with pytest.raises(ValueError, match="default rules"):
         BulletFlockEnv(scene, "test", visuals=False, rules=Rules("boxes"))
+    with pytest.raises(ValueError, match="default rules .avoidance of drones or obstacles"):
+        BulletFlockEnv(scene, "test", visuals=False, rules=Rules(avoidance="bodies"))  # one plane, not two floor bodies
 
 
 # ---------------------------------------------- the box against PyBullet itself
@@ -277,13 +285,16 @@ def test_simulate_under_paper_rules_records_them_and_says_so(tmp_path, capsys):
     assert code == 0, err
     summary = json.loads((tmp_path / "p" / "summary.json").read_text())
     assert summary["rules"] == {**PAPER.as_dict()}
-    assert "rules: paper (boxes contacts, removal one-sided, sequential update, leader exposed)" in out
+    assert (
+        "rules: paper (boxes contacts, removal one-sided, sequential update, leader exposed, "
+        "avoiding obstacles, drones and floor bodies)"
+    ) in out
     code, out, err = _cli(
         capsys, "simulate", *small, "--rules", "paper", "--update", "synchronous", "--out", tmp_path / "s"
     )
     assert code == 0, err
     assert json.loads((tmp_path / "s" / "summary.json").read_text())["rules"]["name"] == (
-        "contacts=boxes,removal=one-sided,leader=exposed"
+        "contacts=boxes,removal=one-sided,leader=exposed,avoidance=bodies"
     )
     code, out, err = _cli(capsys, "simulate", "--rules", "contacts=cubes", "--out", tmp_path / "x")
     assert code == 2 and len(err.strip().splitlines()) == 1 and "contacts" in err and "cubes" in err
@@ -295,6 +306,7 @@ def test_the_default_table_says_where_the_paper_gap_comes_from(tmp_path, capsys)
     assert "paper (Table 2)" in out and "its own rules (one-sided box contacts" in out and "--rules paper" in out
 
 
+@pytest.mark.slow  # minutes: the full suite's, not the fast lane's
 def test_train_under_paper_rules_records_them(tmp_path, capsys):
     recipe = tmp_path / "tiny.toml"
     recipe.write_text(
@@ -304,18 +316,20 @@ def test_train_under_paper_rules_records_them(tmp_path, capsys):
     )
     code, _, err = _cli(capsys, "train", "--config", recipe, "--out", tmp_path / "run", "--quiet")
     assert code == 0, err
-    assert json.loads((tmp_path / "run" / "config.json").read_text())["rules"] == "paper"
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["rules"] == PAPER.record  # every field
     code, _, err = _cli(
         capsys, "train", "--config", recipe, "--update", "synchronous", "--out", tmp_path / "r2", "--quiet"
     )
     assert code == 0, err
     saved = json.loads((tmp_path / "r2" / "config.json").read_text())
-    assert saved["rules"] == "contacts=boxes,removal=one-sided,leader=exposed"
+    assert saved["rules"] == PAPER.with_update("synchronous").record
     from jaxflock.learning.ppo import PPOConfig
 
-    assert "rules" not in PPOConfig(approach="vector1").to_json()
+    # always recorded in full, so a record keeps its meaning when a default changes (as on 2026-12-20)
+    assert PPOConfig(approach="vector1").to_json()["rules"] == Rules().record
 
 
+@pytest.mark.slow  # minutes: the full suite's, not the fast lane's
 def test_training_under_paper_rules_is_deterministic(tmp_path):
     from jaxflock.learning import checkpoint
     from jaxflock.learning.ppo import PPOConfig
@@ -352,8 +366,13 @@ def test_a_model_run_under_other_rules_than_its_training_says_so(tmp_path, capsy
     args = ["--scenes", "1", "--steps", "20", "--no-plots", "--quiet"]
     code, out, err = _cli(capsys, "evaluate", model, *args, "--out", tmp_path / "a")
     assert code == 0, err
-    assert "was trained under rules paper; this ran under rules default" in out
+    # trained (before SPEC 3.3's amendment) under the paper's rules with obstacles-only avoidance
+    legacy_paper = "contacts=boxes,removal=one-sided,update=sequential,leader=exposed,avoidance=obstacles"
+    assert f"was trained under rules {legacy_paper}; this ran under rules default" in out
     code, out, err = _cli(capsys, "evaluate", model, *args, "--rules", "paper", "--out", tmp_path / "b")
     assert code == 0, err
-    assert "was trained under" not in out
+    assert f"was trained under rules {legacy_paper}; this ran under rules paper" in out
     assert json.loads((tmp_path / "b" / "evaluation.json").read_text())["rules"]["name"] == "paper"
+    code, out, err = _cli(capsys, "evaluate", model, *args, "--rules", legacy_paper, "--out", tmp_path / "c")
+    assert code == 0, err
+    assert "was trained under" not in out

@@ -26,8 +26,10 @@ pytestmark = pytest.mark.skipif(
 f32 = np.float32
 
 
-def numpy_oracle(params, pos, vel, alive, moving):
-    """Drone by drone, partners and candidates in increasing order, float32 throughout."""
+def numpy_oracle(params, pos, vel, alive, moving, avoidance="drones"):
+    """Drone by drone, partners and candidates in increasing order, float32 throughout;
+    with ``avoidance="drones"`` the surviving partners within R enter the avoidance sum
+    after the obstacles (SPEC 3.3 as amended)."""
     grid = params.grid
     cells, origin, inv = np.asarray(grid.cells), np.asarray(grid.origin, f32), f32(grid.inv_cell)
     centres, radii = np.asarray(params.centres, f32), np.asarray(params.radii, f32)
@@ -83,8 +85,17 @@ def numpy_oracle(params, pos, vel, alive, moving):
         out[i, 1] = sd * inv_c
         out[i, 2] = -sd
         out[i, 3] = pos[0] - pos[i]
-        norm = f32(np.sqrt(d2_of(avo[i]))) if d2_of(avo[i]) > 0 else f32(0)
-        out[i, 4] = avo[i] / norm if norm >= f32(1e-12) else 0
+        a = avo[i]
+        if avoidance == "drones":
+            extra = np.zeros(3, f32)
+            for j in range(n):
+                dist = f32(np.sqrt(d2[i, j])) if d2[i, j] > 0 else f32(0)
+                if j != i and surv[j] and 0 < dist < r:
+                    w = f32(f32(r - dist) / f32(r * dist))
+                    extra = (extra + (w * (pos[i] - pos[j]).astype(f32)).astype(f32)).astype(f32)
+            a = (a + extra).astype(f32)
+        norm = f32(np.sqrt(d2_of(a))) if d2_of(a) > 0 else f32(0)
+        out[i, 4] = a / norm if norm >= f32(1e-12) else 0
     return kind, out
 
 
@@ -116,7 +127,7 @@ def random_swarms(params, seed, e, n, spread=3.0):
     return pos, vel, alive, moving
 
 
-def one_swarm(p, pos, vel, alive, moving):
+def one_swarm(p, pos, vel, alive, moving, avoidance="drones"):
     return step_kernel.member_terms(
         pos,
         vel,
@@ -128,25 +139,28 @@ def one_swarm(p, pos, vel, alive, moving):
         p.drone_radius,
         p.perception_radius,
         reference=lambda: dynamics.member_terms_reference(p, pos, vel, alive, moving),
+        avoidance=avoidance,
     )
 
 
-def kernel_fn(params_axis=None):
-    return jax.jit(jax.vmap(one_swarm, in_axes=(params_axis, 0, 0, 0, 0)))
+def kernel_fn(params_axis=None, avoidance="drones"):
+    one = lambda p, pos, vel, alive, moving: one_swarm(p, pos, vel, alive, moving, avoidance)  # noqa: E731
+    return jax.jit(jax.vmap(one, in_axes=(params_axis, 0, 0, 0, 0)))
 
 
 def reference_fn(params_axis=None):
     return jax.jit(jax.vmap(dynamics.member_terms_reference, in_axes=(params_axis, 0, 0, 0, 0)))
 
 
+@pytest.mark.parametrize("avoidance", ["drones", "obstacles"])
 @pytest.mark.parametrize("n", [2, 17, 30, 33])
-def test_kernel_equals_a_plain_loop_bit_for_bit(n):
+def test_kernel_equals_a_plain_loop_bit_for_bit(n, avoidance):
     params = scene_params()
     pos, vel, alive, moving = random_swarms(params, n, 4, n)
-    kind, principles = (np.asarray(x) for x in kernel_fn()(params, pos, vel, alive, moving))
+    kind, principles = (np.asarray(x) for x in kernel_fn(avoidance=avoidance)(params, pos, vel, alive, moving))
     seen = set()
     for e in range(4):
-        want_kind, want = numpy_oracle(params, pos[e], vel[e], alive[e], moving[e])
+        want_kind, want = numpy_oracle(params, pos[e], vel[e], alive[e], moving[e], avoidance)
         np.testing.assert_array_equal(kind[e], want_kind)
         np.testing.assert_array_equal(principles[e], want)
         seen |= set(want_kind.tolist())
@@ -164,6 +178,17 @@ def test_kernel_agrees_with_the_jax_reference():
     want = [np.asarray(x) for x in reference_fn()(params, pos, vel, alive, moving)]
     np.testing.assert_array_equal(got[0], want[0])
     np.testing.assert_allclose(got[1], want[1], rtol=1e-5, atol=1e-5)
+
+
+def test_the_kernel_sees_the_drones_in_avoidance_only_when_the_rules_say_so():
+    """The oracle's two modes differ on these swarms, so each bit-for-bit match above
+    could not hold for the other mode: the flag is what the kernel computes."""
+    params = scene_params()
+    pos, vel, alive, moving = random_swarms(params, 3, 4, 30)
+    with_drones = np.asarray(kernel_fn(avoidance="drones")(params, pos, vel, alive, moving)[1])
+    without = np.asarray(kernel_fn(avoidance="obstacles")(params, pos, vel, alive, moving)[1])
+    assert np.abs(with_drones[:, :, 4] - without[:, :, 4]).max() > 1e-3
+    np.testing.assert_array_equal(with_drones[:, :, :4], without[:, :, :4])  # the other four are the same
 
 
 def test_batched_kernel_equals_one_swarm_at_a_time_shared_or_own_fields():
@@ -205,8 +230,8 @@ def test_the_hand_built_step_situations_hold_with_the_kernel(monkeypatch):
     assert step_kernel.TARGET in test_dynamics.step.lower(params, state, state.dir).as_text()
 
 
-def rollout(kernel_on, scene, steps=100, envs=None):
-    env = jaxflock.FlockEnv(scene, "test", num_envs=envs, step_kernel=kernel_on)
+def rollout(kernel_on, scene, steps=100, envs=None, rules=None):
+    env = jaxflock.FlockEnv(scene, "test", num_envs=envs, step_kernel=kernel_on, rules=rules or jaxflock.Rules())
     return env.rollout(jaxflock.BoidsPolicy.option(4), steps=steps, state=env.reset(start_step=3000))
 
 
@@ -216,18 +241,27 @@ def random_fields():
     return [jaxflock.Scene.random(jax.random.PRNGKey(k), 1500) for k in range(4)]
 
 
-def test_a_rollout_with_the_kernel_flies_like_one_without():
+@pytest.mark.parametrize("avoidance", ["drones", "obstacles"])
+def test_a_rollout_with_the_kernel_flies_like_one_without(avoidance):
     """The same removals at the same steps and positions a rounding apart, for 100
     steps through four random fields (measured: 7.5e-5 apart at the end). A chaotic
     flock magnifies rounding later on (one removal differed at step 147), so longer
-    horizons are compared statistically, not here."""
+    horizons are compared statistically, not here. With obstacles-only avoidance
+    members also hit each other; avoiding the drones, they do not here, and the
+    normalised sum of many drone terms parts sooner (measured: 1.4e-5 apart at
+    step 70, 0.13 at step 100 after a neighbour crossed R a step apart), so that
+    mode is compared over 70 steps."""
     scenes = random_fields()
-    with_kernel = rollout(True, scenes)
-    without = rollout(False, scenes)
+    rules = jaxflock.Rules(avoidance=avoidance)
+    steps = 100 if avoidance == "obstacles" else 70
+    with_kernel = rollout(True, scenes, steps=steps, rules=rules)
+    without = rollout(False, scenes, steps=steps, rules=rules)
     for name in ("alive", "removed", "done"):
         np.testing.assert_array_equal(with_kernel.metrics[name], without.metrics[name])
     removed = np.asarray(with_kernel.metrics["removed"]).sum(axis=(0, 1))
-    assert removed[dynamics.OBSTACLE] > 0 and removed[dynamics.DRONE] > 0 and with_kernel.metrics["done"][-1].any()
+    assert removed[dynamics.OBSTACLE] > 0
+    if avoidance == "obstacles":  # a leader hits an obstacle before step 100
+        assert removed[dynamics.DRONE] > 0 and with_kernel.metrics["done"][-1].any()
     np.testing.assert_allclose(np.asarray(with_kernel.final_state.pos), np.asarray(without.final_state.pos), atol=1e-3)
     np.testing.assert_allclose(with_kernel.metrics["leader_distance"], without.metrics["leader_distance"], atol=1e-4)
 

@@ -284,7 +284,7 @@ def policy_of(
 def load_policy(directory: str, approach=None, deterministic: bool = True, network_factory=None):
     """The trained policy of a run directory (its latest checkpoint).
 
-    Returns a :class:`~jaxflock.learning.policy.NetworkPolicy`, usable in
+    Returns a :class:`~jaxflock.learning.network_policy.NetworkPolicy`, usable in
     ``FlockEnv.rollout`` and in the PyBullet harness.
 
     Args:

@@ -19,7 +19,7 @@ from ..sim.rules import Rules
 from ..sim.scene import MAX_TRAINING_SEED
 from ..task import approaches
 from . import rewards, training_env
-from .networks import MLP_RECORD, MLPNetworks, factory_name
+from .networks import MLP_RECORD, MLPNetworks, factory_name, recorded_mlp
 from .training_sets import TRAINING_SETS
 
 #: Fields written to config.json only when not at their default, so every
@@ -31,7 +31,6 @@ _WRITTEN_WHEN_SET = {
     "truncation": "spec5",
     "minibatch_unit": "swarm",
     "advantages": "minibatch",
-    "rules": "default",
     "dead_rows": "masked",
     "path_end": "termination",
     "observation_statistics": "iteration",
@@ -158,34 +157,19 @@ class PPOConfig:
       network_factory: brax's ``network_factory(obs_size, action_size, ...)``;
         None: :class:`~jaxflock.learning.networks.MLPNetworks` of the two
         hidden-size fields.
-      minibatch_unit: what SGD's minibatches are drawn as: ``"swarm"``
-        (``batch_size`` whole swarm-trajectories of ``unroll_length`` steps,
-        every drone of a swarm in one minibatch; brax's way and the shipped
-        recipes') or ``"drone"`` (the same number of rows, each one drone's
-        trajectory, drawn from all swarms: less correlated minibatches, as
-        Stable-Baselines3 draws single transitions; docs/training.md).
-      advantages: where GAE is computed: ``"minibatch"`` (brax's way and the
-        shipped recipes': in each minibatch's loss, under the value network
-        of that moment, with brax's advantage ``r + discount * target' - v``)
-        or ``"rollout"`` (once per iteration from the values before SGD, with
-        GAE's own advantage ``target - v``: Stable-Baselines3's, CleanRL's
-        and purejaxrl's way; docs/training.md).
-      dead_rows: a removed member's rows: ``"masked"`` (out of the losses and
-        the observation statistics from its removal on; jaxflock's way and the
-        shipped recipes') or ``"kept"`` (its slot goes on with zero observations
-        and reward 0 until the swarm's episode ends, counted in the losses, the
-        advantage normalisation and the statistics: Stable-Baselines3's way on
-        a vector of member slots; docs/training.md).
-      path_end: an episode that uses up the leader's path ends by
-        ``"termination"`` (SPEC 5; the shipped recipes') or by
-        ``"truncation"`` (bootstrapped, as a time limit; the interop adapters'
-        way; :attr:`~jaxflock.learning.training_env.RLConfig.path_end`).
-      observation_statistics: when the observation normaliser learns:
-        ``"iteration"`` (brax's way and the shipped recipes': once per
-        iteration from the whole batch, before SGD, which then normalises by
-        the new statistics) or ``"step"`` (Stable-Baselines3's
-        ``VecNormalize``: every environment step, before acting; the batch
-        keeps each step's normalised observation and SGD learns from those).
+      minibatch_unit, advantages, dead_rows, path_end, observation_statistics:
+        where the trainer may do as other PPOs do; each default is brax's way
+        and the shipped recipes'. ``minibatch_unit``: ``"swarm"`` (whole
+        swarm-trajectories) or ``"drone"`` (single drones' trajectories from
+        all swarms). ``advantages``: ``"minibatch"`` (GAE in each
+        minibatch's loss) or ``"rollout"`` (once per iteration, before SGD).
+        ``dead_rows``: a removed member's rows ``"masked"`` or ``"kept"``
+        (zero rows counted until the episode ends). ``path_end``: the path's
+        end is a ``"termination"`` (SPEC 5) or a bootstrapped
+        ``"truncation"``. ``observation_statistics``: the normaliser learns
+        once per ``"iteration"`` or every ``"step"`` before acting. What
+        each does and what it measured: docs/training.md and
+        docs/peer_trainer.md.
       rules: the rule set of the learning environment (a
         :class:`~jaxflock.sim.rules.Rules` or its name: ``default``, ``paper``).
       step_kernel, sgd_kernel: the CPU kernels (:mod:`jaxflock.native.kernels`): the
@@ -321,7 +305,7 @@ class PPOConfig:
         data["approach"] = self.approach.name
         data["reward"] = rewards.name_of(self.reward, "reward")
         data["truncation"] = rewards.name_of(self.truncation, "truncation")
-        data["rules"] = self.rules.name
+        data["rules"] = self.rules.record  # every field: a record keeps its meaning when a default changes
         del data["network_factory"]
         if isinstance(self.network_factory, MLPNetworks):  # sizes are in the two fields
             data["network"] = f"{MLP_RECORD}:{self.network_factory.activation}"
@@ -334,10 +318,24 @@ class PPOConfig:
 
     @classmethod
     def from_json(cls, data: dict) -> "PPOConfig":
+        """The configuration a record states (a user's network factory, recorded
+        by name, is not rebuilt; an MLP of another activation is). A record
+        without rules, or naming them as before SPEC 3.3's amendment, ran with
+        obstacles-only avoidance (:meth:`~jaxflock.sim.rules.Rules.from_record`)."""
+        data = dict(data)
+        network = data.pop("network", None)
         known = {f.name for f in dataclasses.fields(cls)} - {"network_factory"}
         unknown = set(data) - known
         if unknown:
             raise ValueError(f"unknown config keys {sorted(unknown)}")
+        data["rules"] = Rules.from_record(data.get("rules"))
+        mlp = recorded_mlp(
+            network, data.get("policy_hidden_layer_sizes", (64, 64)), data.get("value_hidden_layer_sizes", (64, 64))
+        )
+        if network is not None and mlp is None:
+            raise ValueError(f"the record names network factory {network!r}: build the PPOConfig with it")
+        if network is not None:
+            data["network_factory"] = mlp
         return cls(**data)
 
 

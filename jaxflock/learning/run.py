@@ -17,6 +17,7 @@ import numpy as np
 
 from ..outputs import RunLock, check_output_dir, listing_without_lock, write_json
 from ..runtime import GracefulInterrupt, deferred_interrupt
+from ..sim.rules import Rules
 from ..sim.scene import MAX_TRAINING_SEED
 from . import checkpoint, distributed
 from .config import PPOConfig, config_json
@@ -368,6 +369,7 @@ def check_resumable(cfg: PPOConfig, run_dir: str) -> None:
     """Refuse, in one line, to resume ``run_dir`` with a configuration other
     than its own (``num_timesteps`` may grow)."""
     saved, _ = checkpoint.load_config(run_dir)
+    saved = dict(saved, rules=Rules.from_record(saved.get("rules")).record)  # an old record's rules, read as they ran
     mine = config_json(cfg)
     # a field missing on either side is at its default (PPOConfig.to_json leaves some out when off)
     defaults = {f.name: f.default for f in dataclasses.fields(PPOConfig)}

@@ -30,7 +30,7 @@ MODELS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file
 APPROACH_NAMES = ("weights", "vector1", "vector2", "central", "yawpitch")
 SET_NAMES = ("small", "big", "combi")
 MODEL_NAMES = tuple(f"{a}_{s}" for a in APPROACH_NAMES for s in SET_NAMES)
-#: Models beyond the paper's tables (issue 23: closer flocks), shipped after them.
+#: Models beyond the paper's tables (closer flocks, docs/formation.md), shipped after them.
 BEYOND_PAPER = ("hybrid_small",)
 SHIPPED_NAMES = MODEL_NAMES + BEYOND_PAPER
 
@@ -129,7 +129,7 @@ def trained_rules(spec: str, models_dir: str = MODELS_DIR) -> str | None:
     if not isinstance(config, dict):
         return None
     try:  # a record whose rules do not parse is not one to quote
-        return Rules.parse(str(config.get("rules", "default"))).name
+        return Rules.from_record(config.get("rules")).name
     except ValueError:
         return None
 

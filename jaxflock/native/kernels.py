@@ -32,12 +32,13 @@ import jax
 from . import step_kernel
 
 
-def member_terms(params, pos, vel, alive, moving, nl, reference: Callable, sphere_contacts: bool = True):
-    """Removal kinds [N] int8 and principle vectors [N, 5, 3] of one swarm:
-    ``reference()`` (the JAX code), or the step kernel where
-    ``params.step_kernel`` asks for it and it applies (all pairs, no
-    neighbour list ``nl``, ``sphere_contacts``: SPEC 3's, which the kernel computes)."""
-    if nl is not None or not params.step_kernel or not sphere_contacts:
+def member_terms(params, pos, vel, alive, moving, nl, reference: Callable, avoidance: str = "drones"):
+    """Removal kinds [N] int8 and principle vectors [N, 5, 3] of one swarm
+    under SPEC 3's contacts: ``reference()`` (the JAX code), or the step
+    kernel where ``params.step_kernel`` asks for it and it applies (all pairs,
+    no neighbour list ``nl``; ``avoidance`` of drones or of obstacles only, the
+    two the kernel computes: building the params refuses the kernel for others)."""
+    if nl is not None or not params.step_kernel:
         return reference()
     return step_kernel.member_terms(
         pos,
@@ -50,6 +51,7 @@ def member_terms(params, pos, vel, alive, moving, nl, reference: Callable, spher
         params.drone_radius,
         params.perception_radius,
         reference=reference,
+        avoidance=avoidance,
     )
 
 

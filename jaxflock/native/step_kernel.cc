@@ -14,7 +14,9 @@
 //   count, sum of p_j - p_i, sum of v_j over j != i with alive'[i], alive'[j] and
 //     |p_j - p_i|^2 < R^2, summed over j in increasing order;
 //   avoidance a = sum over valid k with 0 < |r| < R, in slot order, of r * ((R - |r|) / (R |r|)),
-//     then a / |a| (0 where |a| < 1e-12);
+//     plus, when `drones` is set (SPEC 3.3 as amended), the same sum over the partners j != i
+//     with alive'[i], alive'[j] and 0 < |p_j - p_i| < R, in increasing j, of (p_i - p_j) weighted
+//     alike, the two sums added at the end; then a / |a| (0 where |a| < 1e-12);
 //   principles[i] = [alignment, cohesion, separation, leader, avoidance] (SPEC 3.3) for
 //     alive' members, 0 for the leader and removed drones.
 // Loops run over 16 drones at a time (one AVX-512 register per quantity) with the
@@ -167,7 +169,7 @@ struct Scratch {
 };
 
 void swarm(int64_t n, const float* pos, const float* vel, const bool* alive, const bool* moving, const Field& f,
-           int8_t* kind, float* principles, Scratch& scratch) {
+           bool drones, int8_t* kind, float* principles, Scratch& scratch) {
   const int64_t l = (n + kLane - 1) / kLane * kLane;
   scratch.buf.assign(13 * l, 0.f);
   scratch.cell.assign(l, 0);
@@ -233,14 +235,15 @@ void swarm(int64_t n, const float* pos, const float* vel, const bool* alive, con
   }
   const float c2 = (2 * rd) * (2 * rd), r2 = r * r;
   std::vector<float>& sums = scratch.sums;
-  sums.assign(8 * l, 0.f);
+  sums.assign(11 * l, 0.f);
   float* hitv = sums.data() + 7 * l;
+  float *dax = sums.data() + 8 * l, *day = dax + l, *daz = day + l;  // the drones' part of avoidance
   // count, sums of offsets and velocities over the survivors al (and, if asked, the
   // drone contacts among the moving): partners j inner, 16 drones i in registers
   const auto neighbour_pass = [&](bool contacts) {
     for (int64_t b = 0; b < l; b += kLane) {
       float cn[kLane] = {}, s0[kLane] = {}, s1[kLane] = {}, s2[kLane] = {}, t0[kLane] = {}, t1[kLane] = {},
-            t2[kLane] = {}, hit[kLane] = {};
+            t2[kLane] = {}, hit[kLane] = {}, e0[kLane] = {}, e1[kLane] = {}, e2[kLane] = {};
       for (int64_t j = 0; j < n; ++j) {
         const float xj = x[j], yj = y[j], zj = z[j], aj = al[j], mj = mv[j], fj = static_cast<float>(j);
         const float wx = vx[j], wy = vy[j], wz = vz[j];
@@ -259,6 +262,16 @@ void swarm(int64_t n, const float* pos, const float* vel, const bool* alive, con
           t0[q] += m * wx;
           t1[q] += m * wy;
           t2[q] += m * wz;
+          if (drones) {  // every branch computed and selected, as for the obstacles
+            const bool pair = other & (al[i] * aj > 0.f);
+            const float dist = d2 > 0.f ? std::sqrt(d2 > 0.f ? d2 : 1.f) : 0.f;
+            const bool near = pair & (dist < r) & (dist > 0.f);
+            const float ratio = (r - dist) / (r * (near ? dist : 1.f));
+            const float w = near ? ratio : 0.f;
+            e0[q] += w * -dx;
+            e1[q] += w * -dy;
+            e2[q] += w * -dz;
+          }
         }
       }
       float* out = sums.data();
@@ -271,6 +284,9 @@ void swarm(int64_t n, const float* pos, const float* vel, const bool* alive, con
         out[4 * l + i] = t0[q];
         out[5 * l + i] = t1[q];
         out[6 * l + i] = t2[q];
+        dax[i] = e0[q];
+        day[i] = e1[q];
+        daz[i] = e2[q];
         if (contacts) hitv[i] = hit[q];
       }
     }
@@ -305,7 +321,8 @@ void swarm(int64_t n, const float* pos, const float* vel, const bool* alive, con
       const float has = cn[i] > 0.f ? 1.f : 0.f;
       const float inv_any = 1.f / (has > 0.f ? cn[i] : 1.f);
       const float inv = has > 0.f ? inv_any : 0.f;
-      const float sq = ax[i] * ax[i] + ay[i] * ay[i] + az[i] * az[i];
+      const float bx = ax[i] + dax[i], by = ay[i] + day[i], bz = az[i] + daz[i];  // obstacles, then drones
+      const float sq = bx * bx + by * by + bz * bz;
       const float root = std::sqrt(sq > 0.f ? sq : 1.f);
       const float norm = sq > 0.f ? root : 0.f;
       const float ok = norm >= 1e-12f ? member : 0.f;
@@ -323,7 +340,7 @@ void swarm(int64_t n, const float* pos, const float* vel, const bool* alive, con
       o[9][q] = member > 0.f ? lx - x[i] : 0.f;
       o[10][q] = member > 0.f ? ly - y[i] : 0.f;
       o[11][q] = member > 0.f ? lz - z[i] : 0.f;
-      const float ux = ax[i] / un, uy = ay[i] / un, uz = az[i] / un;
+      const float ux = bx / un, uy = by / un, uz = bz / un;
       o[12][q] = ok > 0.f ? ux : 0.f;
       o[13][q] = ok > 0.f ? uy : 0.f;
       o[14][q] = ok > 0.f ? uz : 0.f;
@@ -341,7 +358,7 @@ ffi::Error MemberTermsImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> pos, ffi:
                            ffi::Buffer<ffi::PRED> alive, ffi::Buffer<ffi::PRED> moving, ffi::Buffer<ffi::S32> cells,
                            ffi::Buffer<ffi::F32> centres, ffi::Buffer<ffi::F32> radii, ffi::Buffer<ffi::F32> origin,
                            ffi::Buffer<ffi::F32> inv_cell, ffi::Buffer<ffi::F32> drone_radius,
-                           ffi::Buffer<ffi::F32> radius, int64_t nx, int64_t ny, int64_t nz,
+                           ffi::Buffer<ffi::F32> radius, int64_t nx, int64_t ny, int64_t nz, int64_t drones,
                            ffi::ResultBuffer<ffi::S8> kind, ffi::ResultBuffer<ffi::F32> principles) {
   const auto out_dims = principles->dimensions();
   const int64_t out_rank = static_cast<int64_t>(out_dims.size());
@@ -366,7 +383,7 @@ ffi::Error MemberTermsImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> pos, ffi:
     Scratch scratch;
     for (int64_t b = lo; b < hi; ++b) {
       swarm(n, pos.typed_data() + s_pos.offset(b), vel.typed_data() + s_vel.offset(b),
-            alive.typed_data() + s_alive.offset(b), moving.typed_data() + s_moving.offset(b), field.at(b),
+            alive.typed_data() + s_alive.offset(b), moving.typed_data() + s_moving.offset(b), field.at(b), drones != 0,
             kind->typed_data() + b * n, principles->typed_data() + b * n * 15, scratch);
     }
   });
@@ -519,6 +536,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxflockMemberTerms, MemberTermsImpl,
                                   .Attr<int64_t>("nx")
                                   .Attr<int64_t>("ny")
                                   .Attr<int64_t>("nz")
+                                  .Attr<int64_t>("drones")  // 1: drones enter the avoidance vector
                                   .Ret<ffi::Buffer<ffi::S8>>()
                                   .Ret<F32>());  // kind, principles
 

@@ -89,14 +89,16 @@ def _call(target: str, out, *args, **attrs):
     return jax.ffi.ffi_call(target, out, vmap_method="expand_dims")(*args, **attrs)
 
 
-def _kernel(pos, vel, alive, moving, grid, centres, radii, drone_radius, perception_radius):
+def _kernel(pos, vel, alive, moving, grid, centres, radii, drone_radius, perception_radius, drones):
     n = pos.shape[-2]
     out = (jax.ShapeDtypeStruct((n,), jnp.int8), jax.ShapeDtypeStruct((n, 5, 3), pos.dtype))
     field, attrs = _field(pos, grid, centres, radii, drone_radius, perception_radius)
-    return _call(TARGET, out, pos, jnp.asarray(vel, pos.dtype), alive, moving, *field, **attrs)
+    return _call(TARGET, out, pos, jnp.asarray(vel, pos.dtype), alive, moving, *field, **attrs, drones=int(drones))
 
 
-def member_terms(pos, vel, alive, moving, grid, centres, radii, drone_radius, perception_radius, reference):
+def member_terms(
+    pos, vel, alive, moving, grid, centres, radii, drone_radius, perception_radius, reference, avoidance="drones"
+):
     """Removal kinds [N] int8 and principle vectors [N, 5, 3] of one swarm, by
     the kernel on CPU devices and by ``reference()`` (the JAX code) elsewhere.
 
@@ -106,10 +108,13 @@ def member_terms(pos, vel, alive, moving, grid, centres, radii, drone_radius, pe
       grid, centres, radii: the field's obstacle grid, [M + 1, 3] centres and [M + 1] radii.
       drone_radius, perception_radius: r_d and R.
       reference: the JAX computation of the same, for other devices.
+      avoidance: the rule set's avoidance, ``"drones"`` or ``"obstacles"``.
     """
+    if avoidance not in ("drones", "obstacles"):
+        raise ValueError(f"the step kernel computes avoidance of drones or obstacles, not {avoidance!r}")
     if not applies(pos):
         return reference()
-    args = (vel, alive, moving, grid, centres, radii, drone_radius, perception_radius)
+    args = (vel, alive, moving, grid, centres, radii, drone_radius, perception_radius, avoidance == "drones")
     return jax.lax.platform_dependent(pos, cpu=lambda p: _kernel(p, *args), default=lambda _: reference())
 
 

@@ -30,6 +30,7 @@ its own ``observe`` and ``steer`` on a snapshot of PyBullet's state
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import weakref
 
@@ -98,6 +99,11 @@ def _unit_or(v: np.ndarray, fallback: np.ndarray) -> np.ndarray:
 RULE_ENVIRONMENTS: dict = {}
 
 
+def _contact_rules(rules: Rules) -> Rules:
+    """``rules`` without its avoidance: what picks the PyBullet class."""
+    return dataclasses.replace(rules, avoidance=DEFAULT.avoidance)
+
+
 class BulletFlockEnv:
     """SPEC 3 in PyBullet.
 
@@ -113,8 +119,8 @@ class BulletFlockEnv:
 
     def __new__(cls, scene: Scene, path="test", gui: bool = False, visuals: bool = True, rules: Rules = DEFAULT):
         rules = check_rules(rules)
-        if cls is BulletFlockEnv and rules != DEFAULT:
-            cls = RULE_ENVIRONMENTS.get(rules, cls)  # the class's own check refuses the rest
+        if cls is BulletFlockEnv and not cls._implements(rules):
+            cls = RULE_ENVIRONMENTS.get(_contact_rules(rules), cls)  # the class's own check refuses the rest
         return super().__new__(cls)
 
     def __init__(self, scene: Scene, path="test", gui: bool = False, visuals: bool = True, rules: Rules = DEFAULT):
@@ -133,20 +139,31 @@ class BulletFlockEnv:
         self._build(visuals)
         self.reset()
 
-    #: The rule set this class implements (a subclass per other rule set).
+    #: The rule set this class implements (a subclass per other rule set), and
+    #: the avoidance modes it takes with it (its own query on its own bodies:
+    #: this world's floor is one plane, not the paper's two floor bodies).
     RULES = DEFAULT
+    AVOIDANCES = ("drones", "obstacles")
+
+    @classmethod
+    def _implements(cls, rules: Rules) -> bool:
+        return _contact_rules(rules) == _contact_rules(cls.RULES) and rules.avoidance in cls.AVOIDANCES
 
     @classmethod
     def _check_rules(cls, rules: Rules) -> Rules:
         rules = check_rules(rules)
-        if rules != cls.RULES:
-            raise ValueError(f"rules {rules.name!r}: the PyBullet reference implements the default and paper rules")
+        if not cls._implements(rules):
+            raise ValueError(
+                f"rules {rules.name!r}: the PyBullet reference implements the default rules (avoidance of drones "
+                "or obstacles) and the paper's (avoidance of bodies, drones or obstacles)"
+            )
         return rules
 
     # ---------------------------------------------------------------- world
     def _build(self, visuals: bool):
         pb = self.pb
         self.plane = pb.createMultiBody(0, pb.createCollisionShape(pybullet.GEOM_PLANE))
+        self.floor_bodies: set = set()  # the paper's world has two (bullet_paper); avoidance may see them
         self.obstacle_ids: list[int] = []
         self.obstacle_centre: dict[int, np.ndarray] = {}
         self.obstacle_radius: dict[int, float] = {}
@@ -286,7 +303,7 @@ class BulletFlockEnv:
         obstacle neighbours as (distance, index or body) lists."""
         R = self.world.perception_radius
         me = pos[i]
-        drones, obst = [], []
+        drones, obst, floor = [], [], []
         for body in self._candidates(me, R):
             j = self._drone_index.get(body)
             if j is not None:
@@ -299,6 +316,11 @@ class BulletFlockEnv:
                 d = float(np.linalg.norm(me - c))
                 if d < R:
                     obst.append((d, body))
+            elif body in self.floor_bodies:  # its base position, as the paper's code reads it
+                base = np.asarray(self.pb.getBasePositionAndOrientation(body)[0], float)
+                d = float(np.linalg.norm(me - base))
+                if d < R:
+                    floor.append((d, base))
         out = np.zeros((5, 3))
         if drones:
             idx = [j for _, j in drones]
@@ -306,10 +328,18 @@ class BulletFlockEnv:
             out[1] = np.mean(pos[idx] - me, axis=0)
             out[2] = np.sum(me - pos[idx], axis=0)
         out[3] = pos[0] - me
-        a = np.zeros(3)
+        a = np.zeros(3)  # SPEC 3.3: obstacles, then (by the rules) drones, then floor bodies
         for d, body in obst:
             if d > 0:
                 a += (me - self.obstacle_centre[body]) / d * (R - d) / R
+        if self.rules.avoidance in ("drones", "bodies"):
+            for d, j in drones:
+                if d > 0:
+                    a += (me - pos[j]) / d * (R - d) / R
+        if self.rules.avoidance == "bodies":
+            for d, base in floor:
+                if d > 0:
+                    a += (me - base) / d * (R - d) / R
         out[4] = _unit_or(a, np.zeros(3))
         return out, drones, obst
 

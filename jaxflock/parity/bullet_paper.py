@@ -32,7 +32,16 @@ import pybullet
 import pybullet_data
 
 from ..sim.rules import FLOOR_Z, PAPER, PARK, QUERY_HALF
-from .bullet_env import DRONE, FLOOR, NONE, OBSTACLE, RULE_ENVIRONMENTS, BulletFlockEnv, bullet_approaches
+from .bullet_env import (
+    DRONE,
+    FLOOR,
+    NONE,
+    OBSTACLE,
+    RULE_ENVIRONMENTS,
+    BulletFlockEnv,
+    _contact_rules,
+    bullet_approaches,
+)
 
 #: The cone of SPEC 7 as a mesh file of ours (its vertices are SPEC 7's, vertex 0 the tip).
 CONE_MESH = os.path.join(
@@ -59,6 +68,7 @@ class BulletPaperEnv(BulletFlockEnv):
     """SPEC 7 in PyBullet (returned by ``BulletFlockEnv(..., rules=Rules.paper())``)."""
 
     RULES = PAPER
+    AVOIDANCES = ("bodies", "drones", "obstacles")
 
     def _build(self, visuals: bool):
         super()._build(visuals)
@@ -175,4 +185,4 @@ class BulletPaperEnv(BulletFlockEnv):
         return self.step_sequential(lambda i, view: dirs[i], leader_code, per)
 
 
-RULE_ENVIRONMENTS[PAPER] = BulletPaperEnv
+RULE_ENVIRONMENTS[_contact_rules(PAPER)] = BulletPaperEnv

@@ -29,6 +29,12 @@ from .bullet_env import BulletFlockEnv
 from .engines import EngineRun, Event, ParityReport, _window_events, run_bullet, run_jax  # noqa: F401 (re-exported)
 
 
+def check_bullet_rules(bullet, rules) -> None:
+    """A reference environment handed in must follow the rules the JAX side runs."""
+    if bullet is not None and bullet.rules != rules:
+        raise ValueError(f"the PyBullet environment follows rules {bullet.rules.name!r}, not {rules.name!r}")
+
+
 def replay(
     scene,
     path,
@@ -61,6 +67,7 @@ def replay(
     start = env.reset()
     key = jax.random.PRNGKey(0) if key is None else key
     jax_run = run_jax(env, policy, steps, key)
+    check_bullet_rules(bullet, rules)
     own = bullet is None
     bullet = bullet or BulletFlockEnv(scene, path, visuals=False, rules=rules)
     try:
@@ -171,6 +178,7 @@ def replay_windows(
     # a window longer than what is flown would only size the recorded chunk (memory) for nothing
     window = max(1, min(window, total))
     chunk = env.compile_chunk(policy, window, state, key, record=True)
+    check_bullet_rules(bullet, rules)
     own = bullet is None
     bullet = bullet or BulletFlockEnv(scene, path, visuals=False, rules=rules)
     rows, jax_pos, jax_alive, seconds = [], [], [], []

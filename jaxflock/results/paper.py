@@ -9,10 +9,12 @@ from ..sim.rules import DEFAULT, PAPER, Rules
 PAPER_TABLE2 = {1: (10, 0.14, 7.53), 2: (10, 0.13, 8.58), 3: (12, 0.13, 16.51), 4: (16, 0.19, 6.88)}
 
 
+#: What each avoidance mode steers away from, in words.
+AVOIDING = {"obstacles": "obstacles", "drones": "obstacles and drones", "bodies": "obstacles, drones and floor bodies"}
 #: Under the default rules, the one line beside the paper's Table 2 (docs/results.md).
 PAPER_GAP_NOTE = (
     "the paper's figures come from its own rules (one-sided box contacts, sequential update, "
-    "leader exposed; --rules paper) and its own, unpublished path"
+    "leader exposed, the floor bodies avoided too; --rules paper) and its own, unpublished path"
 )
 PAPER_PATH_NOTE = "the paper's figures come from its own, unpublished path: compare in distribution only"
 
@@ -30,7 +32,10 @@ def paper_note(rules: Rules) -> str:
 
 
 def describe_rules(rules: Rules) -> str:
-    return f"{rules.contacts} contacts, removal {rules.removal}, {rules.update} update, leader {rules.leader}"
+    return (
+        f"{rules.contacts} contacts, removal {rules.removal}, {rules.update} update, leader {rules.leader}, "
+        f"avoiding {AVOIDING[rules.avoidance]}"
+    )
 
 
 def paper_figures(name: str) -> tuple | None:

@@ -17,9 +17,6 @@ principle vectors are recomputed from the unchanged snapshot).
 
 from __future__ import annotations
 
-import dataclasses
-from typing import Callable
-
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -54,32 +51,6 @@ def collisions(params: "EnvParams", sur: Surroundings, pos: jax.Array, alive: ja
     return jnp.where(alive, kind, NONE).astype(jnp.int8)
 
 
-@dataclasses.dataclass(frozen=True)
-class ContactModel:
-    """How contacts remove drones after a move: a value the step reads from
-    ``EnvParams.contacts`` (static, so each model compiles its own program).
-
-    Attributes:
-      name: recorded with a run's results.
-      removal_kinds: ``(params, sur, pos, moving) -> [N] int8``: the removal
-        kind of each drone moving in the step, at the new positions ``pos``
-        [N, 3], given their surroundings ``sur``
-        (:class:`~jaxflock.sim.perception.Surroundings`); NONE for drones not
-        moving. The leader is never removed by a member (SPEC 3.8).
-    """
-
-    name: str
-    removal_kinds: Callable
-
-    def __repr__(self) -> str:
-        return f"ContactModel({self.name!r})"
-
-
-#: SPEC 3's contacts: spheres of radius r_d against the floor, the obstacle
-#: spheres and each other; both members of a touching pair are removed.
-SPHERES = ContactModel("spheres", collisions)
-
-
 @struct.dataclass
 class EnvParams:
     """Everything a step reads that does not change during an episode.
@@ -99,9 +70,9 @@ class EnvParams:
       n_obstacles: int32, the real obstacle count (padding excluded).
       list_spec: static; None for all-pairs neighbours, else the sizes of
         the neighbour list (large swarms).
-      contacts: static; the :class:`ContactModel` (SPEC 3's spheres by default).
       rules: static; the :class:`~jaxflock.sim.rules.Rules` (SPEC 3's by default;
-        ``Rules.paper()`` SPEC 7's).
+        ``Rules.paper()`` SPEC 7's): contacts, update and avoidance, the one
+        place a step's contact model is chosen.
       step_kernel: static; step with the CPU step kernel where it applies
         (:mod:`jaxflock.native.step_kernel`). Static, so programs with and without it
         are compiled and cached apart.
@@ -123,7 +94,6 @@ class EnvParams:
     n_obstacles: jax.Array
     list_spec: ListSpec | None = struct.field(pytree_node=False, default=None)
     step_kernel: bool = struct.field(pytree_node=False, default=False)
-    contacts: ContactModel = struct.field(pytree_node=False, default=SPHERES)
     rules: rule_sets.Rules = struct.field(pytree_node=False, default=rule_sets.DEFAULT)
 
     @property
@@ -207,7 +177,9 @@ def make_state(params: EnvParams, pos, dir, alive, yaw, pitch, t, removed_at=Non
         done=~alive[0] | (t >= params.path_len),
         removed_at=jnp.asarray(removed_at, jnp.int32),
         removal_kind=jnp.asarray(removal_kind, jnp.int8),
-        principles=principle_vectors(sur, pos, params.speed * dir, alive, params.perception_radius),
+        principles=principle_vectors(
+            sur, pos, params.speed * dir, alive, params.perception_radius, avoid=params.rules.avoidance
+        ),
         neighbours=nl,
     )
 
@@ -256,17 +228,19 @@ def member_terms(
         moving,
         nl,
         reference=lambda: member_terms_reference(params, pos, vel, alive, moving, nl),
-        sphere_contacts=params.contacts == SPHERES,
+        avoidance=params.rules.avoidance,
     )
 
 
 def member_terms_reference(params: EnvParams, pos, vel, alive, moving, nl=None):
     """:func:`member_terms` in JAX (the definition; any device, dtype and neighbour mode)."""
     sur = sense(pos, params.grid, params.centres, params.radii, nl)
-    kind = params.contacts.removal_kinds(params, sur, pos, moving)
+    kind = collisions(params, sur, pos, moving)
     # written as the step always wrote it (alive & ~hit): XLA fuses `kind == NONE` otherwise
     # and its reassociated sums then round differently, changing committed trajectories
-    return kind, principle_vectors(sur, pos, vel, alive & ~(kind != NONE), params.perception_radius)
+    return kind, principle_vectors(
+        sur, pos, vel, alive & ~(kind != NONE), params.perception_radius, avoid=params.rules.avoidance
+    )
 
 
 def step(params: EnvParams, state: SwarmState, member_dirs: jax.Array) -> tuple[SwarmState, jax.Array]:
@@ -301,13 +275,15 @@ def step(params: EnvParams, state: SwarmState, member_dirs: jax.Array) -> tuple[
     nl = state.neighbours
     if params.list_spec is not None:
         nl = neighbours.refresh_list(nl, pos, moving, params.list_spec, t)
-    if params.rules == rule_sets.DEFAULT:
+    if rule_sets.sphere_default(params.rules):  # SPEC 3's contacts, under any avoidance
         kind, principles = member_terms(params, pos, params.speed * new_dir, state.alive, moving, nl)
     else:
         sur = sense(pos, params.grid, params.centres, params.radii, nl)
         kind = contacts.removal_kinds(params.rules, params, sur, pos, new_dir, yaw, pitch, moving)
         alive_after = state.alive & (kind == NONE)
-        principles = principle_vectors(sur, pos, params.speed * new_dir, alive_after, params.perception_radius)
+        principles = principle_vectors(
+            sur, pos, params.speed * new_dir, alive_after, params.perception_radius, avoid=params.rules.avoidance
+        )
     hit = kind != NONE
     alive = state.alive & ~hit
     new = SwarmState(

@@ -15,11 +15,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..runtime import quiet_xla_logs
 from . import broadphase, neighbours
-from .dynamics import SPHERES, ContactModel, EnvParams
+from .dynamics import EnvParams
 from .memory import check_list_fits
 from .paths import LeaderPath
-from .rules import DEFAULT, Rules, check_rules
+from .rules import DEFAULT, KERNEL_AVOIDANCES, Rules, check_rules, sphere_default
 from .scene import Scene
 
 #: Default broadphase cell edge (world units); see benchmarks/NOTES.md.
@@ -73,7 +74,6 @@ def build_params(
     capacity: int | None = None,
     neighbour_list: bool | None = None,
     step_kernel: bool = False,
-    contacts: ContactModel = SPHERES,
     rules: Rules = DEFAULT,
 ) -> EnvParams:
     """Device parameters for one scene, or stacked [E, ...] for a list.
@@ -88,11 +88,10 @@ def build_params(
         above :data:`jaxflock.sim.neighbours.LIST_ABOVE` drones.
       step_kernel: step with the CPU step kernel where it applies
         (:mod:`jaxflock.native.kernels`); a recorded setting of the run.
-      contacts: how contacts remove drones (a :class:`ContactModel` value;
-        SPEC 3's sphere contacts by default).
       rules: the rule set (:class:`~jaxflock.sim.rules.Rules`; SPEC 3's by
         default, ``Rules.paper()`` SPEC 7's).
     """
+    quiet_xla_logs()  # every environment, trainer and evaluation builds its params here
     single = isinstance(scenes, Scene)
     scene_list = [scenes] if single else list(scenes)
     if not scene_list:
@@ -130,17 +129,15 @@ def build_params(
     if not isinstance(step_kernel, (bool, np.bool_)):
         raise ValueError(f"step_kernel must be True or False, got {step_kernel!r}")
     kernel = bool(step_kernel)
-    if not isinstance(contacts, ContactModel):
-        raise ValueError(f"contacts must be a ContactModel, got {type(contacts).__name__}")
     if rules != DEFAULT:
-        _check_rules_apply(rules, contacts, kernel, list_spec)
+        _check_rules_apply(rules, kernel, list_spec)
     memo: dict = {}
     items = []
     for s, p, cells in zip(scene_list, path_list, lists):
         key = (id(s), id(p))
         if key not in memo:
             memo[key] = _one_params(s, p, spec, cells, k, m_max, t_max, dtype).replace(
-                list_spec=list_spec, step_kernel=kernel, contacts=contacts, rules=rules
+                list_spec=list_spec, step_kernel=kernel, rules=rules
             )
         items.append(memo[key])
     if single:
@@ -148,13 +145,12 @@ def build_params(
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *items)
 
 
-def _check_rules_apply(rules: Rules, contacts: ContactModel, kernel: bool, list_spec) -> None:
-    if contacts is not SPHERES:
+def _check_rules_apply(rules: Rules, kernel: bool, list_spec) -> None:
+    if kernel and not (sphere_default(rules) and rules.avoidance in KERNEL_AVOIDANCES):
         raise ValueError(
-            f"a ContactModel of your own ({contacts.name!r}) runs under the default rules only, not {rules.name!r}"
+            f"the step kernel computes SPEC 3's contacts with avoidance of {' or '.join(KERNEL_AVOIDANCES)}, "
+            f"not rules {rules.name!r}: leave it off"
         )
-    if kernel:
-        raise ValueError(f"the step kernel computes the default rules only, not {rules.name!r}: leave it off")
     if list_spec is not None and rules.update == "sequential":
         raise ValueError("the sequential update needs all-pairs neighbours, not neighbour lists")
 

@@ -15,9 +15,15 @@ be switched alone:
 - ``update``: ``"synchronous"`` (SPEC 3: all from one snapshot, contacts at
   the new positions) or ``"sequential"`` (SPEC 7: index order, leader first,
   each drone steering from the others' current positions and tested at its
-  position before it moves; :func:`jaxflock.sim.dynamics.advance`);
+  position before it moves; :func:`jaxflock.sim.update.advance`);
 - ``leader``: ``"protected"`` (SPEC 3.8: never removed by a member) or
-  ``"exposed"`` (SPEC 7: tested like a member; its removal ends the episode).
+  ``"exposed"`` (SPEC 7: tested like a member; its removal ends the episode);
+- ``avoidance``: what the avoidance vector steers away from (SPEC 3.3, as
+  amended on 2026-12-20): ``"drones"`` (the obstacles and the other alive
+  drones within R: the default), ``"bodies"`` (those and the two floor
+  bodies' base positions, as the paper's code finds them: the paper's) or
+  ``"obstacles"`` (obstacles only: the default before the amendment, kept so
+  every earlier result reproduces bit for bit).
 
 ``Rules()`` is the default, ``Rules.paper()`` all four of SPEC 7. A rule set
 is a value: pass it to :class:`~jaxflock.FlockEnv`, the evaluator, the
@@ -55,6 +61,9 @@ FLOOR_BOXES = (
     ((-100.001, -100.001, -10.001), (100.001, 100.001, 0.001)),
     ((-100.0, -400.0, -0.1), (1500.0, 400.0, 0.1)),
 )
+#: The base positions of the paper's two floor bodies (plane.urdf's, the floor
+#: box's): what its avoidance query steers away from when they are within R.
+FLOOR_BASES = ((0.0, 0.0, 0.0), (700.0, 0.0, 0.0))
 #: Where the sequential update parks a drone removed during the step.
 PARK = (-1.0, -1.0, -1.0)
 
@@ -66,7 +75,10 @@ CONTACTS = ("spheres", "boxes")
 REMOVALS = ("both", "one-sided")
 UPDATES = ("synchronous", "sequential")
 LEADERS = ("protected", "exposed")
-_FIELDS = {"contacts": CONTACTS, "removal": REMOVALS, "update": UPDATES, "leader": LEADERS}
+AVOIDANCES = ("drones", "bodies", "obstacles")
+#: The avoidance modes the CPU step kernel computes (with SPEC 3's contacts).
+KERNEL_AVOIDANCES = ("drones", "obstacles")
+_FIELDS = {"contacts": CONTACTS, "removal": REMOVALS, "update": UPDATES, "leader": LEADERS, "avoidance": AVOIDANCES}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,6 +89,7 @@ class Rules:
     removal: str = "both"
     update: str = "synchronous"
     leader: str = "protected"
+    avoidance: str = "drones"
 
     def __post_init__(self):
         for name, allowed in _FIELDS.items():
@@ -87,8 +100,9 @@ class Rules:
 
     @classmethod
     def paper(cls) -> "Rules":
-        """SPEC 7: box contacts, one-sided, sequential, the leader exposed."""
-        return cls("boxes", "one-sided", "sequential", "exposed")
+        """SPEC 7: box contacts, one-sided, sequential, the leader exposed,
+        avoidance of every body the query returns."""
+        return cls("boxes", "one-sided", "sequential", "exposed", "bodies")
 
     @classmethod
     def parse(cls, text: str) -> "Rules":
@@ -125,10 +139,34 @@ class Rules:
         base = Rules()
         return ",".join(f"{f}={getattr(self, f)}" for f in _FIELDS if getattr(self, f) != getattr(base, f))
 
+    @property
+    def record(self) -> str:
+        """Every field spelled out (``contacts=spheres,...,avoidance=drones``):
+        what a run records, so a record keeps its meaning when a default changes."""
+        return ",".join(f"{f}={getattr(self, f)}" for f in _FIELDS)
+
+    @classmethod
+    def from_record(cls, value) -> "Rules":
+        """The rule set a record names. One written before the avoidance
+        field existed (no rule set, or a name such as ``default`` or
+        ``paper``, or fields without ``avoidance``) ran with obstacles-only
+        avoidance: read it so."""
+        if value is None:
+            return LEGACY_DEFAULT
+        if isinstance(value, dict):  # Rules.as_dict()'s form
+            fields = {f: value[f] for f in _FIELDS if f in value}
+            return cls(**{"avoidance": "obstacles", **fields})
+        text = str(value).strip()
+        rules = cls.parse(text)
+        if "avoidance=" in text:
+            return rules
+        return dataclasses.replace(rules, avoidance="obstacles")
+
     def with_update(self, update: str) -> "Rules":
         return dataclasses.replace(self, update=update)
 
     def as_dict(self) -> dict:
+        """The record's form: the name and every field (read back by :meth:`from_record`)."""
         return {"name": self.name, **{f: getattr(self, f) for f in _FIELDS}}
 
     def grid_reach(self, max_radius: float, drone_radius: float) -> float:
@@ -141,6 +179,15 @@ class Rules:
 
 DEFAULT = Rules()
 PAPER = Rules.paper()
+#: The default rule set before SPEC 3.3's amendment (2026-12-20): avoidance of
+#: obstacles only. Every result recorded before then ran under it.
+LEGACY_DEFAULT = Rules(avoidance="obstacles")
+
+
+def sphere_default(rules: Rules) -> bool:
+    """Whether ``rules`` has SPEC 3's contacts and update (spheres, both
+    removed, synchronous, leader protected), whatever its avoidance."""
+    return dataclasses.replace(rules, avoidance=DEFAULT.avoidance) == DEFAULT
 
 
 def check_rules(rules) -> Rules:

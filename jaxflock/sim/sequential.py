@@ -64,7 +64,11 @@ def principles_of_one(params: EnvParams, sur: Surroundings, pos, vel, alive, i) 
     has = count > 0
     inv = jnp.where(has, 1.0 / jnp.where(has, count, 1.0), 0.0)
     ali = jnp.where(has, sum_vel * inv - vel[i], 0.0)
-    out = jnp.stack([ali, sum_diff * inv, -sum_diff, pos[0] - pos[i], avoidance(sur, radius)[0]])
+    mode = params.rules.avoidance
+    avo = (
+        avoidance(sur, radius, mode, mask[None], pos[i][None])[0] if mode != "obstacles" else avoidance(sur, radius)[0]
+    )
+    out = jnp.stack([ali, sum_diff * inv, -sum_diff, pos[0] - pos[i], avo])
     return jnp.where(alive[i] & (i > 0), out, 0.0)
 
 
@@ -131,7 +135,9 @@ def step(params: EnvParams, state: SwarmState, steer: Callable[[SwarmState], jax
         done=state.done | removed[0] | (t >= params.path_len),
         removed_at=jnp.where(removed, state.t, state.removed_at),
         removal_kind=jnp.where(removed, kind, state.removal_kind),
-        principles=principle_vectors(sur, pos, params.speed * dir, alive, params.perception_radius),
+        principles=principle_vectors(
+            sur, pos, params.speed * dir, alive, params.perception_radius, avoid=params.rules.avoidance
+        ),
         neighbours=None,
     )
     return new, kind

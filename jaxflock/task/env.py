@@ -52,11 +52,9 @@ class FlockEnv:
       step_kernel: step with the CPU step kernel (:mod:`jaxflock.native.step_kernel`:
         faster, the same in distribution, not bit for bit the JAX step; off by
         default, and recorded by every command that runs it).
-      contacts: how contacts remove drones, a
-        :class:`~jaxflock.sim.dynamics.ContactModel` (default SPEC 3's spheres,
-        ``dynamics.SPHERES``).
       rules: the rule set, a :class:`~jaxflock.sim.rules.Rules` (default SPEC 3's;
-        ``Rules.paper()`` SPEC 7's: box contacts, one-sided, sequential).
+        ``Rules.paper()`` SPEC 7's: box contacts, one-sided, sequential): the
+        one place contacts, the update and avoidance are chosen.
 
     Example::
 
@@ -76,7 +74,6 @@ class FlockEnv:
         num_envs: int | None = None,
         neighbour_list: bool | None = None,
         step_kernel: bool = False,
-        contacts: dynamics.ContactModel = dynamics.SPHERES,
         rules: Rules = DEFAULT,
     ):
         if isinstance(scene, Scene):
@@ -99,7 +96,6 @@ class FlockEnv:
             cell_size,
             neighbour_list=neighbour_list,
             step_kernel=step_kernel,
-            contacts=contacts,
             rules=rules,
         )
         self.num_envs = len(self.scenes) if per_env_params else num_envs

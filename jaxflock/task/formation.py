@@ -1,5 +1,5 @@
 """A formation rule built from the five principles, and the hybrid approach
-that learns a bounded correction on top of it (issue 23).
+that learns a bounded correction on top of it (docs/formation.md).
 
 Boids (SPEC 3.4) add the five principle vectors to a member's direction.
 Two things keep boids' members from flying close *and* surviving: the
@@ -24,7 +24,12 @@ The formation rule replaces both:
 
 Everything in it is what a member already senses in SPEC 3 (its principle
 vectors and its nearest neighbours within R); the leader's heading is not
-used. This module holds the maths: :class:`Formation` (the six gains) and
+used. Its avoidance term is the unit vector away from the *obstacles* within
+R, whatever the rule set's avoidance vector steers from: the rule keeps its
+neighbours apart with its own short-range repulsion, and under SPEC 3.3 as
+amended (drones in the avoidance vector) the rule with the rule set's vector
+kept 22.3 of 30 at a leader distance of 26.5 (docs/formation.md), because a
+flock flying close pushes every member outwards at full weight. This module holds the maths: :class:`Formation` (the six gains) and
 :func:`formation_directions`. The values built on it live where their kind
 lives: the ``formation`` and ``hybrid`` approaches and
 :func:`~jaxflock.task.approaches.hybrid_approach` (whose network adds
@@ -43,9 +48,10 @@ import numbers
 import jax
 import jax.numpy as jnp
 
+from ..sim import neighbours
 from ..sim.dynamics import EnvParams, SwarmState
-from ..sim.perception import unit_or
-from ..sim.principles import ALIGNMENT, AVOIDANCE, LEADER
+from ..sim.perception import sense, unit_or
+from ..sim.principles import ALIGNMENT, AVOIDANCE, LEADER, avoidance
 from .nearest import nearest_features
 
 #: The gains, in the order of a formation action's columns.
@@ -60,7 +66,8 @@ class Formation:
       heading: weight of the neighbours' mean direction (1: copy it).
       pursuit: per unit of leader offset, along the whole offset.
       lateral: per unit of leader offset across the member's direction.
-      avoidance: weight of SPEC 3's unit obstacle-avoidance vector.
+      avoidance: weight of the unit vector away from the obstacles within R
+        (SPEC 3.3's, over obstacles only).
       spacing: radius (units) inside which neighbours repel.
       repulsion: weight of the short-range push.
 
@@ -128,8 +135,22 @@ def formation_directions(params: EnvParams, state: SwarmState, gains: jax.Array)
     p = state.principles
     lead = p[:, LEADER]
     across = lead - jnp.sum(lead * d, axis=1, keepdims=True) * d
-    u = heading * p[:, ALIGNMENT] / params.speed + pursuit * lead + lateral * across + avoid * p[:, AVOIDANCE]
+    avo = obstacle_avoidance(params, state)
+    u = heading * p[:, ALIGNMENT] / params.speed + pursuit * lead + lateral * across + avoid * avo
     return unit_or(d + u + repulse * _short_push(params, state, spacing), d)
+
+
+def obstacle_avoidance(params: EnvParams, state: SwarmState) -> jax.Array:
+    """[N, 3] the unit vector away from the obstacles within R (SPEC 3.3 over
+    obstacles only), 0 for the leader and removed drones. Under a rule set
+    whose avoidance is obstacles only it is the state's own vector (so the
+    rule's earlier results reproduce bit for bit); otherwise it is sensed
+    again from the positions."""
+    if params.rules.avoidance == "obstacles":
+        return state.principles[:, AVOIDANCE]
+    sur = sense(state.pos, params.grid, params.centres, params.radii)
+    avo = avoidance(sur, params.perception_radius)
+    return jnp.where(neighbours.alive_members(state.alive)[:, None], avo, 0.0)
 
 
 def _short_push(params: EnvParams, state: SwarmState, spacing: jax.Array) -> jax.Array:
