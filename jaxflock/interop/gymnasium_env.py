@@ -1,7 +1,9 @@
 """Gymnasium adapters: :class:`FlockCentralEnv` (one swarm, one action per
 swarm) and :class:`FlockVectorEnv` (E swarms x (N - 1) member slots, for
 per-drone trainers), and the single-swarm core the PettingZoo adapter shares:
-the maths is jitted JAX (:func:`swarm_step`), the classes a thin host layer.
+the maths is the trainer's own jitted step
+(:func:`jaxflock.learning.training_env.step_env`, through :mod:`.common`), the
+classes a thin host layer.
 
 Episode ends (all adapters): **terminated** for all members when the leader
 is removed (floor or obstacle), for one member when it is removed (SPEC 5
@@ -35,7 +37,7 @@ member ``i`` of swarm ``e``; one ``step`` is one jitted, vmapped device call:
 from __future__ import annotations
 
 import functools
-from typing import NamedTuple, Sequence
+from typing import Sequence
 
 import gymnasium
 import jax
@@ -44,164 +46,29 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from ..learning import rewards, training_env
-from ..sim import dynamics, update
-from ..sim.dynamics import EnvParams, SwarmState
+from ..learning import rewards
+from ..sim import dynamics
+from ..sim.dynamics import SwarmState
 from ..sim.params import build_params
 from ..sim.paths import LeaderPath
 from ..sim.rules import DEFAULT, Rules
 from ..sim.scene import Scene, check_count
 from ..task import approaches
-
-RENDER_MODES = ["rgb_array"]
-
-
-# ---------------------------------------------------------------- the core
-def episode_config(approach, reward, episode_length, random_starts, reward_scaling=1.0) -> training_env.RLConfig:
-    """The episode rules (an :class:`~jaxflock.learning.training_env.RLConfig`) of an adapter."""
-    scaling = float(reward_scaling)
-    if not np.isfinite(scaling):
-        raise ValueError(f"reward_scaling must be finite, got {reward_scaling!r}")
-    return training_env.RLConfig(
-        approach=approaches.get(approach),
-        random_starts=bool(random_starts),
-        episode_length=check_count("episode_length", episode_length),
-        reward_scaling=scaling,
-        reward=reward,
-    )
-
-
-def single_params(scene: Scene | None, path, rules: Rules = DEFAULT) -> EnvParams:
-    """Device parameters of one swarm (default scene: ``Scene.reference(750)``)
-    under ``rules`` (:class:`~jaxflock.sim.rules.Rules`, SPEC 3's by default)."""
-    scene = Scene.reference(750) if scene is None else scene
-    if not isinstance(scene, Scene):
-        raise ValueError(f"scene must be a jaxflock Scene, got {type(scene).__name__}")
-    return build_params(scene, LeaderPath.load(path), rules=rules)
-
-
-class StepOut(NamedTuple):
-    """One swarm's step: ``state`` after it, ``kinds`` [N] int8 removals,
-    ``reward`` [N] (0 where not ``valid``, scaled), ``valid`` [N] (members
-    alive before), ``obs`` [N, obs] (or [1, obs]) of ``state``, ``lost``
-    (leader removed: termination) and ``truncated`` (SPEC 5 rules, time
-    limit or end of path; never with ``lost``), both scalar bool."""
-
-    state: SwarmState
-    kinds: jax.Array
-    reward: jax.Array
-    valid: jax.Array
-    obs: jax.Array
-    lost: jax.Array
-    truncated: jax.Array
-
-
-def swarm_step(cfg: training_env.RLConfig, params: EnvParams, state: SwarmState, steps, action) -> StepOut:
-    """Steer by ``cfg.approach``, one :func:`dynamics.step`, rewards and ends.
-
-    Args:
-      steps: steps flown in this episode before this one (int32).
-      action: [N, A] per-drone actions ([1, A] for a per-swarm approach).
-    """
-    spec = cfg.approach
-    after, kinds = update.advance(params, state, lambda seen: spec.steer(params, seen, action))
-    reward, valid = training_env.member_rewards(state, after, kinds, params, cfg.reward)
-    lost = after.done & ~after.alive[0]
-    ended = training_env.truncation(after, steps + 1, cfg, params) | after.done
-    return StepOut(after, kinds, reward * cfg.reward_scaling, valid, spec.observe(params, after), lost, ended & ~lost)
-
-
-def _start(cfg, params, key):
-    state = training_env.start_state(params, key, cfg)
-    return state, cfg.approach.observe(params, state)
-
-
-@functools.lru_cache(maxsize=None)
-def compiled(cfg: training_env.RLConfig):
-    """Jitted ``reset(params, key) -> (state, obs)``, ``step(params, state,
-    steps, action) -> StepOut`` and ``observe(params, state)`` of one swarm;
-    cached per configuration, so equal adapters share programs."""
-    return tuple(
-        jax.jit(f) for f in (functools.partial(_start, cfg), functools.partial(swarm_step, cfg), cfg.approach.observe)
-    )
-
-
-def key_from(rng: np.random.Generator) -> jax.Array:
-    """A JAX PRNG key drawn from a numpy generator (so gymnasium's seeding drives it)."""
-    return jax.random.PRNGKey(int(rng.integers(0, 2**62)))
-
-
-def observation_box(size: int) -> gymnasium.spaces.Box:
-    return gymnasium.spaces.Box(-np.inf, np.inf, (size,), np.float32)
-
-
-def action_box(spec: approaches.Approach) -> gymnasium.spaces.Box:
-    return gymnasium.spaces.Box(spec.action_low, spec.action_high, (spec.action_size,), np.float32)
-
-
-def check_action(what: str, value, space: gymnasium.spaces.Box, row_name=None) -> np.ndarray:
-    """``value`` as a float32 array of ``space``'s shape, or a one-line
-    ValueError naming ``what`` (wrong shape, not numbers, NaN/inf, outside
-    the box). ``row_name(k)`` names row ``k`` of a batch in messages."""
-    try:
-        a = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"{what} must be an array of numbers, got {str(value)[:80]!r}") from None
-    if a.shape != space.shape:
-        raise ValueError(f"{what} must have shape {space.shape}, got {a.shape}")
-
-    def where(index) -> str:
-        return f"{what}[{', '.join(map(str, index))}]" + (f" ({row_name(int(index[0]))})" if row_name else "")
-
-    bad = np.argwhere(~np.isfinite(a))
-    if bad.size:
-        raise ValueError(f"{where(bad[0])} is {float(a[tuple(bad[0])])!r}: actions must be finite")
-    a32 = a.astype(np.float32)
-    # compared in float32, as the box is: a float32 sample at the low bound must pass
-    bad = np.argwhere((a32 < space.low) | (a32 > space.high))
-    if bad.size:
-        lo, hi = float(space.low.flat[0]), float(space.high.flat[0])
-        raise ValueError(f"{where(bad[0])} = {float(a[tuple(bad[0])])!r} lies outside the action box [{lo:g}, {hi:g}]")
-    return a32
-
-
-def check_seed(seed) -> int | None:
-    """``seed`` as an int >= 0 (or None), else a one-line ValueError."""
-    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
-        raise ValueError(f"seed must be an integer >= 0 or None, got {seed!r}")
-    return None if seed is None else int(seed)
-
-
-def check_render_mode(mode):
-    if mode is not None and mode not in RENDER_MODES:
-        raise ValueError(f"render_mode must be None or one of {RENDER_MODES}, got {mode!r}")
-    return mode
-
-
-def render_frame(params: EnvParams, state: SwarmState, size: int = 480, window: float = 15.0) -> np.ndarray:
-    """An RGB frame, uint8 [size, size, 3]: a 3-D scatter of the alive drones
-    (leader red, members blue) and the obstacle centres within ``window``
-    units of the leader (grey, marker area growing with the radius)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    pos, alive = np.asarray(state.pos, np.float64), np.asarray(state.alive)
-    lead = pos[0]
-    m = int(params.n_obstacles)
-    centres, radii = np.asarray(params.centres, np.float64)[:m], np.asarray(params.radii, np.float64)[:m]
-    near = np.all(np.abs(centres - lead) < window, axis=1)
-    members = alive & (np.arange(pos.shape[0]) > 0)
-    fig = Figure(figsize=(size / 100, size / 100), dpi=100)
-    canvas = FigureCanvasAgg(fig)
-    ax = fig.add_subplot(projection="3d")
-    ax.scatter(*centres[near].T, s=20 * radii[near] ** 2, c="grey", alpha=0.35)
-    ax.scatter(*pos[members].T, s=6, c="tab:blue")
-    ax.scatter(*lead[:, None], s=30, c="tab:red")
-    for axis, set_lim in enumerate((ax.set_xlim, ax.set_ylim, ax.set_zlim)):
-        set_lim(lead[axis] - window, lead[axis] + window)
-    ax.set_title(f"step {int(state.t)}, members alive {int(members.sum())}/{pos.shape[0] - 1}", fontsize=9)
-    canvas.draw()
-    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+from .common import (  # noqa: F401 (re-exported: the adapters' shared core)
+    RENDER_MODES,
+    _start,
+    action_box,
+    check_action,
+    check_render_mode,
+    check_seed,
+    compiled,
+    episode_config,
+    key_from,
+    observation_box,
+    render_frame,
+    single_params,
+    swarm_step,
+)
 
 
 # ------------------------------------------------------------ central env
@@ -261,7 +128,9 @@ class FlockCentralEnv(gymnasium.Env):
         dtype = self.params.speed.dtype
         out = self._step_fn(self.params, self.swarm, np.int32(self.steps), np.asarray(a[None, :], dtype))
         self.swarm, self.steps = out.state, self.steps + 1
-        kinds, reward, valid, obs, lost, trunc, alive = jax.device_get(out[1:] + (out.state.alive,))
+        kinds, reward, valid, obs, lost, trunc, alive = jax.device_get(
+            (out.kinds, out.reward, out.valid, out.obs, out.terminated, out.truncated, out.state.alive)
+        )
         terminated, truncated = bool(lost), bool(trunc)
         self._over = terminated or truncated
         info = {"alive_fraction": float(alive[1:].mean()), "removed": int(np.sum(kinds != dynamics.NONE))}
@@ -282,7 +151,7 @@ class FlockCentralEnv(gymnasium.Env):
 def _vector_step(cfg, params, states, steps, starts, start_obs, actions):
     def one(p, state, n, start, first_obs, action):
         out = swarm_step(cfg, p, state, n, action)
-        done = out.lost | out.truncated
+        done = out.terminated | out.truncated
         # SAME_STEP autoreset: an ended swarm continues from its prepared start
         nxt = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), start, out.state)
         obs = jnp.where(done, first_obs, out.obs)
@@ -419,7 +288,7 @@ class FlockVectorEnv(VectorEnv):
             self.params, self.states, self._steps, self._starts, self._start_obs, full
         )
         final_obs, reward, kinds, valid, lost, trunc, done_h, next_alive, obs_h = jax.device_get(
-            (out.obs, out.reward, out.kinds, out.valid, out.lost, out.truncated, done, self.states.alive, obs)
+            (out.obs, out.reward, out.kinds, out.valid, out.terminated, out.truncated, done, self.states.alive, obs)
         )
         if done_h.any() and self.cfg.random_starts:  # a fresh prepared start for the swarms that used theirs
             self._starts, self._start_obs, self._keys = self._refresh_fn(

@@ -52,7 +52,6 @@ with contextlib.redirect_stdout(io.StringIO()):
     from jaxmarl.environments.multi_agent_env import MultiAgentEnv, State
 
 from ..learning import rewards, training_env
-from ..sim import update
 from ..sim.dynamics import EnvParams, SwarmState
 from ..sim.params import DEFAULT_CELL_SIZE, build_params
 from ..sim.paths import LeaderPath
@@ -277,11 +276,10 @@ class FlockMultiAgentEnv(MultiAgentEnv):
         before = state.swarm
         act = jnp.stack([jnp.asarray(actions[a]) for a in self.agents])
         act = jnp.concatenate([jnp.zeros_like(act[:1]), act])  # the leader's row: the path steers it
-        after, kinds = update.advance(params, before, lambda seen: self.approach.steer(params, seen, act))
-        reward, _ = training_env.member_rewards(before, after, kinds, params, self.cfg.reward)
+        out = training_env.step_env(params, before, state.step, act, self.cfg)  # the trainer's own step
+        after, kinds, reward = out.state, out.kinds, out.reward
         steps = state.step + 1
-        terminated = after.done
-        truncated = training_env.truncation(after, steps, self.cfg, params) & ~terminated
+        terminated, truncated = out.terminated, out.truncated
         done = terminated | truncated
         gone = ~after.alive | done
         rewards_ = {a: reward[i + 1] for i, a in enumerate(self.agents)}
@@ -289,4 +287,5 @@ class FlockMultiAgentEnv(MultiAgentEnv):
         dones["__all__"] = done
         infos = {"terminated": terminated, "truncated": truncated, "removal_kind": kinds[1:]}
         new = FlockState(done=done, step=steps, swarm=after)
-        return self._obs_dict(params, after), new, rewards_, dones, infos
+        obs = out.obs.astype(OBS_DTYPE)
+        return {a: obs[i + 1] for i, a in enumerate(self.agents)}, new, rewards_, dones, infos

@@ -2,7 +2,7 @@
 
 The agents are the members, ``drone_1`` .. ``drone_{N-1}`` (row ``i`` of the
 swarm); the leader (row 0) is part of the environment, steered by its path.
-Each step is one jitted call (:func:`jaxflock.interop.gymnasium_env.swarm_step`:
+Each step is one jitted call (:func:`jaxflock.learning.training_env.step_env`:
 the approach's steering, one :func:`jaxflock.sim.dynamics.step`, SPEC 5
 rewards, episode ends), compiled once per configuration.
 
@@ -27,7 +27,7 @@ from ..sim.dynamics import SwarmState
 from ..sim.rules import DEFAULT, Rules
 from ..sim.scene import Scene
 from ..task import approaches
-from .gymnasium_env import (
+from .common import (
     RENDER_MODES,
     action_box,
     check_action,
@@ -169,7 +169,9 @@ class FlockParallelEnv(ParallelEnv):
         full = self._actions(actions)
         out = self._step_fn(self.params, self.swarm, np.int32(self.steps), full)
         self.swarm, self.steps = out.state, self.steps + 1
-        obs, reward, kinds, lost, truncated = jax.device_get((out.obs, out.reward, out.kinds, out.lost, out.truncated))
+        obs, reward, kinds, lost, truncated = jax.device_get(
+            (out.obs, out.reward, out.kinds, out.terminated, out.truncated)
+        )
         self._obs = np.asarray(obs, np.float32)
         before = list(self.agents)
         terms, truncs, rews, infos = {}, {}, {}, {}

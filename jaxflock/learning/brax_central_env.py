@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State
 
-from ..sim import neighbours, update
+from ..sim import neighbours
 from ..sim.dynamics import EnvParams
 from ..task import approaches
 from . import training_env
@@ -44,8 +44,9 @@ class CentralFlockEnv(Env):
         self.pool = pool
         self.pool_size = int(pool.starts.shape[0])
         self.spec = self.cfg.approach
-        # brax's EpisodeWrapper adds the time limit; SPEC truncation stays here
-        self._truncation_cfg = dataclasses.replace(self.cfg, episode_length=0)
+        # brax's EpisodeWrapper adds the time limit, and the reward is scaled after the
+        # swarm's mean: the step itself runs with neither
+        self._step_cfg = dataclasses.replace(self.cfg, episode_length=0, reward_scaling=1.0)
 
     @property
     def observation_size(self) -> int:
@@ -83,11 +84,12 @@ class CentralFlockEnv(Env):
         params = state.info["params"]
         before = state.pipeline_state
         weights = to_action_box(self.spec, jnp.clip(action, -1.0, 1.0))[None, :]
-        after, kinds = update.advance(params, before, lambda seen: self.spec.steer(params, seen, weights))
-        reward, valid = training_env.member_rewards(before, after, kinds, params, self.cfg.reward)
-        reward = jnp.sum(reward) / jnp.maximum(jnp.sum(valid), 1) * self.cfg.reward_scaling
+        out = training_env.step_env(params, before, state.info["steps"], weights, self._step_cfg)
+        after, kinds, valid = out.state, out.kinds, out.valid
+        # the swarm's reward: the members' mean, scaled after the mean (as brax's reward_scaling would)
+        reward = jnp.sum(out.reward) / jnp.maximum(jnp.sum(valid), 1) * self.cfg.reward_scaling
         steps = state.info["steps"] + 1
-        done = after.done | training_env.truncation(after, steps, self._truncation_cfg, params)
+        done = out.terminated | out.truncated
         members = neighbours.alive_members(after.alive)
         n = after.pos.shape[0]
         metrics = dict(
@@ -96,7 +98,7 @@ class CentralFlockEnv(Env):
         info = dict(state.info, steps=steps)
         return state.replace(
             pipeline_state=after,
-            obs=self.spec.observe(params, after)[0],
+            obs=out.obs[0],
             reward=reward,
             done=done.astype(reward.dtype),
             metrics=metrics,

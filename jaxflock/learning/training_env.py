@@ -22,7 +22,7 @@ Per-drone signals (shape [N]; the leader's row is never valid):
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -192,34 +192,72 @@ def truncation(swarm: SwarmState, steps: jax.Array, cfg: RLConfig, params: EnvPa
     return out
 
 
+class StepOut(NamedTuple):
+    """One swarm's step without reset (:func:`step_env`).
+
+    Attributes:
+      state: the swarm after the step.
+      kinds: [N] int8 removal kinds of the step.
+      reward: [N] the run's reward, 0 where not ``valid``, times ``reward_scaling``.
+      valid: [N] members alive before the step.
+      obs: [N, obs] (or [1, obs]) the observation of ``state``.
+      terminated: the episode ended: the leader was removed, or (``path_end``
+        ``"termination"``) its path is used up.
+      truncated: the run's truncation, the approach's, the time limit or
+        (``path_end`` ``"truncation"``) the path's end; never with ``terminated``.
+      member_done: [N] a valid member's own trajectory ended (removed, or terminated).
+    """
+
+    state: SwarmState
+    kinds: jax.Array
+    reward: jax.Array
+    valid: jax.Array
+    obs: jax.Array
+    terminated: jax.Array
+    truncated: jax.Array
+    member_done: jax.Array
+
+
+def step_env(params: EnvParams, swarm: SwarmState, steps: jax.Array, action: jax.Array, cfg: RLConfig) -> StepOut:
+    """One step of one swarm, no reset (gymnax's ``step_env``): steer by
+    ``cfg.approach``, :func:`jaxflock.sim.update.advance`, rewards and episode
+    ends. The trainer (:func:`step`), the brax adapter and every interop
+    adapter step through it, so they end episodes alike for the same ``cfg``.
+
+    Args:
+      steps: steps flown in this episode before this one (int32).
+      action: [N, A] per-drone actions in the approach's box ([1, A] central).
+    """
+    spec = cfg.approach
+    after, kinds = update.advance(params, swarm, lambda seen: spec.steer(params, seen, action))
+    reward, valid = member_rewards(swarm, after, kinds, params, cfg.reward)
+    reward = reward * cfg.reward_scaling
+    terminated = after.done
+    if cfg.path_end == "truncation":  # only the leader's removal terminates; the path's end is a time limit
+        terminated = after.done & ~after.alive[0]
+    truncated = (truncation(after, steps + 1, cfg, params) | after.done) & ~terminated
+    member_done = valid & ((kinds != dynamics.NONE) | terminated)
+    return StepOut(after, kinds, reward, valid, spec.observe(params, after), terminated, truncated, member_done)
+
+
 def step(params: EnvParams, state: RLState, action: jax.Array, cfg: RLConfig) -> RLState:
-    """One step; an episode that ends is replaced by a fresh one (auto-reset).
+    """:func:`step_env`, and an episode that ends replaced by the prepared start (auto-reset).
 
     Args:
       action: [N, A] per-drone actions in the approach's box ([1, A] central).
     """
-    spec = cfg.approach
-    before = state.swarm
-    after, kinds = update.advance(params, before, lambda seen: spec.steer(params, seen, action))
-    reward, valid = member_rewards(before, after, kinds, params, cfg.reward)
-    reward = reward * cfg.reward_scaling
-    steps = state.steps + 1
-    terminated = after.done
-    if cfg.path_end == "truncation":  # only the leader's removal terminates; the path's end is a time limit
-        terminated = after.done & ~after.alive[0]
-    truncated = (truncation(after, steps, cfg, params) | after.done) & ~terminated
-    done = terminated | truncated
-    member_done = valid & ((kinds != dynamics.NONE) | terminated)
-    swarm = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), state.start, after)
-    obs = jnp.where(done, state.start_obs, spec.observe(params, after))
+    out = step_env(params, state.swarm, state.steps, action, cfg)
+    done = out.terminated | out.truncated
+    swarm = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), state.start, out.state)
+    obs = jnp.where(done, state.start_obs, out.obs)
     return state.replace(
         swarm=swarm,
         obs=obs,
-        steps=jnp.where(done, 0, steps),
-        reward=reward,
-        valid=valid,
-        member_done=member_done,
+        steps=jnp.where(done, 0, state.steps + 1),
+        reward=out.reward,
+        valid=out.valid,
+        member_done=out.member_done,
         done=done,
-        truncated=truncated,
-        overflow=state.overflow | _overflowed(after),
+        truncated=out.truncated,
+        overflow=state.overflow | _overflowed(out.state),
     )
