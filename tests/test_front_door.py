@@ -240,3 +240,33 @@ def test_a_module_name_is_imported_from_the_working_directory(tmp_path):
 def test_a_user_approach_may_not_take_a_shipped_name():
     with pytest.raises(ValueError, match="belongs to a shipped approach"):
         jaxflock.register_approach(dataclasses.replace(approaches.VECTOR2, name="vector1"))
+
+
+QUIET_SCRIPT = """
+import sys
+import jax  # imported first, as a notebook does: jax sets TF_CPP_MIN_LOG_LEVEL itself
+import jaxflock
+jax.config.update("jax_compilation_cache_dir", sys.argv[1])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+env = jaxflock.FlockEnv(jaxflock.Scene.reference(0, n_drones=5), "test")
+print(env.rollout(jaxflock.BoidsPolicy.option(4), steps=10).per_env()[0]["alive_end"])
+"""
+
+
+def test_the_library_mutes_xla_s_cache_lines_unless_the_user_chose_a_level(tmp_path):
+    cache = str(tmp_path / "cache")
+    env = {k: v for k, v in os.environ.items() if k != "TF_CPP_MIN_LOG_LEVEL"}
+
+    def run(extra=None):
+        proc = subprocess.run(
+            [sys.executable, "-c", QUIET_SCRIPT, cache], capture_output=True, text=True, env=dict(env, **(extra or {}))
+        )
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        return proc.stderr
+
+    run()  # fills the cache
+    loud = run({"TF_CPP_MIN_LOG_LEVEL": "0"})  # the user's level is kept: programs load from the cache with XLA's lines
+    if "SIGILL" not in loud:
+        pytest.skip("this CPU's XLA logs nothing when it loads a cached program")
+    assert "SIGILL" not in run()  # the library's default

@@ -542,6 +542,51 @@ def test_drone_minibatches_regroup_the_same_transitions(rollout_batch):
         PPOConfig(minibatch_unit="agent")
 
 
+def test_rollout_advantages_are_gae_of_the_values_before_sgd(rollout_batch):
+    """advantages="rollout" (SB3's, CleanRL's way): once per iteration, from the value
+    network before SGD, targets by GAE and advantage = target - v (0 where truncated),
+    each drone's trajectory on its own. The oracle is a plain loop over one trajectory."""
+    trainer, state, batch = rollout_batch
+    cfg = dataclasses.replace(trainer.cfg, advantages="rollout")
+    rollout = make_train(cfg)
+    filled = jax.jit(rollout.rollout_advantages)(state.params, state.normalizer, batch)
+    values = np.asarray(
+        rollout.networks.value_network.apply(state.normalizer, state.params.value, batch.obs), np.float64
+    )
+    boot = np.asarray(
+        rollout.networks.value_network.apply(state.normalizer, state.params.value, batch.next_obs), np.float64
+    )
+    r, term, trunc = (np.asarray(x, np.float64) for x in (batch.reward, batch.termination, batch.truncation))
+    g, lam = cfg.discounting, cfg.gae_lambda
+    b, t_len, n = r.shape
+    for e, i in [(0, 1), (1, 5), (b - 1, n - 1)]:
+        acc, target = 0.0, np.zeros(t_len)
+        for t in reversed(range(t_len)):
+            nxt = boot[e, i] if t == t_len - 1 else values[e, t + 1, i]
+            c, d = 1 - trunc[e, t, i], 1 - term[e, t, i]
+            acc = c * (r[e, t, i] + g * d * nxt - values[e, t, i]) + g * lam * d * c * acc
+            target[t] = acc + values[e, t, i]
+        np.testing.assert_allclose(np.asarray(filled.target[e, :, i]), target, rtol=1e-4, atol=1e-4)
+        expect = (target - values[e, :, i]) * (1 - trunc[e, :, i])
+        np.testing.assert_allclose(np.asarray(filled.advantage[e, :, i]), expect, rtol=1e-4, atol=1e-4)
+    # the loss takes them as given: zero advantages leave no policy gradient signal
+    zeroed = filled.replace(advantage=jnp.zeros_like(filled.advantage))
+    _, parts = jax.jit(lambda bt: rollout.loss(state.params, state.normalizer, bt, jax.random.PRNGKey(2)))(zeroed)
+    assert float(parts["policy_loss"]) == 0.0
+
+
+def test_a_rollout_advantage_run_trains_and_differs_from_brax_s_way():
+    cfg = tiny("vector2", iterations=2, advantages="rollout")
+    a, b = run_pure(cfg), run_pure(cfg)
+    leaves_equal(a[0].params, b[0].params)  # deterministic
+    brax_way = run_pure(dataclasses.replace(cfg, advantages="minibatch"))
+    differ = [
+        not np.array_equal(np.asarray(x), np.asarray(y))
+        for x, y in zip(jax.tree_util.tree_leaves(a[0].params), jax.tree_util.tree_leaves(brax_way[0].params))
+    ]
+    assert any(differ)  # the switch is what ran
+
+
 def test_dead_rows_kept_counts_a_removed_members_zero_rows():
     """dead_rows="kept" (SB3's way on a vector of member slots) records the same
     transitions as the default, but a removed member's later rows count: zero

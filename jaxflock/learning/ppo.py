@@ -86,6 +86,7 @@ class Trainer(NamedTuple):
     cfg: PPOConfig
     loss: Callable  # (params, normalizer, batch, key, noise=None) -> (loss, aux)
     unroll: Callable  # (params, normalizer, env_params, env_state, key) -> (env_state, normalizer, data)
+    rollout_advantages: Callable  # (params, normalizer, batch) -> batch with GAE's advantages and targets
 
 
 def make_train(cfg: PPOConfig, **values) -> Trainer:
@@ -395,6 +396,7 @@ def make_train(cfg: PPOConfig, **values) -> Trainer:
         cfg=cfg,
         loss=loss,
         unroll=unroll,
+        rollout_advantages=rollout_advantages,
     )
 
 

@@ -19,6 +19,7 @@ import os
 import jax
 import numpy as np
 
+from .. import checks
 from ..sim.rules import Rules
 from . import checkpoint
 from .network_policy import NetworkPolicy
@@ -147,6 +148,7 @@ def load(
     Raises:
       ValueError: naming ``spec`` when it is none of these.
     """
+    checks.boolean("deterministic", deterministic)
     text = str(spec)
     if os.path.isdir(text):
         if is_model_dir(text):

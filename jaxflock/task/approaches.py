@@ -18,6 +18,8 @@ centralised approach gives one row for the whole swarm ([1, obs]).
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 from typing import Callable
 
 import jax
@@ -31,14 +33,29 @@ from . import formation
 from .nearest import N_NEIGHBOURS, N_OBSTACLES, nearest_features, nearest_features_reference  # noqa: F401
 
 WEIGHT_LOW, WEIGHT_HIGH = 1e-4, 1.0
+#: The widest action an approach may declare per drone (a policy's output layer is this wide).
+MAX_ACTION_SIZE = 1024
 
 
 @dataclasses.dataclass(frozen=True)
 class Feature:
+    """One named slice of an observation row: ``size`` values (at least 1)."""
+
     name: str
     size: int
     meaning: str
     units: str
+
+    def __post_init__(self):
+        if not isinstance(self.name, str) or not self.name.strip():
+            raise ValueError(f"a feature needs a non-empty name, got {self.name!r}")
+        size = self.size
+        if isinstance(size, bool) or not isinstance(size, numbers.Integral) or size < 1:
+            raise ValueError(f"feature {self.name!r}: size must be an integer >= 1, got {size!r}")
+        object.__setattr__(self, "size", int(size))
+        for what in ("meaning", "units"):
+            if not isinstance(getattr(self, what), str):
+                raise ValueError(f"feature {self.name!r}: {what} must be a string, got {getattr(self, what)!r}")
 
 
 @dataclasses.dataclass(frozen=True, repr=False, kw_only=True)
@@ -73,17 +90,37 @@ class Approach:
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name.strip():
             raise ValueError(f"an approach needs a non-empty name, got {self.name!r}")
-        if not all(isinstance(f, Feature) for f in self.features):
+        if not isinstance(self.description, str):
+            raise ValueError(f"approach {self.name!r}: description must be a string, got {self.description!r}")
+        try:  # once, so a generator is not consumed by the checks
+            features = tuple(self.features)
+        except TypeError:
+            raise ValueError(f"approach {self.name!r}: features must be a sequence of Feature values") from None
+        if not all(isinstance(f, Feature) for f in features):
             raise ValueError(f"approach {self.name!r}: features must be Feature values")
-        object.__setattr__(self, "features", tuple(self.features))
+        names = [f.name for f in features]
+        twice = sorted({n for n in names if names.count(n) > 1})
+        if twice:
+            raise ValueError(f"approach {self.name!r}: feature names must differ, {twice} appear twice")
+        object.__setattr__(self, "features", features)
         size = self.action_size
-        if isinstance(size, bool) or not isinstance(size, int) or size < 1:
-            raise ValueError(f"approach {self.name!r}: action_size must be a positive integer, got {size!r}")
+        if isinstance(size, bool) or not isinstance(size, numbers.Integral) or not 1 <= size <= MAX_ACTION_SIZE:
+            raise ValueError(
+                f"approach {self.name!r}: action_size must be an integer in 1..{MAX_ACTION_SIZE}, got {size!r}"
+            )
+        object.__setattr__(self, "action_size", int(size))
+        for what in ("action_low", "action_high"):
+            v = getattr(self, what)
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or math.isnan(v):
+                raise ValueError(f"approach {self.name!r}: {what} must be a number, got {v!r}")
+            object.__setattr__(self, what, float(v))
         lo, hi = self.action_low, self.action_high
-        if not (isinstance(lo, (int, float)) and isinstance(hi, (int, float)) and lo < hi):
+        if not lo < hi:
             raise ValueError(
                 f"approach {self.name!r}: the action box needs action_low < action_high, got [{lo!r}, {hi!r}]"
             )
+        if not isinstance(self.per_drone, bool):
+            raise ValueError(f"approach {self.name!r}: per_drone must be True or False, got {self.per_drone!r}")
         for what in ("observe", "steer"):
             if not callable(getattr(self, what)):
                 raise ValueError(f"approach {self.name!r}: {what} must be a function")
@@ -240,7 +277,11 @@ _PRINCIPLES = (
     _vec("cohesion", "mean neighbour position minus own position", "units"),
     _vec("separation", "sum of (p_i - p_j) over neighbours", "units"),
     _vec("leader_following", "p_L - p_i", "units"),
-    _vec("obstacle_avoidance", "unit avoidance vector (0 if no obstacle within R)", "1"),
+    _vec(
+        "obstacle_avoidance",
+        "unit avoidance vector (SPEC 3.3: away from the rule set's bodies within R; 0 if none)",
+        "1",
+    ),
 )
 
 
@@ -278,7 +319,7 @@ BOIDS, WEIGHTS, CENTRAL, VECTOR1, VECTOR2, YAWPITCH = (
             Feature("alive_fraction", 1, "members alive / (N - 1)", "1"),
             Feature("mean_leader_distance", 1, "mean |p_L - p_i| over alive members", "units"),
             Feature("mean_principles", 15, "mean of [ali, coh, sep, lead, avo] over alive members", "as above"),
-            Feature("near_obstacle_fraction", 1, "fraction of alive members with an obstacle centre within R", "1"),
+            Feature("near_obstacle_fraction", 1, "fraction of alive members with a non-zero avoidance vector", "1"),
         ),
         action_size=5,
         action_low=WEIGHT_LOW,
