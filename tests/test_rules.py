@@ -257,6 +257,9 @@ def test_windows_catch_a_rule_mismatch():
     # the JAX side on the default rules, PyBullet on the paper's: the windows must disagree
     scene = Scene.reference(750)
     with jax.enable_x64(True), BulletFlockEnv(scene, "test", visuals=False, rules=PAPER) as paper_bullet:
+        with pytest.raises(ValueError, match="follows rules 'paper', not 'default'"):  # named: refused at once
+            replay_windows(scene, "test", jaxflock.BoidsPolicy.option(4), window=100, steps=10, bullet=paper_bullet)
+        paper_bullet.rules = Rules()  # a label that lies: only the dynamics can tell
         report = replay_windows(
             scene, "test", jaxflock.BoidsPolicy.option(4), window=100, steps=400, bullet=paper_bullet
         )

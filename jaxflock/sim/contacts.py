@@ -1,6 +1,8 @@
-"""Contacts under a rule set (:mod:`jaxflock.sim.rules`), in JAX: the drones'
-broadphase boxes as PyBullet computes them, the point-in-box query, and the
-removal kinds of a synchronous step or of one drone of a sequential step.
+"""Contacts under a rule set (:mod:`jaxflock.sim.rules`), in JAX: SPEC 3's
+sphere contacts (one definition each of a drone pair's and a drone-obstacle
+touch, used by every rule set with sphere contacts), the drones' broadphase
+boxes as PyBullet computes them, the point-in-box query, and the removal
+kinds of a synchronous step or of one drone of a sequential step.
 """
 
 from __future__ import annotations
@@ -8,6 +10,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from .perception import pair_mask
 from .rules import (
     CONE_LENGTH,
     CONE_RADIUS,
@@ -74,13 +77,37 @@ def on_floor_boxes(pos: jax.Array) -> jax.Array:
     return hit
 
 
+# ------------------------------------------------- SPEC 3's sphere contacts
+def sphere_touch(d2: jax.Array, drone_radius) -> jax.Array:
+    """Two drone spheres of radius r_d touch: squared centre distance ``d2`` below (2 r_d)^2."""
+    return d2 < (2 * drone_radius) * (2 * drone_radius)
+
+
+def sphere_obstacle_hits(sur, drone_radius) -> jax.Array:
+    """[N] the drone's sphere overlaps a candidate obstacle's: ``|p - c| < r + r_d``."""
+    reach = sur.obst_radius + drone_radius
+    return jnp.any(sur.obst_valid & (sur.obst_d2 < reach * reach), axis=-1)
+
+
+def sphere_kinds(drone_radius, sur, pos: jax.Array, alive: jax.Array) -> jax.Array:
+    """Removal kind [N] int8 of each drone alive before a synchronous step
+    under SPEC 3's contacts, at the new positions: both drones of a touching
+    pair, but the leader (row 0) only by the floor or an obstacle: a member
+    touching it is removed with kind DRONE, the leader stays (SPEC 3.6, 3.8)."""
+    floor = pos[:, 2] < drone_radius
+    obstacle = sphere_obstacle_hits(sur, drone_radius)
+    drone = jnp.any(pair_mask(sur, alive) & sphere_touch(sur.d2, drone_radius), axis=1)
+    drone = drone & (jnp.arange(pos.shape[0]) > 0)  # never the leader
+    kind = jnp.where(drone, DRONE, jnp.where(obstacle, OBSTACLE, jnp.where(floor, FLOOR, NONE)))
+    return jnp.where(alive, kind, NONE).astype(jnp.int8)
+
+
 def obstacle_hits(rules: Rules, sur, drone_radius) -> jax.Array:
     """[N] the drone touches an obstacle: sphere distance, or its centre in the cube."""
     if rules.contacts == "boxes":
         inside = jnp.all(jnp.abs(sur.obst_rel) <= sur.obst_radius[..., None] + QUERY_HALF, axis=-1)
         return jnp.any(sur.obst_valid & inside, axis=-1)
-    reach = sur.obst_radius + drone_radius
-    return jnp.any(sur.obst_valid & (sur.obst_d2 < reach * reach), axis=-1)
+    return sphere_obstacle_hits(sur, drone_radius)
 
 
 def kind_of(rules: Rules, pos: jax.Array, drone, obstacle, floor) -> jax.Array:
@@ -107,13 +134,13 @@ def inside_matrix(rules: Rules, pos, dir, yaw, pitch, drone_radius) -> jax.Array
         centres, half = drone_boxes(pos, a, b)
         return point_in_boxes(pos, centres, half)
     diff = pos[None, :, :] - pos[:, None, :]
-    return jnp.sum(diff * diff, axis=-1) < (2 * drone_radius) ** 2
+    return sphere_touch(jnp.sum(diff * diff, axis=-1), drone_radius)
 
 
 def removal_kinds(rules: Rules, params, sur, pos, dir, yaw, pitch, moving) -> jax.Array:
     """Removal kinds [N] int8 of a synchronous step under ``rules``, at the
     new positions and body poses (the default rules use
-    :func:`jaxflock.sim.dynamics.collisions` instead; the two agree there).
+    :func:`sphere_kinds` instead; the two agree there).
 
     Kinds: drone over obstacle over floor (SPEC 3.6); a box contact with
     another drone counts as kind drone (SPEC 7).
@@ -159,7 +186,7 @@ def contact_of_one(rules: Rules, params, i, sur, pos, dir, yaw, pitch, others) -
         col = point_in_boxes(pos, centres[i][None], half[i][None])[:, 0]  # j inside i's box
     else:
         d = pos - pos[i]
-        row = col = jnp.sum(d * d, axis=-1) < (2 * params.drone_radius) ** 2
+        row = col = sphere_touch(jnp.sum(d * d, axis=-1), params.drone_radius)
     row, col = row & others, col & others
     if rules.removal == "both":
         partners = row | col

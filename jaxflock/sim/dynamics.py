@@ -26,29 +26,12 @@ from . import contacts, neighbours
 from . import rules as rule_sets
 from .broadphase import ObstacleGrid
 from .neighbours import ListSpec, NeighbourList
-from .perception import Surroundings, pair_mask, sense
+from .perception import sense
 from .principles import principle_vectors
 from .rules import DRONE, FLOOR, KIND_NAMES, NONE, OBSTACLE  # noqa: F401 (re-exported)
 
 #: Removal kinds, as recorded in ``SwarmState.removal_kind`` (defined with the rule sets).
 __all__ = ["DRONE", "FLOOR", "KIND_NAMES", "NONE", "OBSTACLE"]
-
-
-def collisions(params: "EnvParams", sur: Surroundings, pos: jax.Array, alive: jax.Array) -> jax.Array:
-    """Removal kind [N] int8 of each drone alive before the step, at new positions.
-
-    The leader (row 0) is removed only by the floor or an obstacle: a member
-    touching it is removed with kind DRONE, the leader stays (SPEC 3.6, 3.8).
-    """
-    rd = params.drone_radius
-    floor = pos[:, 2] < rd
-    reach = sur.obst_radius + rd
-    obstacle = jnp.any(sur.obst_valid & (sur.obst_d2 < reach * reach), axis=1)
-    drone = jnp.any(neighbours.within(sur.d2, pair_mask(sur, alive), 2 * rd), axis=1)
-    # SPEC 3.8: a member touching the leader is removed, the leader is not
-    drone = drone & (jnp.arange(pos.shape[0]) > 0)  # never the leader
-    kind = jnp.where(drone, DRONE, jnp.where(obstacle, OBSTACLE, jnp.where(floor, FLOOR, NONE)))
-    return jnp.where(alive, kind, NONE).astype(jnp.int8)
 
 
 @struct.dataclass
@@ -235,7 +218,7 @@ def member_terms(
 def member_terms_reference(params: EnvParams, pos, vel, alive, moving, nl=None):
     """:func:`member_terms` in JAX (the definition; any device, dtype and neighbour mode)."""
     sur = sense(pos, params.grid, params.centres, params.radii, nl)
-    kind = collisions(params, sur, pos, moving)
+    kind = contacts.sphere_kinds(params.drone_radius, sur, pos, moving)
     # written as the step always wrote it (alive & ~hit): XLA fuses `kind == NONE` otherwise
     # and its reassociated sums then round differently, changing committed trajectories
     return kind, principle_vectors(
