@@ -137,11 +137,29 @@ def train(
 def kernels_that_run(cfg: PPOConfig) -> PPOConfig:
     """``cfg`` with a CPU kernel that cannot be built here (no compiler) turned
     off, so that config.json records what ran, not what was asked for (the
-    kernel's loader has said why on stderr)."""
+    kernel's loader has said why on stderr); the SGD kernel asked for where it
+    would not run (brax's trainer, widths it does not take) is refused in one line."""
     from ..native import mlp_kernel, step_kernel
+    from .networks import kernel_fits
 
+    if cfg.sgd_kernel and cfg.trainer != "jaxflock":
+        raise ValueError(
+            f"--sgd-kernel is for the per-drone trainer: approach {cfg.approach.name!r} trains through "
+            "brax's own ppo.train, which never uses it"
+        )
     if cfg.sgd_kernel and not mlp_kernel.available():
         cfg = dataclasses.replace(cfg, sgd_kernel=False)
+    if cfg.sgd_kernel:
+        widths = (
+            (cfg.approach.obs_size, *cfg.policy_hidden_layer_sizes, 2 * cfg.approach.action_size),
+            (cfg.approach.obs_size, *cfg.value_hidden_layer_sizes, 1),
+        )
+        if not kernel_fits(cfg.networks) or not all(mlp_kernel.fits(w) for w in widths):
+            raise ValueError(
+                "--sgd-kernel computes brax's SiLU MLPs with hidden widths that are multiples of 16 "
+                f"(at most {mlp_kernel.MAX_WIDTH}), not {cfg.policy_hidden_layer_sizes} / "
+                f"{cfg.value_hidden_layer_sizes}: leave it off or change --hidden"
+            )
     if cfg.step_kernel and not step_kernel.available():
         cfg = dataclasses.replace(cfg, step_kernel=False)
     return cfg
@@ -172,7 +190,9 @@ def _writing(out: str, resume: bool):
         yield None
         return
     check_output_dir(out)
-    created = not os.path.exists(out)
+    if resume and not os.path.isdir(out):  # before anything is made: nothing to leave behind
+        raise ValueError(f"--resume: {out!r} does not exist")
+    made = _missing_dirs(out)  # out and the parents this run makes, deepest first
     os.makedirs(out, exist_ok=True)
     try:
         with RunLock(out) as lock:
@@ -184,8 +204,21 @@ def _writing(out: str, resume: bool):
                     _remove_new_entries(out, before)
                 raise
     finally:
-        if created and os.path.isdir(out) and not os.listdir(out):
-            os.rmdir(out)
+        for d in made:  # a run that wrote nothing takes the directories it made with it
+            if os.path.isdir(d) and not os.listdir(d):
+                os.rmdir(d)
+
+
+def _missing_dirs(path: str) -> list[str]:
+    """``path`` and those of its parents that do not exist yet, deepest first."""
+    out, d = [], os.path.abspath(path)
+    while not os.path.exists(d):
+        out.append(d)
+        parent = os.path.dirname(d)
+        if parent == d:
+            break
+        d = parent
+    return out
 
 
 def _has_any_checkpoint(out: str) -> bool:
@@ -282,6 +315,12 @@ def _train(
         if len(steps) != 1:
             raise ValueError(f"cannot resume {out!r}: its seeds stopped at different iterations {sorted(steps)}")
     start_it = iteration_of(state)
+    if resume and cfg.num_iterations <= start_it:
+        done = start_it * cfg.drone_steps_per_iteration
+        raise ValueError(
+            f"--resume: {out!r} has trained {done:,} drone-steps already ({start_it} iterations); "
+            f"--steps {cfg.num_timesteps:,} adds none: give more"
+        )
     logs, combined = [], None
     managers = [checkpoint.manager(d) for d in dirs]
     if primary:
