@@ -194,7 +194,11 @@ def network_policy(approach: str, hidden=(64, 64), pkg=None):
     NetworkPolicy = importlib.import_module(f"{name}.learning.network_policy").NetworkPolicy
     make_networks = importlib.import_module(f"{name}.learning.networks").make_networks
     nets = make_networks(approach, tuple(hidden), tuple(hidden))
-    spec = importlib.import_module(f"{name}.approaches").get(approach)
+    try:  # the layered package; a baseline commit from before the layers kept it at the top
+        approaches = importlib.import_module(f"{name}.task.approaches")
+    except ModuleNotFoundError:
+        approaches = importlib.import_module(f"{name}.approaches")
+    spec = approaches.get(approach)
     return NetworkPolicy(
         running_statistics.init_state(specs.Array((spec.obs_size,), jax.numpy.float32)),
         nets.policy_network.init(jax.random.PRNGKey(0)),
