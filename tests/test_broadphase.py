@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from helpers import brute_nearest_obstacles, brute_obstacle_hits, near_threshold
 
-from jaxflock.sim import broadphase, dynamics
+from jaxflock.sim import broadphase, contacts, dynamics
 from jaxflock.sim.params import build_params
 from jaxflock.sim.paths import LeaderPath
 from jaxflock.sim.perception import sense
@@ -75,7 +75,7 @@ def test_avoidance_collisions_and_nearest_match_brute_force(seed, m):
     sur = sense(pos, params.grid, params.centres, params.radii)
     avo = np.asarray(avoidance(sur, R))
     alive = jnp.ones(len(pts), bool)
-    kinds = np.asarray(dynamics.collisions(params, sur, pos, alive))
+    kinds = np.asarray(contacts.sphere_kinds(params.drone_radius, sur, pos, alive))
     state = dynamics.make_state(params, pos, jnp.tile(jnp.array([1.0, 0, 0]), (len(pts), 1)), alive, 0.0, 0.0, 0)
     _, nearest = nearest_features(params, state)
     nearest = np.asarray(nearest)

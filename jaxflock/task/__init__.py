@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import importlib
 
-_MODULES = {"approaches", "env", "formation", "nearest", "policies"}
+_MODULES = {"approach", "approaches", "env", "formation", "nearest", "policies"}
 
 
 def __getattr__(name: str):

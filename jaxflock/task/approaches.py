@@ -17,132 +17,18 @@ centralised approach gives one row for the whole swarm ([1, obs]).
 
 from __future__ import annotations
 
-import dataclasses
-import math
-import numbers
-from typing import Callable
-
 import jax
 import jax.numpy as jnp
 
 from ..sim import neighbours
-from ..sim.dynamics import EnvParams, SwarmState, heading, mean_leader_distance
+from ..sim.dynamics import SwarmState, heading, mean_leader_distance
 from ..sim.perception import safe_norm, unit_or
 from ..sim.principles import AVOIDANCE, COHESION, LEADER, SEPARATION
 from . import formation
+from .approach import MAX_ACTION_SIZE, Approach, Feature  # noqa: F401 (re-exported: the values' home)
 from .nearest import N_NEIGHBOURS, N_OBSTACLES, nearest_features, nearest_features_reference  # noqa: F401
 
 WEIGHT_LOW, WEIGHT_HIGH = 1e-4, 1.0
-#: The widest action an approach may declare per drone (a policy's output layer is this wide).
-MAX_ACTION_SIZE = 1024
-
-
-@dataclasses.dataclass(frozen=True)
-class Feature:
-    """One named slice of an observation row: ``size`` values (at least 1)."""
-
-    name: str
-    size: int
-    meaning: str
-    units: str
-
-    def __post_init__(self):
-        if not isinstance(self.name, str) or not self.name.strip():
-            raise ValueError(f"a feature needs a non-empty name, got {self.name!r}")
-        size = self.size
-        if isinstance(size, bool) or not isinstance(size, numbers.Integral) or size < 1:
-            raise ValueError(f"feature {self.name!r}: size must be an integer >= 1, got {size!r}")
-        object.__setattr__(self, "size", int(size))
-        for what in ("meaning", "units"):
-            if not isinstance(getattr(self, what), str):
-                raise ValueError(f"feature {self.name!r}: {what} must be a string, got {getattr(self, what)!r}")
-
-
-@dataclasses.dataclass(frozen=True, repr=False, kw_only=True)
-class Approach:
-    """One way of steering the members.
-
-    Attributes:
-      name: CLI name.
-      features: observation layout, in order.
-      action_size: action width per drone (per swarm if not ``per_drone``).
-      action_low, action_high: the action box.
-      observe: ``(params, state) -> [N, obs]`` (or ``[1, obs]``).
-      steer: ``(params, state, action) -> [N, 3]`` unit directions.
-      per_drone: one observation/action per member, or one per swarm (a
-        per-swarm approach trains through brax's own ``ppo.train``).
-      truncation: an episode-end rule of this approach for learning,
-        ``(params, state) -> bool`` (movement vector II's distance rule,
-        SPEC 5), or None; it adds to the run's truncation.
-    """
-
-    name: str
-    description: str
-    features: tuple[Feature, ...]
-    action_size: int
-    action_low: float
-    action_high: float
-    observe: Callable[[EnvParams, SwarmState], jax.Array]
-    steer: Callable[[EnvParams, SwarmState, jax.Array], jax.Array]
-    per_drone: bool = True
-    truncation: Callable[[EnvParams, SwarmState], jax.Array] | None = None
-
-    def __post_init__(self):
-        if not isinstance(self.name, str) or not self.name.strip():
-            raise ValueError(f"an approach needs a non-empty name, got {self.name!r}")
-        if not isinstance(self.description, str):
-            raise ValueError(f"approach {self.name!r}: description must be a string, got {self.description!r}")
-        try:  # once, so a generator is not consumed by the checks
-            features = tuple(self.features)
-        except TypeError:
-            raise ValueError(f"approach {self.name!r}: features must be a sequence of Feature values") from None
-        if not all(isinstance(f, Feature) for f in features):
-            raise ValueError(f"approach {self.name!r}: features must be Feature values")
-        names = [f.name for f in features]
-        twice = sorted({n for n in names if names.count(n) > 1})
-        if twice:
-            raise ValueError(f"approach {self.name!r}: feature names must differ, {twice} appear twice")
-        object.__setattr__(self, "features", features)
-        size = self.action_size
-        if isinstance(size, bool) or not isinstance(size, numbers.Integral) or not 1 <= size <= MAX_ACTION_SIZE:
-            raise ValueError(
-                f"approach {self.name!r}: action_size must be an integer in 1..{MAX_ACTION_SIZE}, got {size!r}"
-            )
-        object.__setattr__(self, "action_size", int(size))
-        for what in ("action_low", "action_high"):
-            v = getattr(self, what)
-            if isinstance(v, bool) or not isinstance(v, numbers.Real) or math.isnan(v):
-                raise ValueError(f"approach {self.name!r}: {what} must be a number, got {v!r}")
-            object.__setattr__(self, what, float(v))
-        lo, hi = self.action_low, self.action_high
-        if not lo < hi:
-            raise ValueError(
-                f"approach {self.name!r}: the action box needs action_low < action_high, got [{lo!r}, {hi!r}]"
-            )
-        if not isinstance(self.per_drone, bool):
-            raise ValueError(f"approach {self.name!r}: per_drone must be True or False, got {self.per_drone!r}")
-        for what in ("observe", "steer"):
-            if not callable(getattr(self, what)):
-                raise ValueError(f"approach {self.name!r}: {what} must be a function")
-        if self.truncation is not None and not callable(self.truncation):
-            raise ValueError(f"approach {self.name!r}: truncation must be a function or None")
-
-    def __repr__(self) -> str:
-        return f"Approach({self.name!r}, obs {self.obs_size}, action {self.action_size})"
-
-    def __str__(self) -> str:
-        return self.name
-
-    @property
-    def obs_size(self) -> int:
-        return sum(f.size for f in self.features)
-
-    def slices(self) -> dict[str, slice]:
-        out, at = {}, 0
-        for f in self.features:
-            out[f.name] = slice(at, at + f.size)
-            at += f.size
-        return out
 
 
 def layout_table(approach: Approach) -> str:
