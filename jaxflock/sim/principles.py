@@ -86,6 +86,6 @@ def principle_vectors(
     coh = sum_diff * inv  # mean(p_j) - p_i, from the offsets for precision
     sep = -sum_diff
     lead = pos[0][None, :] - pos
-    avo = avoidance(sur, radius, avoid, pair_mask(sur, alive), pos) if avoid != "obstacles" else avoidance(sur, radius)
+    avo = avoidance(sur, radius, avoid, pair_mask(sur, alive), pos)
     out = jnp.stack([ali, coh, sep, lead, avo], axis=1)
     return jnp.where(neighbours.alive_members(alive)[:, None, None], out, 0.0)

@@ -64,10 +64,7 @@ def principles_of_one(params: EnvParams, sur: Surroundings, pos, vel, alive, i) 
     has = count > 0
     inv = jnp.where(has, 1.0 / jnp.where(has, count, 1.0), 0.0)
     ali = jnp.where(has, sum_vel * inv - vel[i], 0.0)
-    mode = params.rules.avoidance
-    avo = (
-        avoidance(sur, radius, mode, mask[None], pos[i][None])[0] if mode != "obstacles" else avoidance(sur, radius)[0]
-    )
+    avo = avoidance(sur, radius, params.rules.avoidance, mask[None], pos[i][None])[0]
     out = jnp.stack([ali, sum_diff * inv, -sum_diff, pos[0] - pos[i], avo])
     return jnp.where(alive[i] & (i > 0), out, 0.0)
 
