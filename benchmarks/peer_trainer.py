@@ -393,7 +393,7 @@ def training_returns(policies, cfg, steps: int = 1000, seed: int = 12345) -> lis
     from jaxflock.learning import training_env
     from jaxflock.learning.ppo import build_env_params
 
-    rl = cfg.rl_config()
+    rl = cfg.task
     params = build_env_params(cfg)
     reset = jax.vmap(functools.partial(training_env.reset, cfg=rl))
     step = jax.vmap(functools.partial(training_env.step, cfg=rl))
@@ -415,7 +415,7 @@ def training_returns(policies, cfg, steps: int = 1000, seed: int = 12345) -> lis
         reward, valid, removed, dist = (float(x) for x in fly(policy, jax.random.PRNGKey(seed)))
         out.append(
             {
-                "reward_per_member_step": reward / valid / cfg.reward_scaling,
+                "reward_per_member_step": reward / valid,  # the task's rewards are unscaled
                 "removals_per_1000_member_steps": 1000.0 * removed / valid,
                 "training_leader_distance": dist / valid,
             }

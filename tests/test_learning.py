@@ -698,7 +698,7 @@ def test_per_step_statistics_normalise_each_step_by_the_statistics_so_far():
         state.params, state.normalizer, params, state.env_state, jax.random.PRNGKey(1)
     )
     obs, raw = np.asarray(data[0], np.float64), data[1]
-    step = jax.jit(jax.vmap(functools.partial(training_env.step, cfg=cfg.rl_config())))
+    step = jax.jit(jax.vmap(functools.partial(training_env.step, cfg=cfg.task)))
     n0 = state.normalizer
     mean, var, count = np.asarray(n0.mean, np.float64), np.asarray(n0.std, np.float64) ** 2, int(n0.count)
     env = state.env_state

@@ -23,20 +23,24 @@ from ..task import approaches
 RENDER_MODES = ["rgb_array"]
 
 
-def episode_config(approach, reward, episode_length, random_starts, reward_scaling=1.0) -> training_env.RLConfig:
+def episode_config(approach, reward, episode_length, random_starts) -> training_env.RLConfig:
     """The episode rules (an :class:`~jaxflock.learning.training_env.RLConfig`) of a
     Gymnasium or PettingZoo adapter: the path's end is a time limit (truncation)."""
-    scaling = float(reward_scaling)
-    if not np.isfinite(scaling):
-        raise ValueError(f"reward_scaling must be finite, got {reward_scaling!r}")
     return training_env.RLConfig(
         approach=approaches.get(approach),
         random_starts=checks.boolean("random_starts", random_starts),
         episode_length=check_count("episode_length", episode_length),
-        reward_scaling=scaling,
         reward=reward,
         path_end="truncation",
     )
+
+
+def reward_scaling_of(value) -> float:
+    """An adapter's factor on every reward it returns (finite)."""
+    scaling = float(value)
+    if not np.isfinite(scaling):
+        raise ValueError(f"reward_scaling must be finite, got {value!r}")
+    return scaling
 
 
 def single_params(scene: Scene | None, path, rules: Rules = DEFAULT) -> EnvParams:
@@ -54,19 +58,26 @@ def _start(cfg, params, key):
 
 
 @functools.lru_cache(maxsize=None)
-def compiled(cfg: training_env.RLConfig):
+def compiled(cfg: training_env.RLConfig, reward_scaling: float = 1.0):
     """Jitted ``reset(params, key) -> (state, obs)``, ``step(params, state,
     steps, action) -> StepOut`` (:func:`jaxflock.learning.training_env.step_env`)
     and ``observe(params, state)`` of one swarm; cached per configuration, so
     equal adapters share programs."""
     return tuple(
-        jax.jit(f) for f in (functools.partial(_start, cfg), functools.partial(swarm_step, cfg), cfg.approach.observe)
+        jax.jit(f)
+        for f in (
+            functools.partial(_start, cfg),
+            functools.partial(swarm_step, cfg, reward_scaling),
+            cfg.approach.observe,
+        )
     )
 
 
-def swarm_step(cfg: training_env.RLConfig, params: EnvParams, state: SwarmState, steps, action):
-    """:func:`jaxflock.learning.training_env.step_env` with the configuration first (for ``partial``)."""
-    return training_env.step_env(params, state, steps, action, cfg)
+def swarm_step(cfg: training_env.RLConfig, reward_scaling: float, params: EnvParams, state: SwarmState, steps, action):
+    """:func:`jaxflock.learning.training_env.step_env` with the configuration first
+    (for ``partial``), its rewards times the adapter's ``reward_scaling``."""
+    out = training_env.step_env(params, state, steps, action, cfg)
+    return out._replace(reward=out.reward * reward_scaling)
 
 
 def key_from(rng: np.random.Generator) -> jax.Array:

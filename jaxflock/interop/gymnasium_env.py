@@ -66,6 +66,7 @@ from .common import (  # noqa: F401 (re-exported: the adapters' shared core)
     key_from,
     observation_box,
     render_frame,
+    reward_scaling_of,
     single_params,
     swarm_step,
 )
@@ -101,13 +102,14 @@ class FlockCentralEnv(gymnasium.Env):
         spec = approaches.get(approach)
         if spec.per_drone:
             raise ValueError(f"FlockCentralEnv needs a per-swarm approach, got {spec.name!r} (per drone)")
-        self.cfg = episode_config(spec, reward, episode_length, random_starts, reward_scaling)
+        self.cfg = episode_config(spec, reward, episode_length, random_starts)
+        self.reward_scaling = reward_scaling_of(reward_scaling)
         self.approach = spec
         self.params = single_params(scene, path, rules)
         self.observation_space = observation_box(spec.obs_size)
         self.action_space = action_box(spec)
         self.render_mode = check_render_mode(render_mode)
-        self._reset_fn, self._step_fn, _ = compiled(self.cfg)
+        self._reset_fn, self._step_fn, _ = compiled(self.cfg, self.reward_scaling)
         self.swarm: SwarmState | None = None
         self.steps = 0
         self._over = True
@@ -148,9 +150,9 @@ class FlockCentralEnv(gymnasium.Env):
 
 
 # ------------------------------------------------------------- vector env
-def _vector_step(cfg, params, states, steps, starts, start_obs, actions):
+def _vector_step(cfg, reward_scaling, params, states, steps, starts, start_obs, actions):
     def one(p, state, n, start, first_obs, action):
-        out = swarm_step(cfg, p, state, n, action)
+        out = swarm_step(cfg, reward_scaling, p, state, n, action)
         done = out.terminated | out.truncated
         # SAME_STEP autoreset: an ended swarm continues from its prepared start
         nxt = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), start, out.state)
@@ -178,8 +180,11 @@ def _vector_refresh(cfg, params, keys, starts, start_obs, mask):
 
 
 @functools.lru_cache(maxsize=None)
-def _vector_compiled(cfg):
-    return tuple(jax.jit(functools.partial(f, cfg)) for f in (_vector_step, _vector_draw, _vector_refresh))
+def _vector_compiled(cfg, reward_scaling):
+    step = functools.partial(_vector_step, cfg, reward_scaling)
+    return tuple(
+        jax.jit(f) for f in (step, functools.partial(_vector_draw, cfg), functools.partial(_vector_refresh, cfg))
+    )
 
 
 class FlockVectorEnv(VectorEnv):
@@ -221,7 +226,8 @@ class FlockVectorEnv(VectorEnv):
         spec = approaches.get(approach)
         if not spec.per_drone:
             raise ValueError(f"FlockVectorEnv needs a per-drone approach, got {spec.name!r} (one per swarm)")
-        self.cfg = episode_config(spec, reward, episode_length, random_starts, reward_scaling)
+        self.cfg = episode_config(spec, reward, episode_length, random_starts)
+        self.reward_scaling = reward_scaling_of(reward_scaling)
         self.approach = spec
         seed = check_count("seed", seed)
         if (scenes is None) != (path is None):
@@ -251,7 +257,7 @@ class FlockVectorEnv(VectorEnv):
         self.single_action_space = action_box(spec)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self._step_fn, self._draw_fn, self._refresh_fn = _vector_compiled(self.cfg)
+        self._step_fn, self._draw_fn, self._refresh_fn = _vector_compiled(self.cfg, self.reward_scaling)
         self._keys = jax.random.split(jax.random.PRNGKey(seed), e)
         self.states: SwarmState | None = None
         self.drone_steps = 0

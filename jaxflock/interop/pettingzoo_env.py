@@ -38,6 +38,7 @@ from .common import (
     key_from,
     observation_box,
     render_frame,
+    reward_scaling_of,
     single_params,
 )
 
@@ -84,7 +85,8 @@ class FlockParallelEnv(ParallelEnv):
         spec = approaches.get(approach)
         if not spec.per_drone:
             raise ValueError(f"FlockParallelEnv needs a per-drone approach, got {spec.name!r} (one per swarm)")
-        self.cfg = episode_config(spec, reward, episode_length, random_starts, reward_scaling)
+        self.cfg = episode_config(spec, reward, episode_length, random_starts)
+        self.reward_scaling = reward_scaling_of(reward_scaling)
         self.approach = spec
         self.params = single_params(scene, path, rules)
         self.render_mode = check_render_mode(render_mode)
@@ -95,7 +97,7 @@ class FlockParallelEnv(ParallelEnv):
         # pettingzoo requires the same space object on every call (seeding acts on it)
         self.observation_spaces = {a: observation_box(spec.obs_size) for a in self.possible_agents}
         self.action_spaces = {a: action_box(spec) for a in self.possible_agents}
-        self._reset_fn, self._step_fn, self._observe_fn = compiled(self.cfg)
+        self._reset_fn, self._step_fn, self._observe_fn = compiled(self.cfg, self.reward_scaling)
         self._rng: np.random.Generator | None = None
         self.swarm: SwarmState | None = None
         self.steps = 0

@@ -32,10 +32,13 @@ class CentralFlockEnv(Env):
     pool: stacked [P, ...] environment parameters (e.g. a training set's slots).
     cfg: episode rules; ``cfg.approach`` must be one per swarm (``per_drone``
       false: the centralised approach, or a user's).
+    reward_scaling: factor on the swarm's reward (the trainer's, applied after
+      the members' mean).
     """
 
-    def __init__(self, pool: EnvParams, cfg: training_env.RLConfig | None = None):
+    def __init__(self, pool: EnvParams, cfg: training_env.RLConfig | None = None, reward_scaling: float = 1.0):
         self.cfg = cfg or training_env.RLConfig(approach=approaches.CENTRAL)
+        self.reward_scaling = float(reward_scaling)
         if self.cfg.approach.per_drone:
             raise ValueError(
                 f"CentralFlockEnv is for an approach with one action per swarm, got "
@@ -46,7 +49,7 @@ class CentralFlockEnv(Env):
         self.spec = self.cfg.approach
         # brax's EpisodeWrapper adds the time limit, and the reward is scaled after the
         # swarm's mean: the step itself runs with neither
-        self._step_cfg = dataclasses.replace(self.cfg, episode_length=0, reward_scaling=1.0)
+        self._step_cfg = dataclasses.replace(self.cfg, episode_length=0)
 
     @property
     def observation_size(self) -> int:
@@ -87,7 +90,7 @@ class CentralFlockEnv(Env):
         out = training_env.step_env(params, before, state.info["steps"], weights, self._step_cfg)
         after, kinds, valid = out.state, out.kinds, out.valid
         # the swarm's reward: the members' mean, scaled after the mean (as brax's reward_scaling would)
-        reward = jnp.sum(out.reward) / jnp.maximum(jnp.sum(valid), 1) * self.cfg.reward_scaling
+        reward = jnp.sum(out.reward) / jnp.maximum(jnp.sum(valid), 1) * self.reward_scaling
         steps = state.info["steps"] + 1
         done = out.terminated | out.truncated
         members = neighbours.alive_members(after.alive)

@@ -27,7 +27,7 @@ def train_central(
     stream = stream or sys.stderr
     plan = plan_slots(cfg.training_set, max(cfg.num_envs, 21), cfg.seed, cfg.random_fields)
     pool = build_slot_params(plan, cfg.n_drones, step_kernel=cfg.step_kernel, rules=cfg.rules)
-    env = CentralFlockEnv(pool, cfg.rl_config())
+    env = CentralFlockEnv(pool, cfg.task, reward_scaling=cfg.reward_scaling)
     members = cfg.n_drones - 1
     env_steps = max(1, cfg.num_timesteps // members)  # --steps counts member drone-steps, as for the others
     log = MetricsLog(os.path.join(out, METRICS_FILE), resume=False)

@@ -11,13 +11,13 @@ observation and action sizes, so a saved run says what it was trained with.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Callable
 
 from .. import checks
 from ..sim.rules import Rules
 from ..sim.scene import MAX_TRAINING_SEED
-from ..task import approaches
 from . import rewards, training_env
 from .networks import MLP_RECORD, MLPNetworks, factory_name, recorded_mlp
 from .training_sets import TRAINING_SETS
@@ -143,40 +143,54 @@ FIELD_CHECKS: dict[str, Callable] = {
 }
 
 
-@dataclasses.dataclass(frozen=True)
-class PPOConfig:
-    """Everything a training run depends on (frozen; saved with checkpoints).
+#: The task's fields (:class:`~jaxflock.learning.training_env.RLConfig`): ``PPOConfig``
+#: nests them as ``task`` and takes each as a keyword too (``PPOConfig(approach="vector1")``).
+TASK_FIELDS = tuple(f.name for f in dataclasses.fields(training_env.RLConfig))
+#: Task fields recorded only when not at their default (records from before they were settable).
+_TASK_WRITTEN_WHEN_SET = ("min_remaining", "start_box")
 
-    PPO hyperparameters are named as in ``brax.training.agents.ppo.train``.
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class PPOConfig:
+    """Everything a training run depends on (frozen; saved with checkpoints):
+    the task it learns (``task``, one :class:`~jaxflock.learning.training_env.RLConfig`)
+    and the algorithm's settings.
+
+    The task's fields are also keywords of ``PPOConfig`` itself and read-only
+    attributes of it: ``PPOConfig(approach="vector1", num_envs=64)`` is
+    ``PPOConfig(task=RLConfig(approach="vector1"), num_envs=64)``, and
+    ``dataclasses.replace(cfg, episode_length=500)`` changes the nested task.
+    Their defaults are the task's own (one set).
+
+    PPO hyperparameters are named as in ``brax.training.agents.ppo.train``;
+    ``reward_scaling`` is brax's too: the trainer multiplies the task's rewards
+    by it where it learns from them.
 
     Attributes (beyond brax's):
-      approach: the :class:`~jaxflock.task.approaches.Approach` to learn (a value,
-        or a registered name, stored as its value).
-      reward, truncation: functions of :mod:`jaxflock.learning.rewards` (values
-        or registered names; SPEC 5's by default).
+      task: the approach (a value, or a registered name, stored as its value),
+        the reward and truncation functions (values or registered names;
+        SPEC 5's by default), random starts, the episode's time limit and how
+        the path's end ends it.
       network_factory: brax's ``network_factory(obs_size, action_size, ...)``;
         None: :class:`~jaxflock.learning.networks.MLPNetworks` of the two
         hidden-size fields.
-      minibatch_unit, advantages, dead_rows, path_end, observation_statistics:
-        where the trainer may do as other PPOs do; each default is brax's way
-        and the shipped recipes'. ``minibatch_unit``: ``"swarm"`` (whole
-        swarm-trajectories) or ``"drone"`` (single drones' trajectories from
-        all swarms). ``advantages``: ``"minibatch"`` (GAE in each
-        minibatch's loss) or ``"rollout"`` (once per iteration, before SGD).
-        ``dead_rows``: a removed member's rows ``"masked"`` or ``"kept"``
-        (zero rows counted until the episode ends). ``path_end``: the path's
-        end is a ``"termination"`` (SPEC 5) or a bootstrapped
-        ``"truncation"``. ``observation_statistics``: the normaliser learns
-        once per ``"iteration"`` or every ``"step"`` before acting. What
-        each does and what it measured: docs/training.md and
-        docs/peer_trainer.md.
+      minibatch_unit, advantages, dead_rows, observation_statistics (and the
+        task's ``path_end``): where the trainer may do as other PPOs do; each
+        is a documented, tested option (docs/training.md, docs/peer_trainer.md).
+        ``minibatch_unit``: ``"swarm"`` (whole swarm-trajectories) or
+        ``"drone"`` (single drones' trajectories from all swarms).
+        ``advantages``: ``"minibatch"`` (GAE in each minibatch's loss) or
+        ``"rollout"`` (once per iteration, before SGD). ``dead_rows``: a
+        removed member's rows ``"masked"`` or ``"kept"`` (zero rows counted
+        until the episode ends). ``observation_statistics``: the normaliser
+        learns once per ``"iteration"`` or every ``"step"`` before acting.
       rules: the rule set of the learning environment (a
         :class:`~jaxflock.sim.rules.Rules` or its name: ``default``, ``paper``).
       step_kernel, sgd_kernel: the CPU kernels (:mod:`jaxflock.native.kernels`): the
         same functions to float32 rounding, so another draw of the same recipe.
     """
 
-    approach: approaches.Approach | str = "vector2"
+    task: training_env.RLConfig = training_env.RLConfig()
     training_set: str = "small"
     num_timesteps: int = 2_000_000
     num_envs: int = 32
@@ -194,41 +208,50 @@ class PPOConfig:
     normalize_observations: bool = True
     normalize_advantage: bool = True
     reward_scaling: float = 0.01
-    episode_length: int = 1000
     policy_hidden_layer_sizes: tuple[int, ...] = (64, 64)
     value_hidden_layer_sizes: tuple[int, ...] = (64, 64)
-    random_starts: bool = True
     random_fields: bool = False
     n_drones: int = 30
     seed: int = 0
     sgd_kernel: bool = False
     step_kernel: bool = False
-    reward: Callable | str = "spec5"
-    truncation: Callable | str = "spec5"
     network_factory: Callable | None = None
     minibatch_unit: str = "swarm"
     advantages: str = "minibatch"
     rules: Rules | str = "default"
     dead_rows: str = "masked"
-    path_end: str = "termination"
     observation_statistics: str = "iteration"
 
+    @classmethod
+    def setting_names(cls) -> tuple[str, ...]:
+        """The flat names a recipe, a flag or a record gives (the task's fields
+        and the algorithm's), as :meth:`to_json` writes them."""
+        own = tuple(f.name for f in dataclasses.fields(cls) if f.name not in ("task", "network_factory"))
+        return TASK_FIELDS + own
+
+    # the task's fields, read through the config (their one definition is the task's)
+    approach = property(lambda self: self.task.approach)
+    reward = property(lambda self: self.task.reward)
+    truncation = property(lambda self: self.task.truncation)
+    random_starts = property(lambda self: self.task.random_starts)
+    episode_length = property(lambda self: self.task.episode_length)
+    path_end = property(lambda self: self.task.path_end)
+
     def __post_init__(self):
-        spec = approaches.get(self.approach)
-        object.__setattr__(self, "approach", spec)
-        if spec == approaches.BOIDS:
-            raise ValueError("boids has fixed weights and nothing to learn: pick another approach")
+        if not isinstance(self.task, training_env.RLConfig):
+            raise ValueError(f"task must be a jaxflock.learning.training_env.RLConfig, got {self.task!r}")
+        spec = self.approach
         if not (math.isfinite(spec.action_low) and math.isfinite(spec.action_high)):
             raise ValueError(
                 f"approach {spec.name!r} has an unbounded action box [{spec.action_low:g}, {spec.action_high:g}]: "
                 "a policy's squashed output cannot cover it; pick another approach"
             )
-        object.__setattr__(self, "reward", rewards.resolve(self.reward, "reward"))
-        object.__setattr__(self, "truncation", rewards.resolve(self.truncation, "truncation"))
+        _count("episode_length", self.episode_length)  # the trainer needs a time limit; the task allows none (0)
         if self.network_factory is not None and not callable(self.network_factory):
             raise ValueError(f"network_factory must be a function, got {self.network_factory!r}")
         for name, check in FIELD_CHECKS.items():
-            object.__setattr__(self, name, check(name, getattr(self, name)))
+            if name not in TASK_FIELDS:
+                object.__setattr__(self, name, check(name, getattr(self, name)))
         if isinstance(self.network_factory, MLPNetworks):
             self._take_mlp_sizes(self.network_factory)
         if self.path_end != "termination" and not spec.per_drone:
@@ -288,23 +311,19 @@ class PPOConfig:
     def num_iterations(self) -> int:
         return max(1, -(-self.num_timesteps // self.drone_steps_per_iteration))
 
-    def rl_config(self) -> training_env.RLConfig:
-        return training_env.RLConfig(
-            approach=self.approach,
-            random_starts=self.random_starts,
-            episode_length=self.episode_length,
-            reward_scaling=self.reward_scaling,
-            reward=self.reward,
-            truncation=self.truncation,
-            path_end=self.path_end,
-        )
-
     def to_json(self) -> dict:
-        """The recorded form: names for the values, every other field as it is."""
-        data = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        data["approach"] = self.approach.name
-        data["reward"] = rewards.name_of(self.reward, "reward")
-        data["truncation"] = rewards.name_of(self.truncation, "truncation")
+        """The recorded form, flat (:meth:`setting_names`): names for the values,
+        every other field as it is."""
+        task = {f.name: getattr(self.task, f.name) for f in dataclasses.fields(self.task)}
+        task["approach"] = self.approach.name
+        task["reward"] = rewards.name_of(self.reward, "reward")
+        task["truncation"] = rewards.name_of(self.truncation, "truncation")
+        default_task = training_env.RLConfig()
+        for name in _TASK_WRITTEN_WHEN_SET:
+            if task[name] == getattr(default_task, name):
+                del task[name]
+        data = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "task"}
+        data = {**task, **data}
         data["rules"] = self.rules.record  # every field: a record keeps its meaning when a default changes
         del data["network_factory"]
         if isinstance(self.network_factory, MLPNetworks):  # sizes are in the two fields
@@ -324,11 +343,12 @@ class PPOConfig:
         obstacles-only avoidance (:meth:`~jaxflock.sim.rules.Rules.from_record`)."""
         data = dict(data)
         network = data.pop("network", None)
-        known = {f.name for f in dataclasses.fields(cls)} - {"network_factory"}
-        unknown = set(data) - known
+        unknown = set(data) - set(cls.setting_names())
         if unknown:
             raise ValueError(f"unknown config keys {sorted(unknown)}")
         data["rules"] = Rules.from_record(data.get("rules"))
+        if "start_box" in data:
+            data["start_box"] = tuple(data["start_box"])
         mlp = recorded_mlp(
             network, data.get("policy_hidden_layer_sizes", (64, 64)), data.get("value_hidden_layer_sizes", (64, 64))
         )
@@ -337,6 +357,35 @@ class PPOConfig:
         if network is not None:
             data["network_factory"] = mlp
         return cls(**data)
+
+
+_dataclass_init = PPOConfig.__init__
+
+
+@functools.wraps(_dataclass_init)
+def _init(self, **settings):
+    # a task field given on its own goes into the nested task (on top of ``task=`` if given too)
+    given = {k: settings.pop(k) for k in TASK_FIELDS if k in settings}
+    if "episode_length" in given:  # the trainer's rule first: the task alone allows 0 (no limit)
+        _count("episode_length", given["episode_length"])
+    if given:
+        task = settings.get("task", training_env.RLConfig())
+        if not isinstance(task, training_env.RLConfig):
+            raise ValueError(f"task must be a jaxflock.learning.training_env.RLConfig, got {task!r}")
+        settings["task"] = dataclasses.replace(task, **given)
+    _dataclass_init(self, **settings)
+
+
+PPOConfig.__init__ = _init
+
+
+def record_defaults() -> dict:
+    """What a record's missing key means: every recorded field at its default."""
+    defaults = PPOConfig().to_json()
+    defaults.update(_WRITTEN_WHEN_SET)
+    task = training_env.RLConfig()
+    defaults.update({name: getattr(task, name) for name in _TASK_WRITTEN_WHEN_SET})
+    return defaults
 
 
 def config_json(cfg: PPOConfig, trainer: str = "jaxflock") -> dict:

@@ -107,13 +107,12 @@ def make_train(cfg: PPOConfig, **values) -> Trainer:
     """
     cfg = dataclasses.replace(cfg, **values) if values else cfg
     check_trainable(cfg)
-    rl_cfg = cfg.rl_config()
     spec = cfg.approach
     nets = make_networks(spec, cfg.networks)
     use_kernel = cfg.sgd_kernel and kernel_fits(cfg.networks)
     dist = nets.parametric_action_distribution
     optimizer = _optimizer(cfg)
-    env_step = jax.vmap(functools.partial(training_env.step, cfg=rl_cfg))
+    env_step = jax.vmap(functools.partial(training_env.step, cfg=cfg.task))
 
     # ---------------------------------------------------------------- init
     def warm_up(env_params, env_state, normalizer, key):
@@ -162,7 +161,7 @@ def make_train(cfg: PPOConfig, **values) -> Trainer:
         params = NetworkParams(nets.policy_network.init(k_policy), nets.value_network.init(k_value))
         normalizer = running_statistics.init_state(specs.Array((spec.obs_size,), float_dtype()))
         k_env, k_clock = jax.random.split(k_env)
-        env_state = jax.vmap(functools.partial(training_env.reset, cfg=rl_cfg))(
+        env_state = jax.vmap(functools.partial(training_env.reset, cfg=cfg.task))(
             env_params, jax.random.split(k_env, cfg.num_envs)
         )
         env_state, normalizer = warm_up(env_params, env_state, normalizer, k_clock)
@@ -224,7 +223,8 @@ def make_train(cfg: PPOConfig, **values) -> Trainer:
             # a drone's trajectory ends at its removal, at termination, and where it is not valid
             term = ended.astype(raw.dtype)
             trunc = (new.truncated[:, None] & ~new.member_done).astype(raw.dtype)
-            data = (obs, raw, log_prob, new.reward, valid, term, trunc, new.done)
+            reward = new.reward * cfg.reward_scaling  # brax's reward_scaling: the trainer's, not the task's
+            data = (obs, raw, log_prob, reward, valid, term, trunc, new.done)
             return (new, norm, key), data
 
         (env_state, normalizer, _), data = jax.lax.scan(
@@ -325,7 +325,7 @@ def make_train(cfg: PPOConfig, **values) -> Trainer:
     # ----------------------------------------------------------- iteration
     def iteration(state: TrainState, env_params: EnvParams):
         key, k_unroll, k_sgd = jax.random.split(state.key, 3)
-        env_state = jax.vmap(functools.partial(training_env.refresh_start, cfg=rl_cfg))(env_params, state.env_state)
+        env_state = jax.vmap(functools.partial(training_env.refresh_start, cfg=cfg.task))(env_params, state.env_state)
 
         def collect(carry, k):
             env_state, norm = carry

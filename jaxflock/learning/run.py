@@ -20,7 +20,7 @@ from ..runtime import GracefulInterrupt, deferred_interrupt
 from ..sim.rules import Rules
 from ..sim.scene import MAX_TRAINING_SEED
 from . import checkpoint, distributed
-from .config import PPOConfig, config_json
+from .config import PPOConfig, config_json, record_defaults
 from .logs import (
     CURVE_FILE,
     METRICS_FILE,
@@ -411,8 +411,7 @@ def check_resumable(cfg: PPOConfig, run_dir: str) -> None:
     saved = dict(saved, rules=Rules.from_record(saved.get("rules")).record)  # an old record's rules, read as they ran
     mine = config_json(cfg)
     # a field missing on either side is at its default (PPOConfig.to_json leaves some out when off)
-    defaults = {f.name: f.default for f in dataclasses.fields(PPOConfig)}
-    defaults.update(reward="spec5", truncation="spec5")
+    defaults = record_defaults()
     diff = []
     for k in sorted((set(mine) | set(saved)) - {"num_timesteps"}):
         old, new = saved.get(k, defaults.get(k)), mine.get(k, defaults.get(k))

@@ -14,7 +14,8 @@ Per-drone signals (shape [N]; the leader's row is never valid):
 - ``valid``: the member was alive before the step, so the transition is real.
 - ``reward``: the run's reward function (:mod:`jaxflock.learning.rewards`;
   SPEC 5's by default: -500 hit an obstacle or the floor, -1000 hit a drone,
-  else ``20 - |p_L - p_i|``); 0 where not valid. Multiplied by ``reward_scaling``.
+  else ``20 - |p_L - p_i|``); 0 where not valid. Unscaled: the trainer's
+  ``reward_scaling`` (brax's hyperparameter) and an adapter's are applied by them.
 - ``member_done``: the member's own trajectory ended (it was removed, or the
   episode terminated).
 """
@@ -28,6 +29,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from .. import checks
 from ..sim import dynamics, neighbours, update
 from ..sim.dynamics import EnvParams, SwarmState
 from ..task import approaches
@@ -39,7 +41,9 @@ PATH_ENDS = ("termination", "truncation")
 
 @dataclasses.dataclass(frozen=True)
 class RLConfig:
-    """Episode rules of the learning environment.
+    """Episode rules of the learning environment: the task a trainer learns
+    (:class:`~jaxflock.learning.config.PPOConfig` nests one as ``task``) and an
+    adapter steps. The one place these fields and their defaults live.
 
     Attributes:
       approach: the :class:`~jaxflock.task.approaches.Approach` learned (a value, or
@@ -50,8 +54,8 @@ class RLConfig:
         scene's layout.
       min_remaining: a random start leaves at least this many path steps.
       episode_length: truncate episodes after this many steps (0: no limit).
-      start_box: member offsets from the leader for random starts, per axis.
-      reward_scaling: factor on every reward (brax's name).
+      start_box: member offsets from the leader for random starts, per axis
+        (units; each > 0).
       reward: ``(before, after, kinds, params) -> [N]`` (SPEC 5's by default).
       truncation: ``(params, state) -> bool`` (SPEC 5's by default); the
         approach's own rule and the time limit are added to it.
@@ -69,7 +73,6 @@ class RLConfig:
     min_remaining: int = 500
     episode_length: int = 1000
     start_box: tuple[float, float, float] = (10.0, 10.0, 2.5)
-    reward_scaling: float = 1.0
     reward: Callable = rewards.spec5_reward
     truncation: Callable = rewards.spec5_truncation
     path_end: str = "termination"
@@ -79,12 +82,16 @@ class RLConfig:
         object.__setattr__(self, "approach", spec)
         object.__setattr__(self, "reward", rewards.resolve(self.reward, "reward"))
         object.__setattr__(self, "truncation", rewards.resolve(self.truncation, "truncation"))
-        if self.path_end not in PATH_ENDS:
-            raise ValueError(f"path_end must be one of {', '.join(PATH_ENDS)}, got {self.path_end!r}")
+        checks.choice("path_end", self.path_end, PATH_ENDS)
+        checks.boolean("random_starts", self.random_starts)
+        object.__setattr__(self, "episode_length", checks.integer("episode_length", self.episode_length, 0))
+        object.__setattr__(self, "min_remaining", checks.integer("min_remaining", self.min_remaining, 1))
+        box = tuple(self.start_box) if isinstance(self.start_box, (tuple, list)) else self.start_box
+        if not (isinstance(box, tuple) and len(box) == 3):
+            raise ValueError(f"start_box must be three lengths (x, y, z), got {self.start_box!r}")
+        object.__setattr__(self, "start_box", tuple(checks.number("start_box", v, above=0.0) for v in box))
         if spec == approaches.BOIDS:
-            raise ValueError(
-                "boids has fixed weights and nothing to learn: pick weights, central, vector1, vector2 or yawpitch"
-            )
+            raise ValueError("boids has fixed weights and nothing to learn: pick another approach")
 
 
 @struct.dataclass
@@ -198,7 +205,7 @@ class StepOut(NamedTuple):
     Attributes:
       state: the swarm after the step.
       kinds: [N] int8 removal kinds of the step.
-      reward: [N] the run's reward, 0 where not ``valid``, times ``reward_scaling``.
+      reward: [N] the run's reward, 0 where not ``valid`` (unscaled).
       valid: [N] members alive before the step.
       obs: [N, obs] (or [1, obs]) the observation of ``state``.
       terminated: the episode ended: the leader was removed, or (``path_end``
@@ -231,7 +238,6 @@ def step_env(params: EnvParams, swarm: SwarmState, steps: jax.Array, action: jax
     spec = cfg.approach
     after, kinds = update.advance(params, swarm, lambda seen: spec.steer(params, seen, action))
     reward, valid = member_rewards(swarm, after, kinds, params, cfg.reward)
-    reward = reward * cfg.reward_scaling
     terminated = after.done
     if cfg.path_end == "truncation":  # only the leader's removal terminates; the path's end is a time limit
         terminated = after.done & ~after.alive[0]

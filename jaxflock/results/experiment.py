@@ -121,7 +121,7 @@ def load_experiment(path: str) -> Experiment:
             f"experiment file {path!r}: unknown [selection] keys {sorted(bad)} "
             f"(use {', '.join(sorted(SELECTION_KEYS))})"
         )
-    known = {f.name for f in dataclasses.fields(PPOConfig)}
+    known = set(PPOConfig.setting_names())
     bad = set(train) - known
     if bad:
         raise ValueError(
