@@ -16,9 +16,17 @@ logging before JAX is first imported.
 
 from __future__ import annotations
 
-import importlib
+import sys
 
-from . import runtime  # noqa: F401  (light, no JAX: notes whether the user chose XLA's log level before jax sets one)
+# Launched as the command line (``python -m jaxflock``, whose argv[0] is "-m" while the
+# package is found, or the ``jaxflock`` script): record Ctrl-C from here on, before any
+# import below, so an interrupt ends in one line; a library import leaves SIGINT alone.
+if sys.argv[:1] == ["-m"] or sys.argv[0].endswith(("/jaxflock", "\\jaxflock", "jaxflock.exe")):
+    from . import _console  # noqa: F401
+
+import importlib  # noqa: E402
+
+from . import runtime  # noqa: E402, F401  (light, no JAX: notes whether the user chose XLA's log level before jax sets one)
 
 __version__ = "0.1.0"
 

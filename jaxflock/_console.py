@@ -1,10 +1,11 @@
 """The ``jaxflock`` console script and ``python -m jaxflock``.
 
-Ctrl-C is recorded from this module's first line, before anything heavy is
-imported: an interrupt inside an import would otherwise end in a traceback
-(or be lost), and the command line promises one line and exit code 130 at
-any moment. Only the interpreter's own start-up, before this line, is left
-to Python's default. A SIGINT that the parent process set to be ignored
+Ctrl-C is recorded from this module's first line, which the package's
+``__init__`` runs first when launched as the command line, before anything
+else is imported: an interrupt inside an import would otherwise end in a
+traceback (or be lost), and the command line promises one line and exit code
+130 at any moment. Only the interpreter's own start-up, before the package
+is imported, is left to Python's default. A SIGINT that the parent process set to be ignored
 stays ignored.
 """
 

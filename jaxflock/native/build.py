@@ -37,6 +37,9 @@ COMMON_FLAGS = (
     "-Wall",
     "-Wextra",
     "-Werror",
+    # GCC notes that a 512-bit vector return changes the ABI on CPUs without AVX-512: our
+    # vector helpers are internal to one library, so no caller across an ABI boundary exists
+    "-Wno-psabi",
 )
 
 
