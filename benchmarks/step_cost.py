@@ -263,22 +263,32 @@ def make_runner(
 
 
 RULE_SETS = ("default", "contacts=boxes,removal=one-sided", "update=sequential", "paper")
+#: The rule sets timed with the CPU step kernels too: the default's step kernel and the
+#: sequential kernel (a synchronous step with box contacts has no kernel).
+KERNEL_RULE_SETS = ("default", "update=sequential", "paper")
 
 
 def time_rules(scene, envs_values, repeats: int, log) -> list[dict]:
-    """Boids option 4 under each of RULE_SETS, one round-robin per environment
-    count, with each rule set's cost as a ratio to the default's."""
+    """Boids option 4 under each of RULE_SETS, and with the CPU kernels under
+    KERNEL_RULE_SETS (where built), one round-robin per environment count;
+    each row's cost as a ratio to the default's with the same kernel setting."""
+    from jaxflock.native import sequential_kernel, step_kernel
     from jaxflock.sim.rules import Rules
 
+    kernels = step_kernel.available() and sequential_kernel.available()
+    configs = [(r, False) for r in RULE_SETS] + ([(r, True) for r in KERNEL_RULE_SETS] if kernels else [])
     rows = []
     for envs in envs_values:
-        batch = time_interleaved([make_runner(scene, envs, rules=Rules.parse(r)) for r in RULE_SETS], repeats)
-        base = next(r for r in batch if r["rules"] == "default")
+        runners = [make_runner(scene, envs, rules=Rules.parse(r), step_kernel=k) for r, k in configs]
+        batch = time_interleaved(runners, repeats)
+        for row, (_, k) in zip(batch, configs):
+            row["step_kernel"] = k
         for r in batch:
+            base = next(b for b in batch if b["rules"] == "default" and b["step_kernel"] == r["step_kernel"])
             r["ratio_to_default_rules"] = r["ns_per_drone_update"] / base["ns_per_drone_update"]
             log(
-                f"rules     envs {envs:5d} {r['rules']:34s} {r['ns_per_drone_update']:9.1f} ns "
-                f"({r['ratio_to_default_rules']:.2f}x default)"
+                f"rules     envs {envs:5d} {r['rules']:34s} kernel {'on ' if r['step_kernel'] else 'off'} "
+                f"{r['ns_per_drone_update']:9.1f} ns ({r['ratio_to_default_rules']:.2f}x default)"
             )
         rows += batch
     return rows

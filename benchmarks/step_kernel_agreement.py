@@ -13,8 +13,9 @@ agreement).
 
     python benchmarks/step_kernel_agreement.py                 # boids:4 and vector2_small
     python benchmarks/step_kernel_agreement.py --smoke         # 2 scenes, 200 steps
+    python benchmarks/step_kernel_agreement.py --rules paper boids:1 boids:2 boids:3 boids:4   # the sequential kernel
 
-Writes benchmarks/results/step_kernel_agreement.json.
+Writes benchmarks/results/step_kernel_agreement.json (``--rules R``: ..._R.json).
 """
 
 from __future__ import annotations
@@ -33,27 +34,28 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 METRICS = ("alive_end", "mean_leader_distance")
 
 
-def evaluate(policies, kernel: bool, scenes: int, steps: int | None) -> dict:
+def evaluate(policies, kernel: bool, scenes: int, steps: int | None, rules) -> dict:
     """``jaxflock evaluate`` of ``policies`` on the test suite, in this process."""
     from jaxflock.results import evaluation
 
     suite = evaluation.Suite.named("test", scenes=scenes)
     parsed = [(name, evaluation.parse_policy(name)) for name in policies]
-    return evaluation.evaluate(parsed, suite, steps=steps, step_kernel=kernel).to_json()
+    return evaluation.evaluate(parsed, suite, steps=steps, step_kernel=kernel, rules=rules).to_json()
 
 
-def kernel_in_program(policy_name: str) -> bool:
-    """Whether the step kernel's custom call is in a kernel run's compiled step."""
+def kernel_in_program(policy_name: str, rules) -> bool:
+    """Whether the kernel's custom call (the step kernel's, or under a sequential
+    update the sequential kernel's) is in a kernel run's compiled step."""
     import jax
 
     import jaxflock
-    from jaxflock.native import step_kernel
+    from jaxflock.native import sequential_kernel, step_kernel
     from jaxflock.results import evaluation
 
-    env = jaxflock.FlockEnv(jaxflock.Scene.reference(750), "test", num_envs=2, step_kernel=True)
+    env = jaxflock.FlockEnv(jaxflock.Scene.reference(750), "test", num_envs=2, step_kernel=True, rules=rules)
     state, policy = env.reset(), evaluation.parse_policy(policy_name)
     text = env._chunk_fn(2).lower(env.params, state, policy, jax.random.PRNGKey(0), 2).compile().as_text()
-    return step_kernel.TARGET in text
+    return (sequential_kernel.TARGET if rules.update == "sequential" else step_kernel.TARGET) in text
 
 
 def paired(default: list[float], kernel: list[float]) -> dict:
@@ -71,16 +73,20 @@ def paired(default: list[float], kernel: list[float]) -> dict:
     }
 
 
-def compare(policies, scenes: int = 32, steps: int | None = None) -> dict:
+def compare(policies, scenes: int = 32, steps: int | None = None, rules=None) -> dict:
     """Both runs and their paired differences (the JSON this script writes)."""
-    runs = {k: evaluate(policies, k == "kernel", scenes, steps) for k in ("default", "kernel")}
+    from jaxflock.sim.rules import DEFAULT
+
+    rules = rules or DEFAULT
+    runs = {k: evaluate(policies, k == "kernel", scenes, steps, rules) for k in ("default", "kernel")}
     result = {
         "benchmark": "step_kernel_agreement",
         "suite": runs["default"]["suite"],
         "steps_limit": steps,
         "machine": machine_info(),
         "step_kernel": {k: runs[k]["step_kernel"] for k in runs},
-        "kernel_in_program": {name: kernel_in_program(name) for name in policies},
+        "rules": rules.as_dict(),
+        "kernel_in_program": {name: kernel_in_program(name, rules) for name in policies},
         "policies": [],
     }
     for mine, theirs in zip(runs["default"]["policies"], runs["kernel"]["policies"]):
@@ -109,13 +115,18 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("policies", nargs="*", default=["boids:4", "vector2_small"])
     parser.add_argument("--smoke", action="store_true", help="2 scenes, 200 steps: checks that the script works")
-    parser.add_argument("--out", default=os.path.join(HERE, "results", "step_kernel_agreement.json"))
+    parser.add_argument("--rules", default="default", help="the rule set (default, paper, or field=value pairs)")
+    parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
-    from jaxflock.native import step_kernel
+    from jaxflock.native import sequential_kernel, step_kernel
+    from jaxflock.sim.rules import Rules
 
-    if not step_kernel.available():
-        raise SystemExit("step_kernel_agreement: the CPU step kernel does not build here")
-    result = compare(args.policies, *((2, 200) if args.smoke else (32, None)))
+    rules = Rules.parse(args.rules)
+    suffix = "" if args.rules == "default" else "_" + args.rules.replace("=", "-").replace(",", "_")
+    args.out = args.out or os.path.join(HERE, "results", f"step_kernel_agreement{suffix}.json")
+    if not (step_kernel.available() and sequential_kernel.available()):
+        raise SystemExit("step_kernel_agreement: the CPU kernels do not build here")
+    result = compare(args.policies, *((2, 200) if args.smoke else (32, None)), rules=rules)
     write_json(args.out, result)
     print(f"wrote {args.out}")
     return 0

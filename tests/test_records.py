@@ -60,8 +60,10 @@ def test_the_sgd_kernel_is_refused_where_it_would_not_run(tmp_path, capsys, monk
 
 def test_a_refused_run_leaves_no_directories_behind(tmp_path, capsys):
     target = tmp_path / "p" / "q" / "run"
-    code, err = run(capsys, "train", *TINY, "--rules", "paper", "--step-kernel", "--steps", 100, "--out", target)
-    assert code == 2 and len(err) == 1 and "step kernel" in err[0], err
+    # synchronous box contacts have no kernel (the paper's sequential rules have one)
+    rules = "contacts=boxes,removal=one-sided"
+    code, err = run(capsys, "train", *TINY, "--rules", rules, "--step-kernel", "--steps", 100, "--out", target)
+    assert code == 2 and len(err) == 1 and "step kernels" in err[0], err
     assert not (tmp_path / "p").exists()
 
 

@@ -236,7 +236,7 @@ def step_env(params: EnvParams, swarm: SwarmState, steps: jax.Array, action: jax
       action: [N, A] per-drone actions in the approach's box ([1, A] central).
     """
     spec = cfg.approach
-    after, kinds = update.advance(params, swarm, lambda seen: spec.steer(params, seen, action))
+    after, kinds = update.advance(params, swarm, approaches.Steering(spec, params, action))
     reward, valid = member_rewards(swarm, after, kinds, params, cfg.reward)
     terminated = after.done
     if cfg.path_end == "truncation":  # only the leader's removal terminates; the path's end is a time limit

@@ -23,7 +23,9 @@ import sys
 import jax
 
 # headers the kernels include, hashed into every kernel's name so that a change rebuilds
-HEADERS = (os.path.join(os.path.dirname(os.path.abspath(__file__)), "kernel_parallel.h"),)
+HEADERS = tuple(
+    os.path.join(os.path.dirname(os.path.abspath(__file__)), name) for name in ("kernel_field.h", "kernel_parallel.h")
+)
 COMMON_FLAGS = (
     "-O3",
     "-march=native",

@@ -1,10 +1,13 @@
 """The one hook where the optional CPU kernels stand in for JAX code.
 
-Three pieces of JAX code have a hand-written CPU kernel (XLA FFI custom
+Four pieces of JAX code have a hand-written CPU kernel (XLA FFI custom
 calls, built on first use with the machine's C++ compiler):
 
 - the member part of a step, :func:`jaxflock.sim.dynamics.member_terms_reference`
   (:mod:`jaxflock.native.step_kernel`);
+- the drones' loop of SPEC 7's sequential update,
+  :func:`jaxflock.sim.sequential.step_reference`
+  (:mod:`jaxflock.native.sequential_kernel`), for a steering it knows;
 - movement vector I's nearest drones and obstacles,
   :func:`jaxflock.task.nearest.nearest_features_reference` (the same module);
 - a brax network's apply, forward (and backward in PPO's SGD)
@@ -29,7 +32,7 @@ from typing import Callable
 
 import jax
 
-from . import step_kernel
+from . import sequential_kernel, step_kernel
 
 
 def member_terms(params, pos, vel, alive, moving, nl, reference: Callable, avoidance: str = "drones"):
@@ -52,6 +55,36 @@ def member_terms(params, pos, vel, alive, moving, nl, reference: Callable, avoid
         params.perception_radius,
         reference=reference,
         avoidance=avoidance,
+    )
+
+
+def sequential_step(params, state, steer, leader_dir, angles, active, reference: Callable):
+    """The drones' loop of a sequential step (new positions, directions, kinds
+    and principle vectors): ``reference()``, or the sequential kernel where
+    ``params.step_kernel`` asks for it and ``steer`` has a kernel form
+    (``steer.kernel_form(state) -> (weights or None, directions or None)``)."""
+    form = getattr(steer, "kernel_form", None) if params.step_kernel else None
+    known = form(state) if form is not None else None
+    if known is None:
+        return reference()
+    weights, fixed = known
+    return sequential_kernel.sequential_step(
+        state.pos,
+        state.dir,
+        state.alive,
+        weights,
+        fixed,
+        leader_dir,
+        angles,
+        active,
+        params.speed,
+        params.grid,
+        params.centres,
+        params.radii,
+        params.drone_radius,
+        params.perception_radius,
+        params.rules,
+        reference=reference,
     )
 
 

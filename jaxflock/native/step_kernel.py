@@ -65,8 +65,8 @@ def applies(pos: jax.Array) -> bool:
     return pos.dtype == jnp.float32 and native.one_device(WHAT, "the JAX step") and available()
 
 
-def _field(pos, grid, centres, radii, drone_radius, perception_radius) -> tuple[tuple, dict]:
-    """Both kernels' obstacle-field arguments and the grid's dimensions as attributes."""
+def field_arguments(pos, grid, centres, radii, drone_radius, perception_radius) -> tuple[tuple, dict]:
+    """The kernels' obstacle-field arguments and the grid's dimensions as attributes."""
     f32 = functools.partial(jnp.asarray, dtype=pos.dtype)
     nx, ny, nz = grid.dims
     return (
@@ -92,7 +92,7 @@ def _call(target: str, out, *args, **attrs):
 def _kernel(pos, vel, alive, moving, grid, centres, radii, drone_radius, perception_radius, drones):
     n = pos.shape[-2]
     out = (jax.ShapeDtypeStruct((n,), jnp.int8), jax.ShapeDtypeStruct((n, 5, 3), pos.dtype))
-    field, attrs = _field(pos, grid, centres, radii, drone_radius, perception_radius)
+    field, attrs = field_arguments(pos, grid, centres, radii, drone_radius, perception_radius)
     return _call(TARGET, out, pos, jnp.asarray(vel, pos.dtype), alive, moving, *field, **attrs, drones=int(drones))
 
 
@@ -121,7 +121,7 @@ def member_terms(
 def _nearest_kernel(pos, alive, grid, centres, radii, drone_radius, perception_radius, k_drones, k_obstacles):
     n = pos.shape[-2]
     out = (jax.ShapeDtypeStruct((n, k_drones, 4), pos.dtype), jax.ShapeDtypeStruct((n, k_obstacles, 4), pos.dtype))
-    field, attrs = _field(pos, grid, centres, radii, drone_radius, perception_radius)
+    field, attrs = field_arguments(pos, grid, centres, radii, drone_radius, perception_radius)
     return _call(NEAREST_TARGET, out, pos, alive, *field, **attrs)
 
 

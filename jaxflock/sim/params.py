@@ -146,10 +146,13 @@ def build_params(
 
 
 def _check_rules_apply(rules: Rules, kernel: bool, list_spec) -> None:
-    if kernel and not (sphere_default(rules) and rules.avoidance in KERNEL_AVOIDANCES):
+    # the step kernel: SPEC 3's synchronous step (two avoidance modes), or any sequential update
+    if kernel and not (
+        (sphere_default(rules) and rules.avoidance in KERNEL_AVOIDANCES) or rules.update == "sequential"
+    ):
         raise ValueError(
-            f"the step kernel computes SPEC 3's contacts with avoidance of {' or '.join(KERNEL_AVOIDANCES)}, "
-            f"not rules {rules.name!r}: leave it off"
+            f"the step kernels compute SPEC 3's synchronous step with avoidance of {' or '.join(KERNEL_AVOIDANCES)}, "
+            f"or a sequential update, not rules {rules.name!r}: leave them off"
         )
     if list_spec is not None and rules.update == "sequential":
         raise ValueError("the sequential update needs all-pairs neighbours, not neighbour lists")

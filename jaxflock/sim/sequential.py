@@ -27,6 +27,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
+from ..native import kernels
 from . import broadphase, contacts
 from .dynamics import DRONE, NONE, EnvParams, SwarmState, heading, leader_turn
 from .perception import Surroundings, sense
@@ -75,17 +76,54 @@ def step(params: EnvParams, state: SwarmState, steer: Callable[[SwarmState], jax
     Args:
       steer: ``state -> [N, 3]`` new unit directions of the members from a
         state's principle vectors and directions (row i is used for drone i).
+        A steering that also has ``kernel_form(state) -> (weights [N, 5] or
+        None, directions [N, 3] or None)`` (weights on the principle vectors,
+        or directions fixed at the snapshot) can run in the CPU sequential
+        kernel when ``params.step_kernel`` asks for it
+        (:func:`jaxflock.native.kernels.sequential_step`).
     Returns:
       The state at t + 1 and the removal kinds [N] int8 of this step.
     """
-    rules = params.rules
-    n = state.pos.shape[0]
     active = ~state.done
     code = params.codes[jnp.clip(state.t, 0, params.codes.shape[0] - 1)]
     turned_yaw, turned_pitch = leader_turn(state.yaw, state.pitch, code, params.turn_rate)
     yaw = jnp.where(active, turned_yaw, state.yaw)
     pitch = jnp.where(active, turned_pitch, state.pitch)
     leader_dir = heading(yaw, pitch)
+    pos, dir, kind, principles = kernels.sequential_step(
+        params,
+        state,
+        steer,
+        leader_dir,
+        jnp.stack([state.yaw, state.pitch, yaw, pitch]),
+        active,
+        reference=lambda: step_reference(params, state, steer, yaw, pitch, leader_dir, active),
+    )
+    removed = kind != NONE
+    alive = state.alive & ~removed
+    t = state.t + active.astype(state.t.dtype)
+    new = SwarmState(
+        pos=pos,
+        dir=dir,
+        alive=alive,
+        yaw=yaw,
+        pitch=pitch,
+        t=t,
+        done=state.done | removed[0] | (t >= params.path_len),
+        removed_at=jnp.where(removed, state.t, state.removed_at),
+        removal_kind=jnp.where(removed, kind, state.removal_kind),
+        principles=principles,
+        neighbours=None,
+    )
+    return new, kind
+
+
+def step_reference(params: EnvParams, state: SwarmState, steer, yaw, pitch, leader_dir, active):
+    """The drones' loop of :func:`step` in JAX (the definition): new positions
+    [N, 3], directions [N, 3], removal kinds [N] int8 and the survivors'
+    principle vectors [N, 5, 3] at the new positions."""
+    rules = params.rules
+    n = state.pos.shape[0]
     park = jnp.asarray(PARK, state.pos.dtype)
     vel0 = jnp.where(state.alive[:, None], params.speed * state.dir, 0.0)
     idx = jnp.arange(n)
@@ -120,21 +158,8 @@ def step(params: EnvParams, state: SwarmState, steer: Callable[[SwarmState], jax
     (pos, dir, _, removed, kind, removed_pos, _, _), _ = jax.lax.scan(one, start, idx)
     pos = jnp.where(removed[:, None], removed_pos, pos)
     alive = state.alive & ~removed
-    t = state.t + active.astype(state.t.dtype)
     sur = sense(pos, params.grid, params.centres, params.radii)
-    new = SwarmState(
-        pos=pos,
-        dir=dir,
-        alive=alive,
-        yaw=yaw,
-        pitch=pitch,
-        t=t,
-        done=state.done | removed[0] | (t >= params.path_len),
-        removed_at=jnp.where(removed, state.t, state.removed_at),
-        removal_kind=jnp.where(removed, kind, state.removal_kind),
-        principles=principle_vectors(
-            sur, pos, params.speed * dir, alive, params.perception_radius, avoid=params.rules.avoidance
-        ),
-        neighbours=None,
+    principles = principle_vectors(
+        sur, pos, params.speed * dir, alive, params.perception_radius, avoid=params.rules.avoidance
     )
-    return new, kind
+    return pos, dir, kind, principles

@@ -77,8 +77,7 @@ def _steer_weights(params, state, action):
 
 
 def _steer_central(params, state, action):
-    w = jnp.clip(jnp.reshape(action, (-1, 5))[0], WEIGHT_LOW, WEIGHT_HIGH)
-    return weighted_directions(state, w)
+    return weighted_directions(state, _central_weights(action))
 
 
 def _steer_vector(params, state, action):
@@ -97,6 +96,46 @@ def _steer_yawpitch(params, state, action):
     a = jnp.clip(action, -1.0, 1.0).astype(state.dir.dtype)
     yaw, pitch = angles_of(state.dir)
     return heading(yaw + a[:, 0] * params.turn_rate, pitch + a[:, 1] * params.turn_rate)
+
+
+def _central_weights(action):
+    return jnp.clip(jnp.reshape(action, (-1, 5))[0], WEIGHT_LOW, WEIGHT_HIGH)
+
+
+#: The shipped steers the sequential kernel knows: weights on the principle vectors
+#: from the action, or directions that depend on nothing but the drone's own row.
+_WEIGHTS_OF = {
+    _steer_boids: lambda action: action,
+    _steer_weights: lambda action: jnp.clip(action, WEIGHT_LOW, WEIGHT_HIGH),
+    _steer_central: _central_weights,
+}
+_ROW_LOCAL = (_steer_vector, _steer_yawpitch)
+
+
+class Steering:
+    """``approach.steer(params, seen, action)`` as a function of the state a
+    drone sees (what :func:`jaxflock.sim.update.advance` takes), with a
+    kernel form for the shipped steers (:func:`kernel_form`), so the CPU
+    sequential kernel can stand in for the JAX loop."""
+
+    def __init__(self, approach: Approach, params, action: jax.Array):
+        self.approach, self.params, self.action = approach, params, action
+
+    def __call__(self, seen: SwarmState) -> jax.Array:
+        return self.approach.steer(self.params, seen, self.action)
+
+    def kernel_form(self, state: SwarmState):
+        """(weights [N, 5], None) for a weighted rule, (None, directions [N, 3])
+        for a steer whose row i depends only on drone i's own direction (it
+        does not change before drone i's turn, so the snapshot's serves), or
+        None for any other steer (a user's, the formation rule's)."""
+        steer = self.approach.steer
+        if steer in _WEIGHTS_OF:
+            w = jnp.asarray(_WEIGHTS_OF[steer](self.action), state.dir.dtype)
+            return jnp.broadcast_to(w, state.pos.shape[:1] + (5,)), None
+        if steer in _ROW_LOCAL:
+            return None, steer(self.params, state, self.action).astype(state.dir.dtype)
+        return None
 
 
 # -------------------------------------------------------------- observations

@@ -131,7 +131,7 @@ class FlockEnv:
         """One step with given member directions [N, 3] (or [E, N, 3])."""
 
         def fixed(params, state, dirs):
-            return update.advance(params, state, lambda _: dirs)
+            return update.advance(params, state, update.Directions(dirs))
 
         fn = self._cached("step_dirs", lambda: jax.jit(self._vmap(fixed, 2)))
         return fn(self.params, state, member_dirs)

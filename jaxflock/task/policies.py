@@ -55,7 +55,7 @@ def steering(policy, params: EnvParams, state: SwarmState, key: jax.Array):
     approach = approaches.get(policy.approach)
     policy = kernels.policy_in_step(params, policy)
     action = policy.act(approach.observe(params, state), key)
-    return lambda seen: approach.steer(params, seen, action)
+    return approaches.Steering(approach, params, action)
 
 
 #: The largest boids weight: five unit vectors times it stay far inside float32.
