@@ -54,11 +54,11 @@ def _run(pc, codes, option, steps, fixes=FIXES, starts=None):
     return pc.paper_run(pc.PAPER, starts, BOIDS_OPTIONS[option], codes, steps, fixes), starts
 
 
-def _lockstep(pc, run, starts, option, **kw):
+def _lockstep(pc, run, starts, option, rules="paper", **kw):
     import jaxflock
 
     with pc.x64():
-        return pc.lockstep(pc.jax_env(starts, "paper"), jaxflock.BoidsPolicy.option(option), run, **kw)
+        return pc.lockstep(pc.jax_env(starts, rules), jaxflock.BoidsPolicy.option(option), run, **kw)
 
 
 @pytest.mark.parametrize("option", [1, 2, 3, 4])
@@ -80,13 +80,25 @@ def test_the_engines_agree_through_early_removals_of_other_start_draws(harness, 
     assert found["agreed_steps"] == run["steps"] == (105 if lost else 150)
 
 
-@pytest.mark.xfail(strict=True, reason="jaxflock's obstacle and floor boxes lack the 0.02 of the paper's world")
+@pytest.mark.xfail(
+    strict=True, reason="paper keeps the boxes as built (contacts=boxes) until its tables are regenerated"
+)
 def test_static_boxes_as_the_paper_world_has_them(harness, codes):
     # docs/paper_code.md: every stepSimulation grows each broadphase box by 0.02, static ones too; at step 576
     # of option 3 member 1 passes 0.007 outside obstacle 581's cube and the paper's code removes it
     run, starts = _run(harness, codes, 3, 580)
     found = _lockstep(harness, run, starts, 3, tol=1e-9, window=50, max_events=1)
     assert found["events"] == [], found["events"][:1]
+
+
+def test_the_stepped_boxes_switch_is_the_paper_worlds(harness, codes):
+    # the same 580 steps under contacts=boxes-stepped (the paper's rules with the static boxes 0.02
+    # larger): member 1's removal at step 576 is made in both engines
+    run, starts = _run(harness, codes, 3, 580)
+    rules = "contacts=boxes-stepped,removal=one-sided,update=sequential,leader=exposed,avoidance=bodies"
+    found = _lockstep(harness, run, starts, 3, rules, tol=1e-9, window=50, max_events=1)
+    assert found["events"] == [], found["events"][:1]
+    assert (~run["alive"][-1]).sum() > 0  # the removal the switch decides happened
 
 
 def test_the_check_fails_on_a_perturbed_drone(harness, codes):

@@ -18,7 +18,7 @@ from jaxflock.parity import BulletFlockEnv
 from jaxflock.parity.bullet_paper import CONE_MESH, CONE_VERTICES, paper_quaternion
 from jaxflock.parity.compare import replay_windows
 from jaxflock.sim import contacts, dynamics
-from jaxflock.sim.rules import FLOOR_BOXES, PAPER, QUERY_HALF, Rules
+from jaxflock.sim.rules import CONTACT_THRESHOLD, FLOOR_BOXES, PAPER, QUERY_HALF, Rules
 from jaxflock.sim.scene import Scene
 
 FAR = np.array([40.0, 45.0, 20.0])  # outside the field's y range: no obstacle near
@@ -31,7 +31,7 @@ def test_rules_parse_name_and_refuse_bad_values():
     r = Rules.parse("contacts=boxes, update=sequential")
     assert (r.contacts, r.removal, r.update, r.leader) == ("boxes", "both", "sequential", "protected")
     assert Rules.parse(r.name) == r
-    with pytest.raises(ValueError, match="rules contacts must be one of spheres, boxes, got 'cubes'"):
+    with pytest.raises(ValueError, match="rules contacts must be one of spheres, boxes, boxes-stepped, got 'cubes'"):
         Rules.parse("contacts=cubes")
     with pytest.raises(ValueError, match="cannot read rules 'papers'"):
         Rules.parse("papers")
@@ -68,10 +68,9 @@ def test_jaxmarl_refuses_rules_that_contradict_its_parameters():
 
 def test_combinations_that_cannot_run_are_refused():
     scene = Scene.reference(0, n_drones=5)
-    with pytest.raises(
-        ValueError, match="step kernel computes SPEC 3's contacts with avoidance of drones or obstacles"
-    ):
-        jaxflock.FlockEnv(scene, "test", rules=PAPER, step_kernel=True)
+    with pytest.raises(ValueError, match="synchronous step with avoidance of drones or obstacles"):
+        jaxflock.FlockEnv(scene, "test", rules=Rules(contacts="boxes"), step_kernel=True)
+    jaxflock.FlockEnv(scene, "test", rules=PAPER, step_kernel=True)  # the sequential kernel's
     with pytest.raises(ValueError, match="not rules 'avoidance=bodies'"):
         jaxflock.FlockEnv(scene, "test", rules=Rules(avoidance="bodies"), step_kernel=True)
     for avoidance in ("drones", "obstacles"):  # the two the kernel computes
@@ -177,12 +176,12 @@ def test_the_leader_under_one_sided_box_contacts(leader, removed):
 
 
 # ------------------------------------------------ both engines, at a box's edge
-def _one_step_both(scene, pos, dirs):
+def _one_step_both(scene, pos, dirs, rules=PAPER):
     with jax.enable_x64(True):
-        env = jaxflock.FlockEnv(scene, "test", rules=PAPER)
+        env = jaxflock.FlockEnv(scene, "test", rules=rules)
         state = dynamics.make_state(env.params, pos, dirs, np.ones(len(pos), bool), 0.0, 0.0, 0)
         _, kinds = env.step_directions(state, jnp.asarray(dirs))
-    with BulletFlockEnv(scene, "test", visuals=False, rules=PAPER) as bullet:
+    with BulletFlockEnv(scene, "test", visuals=False, rules=rules) as bullet:
         bullet.set_state(pos, dirs, np.ones(len(pos), bool), 0.0, 0.0, 0)
         b_kinds = bullet.step_directions(dirs)
     return np.asarray(kinds), b_kinds
@@ -207,15 +206,34 @@ def test_a_member_just_inside_and_just_outside_anothers_box_in_both_engines(insi
     assert (kinds[2] == dynamics.DRONE) == inside and kinds[1] == dynamics.NONE
 
 
+STEPPED = dataclasses.replace(PAPER, contacts="boxes-stepped")
+
+
+@pytest.mark.parametrize("rules, grown", [(PAPER, 0.0), (STEPPED, CONTACT_THRESHOLD)], ids=["boxes", "boxes-stepped"])
 @pytest.mark.parametrize("dz, kind", [(-1e-7, dynamics.FLOOR), (1e-7, dynamics.NONE)])
-def test_the_floor_box_edge_in_both_engines(dz, kind):
+def test_the_floor_box_edge_in_both_engines(dz, kind, rules, grown):
+    # PyBullet's query on its own floor box: top 0.1 as built, 0.12 once its world is stepped
     scene = Scene.reference(0, n_drones=3)
-    top = FLOOR_BOXES[1][1][2]
+    top = FLOOR_BOXES[1][1][2] + grown
     pos = np.array([FAR, [200.0, 0.0, top + QUERY_HALF + dz], FAR + [0, 30, 0]])
     dirs = np.tile([1.0, 0, 0], (3, 1))
-    kinds, b_kinds = _one_step_both(scene, pos, dirs)
+    kinds, b_kinds = _one_step_both(scene, pos, dirs, rules)
     np.testing.assert_array_equal(kinds, b_kinds)
     assert kinds[1] == kind
+
+
+@pytest.mark.parametrize("rules, grown", [(PAPER, 0.0), (STEPPED, CONTACT_THRESHOLD)], ids=["boxes", "boxes-stepped"])
+@pytest.mark.parametrize("inside", [True, False])
+def test_an_obstacle_cube_edge_in_both_engines(inside, rules, grown):
+    # a member just inside or outside obstacle 0's cube, centre +- (r + grown), on one axis
+    scene = Scene.reference(750, n_drones=3)
+    c, r = np.asarray(scene.centres[0], float), float(scene.radii[0])
+    member = c + [0.0, 0.0, r + grown + QUERY_HALF + (-1e-7 if inside else 1e-7)]
+    pos = np.array([FAR, member, FAR + [0, 30, 0]])
+    dirs = np.tile([1.0, 0, 0], (3, 1))
+    kinds, b_kinds = _one_step_both(scene, pos, dirs, rules)
+    np.testing.assert_array_equal(kinds, b_kinds)
+    assert (kinds[1] == dynamics.OBSTACLE) == inside
 
 
 def test_below_the_floor_height_is_kind_floor_first_in_both_engines():
@@ -379,3 +397,13 @@ def test_a_model_run_under_other_rules_than_its_training_says_so(tmp_path, capsy
     code, out, err = _cli(capsys, "evaluate", model, *args, "--rules", legacy_paper, "--out", tmp_path / "c")
     assert code == 0, err
     assert "was trained under" not in out
+
+
+def test_stepped_boxes_are_recorded_and_an_old_paper_record_reads_as_built():
+    # a record keeps its meaning: "paper" written before the avoidance field had the boxes as built
+    assert Rules.from_record("paper").contacts == "boxes"
+    assert Rules.from_record(STEPPED.record) == STEPPED and STEPPED.record.startswith("contacts=boxes-stepped,")
+    assert STEPPED.static_growth == CONTACT_THRESHOLD and PAPER.static_growth == 0.0
+    # the grid reaches the grown cube's corner
+    assert STEPPED.grid_reach(2.0, 0.1) == (2.0 + CONTACT_THRESHOLD) * math.sqrt(3.0) + QUERY_HALF
+    assert PAPER.grid_reach(2.0, 0.1) == 2.0 * math.sqrt(3.0) + QUERY_HALF

@@ -24,6 +24,7 @@ Actions come from the step's snapshot, as in :mod:`jaxflock.sim.sequential`.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 
@@ -69,6 +70,14 @@ class BulletPaperEnv(BulletFlockEnv):
 
     RULES = PAPER
     AVOIDANCES = ("bodies", "drones", "obstacles")
+    #: The box contacts it builds: as built, or (``boxes-stepped``) stepped once.
+    CONTACTS = ("boxes", "boxes-stepped")
+
+    @classmethod
+    def _implements(cls, rules) -> bool:
+        return rules.contacts in cls.CONTACTS and super()._implements(
+            dataclasses.replace(rules, contacts=cls.RULES.contacts)
+        )
 
     def _build(self, visuals: bool):
         super()._build(visuals)
@@ -80,6 +89,12 @@ class BulletPaperEnv(BulletFlockEnv):
         self.floor_box = pb.createMultiBody(0, box, basePosition=[700, 0, 0])
         self.floor_bodies = {self.plane, self.floor_box}
         self._drone_shape = pb.createCollisionShape(pybullet.GEOM_MESH, fileName=CONE_MESH)
+        if self.rules.contacts == "boxes-stepped":
+            # the paper's world is stepped: each stepSimulation gives every body's broadphase box,
+            # static ones too, the contact threshold (0.02). One step without gravity does it here;
+            # the drones are placed afterwards by set_state, which resets their poses and velocities
+            pb.setGravity(0, 0, 0)
+            pb.stepSimulation()
 
     def _orientation(self, i: int, direction: np.ndarray) -> list[float]:
         if i == 0:
@@ -185,4 +200,5 @@ class BulletPaperEnv(BulletFlockEnv):
         return self.step_sequential(lambda i, view: dirs[i], leader_code, per)
 
 
-RULE_ENVIRONMENTS[_contact_rules(PAPER)] = BulletPaperEnv
+for _contacts in BulletPaperEnv.CONTACTS:
+    RULE_ENVIRONMENTS[_contact_rules(dataclasses.replace(PAPER, contacts=_contacts))] = BulletPaperEnv

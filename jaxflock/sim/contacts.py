@@ -67,12 +67,13 @@ def point_in_boxes(points: jax.Array, centres: jax.Array, half: jax.Array) -> ja
     return jnp.all(gap <= QUERY_HALF, axis=-1)
 
 
-def on_floor_boxes(pos: jax.Array) -> jax.Array:
-    """[N] the drone is below FLOOR_Z or its query cube overlaps a floor body."""
+def on_floor_boxes(pos: jax.Array, growth: float = 0.0) -> jax.Array:
+    """[N] the drone is below FLOOR_Z or its query cube overlaps a floor body
+    (its box grown by ``growth`` on every side: :attr:`Rules.static_growth`)."""
     hit = pos[:, 2] < FLOOR_Z
     for lo, hi in FLOOR_BOXES:
-        lo = jnp.asarray(lo, pos.dtype)
-        hi = jnp.asarray(hi, pos.dtype)
+        lo = jnp.asarray([v - growth for v in lo], pos.dtype)  # in float64, rounded once
+        hi = jnp.asarray([v + growth for v in hi], pos.dtype)
         hit = hit | jnp.all((pos + QUERY_HALF >= lo) & (pos - QUERY_HALF <= hi), axis=-1)
     return hit
 
@@ -103,9 +104,13 @@ def sphere_kinds(drone_radius, sur, pos: jax.Array, alive: jax.Array) -> jax.Arr
 
 
 def obstacle_hits(rules: Rules, sur, drone_radius) -> jax.Array:
-    """[N] the drone touches an obstacle: sphere distance, or its centre in the cube."""
-    if rules.contacts == "boxes":
-        inside = jnp.all(jnp.abs(sur.obst_rel) <= sur.obst_radius[..., None] + QUERY_HALF, axis=-1)
+    """[N] the drone touches an obstacle: sphere distance, or its centre in the
+    cube (grown by :attr:`Rules.static_growth`)."""
+    if rules.box_contacts:
+        reach = sur.obst_radius[..., None]
+        if rules.static_growth:
+            reach = reach + rules.static_growth
+        inside = jnp.all(jnp.abs(sur.obst_rel) <= reach + QUERY_HALF, axis=-1)
         return jnp.any(sur.obst_valid & inside, axis=-1)
     return sphere_obstacle_hits(sur, drone_radius)
 
@@ -115,21 +120,21 @@ def kind_of(rules: Rules, pos: jax.Array, drone, obstacle, floor) -> jax.Array:
     (SPEC 3.6); under box contacts a centre below FLOOR_Z is kind floor first,
     as the paper's code tests it before any box."""
     kind = jnp.where(drone, DRONE, jnp.where(obstacle, OBSTACLE, jnp.where(floor, FLOOR, NONE)))
-    if rules.contacts == "boxes":
+    if rules.box_contacts:
         kind = jnp.where(pos[:, 2] < FLOOR_Z, FLOOR, kind)
     return kind
 
 
 def floor_hits(rules: Rules, pos: jax.Array, drone_radius) -> jax.Array:
-    if rules.contacts == "boxes":
-        return on_floor_boxes(pos)
+    if rules.box_contacts:
+        return on_floor_boxes(pos, rules.static_growth)
     return pos[:, 2] < drone_radius
 
 
 def inside_matrix(rules: Rules, pos, dir, yaw, pitch, drone_radius) -> jax.Array:
     """[N, N] ``T[i, j]``: drone i's contact test finds drone j (i != j not masked):
     sphere distance below 2 r_d, or i's centre in j's box."""
-    if rules.contacts == "boxes":
+    if rules.box_contacts:
         a, b = body_angles(dir, yaw, pitch)
         centres, half = drone_boxes(pos, a, b)
         return point_in_boxes(pos, centres, half)
@@ -151,7 +156,7 @@ def removal_kinds(rules: Rules, params, sur, pos, dir, yaw, pitch, moving) -> ja
     touch = inside_matrix(rules, pos, dir, yaw, pitch, params.drone_radius) & pairs
     if rules.removal == "both":
         drone = jnp.any(touch | touch.T, axis=1)
-    elif rules.contacts == "boxes":
+    elif rules.box_contacts:
         drone = jnp.any(touch, axis=1)  # the drone whose centre is in the other's box
     else:
         drone = jnp.any(touch & (idx[:, None] < idx[None, :]), axis=1)  # the one tested first
@@ -179,7 +184,7 @@ def contact_of_one(rules: Rules, params, i, sur, pos, dir, yaw, pitch, others) -
     """
     n = pos.shape[0]
     idx = jnp.arange(n)
-    if rules.contacts == "boxes":
+    if rules.box_contacts:
         a, b = body_angles(dir, yaw, pitch)
         centres, half = drone_boxes(pos, a, b)
         row = point_in_boxes(pos[i][None], centres, half)[0]  # i inside j's box

@@ -5,9 +5,13 @@ independent switches, each a field of :class:`Rules`, so each difference can
 be switched alone:
 
 - ``contacts``: ``"spheres"`` (SPEC 3.6: spheres of radius r_d against the
-  floor, the obstacle spheres and each other) or ``"boxes"`` (SPEC 7: a
+  floor, the obstacle spheres and each other), ``"boxes"`` (SPEC 7: a
   drone's centre inside another body's broadphase box, as PyBullet's
-  ``getOverlappingObjects`` decides it; see :func:`drone_boxes`);
+  ``getOverlappingObjects`` decides it, the static bodies' boxes as built;
+  see :func:`drone_boxes`) or ``"boxes-stepped"`` (the same in a world that
+  has been stepped, as the paper's: every ``stepSimulation`` grows each static
+  body's box by the contact threshold, so the obstacle cubes are centre +-
+  (r + 0.02) and the floor bodies' boxes 0.02 larger; docs/paper_code.md);
 - ``removal``: ``"both"`` (both drones of a touching pair are removed) or
   ``"one-sided"`` (only the drone whose centre lies in the other's box; for
   spheres, the one tested first: of lower index in a synchronous step, the
@@ -71,7 +75,7 @@ PARK = (-1.0, -1.0, -1.0)
 NONE, FLOOR, OBSTACLE, DRONE = 0, 1, 2, 3
 KIND_NAMES = ("none", "floor", "obstacle", "drone")
 
-CONTACTS = ("spheres", "boxes")
+CONTACTS = ("spheres", "boxes", "boxes-stepped")
 REMOVALS = ("both", "one-sided")
 UPDATES = ("synchronous", "sequential")
 LEADERS = ("protected", "exposed")
@@ -160,7 +164,20 @@ class Rules:
         rules = cls.parse(text)
         if "avoidance=" in text:
             return rules
-        return dataclasses.replace(rules, avoidance="obstacles")
+        # named before the amendment; "paper" then had the boxes as built (boxes-stepped came later)
+        contacts = "boxes" if rules.contacts == "boxes-stepped" else rules.contacts
+        return dataclasses.replace(rules, avoidance="obstacles", contacts=contacts)
+
+    @property
+    def box_contacts(self) -> bool:
+        """Contacts by broadphase boxes (``boxes`` or ``boxes-stepped``)."""
+        return self.contacts != "spheres"
+
+    @property
+    def static_growth(self) -> float:
+        """How much larger than built the static bodies' boxes are: the contact
+        threshold once the world has been stepped, else 0."""
+        return CONTACT_THRESHOLD if self.contacts == "boxes-stepped" else 0.0
 
     def with_update(self, update: str) -> "Rules":
         return dataclasses.replace(self, update=update)
@@ -171,9 +188,10 @@ class Rules:
 
     def grid_reach(self, max_radius: float, drone_radius: float) -> float:
         """How far from a drone an obstacle centre can matter to a contact:
-        a box contact reaches the cube's corner (r * sqrt 3)."""
-        if self.contacts == "boxes":
-            return max_radius * math.sqrt(3.0) + QUERY_HALF
+        a box contact reaches the cube's corner (r * sqrt 3, the cube grown
+        by :attr:`static_growth`)."""
+        if self.box_contacts:
+            return (max_radius + self.static_growth) * math.sqrt(3.0) + QUERY_HALF
         return max_radius + drone_radius
 
 
