@@ -118,7 +118,8 @@ def test_training_records_the_values_by_name(trained):
 
 def test_the_learning_environment_pays_the_users_reward():
     """On a swarm whose members trail the leader by 12, the shaped reward is SPEC 5's
-    less 0.5 * (12 - 8) per member, times the run's reward scaling."""
+    less 0.5 * (12 - 8) per member (the environment's rewards are unscaled: the trainer
+    applies reward_scaling)."""
     from jaxflock.learning import training_env
     from jaxflock.sim import dynamics
     from jaxflock.sim.params import build_params
@@ -130,17 +131,15 @@ def test_the_learning_environment_pays_the_users_reward():
     action = jnp.zeros((4, 3))
     got, moved = {}, {}
     for reward in (rewards.spec5_reward, close_and_alive):
-        cfg = training_env.RLConfig(approach=RESIDUAL, reward=reward, random_starts=False, reward_scaling=0.5)
+        cfg = training_env.RLConfig(approach=RESIDUAL, reward=reward, random_starts=False)
         state = training_env.reset(params, jax.random.PRNGKey(0), cfg).replace(swarm=swarm)
         new = training_env.step(params, state, action, cfg)
         got[reward.__name__], moved[reward.__name__] = np.asarray(new.reward), np.asarray(new.swarm.pos)
     np.testing.assert_array_equal(moved["spec5_reward"], moved["close_and_alive"])  # the reward steers nothing
     after = np.linalg.norm(moved["spec5_reward"][1:] - moved["spec5_reward"][0], axis=1)
     assert np.all(after > 11.5)
-    np.testing.assert_allclose(got["spec5_reward"][1:], 0.5 * (20 - after), rtol=1e-5)
-    np.testing.assert_allclose(
-        got["close_and_alive"][1:] - got["spec5_reward"][1:], -0.5 * 0.5 * (after - 8), rtol=1e-5
-    )
+    np.testing.assert_allclose(got["spec5_reward"][1:], 20 - after, rtol=1e-5)
+    np.testing.assert_allclose(got["close_and_alive"][1:] - got["spec5_reward"][1:], -0.5 * (after - 8), rtol=1e-5)
     assert got["close_and_alive"][0] == got["spec5_reward"][0] == 0.0  # the leader's row is not valid
 
 

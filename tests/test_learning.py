@@ -251,6 +251,17 @@ def test_same_seed_same_parameters_and_other_seed_differs():
     )
 
 
+def test_reward_scaling_is_the_trainers_and_the_metric_is_in_the_tasks_units():
+    # the first iteration's rollout comes before any update, so it is the same under any scaling;
+    # the trainer scales what it learns from and reports the task's own (unscaled) mean reward
+    out = {}
+    for scaling in (0.01, 1.0):
+        _, metrics = run_pure(tiny("vector2", iterations=1, reward_scaling=scaling))
+        out[scaling] = float(np.asarray(metrics["mean_reward"])[0])
+    assert abs(out[1.0]) > 1.0  # SPEC 5's per-step reward, of order 10
+    np.testing.assert_allclose(out[0.01], out[1.0], rtol=1e-5)
+
+
 def test_mean_reward_rises_on_a_tiny_configuration():
     # 16 envs, 60 iterations of ~37k member drone-steps: the decentralised weights
     # policy learns to follow the leader more closely; measured +2.1 to +3.0 over seeds 0-3

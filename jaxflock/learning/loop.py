@@ -26,6 +26,37 @@ from .config import PPOConfig
 from .ppo import Trainer, TrainState
 
 
+class TrainingDiverged(ValueError):
+    """A loss, a metric or a parameter of a training run became NaN or infinite:
+    the run stopped at that iteration, and nothing after the last checkpoint was saved."""
+
+
+@jax.jit
+def _all_finite(tree) -> jax.Array:
+    leaves = [
+        jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)
+    ]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
+
+
+def check_finite(metrics: dict, state: TrainState, first: int, n: int) -> None:
+    """Stop at the first of a chunk's ``n`` iterations (numbered from ``first``
+    + 1) whose metrics are not all finite, or at the chunk's last if only the
+    parameters or the observation statistics are not: one line names it."""
+    bad = None
+    for name in sorted(metrics):
+        rows = ~np.isfinite(np.asarray(metrics[name], dtype=np.float64)).reshape(-1, n).all(axis=0)
+        if rows.any() and (bad is None or int(np.argmax(rows)) < bad[0]):
+            bad = (int(np.argmax(rows)), f"its {name}")
+    if bad is None and not bool(np.asarray(distributed.to_host(_all_finite((state.params, state.normalizer))))):
+        bad = (n - 1, "a network parameter or observation statistic")
+    if bad is not None:
+        raise TrainingDiverged(
+            f"training stopped at iteration {first + bad[0] + 1}: {bad[1]} is not finite (NaN or infinity); "
+            "the checkpoints saved before it are kept, nothing after"
+        )
+
+
 def device_mesh(devices=None) -> Mesh:
     """A 1-D mesh ``env`` over ``devices`` (default: every device of every process)."""
     return Mesh(np.asarray(list(devices) if devices is not None else jax.devices()), ("env",))
@@ -80,7 +111,9 @@ def fit(
     same programs as an uninterrupted one). After each chunk the sticky
     overflow flag is checked and ``on_chunk(state, metrics, seconds, n)`` is
     called with the chunk's metrics ([n] arrays, [S, n] with ``seeds``) and
-    its wall time, compile excluded.
+    its wall time, compile excluded. A chunk whose losses, metrics or
+    parameters are not all finite raises :class:`TrainingDiverged` before
+    ``on_chunk`` sees it, so no checkpoint holds it.
     """
     cfg = train.cfg
     if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
@@ -105,6 +138,7 @@ def fit(
                 "a training swarm outgrew its neighbour list; use fewer drones or build the environment "
                 "parameters with a larger list_spec"
             )
+        check_finite(metrics, state, it, n)
         it += n
         if on_chunk is not None:
             on_chunk(state, metrics, seconds, n)

@@ -17,7 +17,8 @@ import functools
 from typing import Any, Callable
 
 import jax
-from brax.training.acme import running_statistics
+import jax.numpy as jnp
+from brax.training.acme import running_statistics, specs
 from brax.training.agents.ppo import networks as ppo_networks
 from flax import linen, struct
 
@@ -80,7 +81,39 @@ def _build(factory: Callable, obs_size: int, action_size: int):
     # eagerly, even when first asked for inside a jit trace: brax's networks keep a
     # dummy input array, which a trace would leave in the cache as a leaked tracer
     with jax.ensure_compile_time_eval():
-        return factory(obs_size, action_size, preprocess_observations_fn=running_statistics.normalize)
+        nets = factory(obs_size, action_size, preprocess_observations_fn=running_statistics.normalize)
+    check_networks(factory, nets, obs_size, action_size)
+    return nets
+
+
+def check_networks(factory, nets, obs_size: int, action_size: int) -> None:
+    """What ``factory(obs_size, action_size, ...)`` returned is brax's
+    ``PPONetworks``, whose networks apply to [B, obs_size] observations: a
+    policy output of the distribution's parameter size, a value per row
+    (checked on shapes, ``jax.eval_shape``). One ValueError naming the factory."""
+    what = f"network factory {getattr(factory, '__name__', type(factory).__name__)!r}"
+    parts = ("policy_network", "value_network", "parametric_action_distribution")
+    if not all(hasattr(nets, p) for p in parts):
+        raise ValueError(f"{what} must return brax's PPONetworks ({', '.join(parts)}), got {type(nets).__name__}")
+    normalizer = running_statistics.init_state(specs.Array((obs_size,), jnp.float32))
+    obs = jax.ShapeDtypeStruct((2, obs_size), jnp.float32)
+    key = jax.random.PRNGKey(0)
+    try:
+        policy = jax.eval_shape(
+            nets.policy_network.apply, normalizer, jax.eval_shape(nets.policy_network.init, key), obs
+        )
+        value = jax.eval_shape(nets.value_network.apply, normalizer, jax.eval_shape(nets.value_network.init, key), obs)
+    except Exception as err:  # a user's networks may raise anything: name them
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ValueError(f"{what}: its networks fail on observations [B, {obs_size}]: {first}") from None
+    size = nets.parametric_action_distribution.param_size
+    if isinstance(policy, jax.ShapeDtypeStruct) and policy.shape != (2, size):
+        raise ValueError(
+            f"{what}: its policy network must output [B, {size}] (the distribution's parameters for "
+            f"{action_size} actions), got {list(policy.shape)} for B = 2"
+        )
+    if isinstance(value, jax.ShapeDtypeStruct) and value.shape != (2,):
+        raise ValueError(f"{what}: its value network must output [B], got {list(value.shape)} for B = 2")
 
 
 def make_networks(

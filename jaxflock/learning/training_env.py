@@ -32,7 +32,7 @@ from flax import struct
 from .. import checks
 from ..sim import dynamics, neighbours, update
 from ..sim.dynamics import EnvParams, SwarmState
-from ..task import approaches
+from ..task import approaches, function_checks
 from . import rewards
 
 #: How an episode that uses up the path ends (:attr:`RLConfig.path_end`).
@@ -143,6 +143,8 @@ def reset(params: EnvParams, key: jax.Array, cfg: RLConfig) -> RLState:
     spec = cfg.approach
     swarm = start_state(params, k_now, cfg)
     start = start_state(params, k_next, cfg)
+    function_checks.check_approach(spec, params, swarm)
+    function_checks.check_reward(cfg.reward, cfg.truncation, params, swarm)
     n = swarm.pos.shape[0]
     zeros = jnp.zeros(n, swarm.pos.dtype)
     return RLState(
@@ -236,6 +238,9 @@ def step_env(params: EnvParams, swarm: SwarmState, steps: jax.Array, action: jax
       action: [N, A] per-drone actions in the approach's box ([1, A] central).
     """
     spec = cfg.approach
+    # the user's functions, once per trace on one swarm's shapes: one line, not a failure inside XLA
+    function_checks.check_approach(spec, params, swarm)
+    function_checks.check_reward(cfg.reward, cfg.truncation, params, swarm)
     after, kinds = update.advance(params, swarm, approaches.Steering(spec, params, action))
     reward, valid = member_rewards(swarm, after, kinds, params, cfg.reward)
     terminated = after.done

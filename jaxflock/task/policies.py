@@ -22,7 +22,7 @@ from flax import struct
 from ..native import kernels
 from ..sim.dynamics import EnvParams, SwarmState
 from ..sim.principles import NAMES as PRINCIPLE_NAMES
-from . import approaches, formation
+from . import approaches, formation, function_checks
 
 #: Table 1 of the paper / SPEC 4: [alignment, cohesion, separation, leader, avoidance].
 BOIDS_OPTIONS = {
@@ -53,6 +53,7 @@ def steering(policy, params: EnvParams, state: SwarmState, key: jax.Array):
     the update hands it (the same snapshot, or the swarm as a drone of a
     sequential update sees it)."""
     approach = approaches.get(policy.approach)
+    function_checks.check_approach(approach, params, state)  # once per trace, on shapes only
     policy = kernels.policy_in_step(params, policy)
     action = policy.act(approach.observe(params, state), key)
     return approaches.Steering(approach, params, action)

@@ -1,0 +1,181 @@
+"""A user's functions are checked where they enter, and training stops at the
+first non-finite value (issue 34, classes 1 and 3): each case against what a
+user would otherwise meet (a failure deep inside JAX or brax, or a run that
+goes on with NaN)."""
+
+import dataclasses
+import os
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxflock.learning import PPOConfig, train
+from jaxflock.learning.loop import TrainingDiverged
+from jaxflock.learning.networks import MLPNetworks, make_networks
+from jaxflock.task import approaches
+from jaxflock.task.approaches import Approach
+
+V2 = approaches.VECTOR2
+TINY = dict(
+    num_envs=4,
+    batch_size=4,
+    num_minibatches=2,
+    unroll_length=5,
+    episode_length=100,
+    n_drones=6,
+    policy_hidden_layer_sizes=(8, 8),
+    value_hidden_layer_sizes=(8, 8),
+)
+
+
+def tiny(iterations=2, **kw):
+    cfg = PPOConfig(**dict(TINY, **kw))
+    return dataclasses.replace(cfg, num_timesteps=cfg.drone_steps_per_iteration * iterations)
+
+
+def mine(**changes):
+    fields = dict(
+        name="mine",
+        description="vector2 under another name",
+        features=V2.features,
+        action_size=3,
+        action_low=-1.0,
+        action_high=1.0,
+        observe=V2.observe,
+        steer=V2.steer,
+    )
+    return Approach(**dict(fields, **changes))
+
+
+# ----------------------------------------------------- class 3: NaN stops training
+def nan_reward(before, after, kinds, params):
+    return jnp.full(after.pos.shape[:1], jnp.nan)
+
+
+def test_a_nan_reward_stops_training_at_its_first_iteration(tmp_path):
+    out = tmp_path / "run"
+    with pytest.raises(TrainingDiverged, match=r"training stopped at iteration 1: its \w+ is not finite"):
+        train(tiny(iterations=3, reward=nan_reward), str(out), quiet=True)
+    # nothing was saved at or after the first iteration: no checkpoint holds NaN parameters
+    saved = os.listdir(out / "checkpoints") if (out / "checkpoints").exists() else []
+    assert not [name for name in saved if name.isdigit()]
+
+
+def test_a_nan_observation_stops_training_too(tmp_path):
+    def nan_observe(params, state):
+        return V2.observe(params, state) * jnp.nan
+
+    with pytest.raises(TrainingDiverged, match="training stopped at iteration 1"):
+        train(tiny(iterations=2, approach=mine(observe=nan_observe)), str(tmp_path / "run"), quiet=True)
+
+
+def test_the_check_lets_a_finite_run_through(tmp_path):
+    summary = train(tiny(iterations=2), str(tmp_path / "ok"), quiet=True)
+    assert summary["iterations"] == 2
+
+
+def test_the_first_non_finite_iteration_of_a_chunk_is_named():
+    from jaxflock.learning.loop import check_finite
+
+    metrics = {"total_loss": np.array([1.0, 2.0, np.nan, np.inf]), "episodes": np.array([1, 2, 3, 4])}
+    with pytest.raises(TrainingDiverged, match="iteration 13: its total_loss"):
+        check_finite(metrics, None, 10, 4)  # iterations 11-14; the parameters are not read once a metric is bad
+
+
+# --------------------------------------- class 1: wrong shapes, named where they enter
+def wrong(**fn):
+    return tiny(iterations=1, **fn)
+
+
+def short_observe(params, state):
+    return V2.observe(params, state)[:, :-1]
+
+
+def flat_steer(params, state, action):
+    return V2.steer(params, state, action)[:, :2]
+
+
+def column_reward(before, after, kinds, params):
+    return jnp.zeros(after.pos.shape[:1] + (1,))
+
+
+def per_drone_truncation(params, state):
+    return state.alive
+
+
+@pytest.mark.parametrize(
+    "settings, needle",
+    [
+        (
+            dict(approach=mine(observe=short_observe)),
+            f"approach 'mine': observe(params, state) must return shape (6, {V2.obs_size}), got (6, {V2.obs_size - 1})",
+        ),
+        (
+            dict(approach=mine(steer=flat_steer)),
+            "approach 'mine': steer(params, state, action) must return shape (6, 3), got (6, 2)",
+        ),
+        (
+            dict(reward=column_reward),
+            "reward 'column_reward' (before, after, kinds, params) must return shape (6,), got (6, 1)",
+        ),
+        (
+            dict(truncation=per_drone_truncation),
+            "truncation 'per_drone_truncation' (params, state) must return shape (), got (6,)",
+        ),
+    ],
+    ids=["observe", "steer", "reward", "truncation"],
+)
+def test_a_function_of_the_wrong_shape_is_named_before_training(tmp_path, settings, needle):
+    with pytest.raises(ValueError) as err:
+        train(wrong(**settings), str(tmp_path / "run"), quiet=True)
+    assert needle in str(err.value)
+    assert "\n" not in str(err.value)
+
+
+def test_a_function_that_fails_on_the_shapes_is_named():
+    import jaxflock
+
+    def broken(params, state):
+        raise KeyError("nope")
+
+    env = jaxflock.FlockEnv(jaxflock.Scene.reference(0, n_drones=5), "test")
+    with pytest.raises(
+        ValueError, match=r"approach 'mine': observe\(params, state\) failed on one swarm's shapes: KeyError"
+    ):
+        env.rollout(_fixed(mine(observe=broken)), steps=3)
+
+
+def _fixed(approach):
+    """A policy of ``approach`` that acts with zeros."""
+    from flax import struct
+
+    @struct.dataclass
+    class Zero:
+        approach: object = struct.field(pytree_node=False)
+
+        def act(self, obs, key):
+            return jnp.zeros(obs.shape[:1] + (self.approach.action_size,), obs.dtype)
+
+    return Zero(approach)
+
+
+def none_factory(observation_size, action_size, preprocess_observations_fn):
+    return None
+
+
+def wide_factory(observation_size, action_size, preprocess_observations_fn):
+    return MLPNetworks((8,), (8,))(observation_size + 1, action_size, preprocess_observations_fn)
+
+
+@pytest.mark.parametrize(
+    "factory, needle",
+    [
+        (none_factory, "network factory 'none_factory' must return brax's PPONetworks"),
+        (wide_factory, f"network factory 'wide_factory': its networks fail on observations [B, {V2.obs_size}]"),
+    ],
+)
+def test_a_network_factory_that_returns_something_else_is_named(factory, needle):
+    with pytest.raises(ValueError) as err:
+        make_networks(V2, factory)
+    assert needle in str(err.value)
