@@ -179,3 +179,18 @@ def test_a_network_factory_that_returns_something_else_is_named(factory, needle)
     with pytest.raises(ValueError) as err:
         make_networks(V2, factory)
     assert needle in str(err.value)
+
+
+# ------------------------- class 4: a shipped name does not stand in for another value
+def test_a_shipped_name_on_another_value_is_refused_at_training():
+    v1 = approaches.get("vector1")
+
+    def reversed_steer(params, state, action):
+        return -v1.steer(params, state, action)
+
+    with pytest.raises(ValueError, match="approach 'vector1' is the name of a shipped approach and this value differs"):
+        PPOConfig(approach=dataclasses.replace(v1, steer=reversed_steer))
+    assert PPOConfig(approach=v1).approach is v1  # the registered value itself is its name
+    assert (
+        PPOConfig(approach=dataclasses.replace(v1, name="reversed", steer=reversed_steer)).approach.name == "reversed"
+    )

@@ -18,6 +18,7 @@ from typing import Callable
 from .. import checks
 from ..sim.rules import Rules
 from ..sim.scene import MAX_TRAINING_SEED
+from ..task import approaches
 from . import rewards, training_env
 from .networks import MLP_RECORD, MLPNetworks, factory_name, recorded_mlp
 from .training_sets import TRAINING_SETS
@@ -241,6 +242,17 @@ class PPOConfig:
         if not isinstance(self.task, training_env.RLConfig):
             raise ValueError(f"task must be a jaxflock.learning.training_env.RLConfig, got {self.task!r}")
         spec = self.approach
+        registered = approaches.APPROACHES.get(spec.name)
+        if registered is not None and registered != spec:
+            # a run records the approach by name: loading it would fly the registered one
+            shipped = spec.name in approaches.SHIPPED
+            fix = "give yours its own (Approach(name=...))" + (
+                "" if shipped else ", or point the name at it (register_approach(value, replace=True))"
+            )
+            raise ValueError(
+                f"approach {spec.name!r} is the name of {'a shipped' if shipped else 'a registered'} approach "
+                f"and this value differs from it; a run records the name, so {fix}"
+            )
         if not (math.isfinite(spec.action_low) and math.isfinite(spec.action_high)):
             raise ValueError(
                 f"approach {spec.name!r} has an unbounded action box [{spec.action_low:g}, {spec.action_high:g}]: "
