@@ -194,3 +194,39 @@ def test_a_shipped_name_on_another_value_is_refused_at_training():
     assert (
         PPOConfig(approach=dataclasses.replace(v1, name="reversed", steer=reversed_steer)).approach.name == "reversed"
     )
+
+
+# ------------------------------ class 2: SPEC 3.4 holds for every approach's steer
+@pytest.mark.parametrize(
+    "scale, moves",
+    [(10.0, "normalised"), (jnp.nan, "keeps"), (0.0, "keeps"), (jnp.inf, "keeps")],
+    ids=["ten-times", "nan", "zero", "inf"],
+)
+def test_a_steer_of_any_length_gives_unit_directions_and_never_nan(scale, moves):
+    import jaxflock
+
+    def scaled_steer(params, state, action):
+        turned = jnp.roll(state.dir, 1, axis=-1)  # another direction than the drone's own
+        return scale * turned
+
+    env = jaxflock.FlockEnv(jaxflock.Scene.reference(0, n_drones=5), "test")
+    start = env.reset()
+    run = env.rollout(_fixed(mine(steer=scaled_steer)), steps=2, state=start, record_positions=True)
+    end = run.final_state
+    pos = np.concatenate([np.asarray(start.pos)[None], np.asarray(run.metrics["pos"])])  # [3, N, 3]
+    assert np.all(np.isfinite(pos)) and np.all(np.isfinite(np.asarray(end.dir)))
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(end.dir), axis=-1), 1.0, atol=1e-6)
+    steps = np.linalg.norm(np.diff(pos[:, 1:], axis=0), axis=-1)  # every member moves `speed` a step
+    np.testing.assert_allclose(steps, float(env.params.speed), rtol=1e-5)
+    if moves == "keeps":  # below 1e-12 or not finite: d_i kept (SPEC 3.4), so straight ahead
+        np.testing.assert_allclose(np.asarray(end.dir)[1:], np.asarray(start.dir)[1:], atol=1e-6)
+    else:
+        assert np.abs(np.asarray(end.dir)[1:] - np.asarray(start.dir)[1:]).max() > 0.1
+
+
+def test_a_unit_steer_is_kept_bit_for_bit():
+    from jaxflock.task.approaches import as_directions
+
+    d = jnp.asarray(np.random.default_rng(0).normal(size=(50, 3)), jnp.float32)
+    unit = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
+    np.testing.assert_array_equal(np.asarray(as_directions(unit, unit[::-1])), np.asarray(unit))

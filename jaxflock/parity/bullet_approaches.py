@@ -178,9 +178,11 @@ def steer(env, approach, action, per) -> np.ndarray:
     import jax.numpy as jnp
 
     params, state = snapshot(env, per)
+    # SPEC 3.4 on the steer's output, as in JAX (a copy: written below)
     dirs = np.array(
-        spec.steer(params, state, jnp.asarray(action, state.pos.dtype)), np.float64
-    )  # a copy: written below
+        approach_defs.as_directions(spec.steer(params, state, jnp.asarray(action, state.pos.dtype)), state.dir),
+        np.float64,
+    )
     keep = ~_members(env, per)
     dirs[keep] = per["dir"][keep]
     return dirs

@@ -112,6 +112,24 @@ _WEIGHTS_OF = {
 _ROW_LOCAL = (_steer_vector, _steer_yawpitch)
 
 
+#: How far from 1 a steer's squared length may be and still count as a unit direction,
+#: kept as it is (float32 unit vectors are within about 1e-7).
+UNIT_TOLERANCE = 1e-6
+
+
+def as_directions(raw: jax.Array, dir: jax.Array) -> jax.Array:
+    """SPEC 3.4 on any steer's output [N, 3]: unit directions. A row of
+    length below 1e-12, or not finite, keeps the drone's direction ``dir``
+    (a member's state never holds NaN); a row that is a unit vector already
+    is kept as it is, bit for bit; any other is normalised."""
+    raw = jnp.asarray(raw).astype(dir.dtype)
+    sq = jnp.sum(raw * raw, axis=-1, keepdims=True)
+    ok = jnp.all(jnp.isfinite(raw), axis=-1, keepdims=True) & (sq >= 1e-24)
+    unit = jnp.abs(sq - 1.0) < UNIT_TOLERANCE
+    norm = jnp.sqrt(jnp.where(ok, sq, 1.0))
+    return jnp.where(ok, jnp.where(unit, raw, raw / norm), dir)
+
+
 class Steering:
     """``approach.steer(params, seen, action)`` as a function of the state a
     drone sees (what :func:`jaxflock.sim.update.advance` takes), with a
@@ -122,7 +140,7 @@ class Steering:
         self.approach, self.params, self.action = approach, params, action
 
     def __call__(self, seen: SwarmState) -> jax.Array:
-        return self.approach.steer(self.params, seen, self.action)
+        return as_directions(self.approach.steer(self.params, seen, self.action), seen.dir)
 
     def kernel_form(self, state: SwarmState):
         """(weights [N, 5], None) for a weighted rule, (None, directions [N, 3])
@@ -134,7 +152,7 @@ class Steering:
             w = jnp.asarray(_WEIGHTS_OF[steer](self.action), state.dir.dtype)
             return jnp.broadcast_to(w, state.pos.shape[:1] + (5,)), None
         if steer in _ROW_LOCAL:
-            return None, steer(self.params, state, self.action).astype(state.dir.dtype)
+            return None, self(state)
         return None
 
 
