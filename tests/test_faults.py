@@ -561,18 +561,26 @@ def test_corrupted_checkpoint_prints_nothing_after_its_line(trained_run, tmp_pat
 @pytest.mark.slow
 @pytest.mark.parametrize("delay", [0.05, 0.15, 0.3, 0.6, 1.0])
 def test_ctrl_c_from_the_first_instant(tmp_path, delay):
-    # case 2: before jax was imported a traceback came; inside a gc callback it was dropped
-    out = tmp_path / "o"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "jaxflock", "simulate", *QUICK_SIM, "--steps", "400", "--out", str(out)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=ENV,
-    )
-    time.sleep(delay)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=120)
+    # case 2: before jax was imported a traceback came; inside a gc callback it was dropped.
+    # An interrupt inside Python's own start-up, before the package is imported, is Python's
+    # (the documented limit): on a loaded machine the earliest delay can land there, so such
+    # a try is made again a little later, and every try that reached jaxflock is judged
+    for attempt in range(5):
+        out = tmp_path / f"o{attempt}"
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "jaxflock", "simulate", *QUICK_SIM, "--steps", "400", "--out", str(out)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=ENV,
+        )
+        time.sleep(delay + 0.05 * attempt)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+        in_start_up = proc.returncode != 130 and "jaxflock" not in err.replace("jaxflock: ", "")
+        if not in_start_up:
+            break
+    assert not in_start_up, f"every try was interrupted inside Python's own start-up: {err[-300:]}"
     assert_one_line(proc.returncode, err, "interrupted", exit_code=130)
     assert not out.exists()
 

@@ -723,7 +723,9 @@ def test_per_step_statistics_normalise_each_step_by_the_statistics_so_far():
         env = step(params, env, jnp.tanh(raw[t]))  # vector2's box is [-1, 1]
     assert int(norm.count) == count
     np.testing.assert_allclose(np.asarray(norm.mean), mean, rtol=1e-4, atol=1e-4)
-    np.testing.assert_array_equal(np.asarray(end.obs), np.asarray(env.obs))  # the replay is the same flight
+    # the replay is the same flight, to rounding: another program, whose sums XLA may order another
+    # way on some CPUs (measured on an AVX2 CPU: 1.2e-7 after these 10 steps; bit for bit with AVX-512)
+    np.testing.assert_allclose(np.asarray(end.obs), np.asarray(env.obs), rtol=0, atol=1e-5)
     # brax's way keeps the raw observations and leaves the statistics to the iteration
     brax_way = make_train(dataclasses.replace(cfg, observation_statistics="iteration"))
     _, same, raw_data = jax.jit(brax_way.unroll)(
