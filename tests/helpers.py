@@ -60,3 +60,21 @@ def brute_nearest_obstacles(point, centres, radius, k=5):
 
 def near_threshold(values, threshold, tol=1e-4):
     return np.abs(np.asarray(values) - threshold) < tol
+
+
+def user_approach(**changes):
+    """A user's approach: vector2's observation and steering under the name "mine"."""
+    from jaxflock.task import approaches
+
+    v2 = approaches.VECTOR2
+    fields = dict(
+        name="mine",
+        description="a test approach",
+        features=v2.features,
+        action_size=3,
+        action_low=-1.0,
+        action_high=1.0,
+        observe=v2.observe,
+        steer=v2.steer,
+    )
+    return approaches.Approach(**dict(fields, **changes))

@@ -9,12 +9,12 @@ import os
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import user_approach
 
 from jaxflock.learning import PPOConfig, train
 from jaxflock.learning.loop import TrainingDiverged
 from jaxflock.learning.networks import MLPNetworks, make_networks
 from jaxflock.task import approaches
-from jaxflock.task.approaches import Approach
 
 V2 = approaches.VECTOR2
 TINY = dict(
@@ -34,18 +34,7 @@ def tiny(iterations=2, **kw):
     return dataclasses.replace(cfg, num_timesteps=cfg.drone_steps_per_iteration * iterations)
 
 
-def mine(**changes):
-    fields = dict(
-        name="mine",
-        description="vector2 under another name",
-        features=V2.features,
-        action_size=3,
-        action_low=-1.0,
-        action_high=1.0,
-        observe=V2.observe,
-        steer=V2.steer,
-    )
-    return Approach(**dict(fields, **changes))
+mine = user_approach
 
 
 # ----------------------------------------------------- class 3: NaN stops training

@@ -5,26 +5,16 @@ import dataclasses
 
 import numpy as np
 import pytest
+from helpers import user_approach
 
 import jaxflock
 from jaxflock.task import approaches
-from jaxflock.task.approaches import Approach, Feature
+from jaxflock.task.approaches import Feature
 
 V2 = approaches.VECTOR2
 
 
-def approach(**changes):
-    fields = dict(
-        name="mine",
-        description="a test approach",
-        features=V2.features,
-        action_size=3,
-        action_low=-1.0,
-        action_high=1.0,
-        observe=V2.observe,
-        steer=V2.steer,
-    )
-    return Approach(**dict(fields, **changes))
+approach = user_approach
 
 
 @pytest.mark.parametrize(

@@ -4,21 +4,14 @@ Built from the same :class:`~jaxflock.sim.scene.Scene` and
 :class:`~jaxflock.sim.paths.LeaderPath` as the JAX environment, but independent of
 its maths: it never calls the JAX step, geometry or observation functions.
 
-- The floor is a plane body; each obstacle a static body with a sphere
-  collision shape of its radius (green sphere visual); each drone a body with
-  a sphere collision shape of radius r_d and the paper's cone as its visual
-  (tip 0.5 ahead along its direction, base radius 0.1; leader red, members
-  blue).
-- Poses live in PyBullet: every step reads positions and directions back
-  from the bodies (``getBasePositionAndOrientation``; the direction is the
-  body's local +x axis) and writes the new ones with
-  ``resetBasePositionAndOrientation`` (kinematic moves, no physics step).
-- Neighbour and obstacle candidates come from PyBullet's broadphase
-  (``getOverlappingObjects`` over the AABB of radius R), then exact distances.
-- Collisions come from the narrowphase: ``getClosestPoints`` between the
-  drone's sphere and each broadphase candidate (obstacles, the floor, other
-  drones) with a negative contact distance. Removed drones are taken out of
-  the world (``removeBody``).
+- Bodies: the floor a plane; each obstacle a static sphere of its radius; each
+  drone a sphere of radius r_d with the paper's cone as its visual.
+- Poses live in PyBullet: each step reads them back
+  (``getBasePositionAndOrientation``; the direction is the body's local +x axis)
+  and writes the new ones with ``resetBasePositionAndOrientation`` (no physics step).
+- Candidates come from PyBullet's broadphase (``getOverlappingObjects`` over the
+  AABB of radius R), collisions from its narrowphase (``getClosestPoints`` with a
+  negative contact distance); removed drones leave the world (``removeBody``).
 
 Everything here is float64 numpy (PyBullet is built in double precision).
 Policies are the JAX policy objects: the shipped approaches' observations are
