@@ -234,6 +234,31 @@ def test_resync_windows_catch_a_dynamics_mismatch():
     assert not report.agree and report.max_window_position_error > 1e-6
 
 
+def test_conditioning_control_tells_rounding_from_a_mismatch():
+    """A window parting on positions alone gets JAX's own one-ulp rerun as a
+    control: a correct engine parts no farther than it, one with a perception
+    radius 2e-5 larger parts a million times farther."""
+    scene = Scene.reference(750)
+    policy = jaxflock.BoidsPolicy.option(2)
+    with jax.enable_x64(True):
+        # a tolerance below rounding: every window parts on positions, none on events
+        same = replay_windows(scene, "test", policy, window=50, steps=150, tolerance=1e-15)
+        wider = Scene(
+            scene.starts, scene.centres, scene.radii, dataclasses.replace(scene.world, perception_radius=5.0001)
+        )
+        with BulletFlockEnv(wider, "test", visuals=False) as other:
+            mismatch = replay_windows(scene, "test", policy, window=50, steps=100, bullet=other)
+    assert all(r["events_agree"] and r["control_error"] is not None for r in same.rows)
+    for r in same.rows:
+        assert 0 < r["control_error"] < 1e-11 and r["max_position_error"] <= r["control_error"]
+    assert all(r["control_error"] is not None for r in mismatch.rows)
+    for r in mismatch.rows:
+        assert r["max_position_error"] > 1e6 * r["control_error"]
+    # windows that agree are not rerun
+    quiet = replay_windows(scene, "test", policy, window=50, steps=50, tolerance=1e-3)
+    assert quiet.rows[0]["agree"] and quiet.rows[0]["control_error"] is None
+
+
 def test_statistical_check_reports_paired_differences():
     # two scenes, 200 steps: the structure and that identical dynamics give intervals around 0
     suite = Suite.named("test", scenes=3, n_drones=10)

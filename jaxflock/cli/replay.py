@@ -248,6 +248,13 @@ def _print_windows(report, result, label, path, args, scene) -> int:
             f"first disagreeing window {bad['window']} (steps {bad['start']}-{bad['start'] + bad['steps'] - 1}): "
             f"jax {bad['events_jax']} pybullet {bad['events_pybullet']}, error {bad['max_position_error']:.3g}"
         )
+        for r in result["per_window"]:
+            if r.get("control_error") is not None:
+                print(
+                    f"window {r['window']}: PyBullet {r['max_position_error']:.3g} apart, JAX from its snapshot one "
+                    f"ulp moved {r['control_error']:.3g} apart (the dynamics' conditioning; "
+                    f"{'within it' if r['max_position_error'] <= r['control_error'] else 'beyond it'})"
+                )
     print_rules_line(args)
     print(f"wrote {args.out}/parity_report.json and position_error.png")
     return 0 if report.agree else 1

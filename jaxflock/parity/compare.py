@@ -164,6 +164,15 @@ def replay_windows(
     A window agrees when both engines remove the same drones at the same steps
     with the same kinds, run the same number of steps, and every drone alive
     in both stays within ``tolerance`` (SPEC 6.2: 1e-6 in float64).
+
+    A window that parts on positions alone (same events, same steps) is also
+    given its **conditioning control**: JAX run again through it from its
+    snapshot with every alive drone's coordinates moved by one ulp. Its
+    ``control_error`` is how far rounding alone parts the dynamics there; a
+    PyBullet error at or below it is the flock's sensitivity (a pair flying
+    close amplifies rounding e-fold in a few steps), not a difference of the
+    engines. The window still counts as disagreeing: ``--resync`` with a
+    shorter window tells.
     """
     import jax
 
@@ -187,6 +196,7 @@ def replay_windows(
         while done_steps < total and not bool(state.done):
             n = min(window, total - done_steps)
             t0 = int(state.t)
+            snapshot, snapshot_key = state, key
             bullet.set_state(
                 np.asarray(state.pos, np.float64),
                 np.asarray(state.dir, np.float64),
@@ -223,6 +233,9 @@ def replay_windows(
             ev_j = _window_events(np.asarray(state.removed_at), np.asarray(state.removal_kind), t0, stop)
             ev_b = _window_events(bullet.removed_at, bullet.removal_kind, t0, stop)
             max_err = float(error.max()) if error.size else 0.0
+            control = None
+            if ev_j == ev_b and len(j_pos) == len(b_pos) and max_err > tolerance:
+                control = _control_error(chunk, snapshot, snapshot_key, n, j_pos, j_alive, active)
             rows.append(
                 {
                     "window": len(rows),
@@ -234,6 +247,7 @@ def replay_windows(
                     "events_agree": ev_j == ev_b,
                     "max_position_error": max_err,
                     "agree": ev_j == ev_b and len(j_pos) == len(b_pos) and max_err <= tolerance,
+                    "control_error": control,
                     "_error": error,
                 }
             )
@@ -257,6 +271,22 @@ def replay_windows(
     )
     precision = "float64" if jax.config.jax_enable_x64 else "float32"
     return WindowReport(rows, window, tolerance, precision, jax_run)
+
+
+def _control_error(chunk, state, key, n, j_pos, j_alive, active) -> float:
+    """Largest distance between the window's JAX run and JAX from the same
+    snapshot with every alive drone's coordinates moved one ulp: [S, N, 3]."""
+    import jax.numpy as jnp
+
+    pos = np.asarray(state.pos)
+    # each coordinate one ulp up or down (fixed draws): a shift of all alike would move the flock as a whole
+    toward = np.where(np.random.default_rng(0).random(pos.shape) < 0.5, -np.inf, np.inf)
+    moved = np.where(np.asarray(state.alive)[:, None], np.nextafter(pos, toward), pos)
+    _, _, (_, (c_pos, c_alive)) = chunk(state.replace(pos=jnp.asarray(moved, state.pos.dtype)), key, n)
+    c_pos = np.asarray(c_pos, np.float64)[:n][active]
+    both = j_alive & np.asarray(c_alive, bool)[:n][active]
+    err = np.linalg.norm(j_pos - c_pos, axis=-1)
+    return float(np.max(np.where(both, err, 0.0))) if err.size else 0.0
 
 
 # ==================================================== statistical check (SPEC 6.2)
@@ -309,12 +339,15 @@ def replay_statistical(
     vmapped rollout, in the current precision: float32 is the speed path) and
     in PyBullet (each from its own float64 start); the paired differences
     JAX - PyBullet of survivors and mean leader distance with their 95 %
-    intervals. The engines agree when every interval contains zero."""
+    intervals. The engines agree when every interval contains zero, so it
+    needs at least two random scenes (one has no interval)."""
     import jax
 
     from ..results.evaluation import evaluate, paired
 
     rand = dataclasses.replace(suite, reference=False)
+    if rand.scenes < 2:
+        raise ValueError(f"the statistical check needs at least 2 random scenes for an interval, got {rand.scenes}")
     key = jax.random.PRNGKey(0) if key is None else key
     ev = evaluate([("policy", policy)], rand, steps=steps, step_kernel=step_kernel, rules=rules)
     jax_rows = ev.results[0].per_scene
