@@ -274,3 +274,36 @@ def test_bad_inputs_give_one_line_value_errors(small):
     one_line_error(lambda: FlockMultiAgentEnv(scene, path, approach="nope"), "nope")
     one_line_error(lambda: FlockMultiAgentEnv(scene, path, episode_length=-1), "episode_length")
     one_line_error(lambda: FlockMultiAgentEnv("scene"), "source")
+
+
+def test_concrete_actions_are_checked_on_their_values_and_traced_ones_kept_as_documented(small):
+    # issue 34 class 9: NaN and out-of-box actions were taken silently
+    scene, path = small
+    env = FlockMultiAgentEnv(scene, path, approach="vector2", random_starts=False)
+    _, state = env.reset(jax.random.PRNGKey(0))
+    key = jax.random.PRNGKey(1)
+    good = {a: jnp.full(3, 0.5) for a in env.agents}
+    for call in (env.step, env.step_env):
+        one_line_error(
+            lambda: call(key, state, {**good, "drone_2": jnp.array([0.1, jnp.nan, 0.2])}), "drone_2", "finite"
+        )
+        one_line_error(lambda: call(key, state, {**good, "drone_3": np.array([5.0, 0.0, 0.0])}), "drone_3", "box")
+        one_line_error(lambda: call(key, state, {**good, "drone_1": np.array([0.0, -np.inf, 0.0])}), "drone_1")
+    # the box's own bounds pass
+    env.step_env(key, state, {**good, "drone_1": np.array([-1.0, 1.0, 0.0], np.float32)})
+    # inside jit, as docs/interop.md says: NaN keeps the drone's direction (as a zero vector does), 5 clips to 1
+    step = jax.jit(env.step_env)
+    i = env.agents.index("drone_2") + 1
+    after = {
+        name: step(key, state, {**good, "drone_2": jnp.asarray(v, jnp.float32)})[1].swarm
+        for name, v in (
+            ("nan", [jnp.nan] * 3),
+            ("zero", [0.0] * 3),
+            ("five", [5.0, 0.0, 0.0]),
+            ("one", [1.0, 0.0, 0.0]),
+        )
+    }
+    assert np.all(np.isfinite(np.asarray(after["nan"].pos)))
+    np.testing.assert_array_equal(np.asarray(after["nan"].dir[i]), np.asarray(state.swarm.dir[i]))
+    np.testing.assert_array_equal(np.asarray(after["nan"].pos), np.asarray(after["zero"].pos))
+    np.testing.assert_array_equal(np.asarray(after["five"].pos), np.asarray(after["one"].pos))

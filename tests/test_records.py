@@ -72,3 +72,18 @@ def test_resume_of_a_missing_directory_says_so_and_makes_none(tmp_path, capsys):
     code, err = run(capsys, "train", *TINY, "--steps", 100, "--resume", "--out", target)
     assert code == 2 and len(err) == 1 and "does not exist" in err[0], err
     assert not (tmp_path / "new").exists()
+
+
+def test_a_statistical_replay_of_one_scene_is_refused(tmp_path, capsys):
+    # one scene has no interval: the check used to print identical numbers, then "DISAGREE"
+    import pytest
+
+    from jaxflock import BoidsPolicy
+    from jaxflock.parity.compare import replay_statistical
+    from jaxflock.results.evaluation import Suite
+
+    code, err = run(capsys, "replay", "--scenes", 1, "--steps", 10, "--out", tmp_path / "r")
+    assert code == 2 and len(err) == 1 and "--scenes" in err[0] and "1" in err[0], err
+    assert not (tmp_path / "r").exists()
+    with pytest.raises(ValueError, match="at least 2 random scenes.*got 1"):
+        replay_statistical(Suite.named("test", scenes=1, n_drones=6), BoidsPolicy.option(2), steps=5)

@@ -235,3 +235,32 @@ def attach_dash_values(parser: argparse.ArgumentParser, argv: list[str]) -> list
         out.append(tok)
         i += 1
     return out
+
+
+def repeated_flag(parser: argparse.ArgumentParser, argv: list[str]) -> str | None:
+    """A one-line error for a value flag given twice (``--rules paper --rules
+    default``), or None. argparse keeps the last silently; a run would then not
+    be the one the command line seems to ask for. Flags that collect
+    (``--import``) and switches (``--quiet``) may repeat."""
+    sub = next((a for a in parser._actions if isinstance(a, argparse._SubParsersAction)), None)
+    command = next((t for t in argv if not t.startswith("-")), None)
+    if sub is None or command not in sub.choices:
+        return None
+    actions = {o: a for a in sub.choices[command]._actions for o in a.option_strings}
+    seen: dict[argparse.Action, list[str]] = {}
+    i = 0
+    while i < len(argv):
+        tok = argv[i]
+        flag, eq, value = tok.partition("=")
+        action = actions.get(flag) if tok.startswith("--") else None
+        if isinstance(action, argparse._StoreAction) and action.nargs is None:
+            if not eq and i + 1 < len(argv):
+                value, i = argv[i + 1], i + 1
+            seen.setdefault(action, []).append(value)
+        i += 1
+    for action, values in seen.items():
+        if len(values) > 1:
+            name = action.option_strings[-1]
+            shown = ", then ".join(repr(v) for v in values)
+            return f"jaxflock {command}: error: {name} given more than once ({shown}): give it once"
+    return None

@@ -80,11 +80,12 @@ def build(cmds) -> argparse.ArgumentParser:
     )
     mode.add_argument(
         "--scenes",
-        type=int_at_least(1, "--scenes"),
+        type=int_at_least(2, "--scenes"),
         default=None,
         metavar="K",
         help="statistical parity: JAX against PyBullet on the random-K scenes of the test suite, "
-        "paired differences of survivors and leader distance with 95 %% intervals",
+        "paired differences of survivors and leader distance with 95 %% intervals (K >= 2: an "
+        "interval needs two scenes)",
     )
     rep.add_argument("--out", default="runs/replay", help="output directory (default runs/replay)")
     rep.add_argument(

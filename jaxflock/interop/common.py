@@ -36,11 +36,10 @@ def episode_config(approach, reward, episode_length, random_starts) -> training_
 
 
 def reward_scaling_of(value) -> float:
-    """An adapter's factor on every reward it returns (finite)."""
-    scaling = float(value)
-    if not np.isfinite(scaling):
-        raise ValueError(f"reward_scaling must be finite, got {value!r}")
-    return scaling
+    """An adapter's factor on every reward it returns: a number above 0 (as
+    the trainer's own ``reward_scaling``; a negative one would turn the
+    reward into a cost, a string is not a number)."""
+    return checks.number("reward_scaling", value, above=0.0, maximum=1e6)
 
 
 def single_params(scene: Scene | None, path, rules: Rules = DEFAULT) -> EnvParams:
@@ -124,6 +123,14 @@ def check_seed(seed) -> int | None:
     if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
         raise ValueError(f"seed must be an integer >= 0 or None, got {seed!r}")
     return None if seed is None else int(seed)
+
+
+def check_options(options) -> None:
+    """The adapters' ``reset`` takes no options: one given is refused, not
+    ignored (a start step, say, would silently not apply)."""
+    if options is not None and (not isinstance(options, dict) or options):
+        shown = sorted(map(str, options)) if isinstance(options, dict) else repr(options)
+        raise ValueError(f"reset takes no options (starts come from the seed), got {shown}")
 
 
 def check_render_mode(mode):

@@ -59,6 +59,7 @@ from .common import (  # noqa: F401 (re-exported: the adapters' shared core)
     _start,
     action_box,
     check_action,
+    check_options,
     check_render_mode,
     check_seed,
     compiled,
@@ -116,7 +117,8 @@ class FlockCentralEnv(gymnasium.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """A new episode; the same ``seed`` gives the same start. Returns (obs [obs] float32, {})."""
-        super().reset(seed=seed)
+        check_options(options)
+        super().reset(seed=check_seed(seed))
         self.swarm, obs = self._reset_fn(self.params, key_from(self.np_random))
         self.steps, self._over = 0, False
         return np.asarray(obs[0], np.float32), {}
@@ -268,6 +270,7 @@ class FlockVectorEnv(VectorEnv):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Every swarm starts a new episode; returns (obs [num_envs, obs], {"alive", "_alive"})."""
+        check_options(options)
         if seed is not None:
             seed = check_seed(seed)
             super().reset(seed=seed)

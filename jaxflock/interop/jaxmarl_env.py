@@ -23,7 +23,11 @@ own ``step``; ``step_env`` never resets.
 Everything is pure and jittable; vmap ``reset`` over keys and ``step_env`` /
 ``step`` over states. Malformed calls (a missing or unknown agent, an action
 of the wrong shape) raise a one-line ValueError at trace time, before any
-simulation is traced (shapes are static).
+simulation is traced (shapes are static). Actions given as concrete arrays
+(a call outside jit) are also checked on their values: NaN, inf or outside the
+box is a ValueError. Inside a trace values are unknown: a NaN action keeps
+that drone's direction (SPEC 3.4) and the approach's steer clips an action
+outside its box.
 
 Example::
 
@@ -70,6 +74,25 @@ def _shape_dtype(x):
         except (TypeError, ValueError):
             return None, None
     return tuple(x.shape), x.dtype
+
+
+def _check_values(agent: str, action, spec) -> None:
+    """A concrete action's values: finite and inside the approach's box, or one
+    ValueError naming the agent. Inside a trace (jit, vmap, scan) the values are
+    not known: there a NaN row keeps the drone's direction (SPEC 3.4) and the
+    approach's ``steer`` clips what lies outside its box (docs/interop.md)."""
+    if isinstance(action, jax.core.Tracer):
+        return
+    a = np.asarray(action, np.float64)
+    bad = np.flatnonzero(~np.isfinite(a))
+    if bad.size:
+        raise ValueError(f"action of agent {agent!r} is {a.tolist()}: actions must be finite")
+    a32 = a.astype(np.float32)  # compared in float32, as the box is
+    if np.any((a32 < np.float32(spec.action_low)) | (a32 > np.float32(spec.action_high))):
+        raise ValueError(
+            f"action of agent {agent!r} = {a.tolist()} lies outside the action box "
+            f"[{spec.action_low:g}, {spec.action_high:g}] ({spec.name})"
+        )
 
 
 def _opaque(params: EnvParams) -> EnvParams:
@@ -223,6 +246,7 @@ class FlockMultiAgentEnv(MultiAgentEnv):
                 raise ValueError(f"action of agent {a!r} has shape {shape}, expected {want} ({self.approach.name})")
             if dtype is None or not (jnp.issubdtype(dtype, jnp.floating) or jnp.issubdtype(dtype, jnp.integer)):
                 raise ValueError(f"action of agent {a!r} has dtype {dtype}, expected a number type")
+            _check_values(a, actions[a], self.approach)
 
     # ------------------------------------------------------------- jaxmarl API
     def reset(self, key: jax.Array) -> tuple[dict, FlockState]:

@@ -31,6 +31,7 @@ from .common import (
     RENDER_MODES,
     action_box,
     check_action,
+    check_options,
     check_render_mode,
     check_seed,
     compiled,
@@ -119,6 +120,7 @@ class FlockParallelEnv(ParallelEnv):
     def reset(self, seed: int | None = None, options: dict | None = None):
         """A new episode; the same ``seed`` gives the same start (``seed=None``
         continues the generator of the last seed). Returns (obs, infos)."""
+        check_options(options)
         if seed is not None or self._rng is None:
             self._rng = np.random.default_rng(check_seed(seed))
         state, obs = self._reset_fn(self.params, key_from(self._rng))

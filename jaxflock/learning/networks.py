@@ -106,11 +106,22 @@ def check_networks(factory, nets, obs_size: int, action_size: int) -> None:
     except Exception as err:  # a user's networks may raise anything: name them
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise ValueError(f"{what}: its networks fail on observations [B, {obs_size}]: {first}") from None
-    size = nets.parametric_action_distribution.param_size
+    dist = nets.parametric_action_distribution
+    size = dist.param_size
     if isinstance(policy, jax.ShapeDtypeStruct) and policy.shape != (2, size):
         raise ValueError(
             f"{what}: its policy network must output [B, {size}] (the distribution's parameters for "
             f"{action_size} actions), got {list(policy.shape)} for B = 2"
+        )
+    try:
+        action = jax.eval_shape(dist.sample_no_postprocessing, policy, key)
+    except Exception as err:  # a distribution that does not take the policy's output
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ValueError(f"{what}: its distribution cannot sample from its policy's output: {first}") from None
+    if not isinstance(action, jax.ShapeDtypeStruct) or action.shape != (2, action_size):
+        got = list(action.shape) if isinstance(action, jax.ShapeDtypeStruct) else type(action).__name__
+        raise ValueError(
+            f"{what}: its policy must draw [B, {action_size}] actions (the approach's action size), got {got} for B = 2"
         )
     if isinstance(value, jax.ShapeDtypeStruct) and value.shape != (2,):
         raise ValueError(f"{what}: its value network must output [B], got {list(value.shape)} for B = 2")

@@ -160,4 +160,8 @@ def load(
         return load_model_dir(os.path.join(models_dir, text), approach, deterministic, network_factory)
     names = shipped_models(models_dir)
     known = f"shipped models: {', '.join(names)}" if names else "no models are shipped in this install"
+    bare = text.rstrip("/" + os.sep)
+    if bare != text and bare in names:
+        # a trailing '/' asks for a directory; there is none, but the shipped model has the name
+        known = f"the shipped model is {bare!r}, without the '/'"
     raise ValueError(f"no trained policy {text!r}: not a run directory, a model directory or a shipped model ({known})")

@@ -92,6 +92,9 @@ class RLConfig:
         object.__setattr__(self, "start_box", tuple(checks.number("start_box", v, above=0.0) for v in box))
         if spec == approaches.BOIDS:
             raise ValueError("boids has fixed weights and nothing to learn: pick another approach")
+        if spec.obs_size == 0:
+            # a rule (formation): a learner would see nothing, and its box is the rule's gains
+            raise ValueError(f"approach {spec.name!r} observes nothing (an empty observation): nothing to learn")
 
 
 @struct.dataclass

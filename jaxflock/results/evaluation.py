@@ -28,10 +28,11 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Callable, Sequence
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
+from .. import checks
 from ..sim.dynamics import KIND_NAMES
 from ..sim.paths import TRAIN_PATHS, LeaderPath
 from ..sim.rules import DEFAULT, Rules, check_rules
@@ -336,8 +337,10 @@ def evaluate(
     """Run every policy on every scene of ``suite`` (one vmapped rollout each).
 
     Args:
-      policies: (name, policy) pairs, e.g. ``[("boids:4", BoidsPolicy.option(4))]``.
-      suite: default ``Suite.named("test")``.
+      policies: (name, policy) pairs, e.g. ``[("boids:4", BoidsPolicy.option(4))]``,
+        or a dict of them (name -> policy).
+      suite: a :class:`Suite` or a suite's name (``"test"``, ``"validation"``);
+        default ``Suite.named("test")``.
       baseline: a name of ``policies``; the others are compared with it, paired.
       steps: stop every rollout after this many steps (default: whole paths).
       seed: key of stochastic policies.
@@ -350,8 +353,18 @@ def evaluate(
 
     from ..task.env import FlockEnv
 
-    suite = suite or Suite.named("test")
+    if suite is None or isinstance(suite, str):
+        suite = Suite.named("test" if suite is None else suite)
+    if not isinstance(suite, Suite):
+        raise ValueError(f"suite must be a Suite or a suite's name, got {type(suite).__name__}")
+    seed = checks.seed("seed", seed)
     rules = check_rules(rules)
+    if isinstance(policies, Mapping):
+        policies = list(policies.items())
+    policies = list(policies)
+    for item in policies:
+        if not (isinstance(item, (tuple, list)) and len(item) == 2 and isinstance(item[0], str)):
+            raise ValueError(f"policies must be (name, policy) pairs or a dict name -> policy, got {item!r}"[:200])
     names = [n for n, _ in policies]
     if not names:
         raise ValueError("no policies to evaluate")

@@ -109,11 +109,15 @@ class Rules:
         return cls("boxes", "one-sided", "sequential", "exposed", "bodies")
 
     @classmethod
-    def parse(cls, text: str) -> "Rules":
+    def parse(cls, text: "str | Rules") -> "Rules":
         """``default``, ``paper``, or ``field=value`` pairs joined by ``,``
         (e.g. ``contacts=boxes,update=sequential``; unnamed fields default;
-        each field at most once)."""
-        text = str(text).strip()
+        each field at most once). A :class:`Rules` value is itself."""
+        if isinstance(text, Rules):
+            return text
+        if not isinstance(text, str):
+            raise ValueError(f"rules must be a Rules value or its text, got {type(text).__name__}")
+        text = text.strip()
         if text == "default":
             return cls()
         if text == "paper":

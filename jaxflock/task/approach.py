@@ -7,14 +7,21 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
+import re
 from typing import Callable
 
 import jax
+import numpy as np
 
 from ..sim.dynamics import EnvParams, SwarmState
 
 #: The widest action an approach may declare per drone (a policy's output layer is this wide).
 MAX_ACTION_SIZE = 1024
+
+#: What an approach's name may be: a command-line handle (``--approach NAME``) and a record's value.
+NAME = re.compile(r"[A-Za-z][A-Za-z0-9_-]*")
+
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,6 +77,12 @@ class Approach:
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name.strip():
             raise ValueError(f"an approach needs a non-empty name, got {self.name!r}")
+        if not NAME.fullmatch(self.name):
+            # the name is a command-line handle and a record's value: "a:b" would read as options of "a"
+            raise ValueError(
+                f"approach name {self.name!r}: use letters, digits, '_' and '-', starting with a letter "
+                "(':' starts options on the command line, '/' and spaces do not fit a handle)"
+            )
         if not isinstance(self.description, str):
             raise ValueError(f"approach {self.name!r}: description must be a string, got {self.description!r}")
         try:  # once, so a generator is not consumed by the checks
@@ -98,6 +111,12 @@ class Approach:
         if not lo < hi:
             raise ValueError(
                 f"approach {self.name!r}: the action box needs action_low < action_high, got [{lo!r}, {hi!r}]"
+            )
+        if math.isfinite(lo) and math.isfinite(hi) and hi - lo > FLOAT32_MAX:
+            # a policy's actions are float32: lo + (u + 1) / 2 * (hi - lo) would be inf, then NaN
+            raise ValueError(
+                f"approach {self.name!r}: the action box [{lo:g}, {hi:g}] is wider than float32 holds; "
+                "give a box of width below 3.4e38"
             )
         if not isinstance(self.per_drone, bool):
             raise ValueError(f"approach {self.name!r}: per_drone must be True or False, got {self.per_drone!r}")

@@ -124,10 +124,17 @@ def as_directions(raw: jax.Array, dir: jax.Array) -> jax.Array:
     is kept as it is, bit for bit; any other is normalised."""
     raw = jnp.asarray(raw).astype(dir.dtype)
     sq = jnp.sum(raw * raw, axis=-1, keepdims=True)
-    ok = jnp.all(jnp.isfinite(raw), axis=-1, keepdims=True) & (sq >= 1e-24)
+    finite = jnp.all(jnp.isfinite(raw), axis=-1, keepdims=True)
+    ok = finite & (sq >= 1e-24)
     unit = jnp.abs(sq - 1.0) < UNIT_TOLERANCE
     norm = jnp.sqrt(jnp.where(ok, sq, 1.0))
-    return jnp.where(ok, jnp.where(unit, raw, raw / norm), dir)
+    # a finite row whose square overflows (1e30 in float32) is scaled by its largest entry first;
+    # every other row is divided by its own norm, as before, bit for bit
+    big = finite & ~jnp.isfinite(sq)
+    scale = jnp.where(big, jnp.max(jnp.abs(raw), axis=-1, keepdims=True), 1.0)
+    scaled = raw / scale
+    norm = jnp.where(big, jnp.sqrt(jnp.sum(scaled * scaled, axis=-1, keepdims=True)), norm)
+    return jnp.where(ok, jnp.where(unit, raw, jnp.where(big, scaled, raw) / norm), dir)
 
 
 class Steering:
