@@ -3,7 +3,7 @@
 The paper trained with Stable-Baselines3. Here both trainers learn movement
 vector I on training set ``small`` from the same scenes, with jaxflock's
 hyperparameters mapped to SB3's names (:func:`sb3_arguments`), for the same
-member drone-steps and three seeds each (jaxflock also with its CPU
+member drone-steps and five seeds each (jaxflock also with its CPU
 kernels, ``--step-kernel --sgd-kernel``, where they build). SB3 steps the flock through
 ``jaxflock.interop.FlockVectorEnv`` (E swarms x 29 member slots, one jitted
 call per step; parameter sharing: one policy for every slot, as the paper's
@@ -15,7 +15,7 @@ checked against torch, ``jaxflock.interop.sb3.from_sb3``) and is scored like the
 models (survivors less one per unit of leader distance beyond 8).
 
     python benchmarks/peer_trainer.py --smoke    # seconds: checks that the script works
-    python benchmarks/peer_trainer.py --full     # 3 seeds x 3 trainers x 16 M drone-steps (about 25 minutes)
+    python benchmarks/peer_trainer.py --full     # 5 seeds x 3 trainers x 16 M drone-steps (about 45 minutes)
     python benchmarks/peer_trainer.py --full --variant drone_minibatches     # one difference changed
 
 Writes benchmarks/results/peer_trainer.json and peer_trainer.png (validation
@@ -26,9 +26,14 @@ Differences that remain, by design of each library (docs/training.md):
 jaxflock masks the leader's and removed members' rows out of the losses and
 the observation statistics; SB3 sees a removed member's slot as a zero
 observation with zero reward until its swarm resets (SuperSuit's "black
-death"), and its observation statistics include those rows. jaxflock's policy
-is brax's tanh-squashed Gaussian, SB3's an unsquashed Gaussian whose actions
-are clipped to the box.
+death"), and its observation statistics include those rows. Both policies are
+an unsquashed Gaussian with a learned log std per action, clipped to the box
+(jaxflock's default since 2026-12-22, ``MLPNetworks(parametrisation="gaussian")``),
+and both normalisers learn every step.
+
+The variants (``--variant``) change one difference at a time from the trainer
+as it was before that default (brax's tanh policy, statistics once per
+iteration: :func:`before_2026_12_22`), which is what their JSON files measured.
 """
 
 from __future__ import annotations
@@ -56,6 +61,15 @@ def jaxflock_config(seed: int, iterations: int, smoke: bool):
     recipe = dict(approach="vector1", training_set="small", num_envs=64, batch_size=32, num_minibatches=4, seed=seed)
     cfg = PPOConfig(**{**recipe, **size})
     return dataclasses.replace(cfg, num_timesteps=iterations * cfg.drone_steps_per_iteration)
+
+
+def before_2026_12_22(cfg):
+    """``cfg`` with the trainer's defaults as they were when the variants were
+    measured: brax's tanh-squashed policy, observation statistics per iteration."""
+    from jaxflock.learning.networks import MLPNetworks
+
+    old = MLPNetworks(cfg.policy_hidden_layer_sizes, cfg.value_hidden_layer_sizes, parametrisation="tanh")
+    return dataclasses.replace(cfg, network_factory=old, observation_statistics="iteration")
 
 
 def sb3_arguments(cfg) -> dict:
@@ -260,6 +274,9 @@ VARIANTS["sb3_networks_step_statistics"] = lambda cfg: dataclasses.replace(
 VARIANTS["sb3_all_data"] = lambda cfg: dataclasses.replace(
     VARIANTS["sb3_all"](cfg), path_end="truncation", observation_statistics="step"
 )
+# every variant is a change from the trainer as it was measured against (before_2026_12_22);
+# a variant's own network_factory or statistics replace the old ones
+VARIANTS = {name: (lambda cfg, _v=v: _v(before_2026_12_22(cfg))) for name, v in VARIANTS.items()}
 
 
 def _adam_eps(kwargs: dict) -> dict:
@@ -551,8 +568,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     mode = parser.add_mutually_exclusive_group(required=True)
     mode.add_argument("--smoke", action="store_true", help="tiny sizes, one seed: checks that the script works")
-    mode.add_argument("--full", action="store_true", help="3 seeds per trainer, --iterations each")
+    mode.add_argument("--full", action="store_true", help="--seeds seeds per trainer, --iterations each")
     mode.add_argument("--table", action="store_true", help="print the variants' table (docs/peer_trainer.md) and stop")
+    parser.add_argument("--seeds", type=int, default=5, help="with --full: seeds 0 .. N-1 per trainer (5)")
     parser.add_argument("--iterations", type=int, default=216, help="with --full: 74,240 drone-steps each (216)")
     parser.add_argument("--every", type=int, default=27, help="with --full: keep a policy every this many (27)")
     parser.add_argument(
@@ -580,7 +598,7 @@ def main(argv=None) -> int:
         return run_variant(args.variant, (0, 1, 2), args.iterations, args.every, 16, args.out)
     from jaxflock.native import mlp_kernel, step_kernel
 
-    seeds, iterations, every = ((0,), 2, 1) if args.smoke else ((0, 1, 2), args.iterations, args.every)
+    seeds, iterations, every = ((0,), 2, 1) if args.smoke else (tuple(range(args.seeds)), args.iterations, args.every)
     scenes, steps = (2, 200) if args.smoke else (16, None)
     trainers = ("jaxflock", "sb3")
     if step_kernel.available() and mlp_kernel.available():  # jaxflock with its CPU kernels, a third line
@@ -611,6 +629,7 @@ def main(argv=None) -> int:
     last = {name: [r[-1] for r in runs] for name, runs in raw.items()}
     diffs_j = [s for r in last["jaxflock"] for s in r["scores"]]
     diffs_s = [s for r in last["sb3"] for s in r["scores"]]
+    diffs_k = [s for r in last.get("jaxflock_kernels", []) for s in r["scores"]]
     sb3_final = curves["sb3"][-1]["score_mean"]
     reach = next((p for p in curves["jaxflock"] if p["score_mean"] >= sb3_final), None)
     reach_k = next((p for p in curves.get("jaxflock_kernels", []) if p["score_mean"] >= sb3_final), None)
@@ -621,6 +640,13 @@ def main(argv=None) -> int:
             **paired([x for r in a for x in r["scores"]], [x for r in b for x in r["scores"]]),
         }
         for a, b in zip(zip(*raw["jaxflock"]), zip(*raw["sb3"]))
+    ]
+    each_k = [
+        {
+            "drone_steps": a[0]["drone_steps"],
+            **paired([x for r in a for x in r["scores"]], [x for r in b for x in r["scores"]]),
+        }
+        for a, b in zip(zip(*raw.get("jaxflock_kernels", [])), zip(*raw["sb3"]))
     ]
     cfg = jaxflock_config(0, iterations, args.smoke)
     result = {
@@ -649,6 +675,8 @@ def main(argv=None) -> int:
         "curves": curves,
         "final_paired_jaxflock_minus_sb3": paired(diffs_j, diffs_s),
         "paired_jaxflock_minus_sb3_at_each_point": each,
+        "final_paired_jaxflock_kernels_minus_sb3": paired(diffs_k, diffs_s) if diffs_k else None,
+        "paired_jaxflock_kernels_minus_sb3_at_each_point": each_k or None,
         "sb3_final_score": sb3_final,
         "jaxflock_seconds_to_sb3_final_score": None if reach is None else reach["seconds"],
         "sb3_seconds": curves["sb3"][-1]["seconds"],
@@ -669,6 +697,14 @@ def main(argv=None) -> int:
         f"paired jaxflock - sb3 {p['mean']:+.2f} [{p['ci_low'] if p['ci_low'] is None else round(p['ci_low'], 2)}, "
         f"{p['ci_high'] if p['ci_high'] is None else round(p['ci_high'], 2)}]"
     )
+    pk = result["final_paired_jaxflock_kernels_minus_sb3"]
+    if pk is not None:
+        print(
+            f"with the CPU kernels: {curves['jaxflock_kernels'][-1]['score_mean']:.2f}; paired - sb3 {pk['mean']:+.2f} "
+            f"[{pk['ci_low'] if pk['ci_low'] is None else round(pk['ci_low'], 2)}, "
+            f"{pk['ci_high'] if pk['ci_high'] is None else round(pk['ci_high'], 2)}]; SB3's final score in "
+            + ("never" if reach_k is None else f"{reach_k['seconds']:.0f} s")
+        )
     ratio = result["wall_clock_ratio_sb3_over_jaxflock_to_that_score"]
     reached = "never" if reach is None else f"{reach['seconds']:.0f} s"
     print(

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxflock.learning.networks import make_networks
+from jaxflock.learning.networks import MLPNetworks, make_networks
 from jaxflock.learning.ppo import PPOConfig, build_env_params, entropy_given_noise, make_train
 from jaxflock.native import mlp_kernel
 
@@ -207,12 +207,49 @@ def _iterations(cfg, n):
     return run, state
 
 
-def test_ppo_with_the_kernel_tracks_ppo_without_and_repeats_bit_for_bit():
+@pytest.mark.parametrize("parametrisation", ["gaussian", "tanh"])
+def test_the_policy_of_either_parametrisation_by_the_kernel_is_braxs(parametrisation):
+    """The kernel's ``apply`` against brax's own policy module (the Gaussian's
+    MLP, mean layer and learned log std; the tanh policy's MLP): outputs to
+    float32 rounding, and the log-likelihood's gradient in every parameter,
+    the log std included."""
+    from brax.training.acme import running_statistics, specs
+
+    nets = MLPNetworks((16, 16), (16, 16), parametrisation=parametrisation)(12, 3)
+    params = nets.policy_network.init(jax.random.PRNGKey(0))
+    # off their initial values (the Gaussian's log std starts at 0, its mean layer near 0)
+    params = jax.tree_util.tree_map(lambda p: p + 0.3 * jax.random.normal(jax.random.PRNGKey(1), p.shape), params)
+    stats = running_statistics.init_state(specs.Array((12,), jnp.float32))
+    stats = running_statistics.update(stats, 2.0 + 3.0 * jax.random.normal(jax.random.PRNGKey(2), (64, 12)))
+    x = 2.0 + 3.0 * jax.random.normal(jax.random.PRNGKey(3), (257, 12))
+    assert mlp_kernel.applies(params, x)
+    ref = nets.policy_network.apply(stats, params, x)
+    got = mlp_kernel.apply(nets.policy_network, stats, params, x)
+    assert jax.tree_util.tree_structure(ref) == jax.tree_util.tree_structure(got)
+    for a, b in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(got)):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-5)
+    dist = nets.parametric_action_distribution
+    actions = 0.5 * jax.random.normal(jax.random.PRNGKey(4), (257, 3))
+
+    def loss(apply):
+        return lambda q: jnp.sum(dist.log_prob(apply(q), actions))
+
+    g_ref = jax.grad(loss(lambda q: nets.policy_network.apply(stats, q, x)))(params)
+    g_got = jax.grad(loss(lambda q: mlp_kernel.apply(nets.policy_network, stats, q, x)))(params)
+    for a, b in zip(jax.tree_util.tree_leaves(g_ref), jax.tree_util.tree_leaves(g_got)):
+        a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+        assert np.max(np.abs(a - b)) <= 1e-5 * max(np.max(np.abs(a)), 1.0), np.max(np.abs(a - b))
+    if parametrisation == "gaussian":  # the log std is learned: its gradient is not zero
+        assert np.max(np.abs(np.asarray(g_got["params"]["std_logparam"]["log_value"]))) > 1e-3
+
+
+@pytest.mark.parametrize("parametrisation", ["gaussian", "tanh"])
+def test_ppo_with_the_kernel_tracks_ppo_without_and_repeats_bit_for_bit(parametrisation):
     """Both networks' calls in one program (they run at once on XLA's pool: the
     kernel must not wait on pool threads another call holds). One iteration with
     and without it from the same state: the same update to float rounding; the
     same seed twice: identical."""
-    cfg = PPOConfig(**TINY)
+    cfg = PPOConfig(**TINY, network_factory=MLPNetworks((16, 16), (16, 16), parametrisation=parametrisation))
     runs = {}
     for flag in (False, True, True):
         run, state = _iterations(dataclasses.replace(cfg, sgd_kernel=flag), 1)

@@ -230,6 +230,21 @@ def build(cmds) -> argparse.ArgumentParser:
         "trajectories from all swarms",
     )
     tr.add_argument(
+        "--parametrisation",
+        choices=("gaussian", "tanh"),
+        default=None,
+        help="the policy's distribution: gaussian (default: a Gaussian with a learned log std per action, "
+        "Stable-Baselines3's) or tanh (brax's tanh-squashed Gaussian, every run before 2026-12-22)",
+    )
+    tr.add_argument(
+        "--observation-statistics",
+        dest="observation_statistics",
+        choices=("step", "iteration"),
+        default=None,
+        help="when the observation normaliser learns: every step before acting (default) or once per "
+        "iteration (every run before 2026-12-22)",
+    )
+    tr.add_argument(
         "--sgd-kernel",
         action="store_true",
         default=None,

@@ -9,6 +9,7 @@ import sys
 import jax
 
 from ..learning import distributed
+from ..learning.networks import MLPNetworks
 from ..learning.ppo import PPOConfig
 from ..learning.run import train
 from ..results.experiment import load_experiment
@@ -25,6 +26,7 @@ PPO_FLAGS = (
     "sgd_kernel",
     "step_kernel",
     "minibatch_unit",
+    "observation_statistics",
 )
 
 
@@ -39,6 +41,10 @@ def train_config(args) -> PPOConfig:
         changes["random_starts"] = False
     if args.hidden is not None:
         changes["policy_hidden_layer_sizes"] = changes["value_hidden_layer_sizes"] = args.hidden
+    if args.parametrisation is not None:
+        base = exp.ppo if exp is not None else PPOConfig()
+        sizes = args.hidden or base.policy_hidden_layer_sizes, args.hidden or base.value_hidden_layer_sizes
+        changes["network_factory"] = MLPNetworks(*sizes, parametrisation=args.parametrisation)
     if exp is not None:
         if args.out is None:
             args.out = os.path.join("runs", exp.name)

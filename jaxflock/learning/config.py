@@ -23,8 +23,10 @@ from . import rewards, training_env
 from .networks import MLP_RECORD, MLPNetworks, factory_name, recorded_mlp
 from .training_sets import TRAINING_SETS
 
-#: Fields written to config.json only when not at their default, so every
-#: configuration saved before they existed stays equal to itself.
+#: Fields written to config.json only when not at these values, so every
+#: configuration saved before they existed stays equal to itself: a record's
+#: missing key means this value (``observation_statistics`` defaults to
+#: ``"step"`` since 2026-12-22; a record without it ran ``"iteration"``).
 _WRITTEN_WHEN_SET = {
     "sgd_kernel": False,
     "step_kernel": False,
@@ -36,6 +38,8 @@ _WRITTEN_WHEN_SET = {
     "path_end": "termination",
     "observation_statistics": "iteration",
 }
+#: What a record without a ``network`` key ran: brax's tanh policy, SiLU.
+OLD_NETWORK_RECORD = f"{MLP_RECORD}:silu"
 MINIBATCH_UNITS = ("swarm", "drone")
 ADVANTAGES = ("minibatch", "rollout")
 DEAD_ROWS = ("masked", "kept")
@@ -184,7 +188,9 @@ class PPOConfig:
         ``"rollout"`` (once per iteration, before SGD). ``dead_rows``: a
         removed member's rows ``"masked"`` or ``"kept"`` (zero rows counted
         until the episode ends). ``observation_statistics``: the normaliser
-        learns once per ``"iteration"`` or every ``"step"`` before acting.
+        learns every ``"step"`` before acting (the default since 2026-12-22,
+        as Stable-Baselines3's ``VecNormalize``) or once per ``"iteration"``
+        (every run before).
       rules: the rule set of the learning environment (a
         :class:`~jaxflock.sim.rules.Rules` or its name: ``default``, ``paper``).
       step_kernel, sgd_kernel: the CPU kernels (:mod:`jaxflock.native.kernels`): the
@@ -221,7 +227,7 @@ class PPOConfig:
     advantages: str = "minibatch"
     rules: Rules | str = "default"
     dead_rows: str = "masked"
-    observation_statistics: str = "iteration"
+    observation_statistics: str = "step"
 
     @classmethod
     def setting_names(cls) -> tuple[str, ...]:
@@ -281,7 +287,7 @@ class PPOConfig:
     def _take_mlp_sizes(self, net: MLPNetworks) -> None:
         """An :class:`MLPNetworks` factory's sizes become the two hidden-size
         fields, so the record states the networks that ran and a run reloads
-        without the factory; a SiLU one is the default and is kept as None."""
+        without the factory; the default kind (SiLU, Gaussian) is kept as None."""
         default = dataclasses.fields(self)
         defaults = {f.name: f.default for f in default}
         for field, sizes in (
@@ -295,7 +301,7 @@ class PPOConfig:
                     f"but {field}={given}: give one of them"
                 )
             object.__setattr__(self, field, sizes)
-        if net.activation == "silu":
+        if net == MLPNetworks(net.policy_hidden, net.value_hidden):
             object.__setattr__(self, "network_factory", None)
 
     @property
@@ -338,10 +344,12 @@ class PPOConfig:
         data = {**task, **data}
         data["rules"] = self.rules.record  # every field: a record keeps its meaning when a default changes
         del data["network_factory"]
-        if isinstance(self.network_factory, MLPNetworks):  # sizes are in the two fields
-            data["network"] = f"{MLP_RECORD}:{self.network_factory.activation}"
-        elif self.network_factory is not None:
-            data["network"] = factory_name(self.network_factory)
+        net = self.networks
+        if isinstance(net, MLPNetworks):  # sizes are in the two fields; no key: brax's tanh SiLU MLP
+            if net.record != OLD_NETWORK_RECORD:
+                data["network"] = net.record
+        else:
+            data["network"] = factory_name(net)
         for name, default in _WRITTEN_WHEN_SET.items():
             if data[name] == default:
                 del data[name]
@@ -359,6 +367,8 @@ class PPOConfig:
         if unknown:
             raise ValueError(f"unknown config keys {sorted(unknown)}")
         data["rules"] = Rules.from_record(data.get("rules"))
+        for name, value in _WRITTEN_WHEN_SET.items():
+            data.setdefault(name, value)  # a missing key: what ran before the field existed
         if "start_box" in data:
             data["start_box"] = tuple(data["start_box"])
         mlp = recorded_mlp(
@@ -366,8 +376,7 @@ class PPOConfig:
         )
         if network is not None and mlp is None:
             raise ValueError(f"the record names network factory {network!r}: build the PPOConfig with it")
-        if network is not None:
-            data["network_factory"] = mlp
+        data["network_factory"] = mlp
         return cls(**data)
 
 
@@ -395,6 +404,7 @@ def record_defaults() -> dict:
     """What a record's missing key means: every recorded field at its default."""
     defaults = PPOConfig().to_json()
     defaults.update(_WRITTEN_WHEN_SET)
+    defaults["network"] = OLD_NETWORK_RECORD
     task = training_env.RLConfig()
     defaults.update({name: getattr(task, name) for name in _TASK_WRITTEN_WHEN_SET})
     return defaults

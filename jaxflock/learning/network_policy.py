@@ -18,8 +18,10 @@ class NetworkPolicy:
     """A brax PPO policy network with its observation normaliser.
 
     ``act(obs, key)`` returns actions in the approach's box: the mode of the
-    tanh-Gaussian when ``deterministic`` (the default, for evaluation), a
-    sample otherwise. With ``kernel`` the network runs by the CPU kernel's
+    policy's distribution when ``deterministic`` (the default, for evaluation:
+    the Gaussian's mean, or the tanh-Gaussian's squashed mean), a sample
+    otherwise (a Gaussian's action outside the box is clipped by the
+    approach's steer). With ``kernel`` the network runs by the CPU kernel's
     inference call where it applies (:mod:`jaxflock.native.kernels`; the JAX
     environment asks for it with its step kernel): the same function to
     float32 rounding, not bit for bit.

@@ -5,15 +5,17 @@ A **network factory** is brax's ``network_factory(observation_size,
 action_size, preprocess_observations_fn=...) -> PPONetworks`` (for example
 ``functools.partial(brax.training.agents.ppo.networks.make_ppo_networks,
 policy_hidden_layer_sizes=(128, 128))``). jaxflock's default is
-:class:`MLPNetworks`, a frozen value (hidden sizes, activation), so networks
-are cached by what they are, never by an approach's name: two factories that
-are equal build one set of networks, a changed one builds new ones.
+:class:`MLPNetworks`, a frozen value (hidden sizes, activation, policy
+parametrisation), so networks are cached by what they are, never by an
+approach's name: two factories that are equal build one set of networks, a
+changed one builds new ones.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from typing import Any, Callable
 
 import jax
@@ -32,6 +34,16 @@ MLP_RECORD = "mlp"
 #: Activations an :class:`MLPNetworks` may name (None: brax's default, SiLU).
 ACTIVATIONS = {"silu": None, "relu": linen.relu, "tanh": linen.tanh, "elu": linen.elu}
 
+#: How an :class:`MLPNetworks` policy turns its MLP into an action distribution
+#: (docs/training.md, "The policy's parametrisation"). ``gaussian``: a Gaussian
+#: whose mean is the MLP's output and whose log standard deviation is one learned
+#: parameter per action (0 at the start), orthogonal weights (gain sqrt 2, 0.01 on
+#: the mean's layer: the policy starts near the box's centre); actions outside the
+#: box are clipped by the approach's steer (Stable-Baselines3's policy, the default
+#: since 2026-12-22). ``tanh``: brax's tanh-squashed Gaussian, the MLP giving mean
+#: and a softplus scale per action, LeCun-uniform weights (every run before).
+PARAMETRISATIONS = ("gaussian", "tanh")
+
 
 def layer_sizes(name: str, value) -> tuple[int, ...]:
     """``value`` as a tuple of hidden-layer widths, or a ValueError naming ``name``."""
@@ -40,32 +52,60 @@ def layer_sizes(name: str, value) -> tuple[int, ...]:
 
 @dataclasses.dataclass(frozen=True)
 class MLPNetworks:
-    """brax's PPO networks: a tanh-Gaussian policy MLP and a value MLP,
-    observations normalised by brax's running statistics.
+    """brax's PPO networks: a policy MLP and a value MLP, observations
+    normalised by brax's running statistics.
 
     Attributes:
       policy_hidden, value_hidden: hidden layer widths.
       activation: a key of :data:`ACTIVATIONS`.
+      parametrisation: the policy's distribution, one of :data:`PARAMETRISATIONS`
+        (``gaussian``, the default; ``tanh``, brax's, every run before 2026-12-22).
     """
 
     policy_hidden: tuple[int, ...] = (64, 64)
     value_hidden: tuple[int, ...] = (64, 64)
     activation: str = "silu"
+    parametrisation: str = "gaussian"
 
     def __post_init__(self):
         for what in ("policy_hidden", "value_hidden"):
             object.__setattr__(self, what, layer_sizes(what, getattr(self, what)))
-        if self.activation not in ACTIVATIONS:
+        if not isinstance(self.activation, str) or self.activation not in ACTIVATIONS:
             raise ValueError(f"unknown activation {self.activation!r}: use one of {', '.join(ACTIVATIONS)}")
+        if not isinstance(self.parametrisation, str) or self.parametrisation not in PARAMETRISATIONS:
+            raise ValueError(
+                f"unknown policy parametrisation {self.parametrisation!r}: use one of {', '.join(PARAMETRISATIONS)}"
+            )
 
     @property
     def name(self) -> str:
         return "mlp"
 
+    @property
+    def record(self) -> str:
+        """How a run records it (the sizes are the run's two hidden-size
+        fields): ``mlp:silu`` for brax's tanh policy, as every earlier record
+        means, ``mlp:silu:gaussian`` for the Gaussian one."""
+        suffix = "" if self.parametrisation == "tanh" else f":{self.parametrisation}"
+        return f"{MLP_RECORD}:{self.activation}{suffix}"
+
     def __call__(
         self, observation_size: int, action_size: int, preprocess_observations_fn=running_statistics.normalize
     ):
         extra = {} if ACTIVATIONS[self.activation] is None else {"activation": ACTIVATIONS[self.activation]}
+        if self.parametrisation == "gaussian":
+            orthogonal = jax.nn.initializers.orthogonal
+            extra.update(
+                distribution_type="normal",
+                noise_std_type="log",
+                init_noise_std=1.0,
+                policy_network_kernel_init_fn=orthogonal,
+                policy_network_kernel_init_kwargs={"scale": math.sqrt(2.0)},
+                value_network_kernel_init_fn=orthogonal,
+                value_network_kernel_init_kwargs={"scale": math.sqrt(2.0)},
+                mean_kernel_init_fn=orthogonal,
+                mean_kernel_init_kwargs={"scale": 0.01},
+            )
         return ppo_networks.make_ppo_networks(
             observation_size,
             action_size,
@@ -153,18 +193,23 @@ def to_action_box(approach, u: jax.Array) -> jax.Array:
 
 def kernel_fits(factory: Callable) -> bool:
     """Whether networks of ``factory`` are the kind the SGD kernel computes
-    (brax's MLP with SiLU between layers)."""
+    (brax's MLP with SiLU between layers, under either parametrisation: the
+    Gaussian's log standard deviation is outside the MLP, in JAX)."""
     return isinstance(factory, MLPNetworks) and factory.activation == "silu"
 
 
 def recorded_mlp(recorded, policy_hidden, value_hidden) -> MLPNetworks | None:
-    """The :class:`MLPNetworks` a run's record names (none recorded: the
-    default SiLU MLP of its sizes), or None for a user's factory."""
+    """The :class:`MLPNetworks` a run's record names, or None for a user's
+    factory. None recorded: brax's tanh policy with SiLU (what every run
+    recorded without the field ran); ``mlp:ACT`` the tanh policy with ACT,
+    ``mlp:ACT:gaussian`` the Gaussian one (:attr:`MLPNetworks.record`)."""
     if recorded is None:
-        return MLPNetworks(tuple(policy_hidden), tuple(value_hidden))
-    kind, _, activation = str(recorded).partition(":")
-    if kind == MLP_RECORD and activation in ACTIVATIONS:
-        return MLPNetworks(tuple(policy_hidden), tuple(value_hidden), activation)
+        return MLPNetworks(tuple(policy_hidden), tuple(value_hidden), "silu", "tanh")
+    kind, _, rest = str(recorded).partition(":")
+    activation, _, parametrisation = rest.partition(":")
+    parametrisation = parametrisation or "tanh"
+    if kind == MLP_RECORD and activation in ACTIVATIONS and parametrisation in PARAMETRISATIONS:
+        return MLPNetworks(tuple(policy_hidden), tuple(value_hidden), activation, parametrisation)
     return None
 
 

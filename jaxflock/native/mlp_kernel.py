@@ -73,11 +73,39 @@ def available() -> bool:
     )
 
 
-def layer_widths(params) -> tuple[int, ...]:
-    """The widths (input, hidden..., output) of a brax MLP's parameters
-    ``{'params': {'hidden_0': {'kernel', 'bias'}, ...}}``."""
+#: brax's Gaussian policy with one learned log standard deviation per action
+#: (``PolicyModuleWithStd``, ``noise_std_type="log"``): an MLP activated after its
+#: last hidden layer, then a linear mean layer, then the std outside the MLP.
+_GAUSSIAN = {"MLP_0", "Dense_0", "std_logparam"}
+
+
+def _layers(params) -> list:
+    """The dense layers, in order, of a brax MLP's parameters ``{'params':
+    {'hidden_0': {'kernel', 'bias'}, ...}}`` or of the Gaussian policy's (its
+    MLP's hidden layers, then the mean layer): the kernel's one function,
+    SiLU between the layers, none after the last."""
     layers = params["params"]
-    kernels = [layers[f"hidden_{i}"]["kernel"] for i in range(len(layers))]
+    if set(layers) == _GAUSSIAN:
+        hidden = layers["MLP_0"]
+        return [hidden[f"hidden_{i}"] for i in range(len(hidden))] + [layers["Dense_0"]]
+    return [layers[f"hidden_{i}"] for i in range(len(layers))]
+
+
+def _known(params) -> bool:
+    layers = params.get("params") if isinstance(params, dict) else None
+    if not isinstance(layers, dict) or not layers:
+        return False
+    if set(layers) == _GAUSSIAN:
+        hidden = layers["MLP_0"]
+        return set(layers["std_logparam"]) == {"log_value"} and set(hidden) == {
+            f"hidden_{i}" for i in range(len(hidden))
+        }
+    return set(layers) == {f"hidden_{i}" for i in range(len(layers))}
+
+
+def layer_widths(params) -> tuple[int, ...]:
+    """The widths (input, hidden..., output) of the network's dense layers (:func:`_layers`)."""
+    kernels = [layer["kernel"] for layer in _layers(params)]
     return (kernels[0].shape[-2],) + tuple(k.shape[-1] for k in kernels)
 
 
@@ -91,6 +119,7 @@ def applies(params, x) -> bool:
     """Whether the kernel can stand in for brax's MLP here."""
     return (
         x.dtype == jnp.float32
+        and _known(params)
         and fits(layer_widths(params))
         and native.one_device(WHAT, "brax's networks")
         and available()
@@ -98,10 +127,9 @@ def applies(params, x) -> bool:
 
 
 def _flatten(params) -> jax.Array:
-    layers = params["params"]
     parts = []
-    for i in range(len(layers)):
-        parts += [layers[f"hidden_{i}"]["kernel"].reshape(-1), layers[f"hidden_{i}"]["bias"]]
+    for layer in _layers(params):
+        parts += [layer["kernel"].reshape(-1), layer["bias"]]
     return jnp.concatenate(parts)
 
 
@@ -175,8 +203,12 @@ def apply(network, normalizer, params, obs: jax.Array, differentiable: bool = Tr
     """brax's ``network.apply(normalizer, params, obs)`` (a policy or value
     network of ``make_networks``: normalise, then the MLP), by the kernel where it
     applies (:func:`mlp`, or :func:`infer` where no gradient is taken), by brax's
-    network elsewhere; the output shaped as brax's (the value network's squeezed)."""
+    network elsewhere; the output shaped as brax's (the value network's squeezed;
+    the Gaussian policy's ``(mean, std)``, its std ``exp(log_std)`` in JAX)."""
     if not applies(params, obs):
         return network.apply(normalizer, params, obs)
     out = (mlp if differentiable else infer)(params, running_statistics.normalize(obs, normalizer))
+    if set(params["params"]) == _GAUSSIAN:
+        std = jnp.exp(params["params"]["std_logparam"]["log_value"])
+        return out, jnp.broadcast_to(std, out.shape)
     return out.reshape(jax.eval_shape(network.apply, normalizer, params, obs).shape)

@@ -1,0 +1,155 @@
+"""The trainer's defaults since 2026-12-22 (issue 31): a Gaussian policy with a
+learned log standard deviation (Stable-Baselines3's parametrisation) and
+observation statistics learned every step; every earlier record still reads
+as what it ran (brax's tanh policy, statistics once per iteration)."""
+
+import dataclasses
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxflock
+from jaxflock import cli
+from jaxflock.learning import PPOConfig, train
+from jaxflock.learning.networks import MLPNetworks, make_networks
+from jaxflock.learning.shipped import MODELS_DIR, shipped_models
+
+TINY = dict(
+    approach="vector2",
+    num_envs=4,
+    batch_size=4,
+    num_minibatches=2,
+    unroll_length=5,
+    episode_length=100,
+    n_drones=6,
+    policy_hidden_layer_sizes=(16, 16),
+    value_hidden_layer_sizes=(16, 16),
+)
+
+
+def test_the_default_is_the_gaussian_policy_with_step_statistics():
+    cfg = PPOConfig()
+    assert cfg.networks == MLPNetworks((64, 64), (64, 64), "silu", "gaussian")
+    assert cfg.observation_statistics == "step"
+    record = cfg.to_json()
+    assert record["network"] == "mlp:silu:gaussian" and record["observation_statistics"] == "step"
+    again = PPOConfig.from_json(record)
+    assert again.networks == cfg.networks and again.observation_statistics == "step"
+
+
+def test_the_gaussian_policy_is_sb3s_at_its_start():
+    """SB3's ActorCriticPolicy at initialisation, by its definition: the action
+    mean near 0 (orthogonal mean layer, gain 0.01), a log std of 0 per action
+    (std 1), no tanh; hidden layers orthogonal with gain sqrt(2)."""
+    nets = make_networks("vector1", MLPNetworks())
+    params = nets.policy_network.init(jax.random.PRNGKey(0))
+    layers = params["params"]
+    np.testing.assert_array_equal(np.asarray(layers["std_logparam"]["log_value"]), np.zeros(3))
+    w = np.asarray(layers["MLP_0"]["hidden_1"]["kernel"], np.float64)
+    np.testing.assert_allclose(w.T @ w, 2.0 * np.eye(64), atol=1e-4)  # orthogonal, gain sqrt(2)
+    mean_w = np.asarray(layers["Dense_0"]["kernel"], np.float64)
+    np.testing.assert_allclose(np.linalg.svd(mean_w, compute_uv=False), 0.01, rtol=1e-4)
+    from brax.training.acme import running_statistics, specs
+
+    size = jaxflock.task.approaches.get("vector1").obs_size
+    stats = running_statistics.init_state(specs.Array((size,), jnp.float32))
+    obs = jax.random.normal(jax.random.PRNGKey(1), (1000, size))
+    mean, std = nets.policy_network.apply(stats, params, obs)
+    assert float(jnp.max(jnp.abs(mean))) < 0.5 and np.allclose(np.asarray(std), 1.0)
+    # actions are not squashed: a sample lies outside [-1, 1] about a third of the time at std 1
+    dist = nets.parametric_action_distribution
+    raw = dist.sample_no_postprocessing((mean, std), jax.random.PRNGKey(2))
+    outside = float(jnp.mean(jnp.abs(dist.postprocess(raw)) > 1.0))
+    assert 0.25 < outside < 0.40, outside  # 2 * (1 - Phi(1)) = 0.317
+
+
+def test_every_shipped_record_reads_as_what_it_ran():
+    """The shipped models were trained before the change: their records hold
+    no network and no statistics key, and read as brax's tanh policy with
+    statistics per iteration; rebuilt, the record is unchanged."""
+    names = shipped_models(MODELS_DIR)
+    assert len(names) >= 16
+    for name in names:
+        with open(f"{MODELS_DIR}/{name}/model.json") as fh:
+            rec = json.load(fh)["config"]
+        assert "network" not in rec and "observation_statistics" not in rec, name
+        kept = {k: v for k, v in rec.items() if k not in ("trainer", "obs_size", "action_size", "rules")}
+        cfg = PPOConfig.from_json(kept)
+        assert cfg.networks.parametrisation == "tanh" and cfg.observation_statistics == "iteration", name
+        back = cfg.to_json()
+        assert "network" not in back and "observation_statistics" not in back, name
+    policy = jaxflock.load_policy("vector1_small")
+    assert policy.network.parametrisation == "tanh"
+
+
+def test_a_default_run_trains_records_and_reloads(tmp_path):
+    cfg = PPOConfig(**TINY)
+    cfg = dataclasses.replace(cfg, num_timesteps=2 * cfg.drone_steps_per_iteration)
+    train(cfg, str(tmp_path / "run"), quiet=True)
+    with open(tmp_path / "run" / "config.json") as fh:
+        rec = json.load(fh)
+    assert rec["network"] == "mlp:silu:gaussian" and rec["observation_statistics"] == "step"
+    policy = jaxflock.load_policy(str(tmp_path / "run"))
+    assert policy.network == MLPNetworks((16, 16), (16, 16))
+    # the policy's log std was learned: it moved from 0
+    log_std = np.asarray(policy.policy_params["params"]["std_logparam"]["log_value"])
+    assert np.all(np.isfinite(log_std)) and np.abs(log_std).max() > 0
+    env = jaxflock.FlockEnv(jaxflock.Scene.reference(0, n_drones=6), "test")
+    run = env.rollout(policy, steps=5)
+    assert np.all(np.isfinite(np.asarray(run.final_state.pos)))
+
+
+def _run(capsys, *argv):
+    code = cli.main([str(a) for a in argv])
+    _, err = capsys.readouterr()
+    return code, err
+
+
+@pytest.mark.parametrize(
+    "flags, network, statistics",
+    [
+        ([], "mlp:silu:gaussian", "step"),
+        (["--parametrisation", "tanh", "--observation-statistics", "iteration"], None, None),
+    ],
+    ids=["default", "before"],
+)
+def test_the_command_line_trains_either_and_records_it(tmp_path, capsys, flags, network, statistics):
+    base = ["train", "--approach", "vector2", "--set", "small", "--envs", "4", "--batch-size", "4"]
+    base += ["--num-minibatches", "2", "--unroll-length", "5", "--episode-length", "100", "--hidden", "16,16"]
+    out = tmp_path / "run"
+    code, err = _run(capsys, *base, *flags, "--steps", 2 * 5 * 4 * 29, "--quiet", "--out", out)
+    assert code == 0, err
+    with open(out / "config.json") as fh:
+        rec = json.load(fh)
+    # "before" records exactly as every earlier run did: neither key
+    assert rec.get("network") == network and rec.get("observation_statistics") == statistics
+    # a resume asking for the other kind is refused, naming the field
+    other = ["--parametrisation", "tanh"] if not flags else []
+    if other:
+        code, err = _run(capsys, *base, *other, "--steps", 4 * 5 * 4 * 29, "--resume", "--quiet", "--out", out)
+        assert code == 2 and "network was 'mlp:silu:gaussian', now 'mlp:silu'" in err, err
+
+
+def test_one_iteration_under_either_parametrisation_moves_the_policy():
+    """One iteration under each parametrisation: finite losses, and the
+    policy moves (a learned log std that never moved, or NaN, would show)."""
+    from jaxflock.learning.ppo import build_env_params, make_train
+
+    for parametrisation in ("gaussian", "tanh"):
+        cfg = PPOConfig(**TINY, network_factory=MLPNetworks((16, 16), (16, 16), parametrisation=parametrisation))
+        trainer = make_train(dataclasses.replace(cfg, num_timesteps=cfg.drone_steps_per_iteration))
+        params = build_env_params(cfg)
+        state = jax.jit(trainer.init)(jax.random.PRNGKey(0), params)
+        new, metrics = jax.jit(lambda s: trainer.iterations(s, params, 1))(state)
+        assert all(math.isfinite(float(np.asarray(v).ravel()[-1])) for v in metrics.values()), parametrisation
+        moved = max(
+            float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
+            for a, b in zip(
+                jax.tree_util.tree_leaves(new.params.policy), jax.tree_util.tree_leaves(state.params.policy)
+            )
+        )
+        assert moved > 1e-5, parametrisation
