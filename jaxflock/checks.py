@@ -113,7 +113,7 @@ MAX_WIDTH = 2**16
 
 def sizes(name: str, value) -> tuple[int, ...]:
     """A non-empty list of positive integers (hidden layer widths), each at most MAX_WIDTH."""
-    if isinstance(value, (str, bytes)) or not isinstance(value, Iterable):
+    if isinstance(value, (str, bytes, set, frozenset)) or not isinstance(value, Iterable):  # a set has no order
         raise SettingError(f"{name} must be a list of positive integers, got {_shown(value)}")
     out = tuple(value)
     if not out or any(isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1 for v in out):

@@ -4,9 +4,11 @@ accepted with the meaning written there."""
 
 import dataclasses
 import os
+import re
 import subprocess
 import sys
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -71,21 +73,19 @@ def test_adapter_reward_scaling_is_a_positive_number(value):
     one_line(err, "reward_scaling")
 
 
-def test_adapters_refuse_reset_options_and_negative_seeds_in_one_line():
+def test_adapters_take_reset_options_as_the_apis_do_and_refuse_negative_seeds_in_one_line():
     pz = pytest.importorskip("jaxflock.interop.pettingzoo_env")
     gym = pytest.importorskip("jaxflock.interop.gymnasium_env")
     par = pz.FlockParallelEnv(random_starts=False)
-    with pytest.raises(ValueError) as err:
-        par.reset(seed=0, options={"start_step": 100})
-    one_line(err, "start_step", "no options")
-    par.reset(seed=0, options={})  # an empty dict asks for nothing
+    # PettingZoo's and Gymnasium's API tests pass options of their own: accepted, none understood,
+    # so the start is the seed's whatever the options say
+    a, _ = par.reset(seed=0, options={"start_step": 100})
+    b, _ = par.reset(seed=0)
+    assert all(np.array_equal(a[k], b[k]) for k in a)
     central = gym.FlockCentralEnv()
     with pytest.raises(ValueError) as err:  # was gymnasium's own error type
         central.reset(seed=-5)
     one_line(err, "seed", "-5")
-    with pytest.raises(ValueError) as err:
-        central.reset(seed=1, options={"start_step": 5})
-    one_line(err, "start_step")
 
 
 def test_evaluate_takes_a_dict_and_a_suite_name_and_checks_its_seed():
@@ -116,20 +116,22 @@ def test_rules_parse_takes_a_rules_value_as_itself():
     one_line(err, "rules")
 
 
-def test_a_value_flag_given_twice_is_refused(tmp_path):
+def test_a_value_flag_given_twice_takes_the_last_and_the_record_says_so(tmp_path):
+    # argparse's and POSIX tools' way: a wrapper appends its overrides; what ran is recorded
+    import json
+
     env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3")
-    argv = ["evaluate", "boids:2", "--rules", "paper", "--rules=default", "--scenes", "2", "--steps", "2"]
+    argv = ["evaluate", "boids:2", "--rules", "paper", "--rules=avoidance=obstacles", "--scenes", "2", "--steps", "2"]
     out = subprocess.run(
-        [sys.executable, "-m", "jaxflock", *argv, "--out", str(tmp_path / "e")],
+        [sys.executable, "-m", "jaxflock", *argv, "--quiet", "--out", str(tmp_path / "e")],
         capture_output=True,
         text=True,
         env=env,
         timeout=300,
     )
-    lines = [line for line in out.stderr.strip().splitlines() if line.strip()]
-    assert out.returncode == 2 and len(lines) == 1, out.stderr
-    assert "--rules given more than once ('paper', then 'default')" in lines[0]
-    assert not (tmp_path / "e").exists()
+    assert out.returncode == 0, out.stderr[-2000:]
+    with open(tmp_path / "e" / "evaluation.json") as fh:
+        assert Rules.from_record(json.load(fh)["rules"]) == Rules(avoidance="obstacles")
 
 
 def test_a_shipped_name_with_a_trailing_slash_is_pointed_at_the_name(tmp_path, monkeypatch):
@@ -137,3 +139,203 @@ def test_a_shipped_name_with_a_trailing_slash_is_pointed_at_the_name(tmp_path, m
     with pytest.raises(ValueError) as err:
         jaxflock.load_policy("vector1_small/")
     one_line(err, "'vector1_small'", "without the '/'")
+
+
+# ------------------------------------------ the fourth hostile round (issue 34's fresh round)
+def _zero_policy(shape_of):
+    from flax import struct
+
+    @struct.dataclass
+    class Drawn:
+        approach: object = struct.field(pytree_node=False, default=approaches.VECTOR2)
+
+        def act(self, obs, key):
+            return jnp.zeros(shape_of(obs))
+
+    return Drawn()
+
+
+def test_a_policy_is_checked_on_what_it_is_and_what_act_returns():
+    env = jaxflock.FlockEnv(jaxflock.Scene.reference(0, n_drones=6), "test")
+    state = env.reset()
+
+    class Plain:  # not a pytree
+        approach = approaches.VECTOR2
+
+        def act(self, obs, key):
+            return jnp.zeros((obs.shape[0], 3))
+
+    for policy, words in (
+        (_zero_policy(lambda o: (o.shape[0], 2)), ("act(obs, key)", "(6, 3)", "(6, 2)")),
+        (_zero_policy(lambda o: (1, 3)), ("act(obs, key)", "(6, 3)", "(1, 3)")),
+        (Plain(), ("pytree",)),
+        (None, ("policy None", "act(obs, key)")),
+    ):
+        with pytest.raises(ValueError) as err:
+            env.step(state, policy)
+        one_line(err, *words)
+    with pytest.raises(ValueError) as err:
+        evaluate([("none", None)], Suite.named("test", scenes=2, n_drones=6), steps=2)
+    one_line(err, "policy None")
+    new, _ = env.step(state, _zero_policy(lambda o: (o.shape[0], 3)))  # the right shape steps
+    assert np.all(np.isfinite(np.asarray(new.pos)))
+
+
+def test_a_factory_that_raises_or_takes_other_arguments_is_named():
+    from jaxflock.learning.networks import MLPNetworks, make_networks
+
+    def raising(observation_size, action_size, preprocess_observations_fn):
+        raise KeyError("nope")
+
+    def two_arg(observation_size, action_size):
+        return MLPNetworks((8,), (8,))(observation_size, action_size)
+
+    for factory, words in ((raising, ("'raising'", "KeyError")), (two_arg, ("'two_arg'", "TypeError"))):
+        with pytest.raises(ValueError) as err:
+            make_networks(approaches.VECTOR2, factory)
+        one_line(err, "network factory", *words)
+
+    @dataclasses.dataclass  # not frozen: unhashable, and still a factory
+    class Unhashable:
+        width: int = 8
+
+        def __call__(self, observation_size, action_size, preprocess_observations_fn):
+            return MLPNetworks((self.width,), (self.width,))(observation_size, action_size, preprocess_observations_fn)
+
+    nets = make_networks(approaches.VECTOR2, Unhashable())
+    assert nets.parametric_action_distribution is not None
+
+
+@pytest.mark.parametrize(
+    "record, words",
+    [
+        (None, ("dict of settings", "NoneType")),
+        ("vector1", ("dict of settings", "str")),
+        ({"approach": "vector1", "start_box": 5}, ("start_box",)),
+        ({"approach": "vector1", "policy_hidden_layer_sizes": 64}, ("policy_hidden_layer_sizes",)),
+        ({"approach": "vector1", "training_set": ["small"]}, ("training set",)),
+    ],
+)
+def test_a_bad_record_or_setting_is_one_line(record, words):
+    from jaxflock.learning import PPOConfig
+
+    with pytest.raises(ValueError) as err:
+        if isinstance(record, dict) and "training_set" in record:
+            PPOConfig(**record)
+        else:
+            PPOConfig.from_json(record)
+    one_line(err, *words)
+
+
+def test_a_runs_own_config_json_reads_back():
+    from jaxflock.learning import PPOConfig
+    from jaxflock.learning.config import config_json
+
+    cfg = PPOConfig(approach="vector1", num_envs=8, batch_size=8)
+    assert PPOConfig.from_json(config_json(cfg)) == cfg
+
+
+def test_random_starts_need_a_path_longer_than_min_remaining():
+    from jaxflock.learning import PPOConfig
+    from jaxflock.learning.ppo import build_env_params
+
+    with pytest.raises(ValueError) as err:
+        build_env_params(PPOConfig(approach="vector1", num_envs=2, batch_size=2, min_remaining=10**7))
+    one_line(err, "min_remaining (10,000,000)", "shortest path")
+    pz = pytest.importorskip("jaxflock.interop.pettingzoo_env")
+    # the adapters' episodes: a scene whose path is shorter than the default min_remaining (500)
+    from jaxflock.sim.paths import LeaderPath
+
+    test = LeaderPath.load("test")
+    short = dataclasses.replace(test, codes=test.codes[:400], name="short")
+    with pytest.raises(ValueError) as err:
+        pz.FlockParallelEnv(path=short)
+    one_line(err, "min_remaining (500)", "shortest path's length")
+    # without random starts the path's length does not matter
+    build_env_params(PPOConfig(approach="vector1", num_envs=2, batch_size=2, min_remaining=10**7, random_starts=False))
+
+
+def test_the_vector_env_checks_its_counts():
+    gym = pytest.importorskip("jaxflock.interop.gymnasium_env")
+    scene = jaxflock.Scene.reference(0, n_drones=6)
+    for kwargs, words in (
+        (dict(num_swarms=True), ("num_swarms", "True")),
+        (dict(num_swarms=2.5), ("num_swarms", "2.5")),
+        (dict(scenes=scene, path="test", n_drones=30), ("n_drones=30", "[6]")),
+    ):
+        with pytest.raises(ValueError) as err:
+            gym.FlockVectorEnv(**kwargs)
+        one_line(err, *words)
+    assert gym.FlockVectorEnv(scenes=scene, path="test", num_swarms=2.0).num_envs == 10  # an integral float counts
+
+
+def test_the_parity_harness_checks_its_arguments_and_defaults_to_the_precisions_tolerance():
+    import jax
+
+    from jaxflock.parity.compare import replay, replay_statistical, replay_windows
+
+    scene = jaxflock.Scene.reference(0, n_drones=6)
+    policy = jaxflock.BoidsPolicy.option(2)
+    for call, words in (
+        (lambda: replay_windows(scene, "test", policy, window=10, steps=0), ("steps", "0")),
+        (lambda: replay_windows(scene, "test", policy, window=10, steps=5, tolerance=float("nan")), ("tolerance",)),
+        (lambda: replay(scene, "test", policy, steps=5, tolerance=-1), ("tolerance", "-1")),
+        (lambda: replay_windows(scene, "test", policy, window=10, steps=5, key=5), ("key", "PRNG")),
+        (lambda: replay_statistical(3, policy, steps=5), ("suite",)),
+    ):
+        with pytest.raises(ValueError) as err:
+            call()
+        one_line(err, *words)
+    # float32: the default tolerance is float32's (1e-3), so correct engines agree
+    report = replay_windows(jaxflock.Scene.reference(750), "test", policy, window=10, steps=20)
+    assert report.tolerance == 1e-3 and report.agree, report.max_window_position_error
+    with jax.enable_x64(True):
+        assert replay_windows(scene, "test", policy, window=10, steps=10).tolerance == 1e-6
+
+
+def test_a_rules_record_with_an_unknown_field_is_refused():
+    with pytest.raises(ValueError) as err:
+        Rules.from_record({"contacts": "boxes", "bogus": 1})
+    one_line(err, "bogus")
+    assert Rules.from_record(Rules.paper().as_dict()) == Rules.paper()
+
+
+def test_a_suite_checks_reference_and_takes_one_path():
+    with pytest.raises(ValueError) as err:
+        Suite(name="test", reference="yes")
+    one_line(err, "reference")
+    assert Suite(name="test", paths="test").paths == ("test",)
+
+
+def test_the_rules_help_names_every_field_and_value():
+    from jaxflock.sim.rules import _FIELDS
+
+    out = subprocess.run(
+        [sys.executable, "-m", "jaxflock", "evaluate", "--help"],
+        capture_output=True,
+        text=True,
+        env=dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3", COLUMNS="2000"),
+        timeout=300,
+    )
+    text = " ".join(out.stdout.split())
+    for field, values in _FIELDS.items():  # what Rules.parse takes, each field's values in any order
+        listed = re.search(rf"{field}=([a-z|-]+)", text)
+        assert listed and set(listed.group(1).split("|")) == set(values), (field, values)
+
+
+def test_a_float64_replay_records_that_the_step_kernel_did_not_run(tmp_path):
+    import json
+
+    out = tmp_path / "r"
+    argv = ["replay", "--drones", "6", "--obstacles", "50", "--steps", "6", "--resync", "3", "--step-kernel"]
+    proc = subprocess.run(
+        [sys.executable, "-m", "jaxflock", *argv, "--quiet", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        env=dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3"),
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "float32 only" in proc.stderr
+    with open(out / "parity_report.json") as fh:
+        assert json.load(fh)["step_kernel"] is False

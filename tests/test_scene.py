@@ -97,3 +97,16 @@ def test_non_positive_constants(field, value):
 def test_non_positive_obstacle_radius():
     with pytest.raises(ValueError, match="radii must be positive"):
         Scene(np.zeros((2, 3)), np.zeros((1, 3)), np.array([0.0]))
+
+
+def test_a_key_draws_one_random_scene_in_either_precision():
+    # under jax_enable_x64 the draws were float64 ones: PRNGKey(10000 + k) named other scenes there
+    from jaxflock.sim.paths import LeaderPath
+
+    path = LeaderPath.load("test").trajectory()
+    f32 = Scene.random(jax.random.PRNGKey(10_000), 50, n_drones=6, clear_path=path)
+    with jax.enable_x64(True):
+        f64 = Scene.random(jax.random.PRNGKey(10_000), 50, n_drones=6, clear_path=path)
+    np.testing.assert_array_equal(f64.starts, f32.starts)
+    np.testing.assert_array_equal(f64.centres, f32.centres)
+    np.testing.assert_array_equal(f64.radii, f32.radii)

@@ -19,7 +19,13 @@ approach = user_approach
 
 @pytest.mark.parametrize(
     "size, needle",
-    [(-3, "size must be an integer >= 1, got -3"), (0, "got 0"), (2.5, "got 2.5"), ("3", "got '3'"), (True, "True")],
+    [
+        (-3, "size must be an integer in 1..65536, got -3"),
+        (0, "got 0"),
+        (2.5, "got 2.5"),
+        ("3", "got '3'"),
+        (True, "True"),
+    ],
 )
 def test_a_feature_size_is_a_positive_integer(size, needle):
     with pytest.raises(ValueError, match=needle):

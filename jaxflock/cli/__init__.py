@@ -24,7 +24,7 @@ from ..runtime import (
     quiet_cache_warnings,
     quiet_library_logs,
 )
-from .args import CliError, attach_dash_values, repeated_flag
+from .args import CliError, attach_dash_values
 from .user_code import load as load_user_code
 
 __all__ = ["CliError", "build_parser", "main"]
@@ -114,9 +114,6 @@ def _run(argv) -> int:
         quiet_cache_warnings()
         parser = build_parser()
         argv = sys.argv[1:] if argv is None else list(argv)
-        twice = repeated_flag(parser, argv)
-        if twice:
-            return _fail(twice, 2)
         try:
             args = parser.parse_args(attach_dash_values(parser, argv))
         except SystemExit as stop:  # --help or a bad argument: argparse has printed its line

@@ -170,10 +170,11 @@ def add_rules_args(p: argparse.ArgumentParser, default: str | None = "default"):
         type=_rules_flag,
         default=None if default is None else Rules.parse(default),
         metavar="RULES",
-        help="default (SPEC 3: sphere contacts, both removed, synchronous, leader protected), paper "
-        "(SPEC 7: the paper's code: one-sided box contacts, sequential, leader exposed), or field=value "
-        "pairs joined by ',' of contacts=spheres|boxes, removal=both|one-sided, "
-        "update=synchronous|sequential, leader=protected|exposed" + ("" if default else " (default: the recipe's)"),
+        help="default (SPEC 3: sphere contacts, both removed, synchronous, leader protected, avoiding obstacles "
+        "and drones), paper (SPEC 7: the paper's code: one-sided box contacts, sequential, leader exposed, "
+        "avoiding every body), or field=value pairs joined by ',' of contacts=spheres|boxes|boxes-stepped, "
+        "removal=both|one-sided, update=synchronous|sequential, leader=protected|exposed, "
+        "avoidance=obstacles|drones|bodies" + ("" if default else " (default: the recipe's)"),
     )
     g.add_argument("--update", choices=UPDATES, default=None, help="the update order, over the one --rules gives")
 
@@ -235,32 +236,3 @@ def attach_dash_values(parser: argparse.ArgumentParser, argv: list[str]) -> list
         out.append(tok)
         i += 1
     return out
-
-
-def repeated_flag(parser: argparse.ArgumentParser, argv: list[str]) -> str | None:
-    """A one-line error for a value flag given twice (``--rules paper --rules
-    default``), or None. argparse keeps the last silently; a run would then not
-    be the one the command line seems to ask for. Flags that collect
-    (``--import``) and switches (``--quiet``) may repeat."""
-    sub = next((a for a in parser._actions if isinstance(a, argparse._SubParsersAction)), None)
-    command = next((t for t in argv if not t.startswith("-")), None)
-    if sub is None or command not in sub.choices:
-        return None
-    actions = {o: a for a in sub.choices[command]._actions for o in a.option_strings}
-    seen: dict[argparse.Action, list[str]] = {}
-    i = 0
-    while i < len(argv):
-        tok = argv[i]
-        flag, eq, value = tok.partition("=")
-        action = actions.get(flag) if tok.startswith("--") else None
-        if isinstance(action, argparse._StoreAction) and action.nargs is None:
-            if not eq and i + 1 < len(argv):
-                value, i = argv[i + 1], i + 1
-            seen.setdefault(action, []).append(value)
-        i += 1
-    for action, values in seen.items():
-        if len(values) > 1:
-            name = action.option_strings[-1]
-            shown = ", then ".join(repr(v) for v in values)
-            return f"jaxflock {command}: error: {name} given more than once ({shown}): give it once"
-    return None

@@ -8,6 +8,7 @@ set up logging and the compilation cache.
 from __future__ import annotations
 
 import os
+import sys
 
 import jax
 
@@ -125,3 +126,21 @@ def print_rules_note(policy: str, rules) -> None:
     trained = trained_rules(policy)
     if trained is not None and trained != rules.name:
         print(f"note: {policy} was trained under rules {trained}; this ran under rules {rules.name}")
+
+
+def step_kernel_that_runs(args, precision: str = "float32") -> bool:
+    """Whether ``--step-kernel`` will run, so a record says what ran: the
+    kernel is float32 only (a float64 run steps in JAX, said in one stderr
+    line), and one that cannot be built has said so when it was loaded."""
+    if not getattr(args, "step_kernel", False):
+        return False
+    if precision != "float32":
+        print(
+            "jaxflock: the step kernel runs in float32 only: this float64 run steps in JAX "
+            "(recorded as step_kernel: false)",
+            file=sys.stderr,
+        )
+        return False
+    from ..native import step_kernel
+
+    return bool(step_kernel.available())

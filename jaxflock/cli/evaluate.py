@@ -11,13 +11,14 @@ from ..results import evaluation
 from ..results.evaluation_plots import plot_evaluation
 from ..runtime import machine_info, progress_printer
 from .args import rules_of
-from .common import check_result_dir, check_suite, print_rules_note
+from .common import check_result_dir, check_suite, print_rules_note, step_kernel_that_runs
 
 EVALUATE_FILES = ("evaluation.json", "survivors.png", "leader_distance.png", "survivors_per_scene.png")
 
 
 def run(args) -> int:
     check_result_dir(args.out, EVALUATE_FILES)
+    args.step_kernel = step_kernel_that_runs(args)
     names = list(dict.fromkeys(args.policies))  # a policy named twice runs once
     if args.baseline is not None and args.baseline not in names:
         names.insert(0, args.baseline)

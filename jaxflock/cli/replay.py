@@ -19,7 +19,16 @@ from ..runtime import machine_info, progress_printer
 from ..sim.paths import LeaderPath
 from ..viz import plot_per_scene, plot_position_error
 from .args import CliError, rules_of
-from .common import REMOVAL_KINDS, build_scenes, check_result_dir, check_suite, fmt, print_rules_note, resolve_policy
+from .common import (
+    REMOVAL_KINDS,
+    build_scenes,
+    check_result_dir,
+    check_suite,
+    fmt,
+    print_rules_note,
+    resolve_policy,
+    step_kernel_that_runs,
+)
 
 REPLAY_FILES = ("parity_report.json", "position_error.png")
 STATISTICAL_FILES = ("parity_report.json", "parity_scenes.png")
@@ -34,6 +43,7 @@ def run(args) -> int:
         args.resync = None  # a free run
     if args.tolerance is None:
         args.tolerance = 1e-6 if args.resync is not None else 1e-3
+    args.step_kernel = step_kernel_that_runs(args, args.precision)
     # every array of this run takes this precision; the caller's setting is restored after
     with jax.enable_x64(args.precision == "float64"):
         if args.scenes is not None:

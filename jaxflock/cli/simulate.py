@@ -19,13 +19,22 @@ from ..sim.paths import LeaderPath
 from ..task.env import FlockEnv
 from ..viz import plot_series
 from .args import rules_of
-from .common import REMOVAL_KINDS, build_scenes, check_result_dir, fmt, print_rules_note, resolve_policy
+from .common import (
+    REMOVAL_KINDS,
+    build_scenes,
+    check_result_dir,
+    fmt,
+    print_rules_note,
+    resolve_policy,
+    step_kernel_that_runs,
+)
 
 SIMULATE_FILES = ("summary.json", "series.json", "alive.png", "update_time.png", "leader_distance.png")
 
 
 def run(args) -> int:
     check_result_dir(args.out, SIMULATE_FILES)
+    args.step_kernel = step_kernel_that_runs(args)
     path = LeaderPath.load(args.path)
     policy, label = resolve_policy(args)
     scenes, layout = build_scenes(args, path)

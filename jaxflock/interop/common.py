@@ -125,14 +125,6 @@ def check_seed(seed) -> int | None:
     return None if seed is None else int(seed)
 
 
-def check_options(options) -> None:
-    """The adapters' ``reset`` takes no options: one given is refused, not
-    ignored (a start step, say, would silently not apply)."""
-    if options is not None and (not isinstance(options, dict) or options):
-        shown = sorted(map(str, options)) if isinstance(options, dict) else repr(options)
-        raise ValueError(f"reset takes no options (starts come from the seed), got {shown}")
-
-
 def check_render_mode(mode):
     if mode is not None and mode not in RENDER_MODES:
         raise ValueError(f"render_mode must be None or one of {RENDER_MODES}, got {mode!r}")

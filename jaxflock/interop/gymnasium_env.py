@@ -46,7 +46,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from ..learning import rewards
+from ..learning import rewards, training_env
 from ..sim import dynamics
 from ..sim.dynamics import SwarmState
 from ..sim.params import build_params
@@ -59,7 +59,6 @@ from .common import (  # noqa: F401 (re-exported: the adapters' shared core)
     _start,
     action_box,
     check_action,
-    check_options,
     check_render_mode,
     check_seed,
     compiled,
@@ -107,6 +106,7 @@ class FlockCentralEnv(gymnasium.Env):
         self.reward_scaling = reward_scaling_of(reward_scaling)
         self.approach = spec
         self.params = single_params(scene, path, rules)
+        training_env.check_starts(self.cfg, self.params)
         self.observation_space = observation_box(spec.obs_size)
         self.action_space = action_box(spec)
         self.render_mode = check_render_mode(render_mode)
@@ -117,7 +117,6 @@ class FlockCentralEnv(gymnasium.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """A new episode; the same ``seed`` gives the same start. Returns (obs [obs] float32, {})."""
-        check_options(options)
         super().reset(seed=check_seed(seed))
         self.swarm, obs = self._reset_fn(self.params, key_from(self.np_random))
         self.steps, self._over = 0, False
@@ -201,7 +200,8 @@ class FlockVectorEnv(VectorEnv):
       num_swarms: E (default 8, or the number of ``scenes``).
       training_set: ``small``/``big``/``combi``: each swarm's scene and path
         from :func:`~jaxflock.learning.training_sets.plan_slots` (seeded by
-        ``seed``), ``n_drones`` drones; ignored when ``scenes`` is given.
+        ``seed``), ``n_drones`` drones (30 by default); with ``scenes``, their own
+        count (another ``n_drones`` is refused).
       scenes, path: explicit scenes (one, repeated E times, or a list of E)
         and a path (one, or a list of E).
       seed: seeds the slot plan and the random starts (``reset(seed=...)`` reseeds the starts).
@@ -220,7 +220,7 @@ class FlockVectorEnv(VectorEnv):
         random_starts: bool = True,
         reward_scaling: float = 1.0,
         seed: int = 0,
-        n_drones: int = 30,
+        n_drones: int | None = None,
         rules: Rules = DEFAULT,
     ):
         from ..learning import training_sets
@@ -232,14 +232,14 @@ class FlockVectorEnv(VectorEnv):
         self.reward_scaling = reward_scaling_of(reward_scaling)
         self.approach = spec
         seed = check_count("seed", seed)
+        num_swarms = None if num_swarms is None else check_count("num_swarms", num_swarms, minimum=1)
+        n_drones = None if n_drones is None else check_count("n_drones", n_drones, 2)
         if (scenes is None) != (path is None):
             raise ValueError("give scenes and path together (or neither, for a training set)")
         if scenes is None:
             e = check_count("num_swarms", 8 if num_swarms is None else num_swarms, minimum=1)
             plan = training_sets.plan_slots(training_set, e, seed)
-            self.params = training_sets.build_slot_params(
-                plan, n_drones=check_count("n_drones", n_drones, 2), rules=rules
-            )
+            self.params = training_sets.build_slot_params(plan, n_drones=n_drones or 30, rules=rules)
         else:
             single = isinstance(scenes, Scene)
             scene_list = [scenes] * (num_swarms or 1) if single else list(scenes)
@@ -248,8 +248,14 @@ class FlockVectorEnv(VectorEnv):
                 raise ValueError(f"num_swarms={num_swarms!r} but {e} scenes given")
             if any(not isinstance(s, Scene) for s in scene_list):
                 raise ValueError("scenes must be jaxflock Scene values")
+            if n_drones is not None and any(s.n_drones != n_drones for s in scene_list):
+                raise ValueError(
+                    f"n_drones={n_drones} but the scenes hold {sorted({s.n_drones for s in scene_list})} drones: "
+                    "with scenes given, their own count is used (leave n_drones out)"
+                )
             paths = [path] if isinstance(path, (str, LeaderPath)) else list(path)
             self.params = build_params(scene_list, [LeaderPath.load(p) for p in paths], rules=rules)
+        training_env.check_starts(self.cfg, self.params)
         self.num_swarms, self.n_drones = e, int(self.params.starts.shape[-2])
         self.members = self.n_drones - 1
         self.num_envs = e * self.members
@@ -270,7 +276,6 @@ class FlockVectorEnv(VectorEnv):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Every swarm starts a new episode; returns (obs [num_envs, obs], {"alive", "_alive"})."""
-        check_options(options)
         if seed is not None:
             seed = check_seed(seed)
             super().reset(seed=seed)

@@ -21,7 +21,7 @@ import jax
 import numpy as np
 from pettingzoo import ParallelEnv
 
-from ..learning import rewards
+from ..learning import rewards, training_env
 from ..sim import dynamics
 from ..sim.dynamics import SwarmState
 from ..sim.rules import DEFAULT, Rules
@@ -31,7 +31,6 @@ from .common import (
     RENDER_MODES,
     action_box,
     check_action,
-    check_options,
     check_render_mode,
     check_seed,
     compiled,
@@ -90,6 +89,7 @@ class FlockParallelEnv(ParallelEnv):
         self.reward_scaling = reward_scaling_of(reward_scaling)
         self.approach = spec
         self.params = single_params(scene, path, rules)
+        training_env.check_starts(self.cfg, self.params)
         self.render_mode = check_render_mode(render_mode)
         n = self.params.n_drones
         self.possible_agents = [f"drone_{i}" for i in range(1, n)]
@@ -120,7 +120,6 @@ class FlockParallelEnv(ParallelEnv):
     def reset(self, seed: int | None = None, options: dict | None = None):
         """A new episode; the same ``seed`` gives the same start (``seed=None``
         continues the generator of the last seed). Returns (obs, infos)."""
-        check_options(options)
         if seed is not None or self._rng is None:
             self._rng = np.random.default_rng(check_seed(seed))
         state, obs = self._reset_fn(self.params, key_from(self._rng))

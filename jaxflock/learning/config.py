@@ -92,7 +92,7 @@ def _drones(name, value):
 
 
 def _training_set(name, value):
-    if value not in TRAINING_SETS:
+    if not isinstance(value, str) or value not in TRAINING_SETS:
         raise checks.SettingError(f"unknown training set {value!r}: use one of {', '.join(TRAINING_SETS)}")
     return value
 
@@ -361,7 +361,11 @@ class PPOConfig:
         by name, is not rebuilt; an MLP of another activation is). A record
         without rules, or naming them as before SPEC 3.3's amendment, ran with
         obstacles-only avoidance (:meth:`~jaxflock.sim.rules.Rules.from_record`)."""
+        if not isinstance(data, dict):
+            raise ValueError(f"a record is a dict of settings (config.json), got {type(data).__name__}")
         data = dict(data)
+        for written in ("trainer", "obs_size", "action_size"):  # config_json's, derived from the rest
+            data.pop(written, None)
         network = data.pop("network", None)
         unknown = set(data) - set(cls.setting_names())
         if unknown:
@@ -369,7 +373,7 @@ class PPOConfig:
         data["rules"] = Rules.from_record(data.get("rules"))
         for name, value in _WRITTEN_WHEN_SET.items():
             data.setdefault(name, value)  # a missing key: what ran before the field existed
-        if "start_box" in data:
+        if isinstance(data.get("start_box"), list):
             data["start_box"] = tuple(data["start_box"])
         mlp = recorded_mlp(
             network, data.get("policy_hidden_layer_sizes", (64, 64)), data.get("value_hidden_layer_sizes", (64, 64))

@@ -116,12 +116,32 @@ class MLPNetworks:
         )
 
 
-@functools.lru_cache(maxsize=None)
 def _build(factory: Callable, obs_size: int, action_size: int):
+    try:
+        hash(factory)
+    except TypeError:  # a factory that is not hashable (a plain dataclass): built each time, not cached
+        return _build_now(factory, obs_size, action_size)
+    return _build_cached(factory, obs_size, action_size)
+
+
+@functools.lru_cache(maxsize=None)
+def _build_cached(factory: Callable, obs_size: int, action_size: int):
+    return _build_now(factory, obs_size, action_size)
+
+
+def _build_now(factory: Callable, obs_size: int, action_size: int):
     # eagerly, even when first asked for inside a jit trace: brax's networks keep a
     # dummy input array, which a trace would leave in the cache as a leaked tracer
-    with jax.ensure_compile_time_eval():
-        nets = factory(obs_size, action_size, preprocess_observations_fn=running_statistics.normalize)
+    what = f"network factory {getattr(factory, '__name__', type(factory).__name__)!r}"
+    try:
+        with jax.ensure_compile_time_eval():
+            nets = factory(obs_size, action_size, preprocess_observations_fn=running_statistics.normalize)
+    except Exception as err:  # a user's factory may raise anything: name it, keep the first line
+        first = str(err).strip().splitlines()[0] if str(err).strip() else ""
+        raise ValueError(
+            f"{what} failed when called as factory(observation_size={obs_size}, action_size={action_size}, "
+            f"preprocess_observations_fn=...): {type(err).__name__}: {first}"[:400]
+        ) from None
     check_networks(factory, nets, obs_size, action_size)
     return nets
 
@@ -203,6 +223,8 @@ def recorded_mlp(recorded, policy_hidden, value_hidden) -> MLPNetworks | None:
     factory. None recorded: brax's tanh policy with SiLU (what every run
     recorded without the field ran); ``mlp:ACT`` the tanh policy with ACT,
     ``mlp:ACT:gaussian`` the Gaussian one (:attr:`MLPNetworks.record`)."""
+    policy_hidden = layer_sizes("policy_hidden_layer_sizes", policy_hidden)
+    value_hidden = layer_sizes("value_hidden_layer_sizes", value_hidden)
     if recorded is None:
         return MLPNetworks(tuple(policy_hidden), tuple(value_hidden), "silu", "tanh")
     kind, _, rest = str(recorded).partition(":")

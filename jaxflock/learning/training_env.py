@@ -128,6 +128,22 @@ class RLState:
     overflow: jax.Array
 
 
+def check_starts(cfg: RLConfig, params: EnvParams) -> None:
+    """Random starts need a path longer than ``min_remaining`` (host-side,
+    where the environments are built): else every start would silently be
+    the path's first step."""
+    import numpy as np
+
+    if not cfg.random_starts:
+        return
+    shortest = int(np.min(np.asarray(params.path_len)))
+    if shortest <= cfg.min_remaining:
+        raise ValueError(
+            f"min_remaining ({cfg.min_remaining:,}) must be below the shortest path's length ({shortest:,} steps): "
+            "with random starts every episode would start at the path's first step"
+        )
+
+
 def start_state(params: EnvParams, key: jax.Array, cfg: RLConfig) -> SwarmState:
     """The swarm at the start of an episode (random start along the path if configured)."""
     if not cfg.random_starts:

@@ -85,8 +85,12 @@ def slot_scenes(plan: SlotPlan, n_drones: int = 30) -> tuple[list[Scene], list[L
 
 def build_env_params(cfg) -> EnvParams:
     """The stacked [E, ...] environments of ``cfg``'s training set and seed."""
+    from .training_env import check_starts
+
     plan = plan_slots(cfg.training_set, cfg.num_envs, cfg.seed, cfg.random_fields)
-    return build_slot_params(plan, cfg.n_drones, step_kernel=cfg.step_kernel, rules=cfg.rules)
+    params = build_slot_params(plan, cfg.n_drones, step_kernel=cfg.step_kernel, rules=cfg.rules)
+    check_starts(cfg.task, params)
+    return params
 
 
 def build_seed_params(cfgs: list) -> EnvParams:

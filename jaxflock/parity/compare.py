@@ -29,6 +29,33 @@ from .bullet_env import BulletFlockEnv
 from .engines import EngineRun, Event, ParityReport, _window_events, run_bullet, run_jax  # noqa: F401 (re-exported)
 
 
+def _checked(steps, tolerance, key, default_tolerance: float):
+    """The harness's own arguments, checked where they enter: ``steps`` None or
+    an integer >= 1, ``tolerance`` a number >= 0 (None: ``default_tolerance``),
+    ``key`` None or one PRNG key."""
+    import jax
+
+    from .. import checks
+
+    if steps is not None:
+        steps = checks.integer("steps", steps, 1)
+    tolerance = default_tolerance if tolerance is None else checks.number("tolerance", tolerance, 0.0)
+    if key is None:
+        return steps, tolerance, jax.random.PRNGKey(0)
+    shape, dtype = getattr(key, "shape", None), getattr(key, "dtype", None)
+    typed = dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key) and shape == ()
+    if not typed and not (shape == (2,) and dtype == np.uint32):
+        raise ValueError(f"key must be one PRNG key (jax.random.PRNGKey or jax.random.key), got {key!r}"[:200])
+    return steps, tolerance, key
+
+
+def _precision_tolerance() -> float:
+    import jax
+
+    # SPEC 6.2's 1e-6 is for float64; float32 rounding alone parts two correct engines by more
+    return 1e-6 if jax.config.jax_enable_x64 else 1e-3
+
+
 def check_bullet_rules(bullet, rules) -> None:
     """A reference environment handed in must follow the rules the JAX side runs."""
     if bullet is not None and bullet.rules != rules:
@@ -41,7 +68,7 @@ def replay(
     policy,
     steps: int | None = None,
     key=None,
-    tolerance: float = 1e-3,
+    tolerance: float | None = 1e-3,
     bullet: BulletFlockEnv | None = None,
     progress=None,
     on_step=None,
@@ -63,9 +90,9 @@ def replay(
     """
     import jax
 
+    steps, tolerance, key = _checked(steps, tolerance, key, 1e-3)
     env = FlockEnv(scene, path, step_kernel=step_kernel, rules=rules)
     start = env.reset()
-    key = jax.random.PRNGKey(0) if key is None else key
     jax_run = run_jax(env, policy, steps, key)
     check_bullet_rules(bullet, rules)
     own = bullet is None
@@ -151,7 +178,7 @@ def replay_windows(
     window: int = 100,
     steps: int | None = None,
     key=None,
-    tolerance: float = 1e-6,
+    tolerance: float | None = None,
     bullet: BulletFlockEnv | None = None,
     progress: Callable[[int, int, float], None] | None = None,
     on_step: Callable[[int], None] | None = None,
@@ -163,7 +190,8 @@ def replay_windows(
 
     A window agrees when both engines remove the same drones at the same steps
     with the same kinds, run the same number of steps, and every drone alive
-    in both stays within ``tolerance`` (SPEC 6.2: 1e-6 in float64).
+    in both stays within ``tolerance`` (default: SPEC 6.2's 1e-6 in float64,
+    1e-3 in float32, the precision JAX runs in).
 
     A window that parts on positions alone (same events, same steps) is also
     given its **conditioning control**: JAX run again through it from its
@@ -178,9 +206,9 @@ def replay_windows(
 
     if isinstance(window, bool) or not isinstance(window, int) or window < 1:
         raise ValueError(f"window must be a positive integer, got {window!r}")
+    steps, tolerance, key = _checked(steps, tolerance, key, _precision_tolerance())
     env = FlockEnv(scene, path, step_kernel=step_kernel, rules=rules)
     state = env.reset()
-    key = jax.random.PRNGKey(0) if key is None else key
     total = len(env.paths[0]) - int(state.t)
     if steps is not None:
         total = min(total, int(steps))
@@ -343,12 +371,16 @@ def replay_statistical(
     needs at least two random scenes (one has no interval)."""
     import jax
 
-    from ..results.evaluation import evaluate, paired
+    from ..results.evaluation import Suite, evaluate, paired
 
+    if isinstance(suite, str):
+        suite = Suite.named(suite)
+    if not isinstance(suite, Suite):
+        raise ValueError(f"suite must be a Suite or a suite's name, got {type(suite).__name__}")
+    steps, _, key = _checked(steps, None, key, 0.0)
     rand = dataclasses.replace(suite, reference=False)
     if rand.scenes < 2:
         raise ValueError(f"the statistical check needs at least 2 random scenes for an interval, got {rand.scenes}")
-    key = jax.random.PRNGKey(0) if key is None else key
     ev = evaluate([("policy", policy)], rand, steps=steps, step_kernel=step_kernel, rules=rules)
     jax_rows = ev.results[0].per_scene
     scenes, paths = rand.build()

@@ -80,8 +80,12 @@ class Suite:
         check_count("obstacles", self.obstacles)
         check_count("scenes", self.scenes, minimum=1)
         check_count("n_drones", self.n_drones, minimum=2)
-        if not self.paths:
-            raise ValueError("a suite needs at least one path")
+        if isinstance(self.paths, (str, LeaderPath)):  # one path, not a string's characters
+            object.__setattr__(self, "paths", (self.paths,))
+        if not isinstance(self.paths, (tuple, list)) or not self.paths:
+            raise ValueError(f"a suite needs a tuple of one or more paths, got {self.paths!r}"[:200])
+        object.__setattr__(self, "paths", tuple(self.paths))
+        checks.boolean("reference", self.reference)
 
     @classmethod
     def named(

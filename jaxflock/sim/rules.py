@@ -162,6 +162,9 @@ class Rules:
         if value is None:
             return LEGACY_DEFAULT
         if isinstance(value, dict):  # Rules.as_dict()'s form
+            unknown = sorted(set(map(str, value)) - set(_FIELDS) - {"name"})
+            if unknown:  # a misspelt field would otherwise read as the default
+                raise ValueError(f"a rules record has unknown fields {unknown}: the fields are {', '.join(_FIELDS)}")
             fields = {f: value[f] for f in _FIELDS if f in value}
             return cls(**{"avoidance": "obstacles", **fields})
         text = str(value).strip()

@@ -218,7 +218,10 @@ class Scene:
         starts = _uniform_in_box(jax, k_start, n_drones, world.start_box)
         centres = _uniform_in_box(jax, k_centre, obstacles, world.field_box)
         lo, hi = world.obstacle_radius_range
-        radii = np.asarray(jax.random.uniform(k_radius, (obstacles,), minval=lo, maxval=hi), dtype=np.float64)
+        # float32 draws whatever jax_enable_x64 says: a key names one scene in both precisions
+        radii = np.asarray(
+            jax.random.uniform(k_radius, (obstacles,), jax.numpy.float32, minval=lo, maxval=hi), dtype=np.float64
+        )
         scene = cls(starts, centres, radii, world, name="random")
         if clear_path is not None:
             scene = scene.cleared_around(clear_path, clearance)
@@ -272,5 +275,5 @@ def _reference_obstacles(n: int) -> tuple[np.ndarray, np.ndarray]:
 def _uniform_in_box(jax, key, n: int, box: Box) -> np.ndarray:
     lo = np.array([b[0] for b in box])
     hi = np.array([b[1] for b in box])
-    u = np.asarray(jax.random.uniform(key, (n, 3)), dtype=np.float64)
+    u = np.asarray(jax.random.uniform(key, (n, 3), jax.numpy.float32), dtype=np.float64)
     return lo + u * (hi - lo)

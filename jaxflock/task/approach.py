@@ -17,6 +17,8 @@ from ..sim.dynamics import EnvParams, SwarmState
 
 #: The widest action an approach may declare per drone (a policy's output layer is this wide).
 MAX_ACTION_SIZE = 1024
+#: The widest feature (a network's input layer is at least this wide).
+MAX_FEATURE_SIZE = 2**16
 
 #: What an approach's name may be: a command-line handle (``--approach NAME``) and a record's value.
 NAME = re.compile(r"[A-Za-z][A-Za-z0-9_-]*")
@@ -37,8 +39,8 @@ class Feature:
         if not isinstance(self.name, str) or not self.name.strip():
             raise ValueError(f"a feature needs a non-empty name, got {self.name!r}")
         size = self.size
-        if isinstance(size, bool) or not isinstance(size, numbers.Integral) or size < 1:
-            raise ValueError(f"feature {self.name!r}: size must be an integer >= 1, got {size!r}")
+        if isinstance(size, bool) or not isinstance(size, numbers.Integral) or not 1 <= size <= MAX_FEATURE_SIZE:
+            raise ValueError(f"feature {self.name!r}: size must be an integer in 1..{MAX_FEATURE_SIZE}, got {size!r}")
         object.__setattr__(self, "size", int(size))
         for what in ("meaning", "units"):
             if not isinstance(getattr(self, what), str):

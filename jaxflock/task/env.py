@@ -28,6 +28,7 @@ from ..sim.params import DEFAULT_CELL_SIZE, build_params
 from ..sim.paths import LeaderPath
 from ..sim.rules import DEFAULT, Rules
 from ..sim.scene import Scene
+from . import function_checks
 from .policies import steering
 
 
@@ -124,6 +125,7 @@ class FlockEnv:
     def step(self, state: SwarmState, policy, key: jax.Array | None = None) -> tuple[SwarmState, jax.Array]:
         """One step with a policy; returns the new state and the removal kinds."""
         key = jax.random.PRNGKey(0) if key is None else key
+        function_checks.check_policy_value(policy)  # before jit reads it as arguments
         fn = self._cached(("step", type(policy)), lambda: jax.jit(self._policy_step_fn()))
         return fn(self.params, state, policy, self._keys(key))
 
@@ -225,6 +227,7 @@ class FlockEnv:
         of them run; the rest leave the state as it is). Compiling happens
         here, ahead of any timing. With ``record`` the metrics come paired
         with the per-step positions and alive masks."""
+        function_checks.check_policy_value(policy)
         fn = self._cached(("chunk", length, type(policy), record), lambda: self._chunk_fn(length, record))
         compiled = self._cached(
             ("compiled", length, type(policy), jax.tree_util.tree_structure(policy), state.pos.shape, record),

@@ -73,3 +73,29 @@ def check_reward(reward, truncation, params: EnvParams, state: SwarmState) -> No
     what = f"truncation {getattr(truncation, '__name__', truncation)!r}"
     stop = evaluated(f"{what} (params, state)", truncation, params, state)
     expect(f"{what} (params, state)", stop, (), "bool")
+
+
+def check_policy_value(policy) -> None:
+    """A policy is a pytree (``flax.struct.dataclass``) with an ``approach``
+    and an ``act(obs, key)``, whose leaves are arrays (it is a jitted
+    function's argument): one ValueError naming what is not."""
+    what = f"policy {type(policy).__name__}"
+    if policy is None or not hasattr(policy, "approach") or not callable(getattr(policy, "act", None)):
+        raise ValueError(
+            f"{what if policy is not None else 'policy None'} must have an approach and an act(obs, key) "
+            "(e.g. jaxflock.BoidsPolicy.option(2), a loaded model, or your own flax.struct.dataclass)"
+        )
+    for leaf in jax.tree_util.tree_leaves(policy):
+        if not isinstance(leaf, (jax.Array, np.ndarray, np.generic, int, float, bool)):
+            raise ValueError(
+                f"{what} must be a pytree whose leaves are arrays (a flax.struct.dataclass, with "
+                f"non-array fields marked pytree_node=False); it holds a {type(leaf).__name__}"
+            )
+
+
+def check_policy_actions(policy, approach, obs, key) -> None:
+    """``policy.act(obs, key)`` gives [rows, action_size] float actions for
+    [rows, obs_size] observations (checked on shapes)."""
+    name = f"policy {type(policy).__name__} of approach {approach.name!r}"
+    out = evaluated(f"{name}: act(obs, key)", policy.act, obs, key)
+    expect(f"{name}: act(obs, key)", out, (obs.shape[0], approach.action_size), "float")

@@ -52,10 +52,13 @@ def steering(policy, params: EnvParams, state: SwarmState, key: jax.Array):
     once, from ``state`` (the step's snapshot), and steered on whatever state
     the update hands it (the same snapshot, or the swarm as a drone of a
     sequential update sees it)."""
+    function_checks.check_policy_value(policy)
     approach = approaches.get(policy.approach)
     function_checks.check_approach(approach, params, state)  # once per trace, on shapes only
     policy = kernels.policy_in_step(params, policy)
-    action = policy.act(approach.observe(params, state), key)
+    obs = approach.observe(params, state)
+    function_checks.check_policy_actions(policy, approach, obs, key)
+    action = policy.act(obs, key)
     return approaches.Steering(approach, params, action)
 
 
