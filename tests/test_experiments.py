@@ -89,7 +89,7 @@ def test_every_shipped_model_has_an_experiment_file():
 def test_segments_end_on_checkpoint_boundaries():
     # 108 iterations, 4 candidates, 10 per scan: ends 27 -> 20, 54 -> 50, 81 -> 80, and the last 108
     cfg = PPOConfig(approach="weights", num_envs=64, batch_size=64, num_minibatches=4)
-    cfg = PPOConfig(**{**cfg.to_json(), "num_timesteps": 108 * cfg.drone_steps_per_iteration})
+    cfg = PPOConfig.from_json({**cfg.to_json(), "num_timesteps": 108 * cfg.drone_steps_per_iteration})
     exp = Experiment(name="x", ppo=cfg, candidates=4, checkpoint_every=10)
     assert [s // cfg.drone_steps_per_iteration for s in exp.segment_steps()] == [20, 50, 80, 108]
     one = Experiment(name="x", ppo=cfg, candidates=1)

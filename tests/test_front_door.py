@@ -138,7 +138,7 @@ def test_an_mlp_networks_run_reloads_from_its_record_alone(tmp_path):
 def test_a_relu_run_records_its_activation_and_refuses_silu(tmp_path):
     relu = MLPNetworks((8, 8), (8, 8), activation="relu")
     cfg = PPOConfig(approach="vector2", num_timesteps=PER_ITERATION, network_factory=relu, **TINY)
-    assert cfg.to_json()["network"] == "mlp:relu"
+    assert cfg.to_json()["network"] == "mlp:relu:gaussian"
     out = str(tmp_path / "run")
     train(cfg, out, quiet=True)
     jaxflock.load_policy(out)  # rebuilt as relu from the record

@@ -313,10 +313,18 @@ def test_the_program_calls_the_kernel_only_when_asked():
     assert mlp_kernel.FORWARD not in text and mlp_kernel.INFER not in text
 
 
-def test_entropy_given_noise_is_braxs_entropy():
-    """The kernel's companion in the loss: brax's entropy and its gradient, with the same draw."""
-    dist = make_networks("vector2", (16, 16), (16, 16)).parametric_action_distribution
-    logits = jax.random.normal(jax.random.PRNGKey(0), (4, 5, 6))
+@pytest.mark.parametrize("parametrisation", ["tanh", "gaussian"])
+def test_entropy_given_noise_is_braxs_entropy(parametrisation):
+    """The kernel's companion in the loss: brax's entropy and its gradient, with
+    the same draw, for the tanh-Gaussian (with its log-Jacobian) and the plain
+    Gaussian (without: a tanh term there was a wrong entropy bonus)."""
+    dist = make_networks("vector2", MLPNetworks((16, 16), (16, 16), parametrisation=parametrisation))
+    dist = dist.parametric_action_distribution
+    raw = jax.random.normal(jax.random.PRNGKey(0), (4, 5, 6))
+    if parametrisation == "tanh":
+        logits = raw
+    else:  # the Gaussian policy's output: (mean, std)
+        logits = (raw[..., :3], jnp.exp(0.3 * raw[..., 3:]))
     key = jax.random.PRNGKey(1)
     noise = jax.random.normal(key, (4, 5, 3))
     for fn in (lambda f: f, jax.grad):

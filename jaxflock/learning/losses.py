@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from brax.training import distribution
 
 
 def masked_gae(
@@ -117,13 +116,15 @@ def ppo_loss(
 
 
 def entropy_given_noise(dist, logits: jax.Array, noise: jax.Array) -> jax.Array:
-    """brax's ``NormalTanhDistribution.entropy(logits, key)``, its own terms,
-    with its normal draw ``noise = jax.random.normal(key, [..., action_size])``
-    passed in. Drawn inside the gradient, XLA recomputes the inverse-erf
+    """brax's ``dist.entropy(logits, key)``, its own terms, with its normal
+    draw ``noise = jax.random.normal(key, [..., action_size])`` passed in: the
+    Gaussian's entropy plus the postprocessor's log-Jacobian at the draw (the
+    tanh's for ``NormalTanhDistribution``, zero for the unsquashed Gaussian's
+    identity). Drawn inside the gradient, XLA recomputes the inverse-erf
     sampling in every fusion of the backward pass (a tenth of an SGD step);
     drawn ahead, before the minibatch loop, it is read from memory. The same
     function and the same draw; the order of its rounding may differ, so it
     goes with the SGD kernel."""
     normal = dist.create_dist(logits)
-    tanh_jacobian = distribution.TanhBijector().forward_log_det_jacobian(noise * normal.scale + normal.loc)
-    return jnp.sum(normal.entropy() + tanh_jacobian, axis=-1)
+    jacobian = dist._postprocessor.forward_log_det_jacobian(noise * normal.scale + normal.loc)
+    return jnp.sum(normal.entropy() + jacobian, axis=-1)
