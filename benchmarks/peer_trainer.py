@@ -305,7 +305,11 @@ def run_variant(name: str, seeds, iterations: int, every: int, scenes: int, out:
     from jaxflock.outputs import write_json
     from jaxflock.runtime import machine_info
 
-    with open(os.path.join(RESULTS, "peer_trainer.json")) as fh:
+    # the comparison the variants pair with: the newest run, else the one kept from 2026-12-20
+    path = os.path.join(RESULTS, "peer_trainer.json")
+    if not os.path.exists(path):
+        path = os.path.join(RESULTS, "peer_trainer_2026-12-20.json")
+    with open(path) as fh:
         base = json.load(fh)
     if base["iterations"] != iterations or base["kept_every_iterations"] != every:
         raise SystemExit("peer_trainer: --variant needs the --iterations/--every of peer_trainer.json")

@@ -80,15 +80,18 @@ def iteration(cfg):
 
     from jaxflock.learning.ppo import build_env_params, make_train
 
+    import functools
+
     trainer = make_train(cfg)
     params = build_env_params(cfg)
     state = jax.jit(trainer.init)(jax.random.PRNGKey(0), params)
-    step = jax.jit(lambda s: trainer.iterations(s, params, 1)[0])
-    compiled = step.lower(state).compile()
+    # the environments are an argument, as the trainer's host loop passes them: closed over,
+    # they would be compile-time constants, another (and here a slower) program
+    compiled = jax.jit(functools.partial(trainer.iterations, n=1)).lower(state, params).compile()
     holder = {"state": state}
 
     def run():
-        holder["state"] = compiled(holder["state"])
+        holder["state"] = compiled(holder["state"], params)[0]
         return holder["state"]
 
     return run
