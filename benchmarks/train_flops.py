@@ -76,11 +76,11 @@ def network_flops(cfg) -> dict:
 
 def iteration(cfg):
     """A function running one compiled iteration (compiled here, not when timed)."""
+    import functools
+
     import jax
 
     from jaxflock.learning.ppo import build_env_params, make_train
-
-    import functools
 
     trainer = make_train(cfg)
     params = build_env_params(cfg)
