@@ -143,14 +143,11 @@ def main(argv=None) -> int:
         "square_flops_per_second": matmul_rate(big, big, big, repeats),
     }
     ceiling = result["matmul_ceiling"]
-    for key in ("achieved_flops_per_second", "achieved_flops_per_second_kernels"):
-        if key in result:
-            result[key.replace("achieved", "fraction_of_square_ceiling")] = (
-                result[key] / ceiling["square_flops_per_second"]
-            )
-            result[key.replace("achieved", "fraction_of_mlp_layer_rate")] = (
-                result[key] / ceiling["mlp_layer_flops_per_second"]
-            )
+    for suffix in ("", "_kernels"):
+        if f"achieved_flops_per_second{suffix}" in result:
+            rate = result[f"achieved_flops_per_second{suffix}"]
+            result[f"fraction_of_square_ceiling{suffix}"] = rate / ceiling["square_flops_per_second"]
+            result[f"fraction_of_mlp_layer_rate{suffix}"] = rate / ceiling["mlp_layer_flops_per_second"]
     write_json(args.out, result)
     print(
         f"the networks' matmuls: {per_step['total'] / 1e3:.0f} kFLOP per drone-step; "
