@@ -222,4 +222,4 @@ def test_networks_are_cached_by_value_not_by_name():
     wider = dataclasses.replace(RESIDUAL, features=RESIDUAL.features + (approaches.Feature("x", 2, "x", "1"),))
     b = make_networks(wider, MLPNetworks((16, 16), (16, 16)))
     params = b.policy_network.init(jax.random.PRNGKey(0))
-    assert params["params"]["hidden_0"]["kernel"].shape[0] == 18
+    assert params["params"]["MLP_0"]["hidden_0"]["kernel"].shape[0] == 18  # the Gaussian policy's MLP

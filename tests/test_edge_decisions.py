@@ -339,3 +339,71 @@ def test_a_float64_replay_records_that_the_step_kernel_did_not_run(tmp_path):
     assert "float32 only" in proc.stderr
     with open(out / "parity_report.json") as fh:
         assert json.load(fh)["step_kernel"] is False
+
+
+# ------------------------------------------------------ the second fresh round's finds
+def test_switches_take_booleans_only(tmp_path):
+    from jaxflock.learning import PPOConfig
+    from jaxflock.learning.run import train
+
+    mine = dataclasses.replace(approaches.VECTOR2, name="switchy", description="a copy")
+    jaxflock.register_approach(mine)
+    for call, words in (
+        (lambda: jaxflock.register_approach(dataclasses.replace(mine, description="two"), replace="no"), ("replace",)),
+        (
+            lambda: jaxflock.FlockEnv(jaxflock.Scene.reference(0, n_drones=6), "test", neighbour_list="no"),
+            ("neighbour_list",),
+        ),
+        (
+            lambda: train(
+                PPOConfig(approach="vector2", num_envs=2, batch_size=2), str(tmp_path / "r"), overwrite="false"
+            ),
+            ("overwrite",),
+        ),
+    ):
+        with pytest.raises(ValueError) as err:
+            call()
+        one_line(err, *words, "'")
+    assert approaches.get("switchy").description == "a copy"  # not replaced by the refused call
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_recorded_name_is_never_a_registered_ones_for_another_value():
+    from jaxflock.learning import PPOConfig
+    from jaxflock.learning.networks import MLPNetworks
+
+    def my(before, after, kinds, params):
+        return jnp.zeros(after.pos.shape[:1])
+
+    for name in ("spec5", "comfort"):
+        my.name = name
+        with pytest.raises(ValueError) as err:
+            PPOConfig(approach="vector2", reward=my).to_json()
+        one_line(err, repr(name), "registered")
+
+    def mlp_like(observation_size, action_size, preprocess_observations_fn):
+        return MLPNetworks((8,), (8,))(observation_size, action_size, preprocess_observations_fn)
+
+    mlp_like.name = "mlp:silu:gaussian"
+    with pytest.raises(ValueError) as err:
+        PPOConfig(approach="vector2", network_factory=mlp_like).to_json()
+    one_line(err, "mlp:silu:gaussian", "MLPNetworks")
+
+
+def test_a_parametrisation_mismatch_names_both(tmp_path):
+    from jaxflock.learning.checkpoint import network_of
+    from jaxflock.learning.networks import MLPNetworks
+
+    record = {"policy_hidden_layer_sizes": [8], "value_hidden_layer_sizes": [8]}  # no network key: tanh
+    with pytest.raises(ValueError) as err:
+        network_of(record, MLPNetworks((8,), (8,)))
+    one_line(err, "'tanh'", "'gaussian'")
+
+
+def test_a_description_is_one_line_and_a_rule_may_observe_nothing():
+    with pytest.raises(ValueError) as err:
+        dataclasses.replace(approaches.VECTOR2, name="two_lines", description="two\nlines")
+    one_line(err, "one line")
+    # an approach with no features is a rule (formation is one); learning refuses it where it enters
+    rule = dataclasses.replace(approaches.VECTOR2, name="blind", features=())
+    assert rule.obs_size == 0

@@ -13,6 +13,7 @@ import pytest
 import jaxflock
 from jaxflock import cli
 from jaxflock.learning import checkpoint, rewards, training_env
+from jaxflock.learning.networks import MLPNetworks
 from jaxflock.learning.ppo import Batch, PPOConfig, build_env_params, make_train, policy_from_state
 from jaxflock.learning.run import train
 from jaxflock.learning.training_sets import TRAINING_SETS, build_slot_params, plan_slots
@@ -464,7 +465,9 @@ def test_brax_adapter_runs_brax_ppo_train_unchanged(tmp_path):
         ),
     )
     assert "eval/episode_reward" in metrics and np.isfinite(float(metrics["eval/episode_reward"]))
-    policy = NetworkPolicy(params[0], params[1], approach="central", policy_hidden=(16, 16), value_hidden=(16, 16))
+    # brax's own make_ppo_networks: the tanh policy, which the NetworkPolicy must be told
+    tanh = MLPNetworks((16, 16), (16, 16), parametrisation="tanh")
+    policy = NetworkPolicy(params[0], params[1], approach="central", network=tanh)
     run = jaxflock.FlockEnv(Scene.reference(0), "test").rollout(policy, steps=40)
     assert run.per_env()[0]["steps"] == 40
     w = np.asarray(policy.act(jnp.zeros((1, env.observation_size)), None))
@@ -602,7 +605,9 @@ def test_dead_rows_kept_counts_a_removed_members_zero_rows():
     """dead_rows="kept" (SB3's way on a vector of member slots) records the same
     transitions as the default, but a removed member's later rows count: zero
     observation, reward 0, not ended until the swarm's episode terminates."""
-    masked_cfg = tiny("vector2", iterations=1, unroll_length=40)
+    # statistics per iteration: the batch keeps raw observations (per step, the kept zero rows
+    # enter the statistics, as in SB3, and every normalised row differs)
+    masked_cfg = tiny("vector2", iterations=1, unroll_length=40, observation_statistics="iteration")
     kept_cfg = dataclasses.replace(masked_cfg, dead_rows="kept")
     runs = []
     for cfg in (masked_cfg, kept_cfg):
@@ -720,7 +725,8 @@ def test_per_step_statistics_normalise_each_step_by_the_statistics_so_far():
         count += alive.sum()
         expected = (rows - mean) / np.clip(np.sqrt(var), 1e-6, 1e6)
         np.testing.assert_allclose(obs[t], expected, rtol=1e-4, atol=2e-4)
-        env = step(params, env, jnp.tanh(raw[t]))  # vector2's box is [-1, 1]
+        # the policy's own postprocessing (identity for the Gaussian, tanh for brax's); vector2's box is [-1, 1]
+        env = step(params, env, trainer.networks.parametric_action_distribution.postprocess(raw[t]))
     assert int(norm.count) == count
     np.testing.assert_allclose(np.asarray(norm.mean), mean, rtol=1e-4, atol=1e-4)
     # the replay is the same flight, to rounding: another program, whose sums XLA may order another

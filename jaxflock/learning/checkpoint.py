@@ -221,7 +221,7 @@ def check_compatible(config: dict, expect_approach=None, where: str = "checkpoin
 
 def _describe(net) -> str:
     if isinstance(net, MLPNetworks):
-        return f"MLPNetworks({net.policy_hidden}, {net.value_hidden}, {net.activation!r})"
+        return f"MLPNetworks({net.policy_hidden}, {net.value_hidden}, {net.activation!r}, {net.parametrisation!r})"
     return repr(net)
 
 

@@ -244,6 +244,9 @@ def factory_name(factory: Callable) -> str:
         raise ValueError(
             f"a network factory needs a name to be recorded (a def, or a 'name' attribute), got {factory!r}"
         )
+    if name == MLP_RECORD or name.startswith(MLP_RECORD + ":"):
+        # the record would read back as an MLPNetworks, not as this factory
+        raise ValueError(f"network factory name {name!r} is the form of MLPNetworks' records: give yours another")
     return name
 
 

@@ -84,6 +84,11 @@ def name_of(fn: Callable, what: str = "reward") -> str:
             f"a {what} needs a name to be recorded: give the function a name (def, not lambda) "
             f"or a 'name' attribute, got {fn!r}"
         )
+    if name in table:  # the record would read back as the registered one
+        raise ValueError(
+            f"{what} name {name!r} is a registered {what}'s and this function is another: "
+            f"give yours its own name (or register it with register_{what}(..., replace=True))"
+        )
     return name
 
 

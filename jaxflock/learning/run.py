@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import checks
 from ..outputs import RunLock, check_output_dir, listing_without_lock, write_json
 from ..runtime import GracefulInterrupt, deferred_interrupt
 from ..sim.rules import Rules
@@ -41,6 +42,8 @@ def is_run_dir(path: str) -> bool:
 
 
 def prepare_run_dir(out: str, resume: bool, overwrite: bool) -> None:
+    checks.boolean("resume", resume)
+    checks.boolean("overwrite", overwrite)
     """Check ``out`` before training: a new run into a non-empty directory is
     refused unless ``overwrite`` (which empties a run directory) or ``resume``."""
     check_output_dir(out)

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import checks
 from ..runtime import quiet_xla_logs
 from . import broadphase, neighbours
 from .dynamics import EnvParams
@@ -122,7 +123,7 @@ def build_params(
     if neighbour_list is None:  # the sequential update sees each drone alone: all pairs at any size
         use_list = n > neighbours.LIST_ABOVE and rules.update != "sequential"
     else:
-        use_list = bool(neighbour_list)
+        use_list = checks.boolean("neighbour_list", neighbour_list)
     list_spec = size_neighbour_list(scene_list, path_list) if use_list else None
     if list_spec is not None:  # before the lists are allocated
         check_list_fits(list_spec, len(scene_list), n)

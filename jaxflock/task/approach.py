@@ -85,8 +85,11 @@ class Approach:
                 f"approach name {self.name!r}: use letters, digits, '_' and '-', starting with a letter "
                 "(':' starts options on the command line, '/' and spaces do not fit a handle)"
             )
-        if not isinstance(self.description, str):
-            raise ValueError(f"approach {self.name!r}: description must be a string, got {self.description!r}")
+        if not isinstance(self.description, str) or "\n" in self.description:
+            raise ValueError(
+                f"approach {self.name!r}: description must be a string of one line (it is a table row and "
+                f"a --help line), got {self.description!r}"
+            )
         try:  # once, so a generator is not consumed by the checks
             features = tuple(self.features)
         except TypeError:

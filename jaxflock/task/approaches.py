@@ -414,6 +414,8 @@ def register_approach(approach: Approach, replace: bool = False) -> Approach:
     shipped approaches never are: their names belong to the shipped models)."""
     if not isinstance(approach, Approach):
         raise ValueError(f"register_approach takes an Approach, got {type(approach).__name__}")
+    if not isinstance(replace, bool):  # "no" would mean True
+        raise ValueError(f"replace must be True or False, got {replace!r}")
     old = APPROACHES.get(approach.name)
     if old is not None and old != approach:
         if approach.name in SHIPPED:
