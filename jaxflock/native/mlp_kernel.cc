@@ -26,7 +26,7 @@
 #include "kernel_parallel.h"
 #include "xla/ffi/api/ffi.h"
 
-#ifdef __AVX512F__
+#if defined(__AVX512F__) || defined(__AVX__)
 #include <immintrin.h>
 #endif
 
@@ -34,70 +34,94 @@ namespace ffi = xla::ffi;
 
 namespace {
 
-typedef float v16 __attribute__((vector_size(64)));
-typedef int32_t i16 __attribute__((vector_size(64)));
+// A vector is one register: 16 floats with AVX-512, 8 with AVX2 (a 16-float vector
+// on an AVX2 CPU is emulated by GCC through the stack, five times slower than XLA).
+// Widths are padded to 16 floats either way, so the layout and every sum's order, and
+// so the numbers, are the same on both.
+#ifdef __AVX512F__
 constexpr int kLane = 16;
+#else
+constexpr int kLane = 8;
+#endif
+constexpr int kPad = 16;
+constexpr int kMaxWidth = 256;
+typedef float vec __attribute__((vector_size(4 * kLane)));
+typedef int32_t ivec __attribute__((vector_size(4 * kLane)));
 constexpr int64_t kTile = 32;    // rows whose activations stay in L1 together
 constexpr int64_t kChunk = 512;  // rows per partial gradient
 
-inline v16 load(const float* p) {
-  v16 v;
+// Rows (or inputs) per register block of a product whose output row takes NV vectors:
+// the accumulators and one row of weights fit in the registers (32 with AVX-512, 16
+// with AVX2). The block changes no sum's order.
+template <int NV>
+constexpr int block_rows() {
+#ifdef __AVX512F__
+  return NV >= 6 ? 2 : (NV >= 3 ? 6 : 8);
+#else
+  return NV >= 6 ? 1 : (NV >= 4 ? 2 : (NV == 3 ? 3 : (NV == 2 ? 5 : 8)));
+#endif
+}
+
+inline vec load(const float* p) {
+  vec v;
   std::memcpy(&v, p, sizeof v);
   return v;
 }
-inline void store(float* p, v16 v) { std::memcpy(p, &v, sizeof v); }
+inline void store(float* p, vec v) { std::memcpy(p, &v, sizeof v); }
 
 // A store past the caches, for the residuals (written once, read back a whole pass
 // later): half the memory traffic of a store, which first reads the line. p must be
 // 64-byte aligned (checked by the caller, which falls back to store).
-inline void store_streaming(float* p, v16 v) {
+inline void store_streaming(float* p, vec v) {
 #ifdef __AVX512F__
   _mm512_stream_ps(p, reinterpret_cast<__m512>(v));
+#elif defined(__AVX__)
+  _mm256_stream_ps(p, reinterpret_cast<__m256>(v));
 #else
   store(p, v);
 #endif
 }
 inline void streaming_done() {
-#ifdef __AVX512F__
+#if defined(__AVX512F__) || defined(__AVX__)
   _mm_sfence();  // the streamed stores are visible before the kernel returns
 #endif
 }
-inline v16 splat(float a) { return v16{} + a; }
+inline vec splat(float a) { return vec{} + a; }
 
 // exp(x) for |x| <= 88: Cody-Waite reduction by ln 2 and Cephes' degree-6 polynomial
 // (about 1 ulp); below -87.3 it is 0 enough for a sigmoid.
-inline v16 exp16(v16 x) {
+inline vec exp_vec(vec x) {
   x = x < splat(88.3f) ? x : splat(88.3f);
   x = x > splat(-87.3f) ? x : splat(-87.3f);
-  const v16 magic = splat(12582912.0f);  // 1.5 * 2^23: adding it rounds to an integer
-  const v16 n = (x * 1.44269504088896341f + magic) - magic;
-  v16 r = x - n * 0.693359375f;
+  const vec magic = splat(12582912.0f);  // 1.5 * 2^23: adding it rounds to an integer
+  const vec n = (x * 1.44269504088896341f + magic) - magic;
+  vec r = x - n * 0.693359375f;
   r = r - n * -2.12194440e-4f;
-  v16 p = splat(1.9875691500e-4f);
+  vec p = splat(1.9875691500e-4f);
   p = p * r + 1.3981999507e-3f;
   p = p * r + 8.3334519073e-3f;
   p = p * r + 4.1665795894e-2f;
   p = p * r + 1.6666665459e-1f;
   p = p * r + 5.0000001201e-1f;
   p = p * r * r + r + 1.0f;
-  const i16 e = (__builtin_convertvector(n, i16) + 127) << 23;
-  v16 scale;
+  const ivec e = (__builtin_convertvector(n, ivec) + 127) << 23;
+  vec scale;
   std::memcpy(&scale, &e, sizeof scale);
   return p * scale;
 }
 
-// out[t][:NV*16] = bias + sum_k in[t][k] * w[k][:] for t < rows (bias may be null).
+// out[t][:NV*kLane] = bias + sum_k in[t][k] * w[k][:] for t < rows (bias may be null).
 template <int NV>
 void rows_times(const float* in, int64_t in_stride, int64_t k_count, const float* w, const float* bias, float* out,
                 int64_t out_stride, int64_t rows) {
-  constexpr int RB = NV >= 6 ? 2 : (NV >= 3 ? 6 : 8);
+  constexpr int RB = block_rows<NV>();
   int64_t t = 0;
   for (; t + RB <= rows; t += RB) {
-    v16 acc[RB][NV];
+    vec acc[RB][NV];
     for (int r = 0; r < RB; ++r)
-      for (int v = 0; v < NV; ++v) acc[r][v] = bias ? load(bias + kLane * v) : v16{};
+      for (int v = 0; v < NV; ++v) acc[r][v] = bias ? load(bias + kLane * v) : vec{};
     for (int64_t k = 0; k < k_count; ++k) {
-      v16 wk[NV];
+      vec wk[NV];
       for (int v = 0; v < NV; ++v) wk[v] = load(w + k * NV * kLane + kLane * v);
       for (int r = 0; r < RB; ++r) {
         const float a = in[(t + r) * in_stride + k];
@@ -108,8 +132,8 @@ void rows_times(const float* in, int64_t in_stride, int64_t k_count, const float
       for (int v = 0; v < NV; ++v) store(out + (t + r) * out_stride + kLane * v, acc[r][v]);
   }
   for (; t < rows; ++t) {
-    v16 acc[NV];
-    for (int v = 0; v < NV; ++v) acc[v] = bias ? load(bias + kLane * v) : v16{};
+    vec acc[NV];
+    for (int v = 0; v < NV; ++v) acc[v] = bias ? load(bias + kLane * v) : vec{};
     for (int64_t k = 0; k < k_count; ++k) {
       const float a = in[t * in_stride + k];
       for (int v = 0; v < NV; ++v) acc[v] += a * load(w + k * NV * kLane + kLane * v);
@@ -118,17 +142,17 @@ void rows_times(const float* in, int64_t in_stride, int64_t k_count, const float
   }
 }
 
-// g[k][:NV*16] += sum_t a[t][k] * delta[t][:] for k < k_count, summed over t in order.
+// g[k][:NV*kLane] += sum_t a[t][k] * delta[t][:] for k < k_count, summed over t in order.
 template <int NV>
 void outer_accumulate(const float* a, int64_t a_stride, int64_t k_count, const float* delta, int64_t rows, float* g) {
-  constexpr int KB = NV >= 6 ? 2 : (NV >= 3 ? 6 : 8);
+  constexpr int KB = block_rows<NV>();
   int64_t k = 0;
   for (; k + KB <= k_count; k += KB) {
-    v16 acc[KB][NV];
+    vec acc[KB][NV];
     for (int j = 0; j < KB; ++j)
-      for (int v = 0; v < NV; ++v) acc[j][v] = v16{};
+      for (int v = 0; v < NV; ++v) acc[j][v] = vec{};
     for (int64_t t = 0; t < rows; ++t) {
-      v16 d[NV];
+      vec d[NV];
       for (int v = 0; v < NV; ++v) d[v] = load(delta + t * NV * kLane + kLane * v);
       for (int j = 0; j < KB; ++j) {
         const float s = a[t * a_stride + k + j];
@@ -142,8 +166,8 @@ void outer_accumulate(const float* a, int64_t a_stride, int64_t k_count, const f
       }
   }
   for (; k < k_count; ++k) {
-    v16 acc[NV];
-    for (int v = 0; v < NV; ++v) acc[v] = v16{};
+    vec acc[NV];
+    for (int v = 0; v < NV; ++v) acc[v] = vec{};
     for (int64_t t = 0; t < rows; ++t) {
       const float s = a[t * a_stride + k];
       for (int v = 0; v < NV; ++v) acc[v] += s * load(delta + t * NV * kLane + kLane * v);
@@ -155,11 +179,11 @@ void outer_accumulate(const float* a, int64_t a_stride, int64_t k_count, const f
   }
 }
 
-// The two products by the number of registers a row of the output takes (1..16).
+// The two products by the number of vectors a row of the output takes (1..kMaxWidth / kLane).
 template <int NV = 1>
 void rows_times_n(int nv, const float* in, int64_t in_stride, int64_t k_count, const float* w, const float* bias,
                   float* out, int64_t out_stride, int64_t rows) {
-  if constexpr (NV <= 16) {
+  if constexpr (NV <= kMaxWidth / kLane) {
     if (nv == NV) return rows_times<NV>(in, in_stride, k_count, w, bias, out, out_stride, rows);
     return rows_times_n<NV + 1>(nv, in, in_stride, k_count, w, bias, out, out_stride, rows);
   }
@@ -167,13 +191,13 @@ void rows_times_n(int nv, const float* in, int64_t in_stride, int64_t k_count, c
 template <int NV = 1>
 void outer_accumulate_n(int nv, const float* a, int64_t a_stride, int64_t k_count, const float* delta, int64_t rows,
                         float* g) {
-  if constexpr (NV <= 16) {
+  if constexpr (NV <= kMaxWidth / kLane) {
     if (nv == NV) return outer_accumulate<NV>(a, a_stride, k_count, delta, rows, g);
     return outer_accumulate_n<NV + 1>(nv, a, a_stride, k_count, delta, rows, g);
   }
 }
 
-int64_t padded(int64_t n) { return (n + kLane - 1) / kLane * kLane; }
+int64_t padded(int64_t n) { return (n + kPad - 1) / kPad * kPad; }
 
 // One network's shape, and its parameters rearranged for the loops: the output layer's
 // kernel and bias padded to a multiple of 16 columns, and every kernel transposed
@@ -192,11 +216,11 @@ struct Net {
       if (d[l] < 1) return false;
       dp[l] = padded(d[l]);
       const bool hidden = l > 0 && static_cast<int64_t>(l) < layers;
-      if (hidden && (d[l] % kLane || d[l] > 16 * kLane)) return false;
+      if (hidden && (d[l] % kPad || d[l] > kMaxWidth)) return false;
       if (hidden) residual += 2 * d[l];
       if (l > 0) params += d[l - 1] * d[l] + d[l];
     }
-    return dp[layers] <= 16 * kLane && d[0] <= 16 * kLane;
+    return dp[layers] <= kMaxWidth && d[0] <= kMaxWidth;
   }
   int64_t kernel_at(int64_t l) const {  // offset of W_l in the flat parameters
     int64_t off = 0;
@@ -256,9 +280,9 @@ void forward_rows(const Net& net, const Prepared& p, const float* x, float* y, f
       for (int64_t t = 0; t < rows; ++t) {
         float* r = keep ? res + (t0 + t) * net.residual + off : nullptr;
         for (int64_t v = 0; v < width; v += kLane) {
-          const v16 zv = load(z.data() + t * width + v);
-          const v16 s = 1.0f / (1.0f + exp16(-zv));
-          const v16 h = zv * s;
+          const vec zv = load(z.data() + t * width + v);
+          const vec s = 1.0f / (1.0f + exp_vec(-zv));
+          const vec h = zv * s;
           store(a.data() + t * width + v, h);
           if (!keep) continue;
           if (aligned) {
@@ -300,7 +324,7 @@ void backward_rows(const Net& net, const Prepared& p, const float* x, const floa
       const int64_t a_stride = l == 0 ? net.d[0] : net.residual;
       outer_accumulate_n(nv, a, a_stride, net.d[l], delta.data(), rows, gw[l].data());
       for (int64_t v = 0; v < width; v += kLane) {  // the tile's sum first: shorter chains of rounding
-        v16 sum = v16{};
+        vec sum = vec{};
         for (int64_t t = 0; t < rows; ++t) sum += load(delta.data() + t * width + v);
         store(gb[l].data() + v, load(gb[l].data() + v) + sum);
       }
@@ -311,7 +335,7 @@ void backward_rows(const Net& net, const Prepared& p, const float* x, const floa
       for (int64_t t = 0; t < rows; ++t) {
         const float* r = res + (t0 + t) * net.residual + net.residual_at(l);
         for (int64_t v = 0; v < in_width; v += kLane) {
-          const v16 h = load(r + v), s = load(r + in_width + v);
+          const vec h = load(r + v), s = load(r + in_width + v);
           store(delta.data() + t * in_width + v, load(back.data() + t * in_width + v) * (s + h - h * s));
         }
       }
