@@ -67,7 +67,7 @@ def run_all(args) -> dict:
 
     from jaxflock.learning.shipped import MODELS_DIR, load, read_meta, shipped_models
     from jaxflock.results.evaluation import Suite, evaluate, paired, parse_policy
-    from jaxflock.results.experiment import selection_score
+    from jaxflock.results.experiment import choose, selection_score
     from jaxflock.results.summary import series_dict
     from jaxflock.runtime import machine_info
     from jaxflock.sim.scene import Scene
@@ -114,7 +114,8 @@ def run_all(args) -> dict:
             "mean_leader_distance": s["mean_leader_distance"],
             "score": selection_score(s["alive_end"]["mean"], s["mean_leader_distance"]["mean"]),
         }
-    best_boids = max(out["boids_validation"], key=lambda n: out["boids_validation"][n]["score"])
+    names = list(out["boids_validation"])
+    best_boids = names[choose([out["boids_validation"][n] for n in names])]
     most_alive = max(out["boids_validation"], key=lambda n: out["boids_validation"][n]["alive_end"]["mean"])
     out["best_boids"], out["most_surviving_boids"] = best_boids, most_alive
     log(f"best boids option on validation: {best_boids} (most survivors: {most_alive})")
@@ -139,16 +140,19 @@ def run_all(args) -> dict:
         out["paired_vs_most_surviving_boids"] = other
 
     # 3. the best model of each approach (validation score), through 0-1500 obstacles
-    best = {}
+    def row(name):  # a model's chosen validation row, as the selection read it
+        v = out["models"][name]["validation"] or {}
+        return {"score": v.get("score", -1e9), "mean_leader_distance": v.get("mean_leader_distance")}
+
+    by_approach = {}
     for name in models:
-        a = out["models"][name]["approach"]
-        score = (out["models"][name]["validation"] or {}).get("score", -1e9)
-        if a not in best or score > best[a][1]:
-            best[a] = (name, score)
-    out["best_per_approach"] = {a: n for a, (n, _) in best.items()}
-    overall = max(best.values(), key=lambda t: t[1])[0]
+        by_approach.setdefault(out["models"][name]["approach"], []).append(name)
+    best = {a: names[choose([row(n) for n in names])] for a, names in by_approach.items()}
+    out["best_per_approach"] = dict(best)
+    tops = list(best.values())
+    overall = tops[choose([row(n) for n in tops])]
     out["best_model"] = overall
-    chosen = [best_boids] + [best[a][0] for a in best]
+    chosen = [best_boids] + list(best.values())
     by_name = dict(policies)
     sweep = {n: [] for n in chosen}
     counts = SWEEP_COUNTS if not args.quick else (0, 1500)
@@ -399,7 +403,7 @@ def write_page(res: dict, path: str, fig_rel: str):
         "Model selection never looked at the test suite: each model is the policy after one of the equal",
         "segments of its training (listed at the end; central, trained by brax in one go, has one), chosen",
         "on the validation suite (16 random fields on the three training paths,",
-        "`PRNGKey(20000 + k)`) by the score *mean survivors - max(0, mean leader distance - 8)*; the best",
+        "`PRNGKey(20000 + k)`) by the score *mean survivors - max(0, mean leader distance - 8)*, a tie to the closer; the best",
         "boids option and the best model of each approach were chosen by the same score on the same suite.",
         f"The test suite ran once, for the final table. Best boids option by that rule: **{best_boids}**"
         + (

@@ -12,7 +12,7 @@ import jaxflock
 from jaxflock import cli
 from jaxflock.learning import checkpoint, shipped
 from jaxflock.learning.ppo import PPOConfig
-from jaxflock.results.experiment import Experiment, load_experiment, run_experiment, selection_score
+from jaxflock.results.experiment import Experiment, choose, load_experiment, run_experiment, selection_score
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 EXPERIMENTS = os.path.join(HERE, "..", "experiments")
@@ -100,6 +100,20 @@ def test_selection_score_by_hand():
     assert selection_score(20.0, 5.0) == 20.0  # within 8 units: survivors alone
     assert selection_score(20.0, 12.5) == 15.5  # 4.5 units beyond 8 cost 4.5 drones
     assert selection_score(3.0, 8.0) == 3.0
+
+
+def test_a_tie_goes_to_the_closer_candidate_then_the_later():
+    def row(steps, alive, dist):
+        return {"drone_steps": steps, "score": selection_score(alive, dist), "mean_leader_distance": {"mean": dist}}
+
+    # hybrid_small's four candidates of 2026-12-20: 30 of 30 each, the score blind below 8 units
+    rows = [row(5.9e6, 30.0, 5.70), row(11.9e6, 30.0, 4.91), row(17.8e6, 30.0, 5.42), row(24.1e6, 30.0, 7.60)]
+    assert choose(rows) == 1
+    # a better score wins however far; equal score and distance: the later candidate
+    assert choose([row(1, 29.0, 3.0), row(2, 30.0, 7.9)]) == 1
+    assert choose([row(1, 30.0, 4.0), row(2, 30.0, 4.0)]) == 1
+    # no distance measured ranks last among equal scores
+    assert choose([row(1, 5.0, 3.0), row(2, 5.0, 3.0) | {"mean_leader_distance": {"mean": None}}]) == 0
 
 
 # ---------------------------------------------------- reproducing a model bit for bit

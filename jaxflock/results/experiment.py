@@ -145,6 +145,25 @@ def selection_score(alive_mean: float, distance_mean: float) -> float:
     return float(alive_mean) - max(0.0, float(distance_mean) - TARGET_DISTANCE)
 
 
+#: How :func:`choose` reads the candidates, as the records state it.
+SELECTION_RULE = "mean survivors - max(0, mean leader distance - 8); a tie goes to the closer"
+
+
+def choose(rows: list[dict]) -> int:
+    """The index of the chosen candidate among ``rows`` (each with ``score``,
+    ``mean_leader_distance`` and ``drone_steps``): the best score; among equal
+    scores the smaller mean leader distance (the score is blind below 8 units,
+    where flocks that keep every drone differ only in how closely they follow);
+    then the later candidate (rows without ``drone_steps``, rules, keep their order)."""
+
+    def distance(row) -> float:
+        d = row["mean_leader_distance"]
+        d = d.get("mean") if isinstance(d, dict) else d
+        return float("inf") if d is None else float(d)
+
+    return max(range(len(rows)), key=lambda i: (rows[i]["score"], -distance(rows[i]), rows[i].get("drone_steps", 0)))
+
+
 # ================================================================== running
 def run_experiment(
     exp: Experiment, runs_root: str, models_dir: str, results_dir: str | None = None, quiet: bool = False, stream=None
@@ -230,7 +249,7 @@ def run_experiment(
                 "score": selection_score(alive["mean"], dist["mean"] if dist["mean"] is not None else 1e9),
             }
         )
-    best = max(range(len(rows)), key=lambda i: (rows[i]["score"], rows[i]["drone_steps"]))
+    best = choose(rows)
     record = {
         "name": exp.name,
         "experiment": exp.to_json(),
@@ -240,7 +259,7 @@ def run_experiment(
             "suite": suite.describe(),
             "steps": exp.validation_steps,
             "seconds": time.perf_counter() - t0,
-            "score": "mean survivors - max(0, mean leader distance - 8)",
+            "score": SELECTION_RULE,
             "candidates": rows,
         },
         "chosen": {"drone_steps": rows[best]["drone_steps"], "score": rows[best]["score"]},
