@@ -6,6 +6,7 @@ as what it ran (brax's tanh policy, statistics once per iteration)."""
 import dataclasses
 import json
 import math
+import os
 
 import jax
 import jax.numpy as jnp
@@ -41,6 +42,18 @@ def test_the_default_is_the_gaussian_policy_with_step_statistics():
     assert again.networks == cfg.networks and again.observation_statistics == "step"
 
 
+def test_the_centralised_approach_records_the_statistics_brax_computes():
+    """brax's ppo.train updates its normaliser once per iteration: a central
+    run's default is that, its record says so, and 'step' is refused there."""
+    cfg = PPOConfig(approach="central")
+    assert cfg.trainer == "brax" and cfg.observation_statistics == "iteration"
+    assert "observation_statistics" not in cfg.to_json()  # no key: "iteration", as every record reads
+    assert PPOConfig(approach="central", observation_statistics="iteration").observation_statistics == "iteration"
+    with pytest.raises(ValueError, match="observation_statistics='step' is for the per-drone trainer"):
+        PPOConfig(approach="central", observation_statistics="step")
+    assert PPOConfig(approach="weights").observation_statistics == "step"
+
+
 def test_the_gaussian_policy_is_sb3s_at_its_start():
     """SB3's ActorCriticPolicy at initialisation, by its definition: the action
     mean near 0 (orthogonal mean layer, gain 0.01), a log std of 0 per action
@@ -67,23 +80,41 @@ def test_the_gaussian_policy_is_sb3s_at_its_start():
     assert 0.25 < outside < 0.40, outside  # 2 * (1 - Phi(1)) = 0.317
 
 
-def test_every_shipped_record_reads_as_what_it_ran():
-    """The shipped models were trained before the change: their records hold
-    no network and no statistics key, and read as brax's tanh policy with
-    statistics per iteration; rebuilt, the record is unchanged."""
-    names = shipped_models(MODELS_DIR)
-    assert len(names) >= 16
-    for name in names:
-        with open(f"{MODELS_DIR}/{name}/model.json") as fh:
-            rec = json.load(fh)["config"]
+OLD_RECORDS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "records", "shipped_2026-12-20.json")
+
+
+def test_every_earlier_record_reads_as_what_it_ran():
+    """The 16 models shipped until 2026-12-22 were trained before the change:
+    their records hold no network and no statistics key, and read as brax's
+    tanh policy with statistics per iteration; rebuilt, the record is unchanged."""
+    with open(OLD_RECORDS) as fh:
+        records = json.load(fh)["records"]
+    assert len(records) == 16
+    for name, rec in records.items():
         assert "network" not in rec and "observation_statistics" not in rec, name
         kept = {k: v for k, v in rec.items() if k not in ("trainer", "obs_size", "action_size", "rules")}
         cfg = PPOConfig.from_json(kept)
         assert cfg.networks.parametrisation == "tanh" and cfg.observation_statistics == "iteration", name
         back = cfg.to_json()
         assert "network" not in back and "observation_statistics" not in back, name
-    policy = jaxflock.load_policy("vector1_small")
-    assert policy.network.parametrisation == "tanh"
+
+
+def test_every_shipped_model_comes_from_the_default_trainer():
+    """Since 2026-12-22 every shipped model is trained by the defaults: the
+    Gaussian policy, statistics every step where the trainer is ours (brax's
+    ppo.train: once per iteration), under the amended rules; its policy
+    reloads as the network its record names."""
+    names = shipped_models(MODELS_DIR)
+    assert len(names) >= 16
+    for name in names:
+        with open(f"{MODELS_DIR}/{name}/model.json") as fh:
+            rec = json.load(fh)["config"]
+        assert rec.get("network") == "mlp:silu:gaussian", name
+        brax = rec["trainer"] == "brax"
+        assert rec.get("observation_statistics", "iteration") == ("iteration" if brax else "step"), name
+        assert "avoidance=drones" in rec["rules"], name
+        policy = jaxflock.load_policy(name)
+        assert policy.network.parametrisation == "gaussian", name
 
 
 def test_a_default_run_trains_records_and_reloads(tmp_path):

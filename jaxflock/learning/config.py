@@ -131,7 +131,7 @@ FIELD_CHECKS: dict[str, Callable] = {
     "advantages": lambda n, v: checks.choice(n, v, ADVANTAGES),
     "dead_rows": lambda n, v: checks.choice(n, v, DEAD_ROWS),
     "path_end": lambda n, v: checks.choice(n, v, training_env.PATH_ENDS),
-    "observation_statistics": lambda n, v: checks.choice(n, v, OBSERVATION_STATISTICS),
+    "observation_statistics": lambda n, v: None if v is None else checks.choice(n, v, OBSERVATION_STATISTICS),
     "training_set": _training_set,
     "rules": _rules,
     **{
@@ -188,9 +188,11 @@ class PPOConfig:
         ``"rollout"`` (once per iteration, before SGD). ``dead_rows``: a
         removed member's rows ``"masked"`` or ``"kept"`` (zero rows counted
         until the episode ends). ``observation_statistics``: the normaliser
-        learns every ``"step"`` before acting (the default since 2026-12-22,
-        as Stable-Baselines3's ``VecNormalize``) or once per ``"iteration"``
-        (every run before).
+        learns every ``"step"`` before acting (the per-drone trainer's default
+        since 2026-12-22, as Stable-Baselines3's ``VecNormalize``) or once per
+        ``"iteration"`` (every run before, and what brax's ``ppo.train`` does:
+        None resolves to it for the centralised approach, and ``"step"`` is
+        refused there).
       rules: the rule set of the learning environment (a
         :class:`~jaxflock.sim.rules.Rules` or its name: ``default``, ``paper``).
       step_kernel, sgd_kernel: the CPU kernels (:mod:`jaxflock.native.kernels`): the
@@ -227,7 +229,7 @@ class PPOConfig:
     advantages: str = "minibatch"
     rules: Rules | str = "default"
     dead_rows: str = "masked"
-    observation_statistics: str = "step"
+    observation_statistics: str | None = None
 
     @classmethod
     def setting_names(cls) -> tuple[str, ...]:
@@ -272,6 +274,13 @@ class PPOConfig:
                 object.__setattr__(self, name, check(name, getattr(self, name)))
         if isinstance(self.network_factory, MLPNetworks):
             self._take_mlp_sizes(self.network_factory)
+        if self.observation_statistics is None:
+            object.__setattr__(self, "observation_statistics", "step" if spec.per_drone else "iteration")
+        if self.observation_statistics == "step" and not spec.per_drone:
+            raise ValueError(
+                f"observation_statistics='step' is for the per-drone trainer: approach {spec.name!r} trains "
+                "through brax's own ppo.train, which updates its normaliser once per iteration"
+            )
         if self.path_end != "termination" and not spec.per_drone:
             raise ValueError(
                 f"path_end={self.path_end!r} is for the per-drone trainer: approach {spec.name!r} trains through "
