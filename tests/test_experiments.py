@@ -347,3 +347,39 @@ def test_results_page_script_runs_on_the_shipped_models(tmp_path):
     assert "## Survivors against leader distance" in text and "Issue 23's target" in text
     for fig in ("survivors_vs_obstacles.png", "paper_figures_4_7.png", "learning_curves.png", "pareto.png"):
         assert (tmp_path / "results" / fig).stat().st_size > 10_000
+
+
+@pytest.mark.slow  # about two minutes: five suites of five policies
+def test_the_other_suites_script_pairs_every_policy_against_formation(tmp_path):
+    import subprocess
+    import sys
+
+    out, page = tmp_path / "r" / "other_suites.json", tmp_path / "other_suites.md"
+    script = os.path.join(EXPERIMENTS, "other_suites.py")
+    proc = subprocess.run(
+        [sys.executable, script, "--quick", "--out", str(out), "--page", str(page)],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    res = json.loads(out.read_text())
+    names = ["fresh_path", "obstacles_1500", "drones_60", "drones_100", "paper_rules"]
+    assert [s["name"] for s in res["suites"]] == names
+    assert (tmp_path / "r" / "swoop.json").exists()  # the path the page's command flies
+    text = page.read_text()
+    for s in res["suites"]:
+        by = {p["name"]: p for p in s["policies"]}
+        assert by["formation"]["paired_vs_formation"] is None
+        # the paired difference, recomputed from the per-scene rows (reference scene excluded)
+        for name in ("hybrid_small", "boids:2"):
+            a = [r["alive_end"] for r in by[name]["per_scene"][1:]]
+            b = [r["alive_end"] for r in by["formation"]["per_scene"][1:]]
+            assert len(a) == s["scenes"]
+            assert by[name]["paired_vs_formation"]["alive_end"]["mean"] == pytest.approx(np.mean(np.subtract(a, b)))
+        assert all(r["alive_end"] <= s["n_drones"] for p in s["policies"] for r in p["per_scene"])
+        assert f"## {s['name']}" in text
+    # the bigger swarms were flown: the formation rule keeps more than 30 of them
+    big = {p["name"]: p for p in res["suites"][3]["policies"]}["formation"]
+    assert max(r["alive_end"] for r in big["per_scene"]) > 30
+    assert "contacts=boxes" in res["suites"][-1]["rules"] and res["suites"][-1]["step_kernel"] is True

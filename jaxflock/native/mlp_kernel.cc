@@ -4,7 +4,7 @@
 // (jaxflock/native/mlp_kernel.py builds and registers them, and states the contract).
 //
 // Layers l = 0 .. L-1 map width d[l] to d[l+1]; every hidden width is a multiple of 16
-// (one AVX-512 register), the input and output widths are free. Parameters are one
+// (one AVX-512 register, two AVX2 ones), the input and output widths are free. Parameters are one
 // flat float32 vector, layer after layer: kernel W_l [d[l], d[l+1]] (row-major, flax's
 // Dense layout) then bias b_l [d[l+1]]; the gradient has the same layout.
 //   forward:  a_0 = x, z_l = a_l W_l + b_l, a_{l+1} = silu(z_l) = z_l s_l with
@@ -36,8 +36,8 @@ namespace {
 
 // A vector is one register: 16 floats with AVX-512, 8 with AVX2 (a 16-float vector
 // on an AVX2 CPU is emulated by GCC through the stack, five times slower than XLA).
-// Widths are padded to 16 floats either way, so the layout and every sum's order, and
-// so the numbers, are the same on both.
+// Widths are padded to 16 floats either way, so the layout and every sum's order are
+// the same on both.
 #ifdef __AVX512F__
 constexpr int kLane = 16;
 #else

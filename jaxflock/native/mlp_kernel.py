@@ -7,7 +7,7 @@ that over many fusions: the activations are transposed for the weight
 gradients, which reach half the matmul rate, and every SiLU and its
 derivative is a pass through memory (``benchmarks/NOTES.md``, training
 throughput). The kernel runs each network over tiles of 32 rows that stay in
-L1, layer by layer with AVX-512 fused multiply-adds, keeps each hidden
+L1, layer by layer with fused multiply-adds (AVX-512 or AVX2), keeps each hidden
 layer's activation and sigmoid for the backward pass (streamed past the
 caches), and sums the gradient per tile in registers, over fixed chunks of
 512 rows, then the chunks pairwise, so the result does not depend on the
