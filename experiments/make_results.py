@@ -197,6 +197,7 @@ def run_all(args) -> dict:
         "models": list(models),
         "front": front,
         "target": pareto.verdicts(_policy(out, overall), at_1500),
+        "issue_31": pareto.against_formation(out["test"], {n: out["models"][n]["approach"] for n in models}),
         "fresh_path": {
             "name": path.name,
             "description": path.description,
@@ -637,6 +638,34 @@ def _pareto_section(res: dict, fig_rel: str) -> list[str]:
         "|---|---|",
     ]
     lines += [f"| {c} | {'yes' if ok else '**no**'} |" for c, ok in pr["target"]["checks"].items()]
+    if pr.get("issue_31"):
+        t = pareto.TARGET_31
+        i31 = pr["issue_31"]
+        lines += [
+            "",
+            f"Against the formation rule, paired on random-{res['scenes']} (issue 31). *Learning alone*: an "
+            f"approach without a hand rule (not {', '.join(pareto.WITH_A_RULE)}) keeping at least "
+            f"{t['reference_alive']} of 30 on the reference scene and at least {t['random_alive']} on random-"
+            f"{res['scenes']} within a mean leader distance of {t['distance']:g}. *Beside formation*: the survivors' "
+            f"interval's low end at least {t['survivors_low_end']:g} and the leader-distance interval wholly below 0. "
+            "Met by: learning alone "
+            + (", ".join(f"`{n}`" for n in i31["learning_alone"]) or "**none**")
+            + "; beside formation "
+            + (", ".join(f"`{n}`" for n in i31["pareto_vs_formation"]) or "**none**")
+            + ".",
+            "",
+            "| model | alive, reference | alive, random | leader distance, random | survivors vs formation | "
+            "distance vs formation | learning alone | beside formation |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for n, r in i31["rows"].items():
+            p, pv = _policy(res, n), r["paired_vs_formation"]
+            lines.append(
+                f"| {n} | {p['reference']['alive_end']} | {_ci(p['random']['alive_end'])} | "
+                f"{_ci(p['random']['mean_leader_distance'], 2)} | {_ci(pv['alive_end'])} | "
+                f"{_ci(pv['mean_leader_distance'], 2)} | {'yes' if r['learning_alone'] else 'no'} | "
+                f"{'yes' if r['beside_formation'] else 'no'} |"
+            )
     lines += ["", "| policy | alive, random | leader distance, random |", "|---|---|---|"]
     for n in pr["sweep"] + pr["rules"]:
         p = _policy(res, n)

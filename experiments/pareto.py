@@ -88,6 +88,62 @@ def verdicts(best: dict, at_1500: dict | None) -> dict:
     return {"checks": checks, "met": all(checks.values())}
 
 
+#: Issue 31's targets: learning alone (an approach with no hand rule in it) and
+#: a learned model on the Pareto front beside the formation rule.
+TARGET_31 = {"reference_alive": 28, "random_alive": 28, "distance": 8.0, "survivors_low_end": -0.5}
+#: Approaches that hold a hand rule (the formation rule's steering inside them).
+WITH_A_RULE = ("hybrid",)
+
+
+def against_formation(test: dict, models: dict) -> dict:
+    """Issue 31's two conditions for every shipped model, from the page's
+    test-suite JSON (per-scene rows; the first is the reference scene).
+
+    Args:
+      test: the test suite's JSON (``Evaluation.to_json``), formation among its policies.
+      models: model name -> its approach's name.
+
+    Returns ``{"rows": {name: {...}}, "learning_alone": [names], "pareto_vs_formation": [names]}``:
+    learning alone means an approach without a hand rule, at least 28 of 30 on the
+    reference scene and a random-K mean of at least 28 at a mean leader distance
+    of at most 8; on the front beside formation means, paired on the random
+    scenes, a survivors interval whose low end is at least -0.5 and a
+    leader-distance interval wholly below 0."""
+    from jaxflock.results.statistics import paired
+
+    by_name = {p["name"]: p for p in test["policies"]}
+    base = by_name["formation"]["per_scene"][1:]
+    rows = {}
+    for name, approach in models.items():
+        p = by_name[name]
+        scenes = p["per_scene"][1:]
+        pair = {m: paired([r[m] for r in scenes], [r[m] for r in base]) for m in ("alive_end", "mean_leader_distance")}
+        ref, rnd = p["reference"], p["random"]
+        alone = (
+            approach not in WITH_A_RULE
+            and ref["alive_end"] >= TARGET_31["reference_alive"]
+            and rnd["alive_end"]["mean"] >= TARGET_31["random_alive"]
+            and rnd["mean_leader_distance"]["mean"] <= TARGET_31["distance"]
+        )
+        front = (
+            pair["alive_end"]["ci_low"] is not None
+            and pair["alive_end"]["ci_low"] >= TARGET_31["survivors_low_end"]
+            and pair["mean_leader_distance"]["ci_high"] is not None
+            and pair["mean_leader_distance"]["ci_high"] < 0
+        )
+        rows[name] = {
+            "approach": approach,
+            "paired_vs_formation": pair,
+            "learning_alone": alone,
+            "beside_formation": front,
+        }
+    return {
+        "rows": rows,
+        "learning_alone": [n for n, r in rows.items() if r["learning_alone"]],
+        "pareto_vs_formation": [n for n, r in rows.items() if r["beside_formation"]],
+    }
+
+
 def make_figure(res: dict, path: str):
     """Survivors against leader distance (log scale) of every policy of the
     page's test suite, with 95 % intervals both ways."""

@@ -383,3 +383,44 @@ def test_the_other_suites_script_pairs_every_policy_against_formation(tmp_path):
     big = {p["name"]: p for p in res["suites"][3]["policies"]}["formation"]
     assert max(r["alive_end"] for r in big["per_scene"]) > 30
     assert "contacts=boxes" in res["suites"][-1]["rules"] and res["suites"][-1]["step_kernel"] is True
+
+
+def test_issue_31s_conditions_by_hand():
+    """pareto.against_formation on a hand-made test suite of four random scenes."""
+    import sys
+
+    sys.path.insert(0, EXPERIMENTS)
+    import pareto
+
+    def policy(name, ref_alive, alive, dist):
+        scenes = [{"alive_end": ref_alive, "mean_leader_distance": 3.0}]
+        scenes += [{"alive_end": a, "mean_leader_distance": d} for a, d in zip(alive, dist)]
+        return {
+            "name": name,
+            "per_scene": scenes,
+            "reference": scenes[0],
+            "random": {
+                "alive_end": {"mean": float(np.mean(alive))},
+                "mean_leader_distance": {"mean": float(np.mean(dist))},
+            },
+        }
+
+    closer = [3.0, 3.5, 3.0, 3.5]  # 1.0 and 0.5 closer than formation's 4: mean -0.75, t(3) interval [-1.21, -0.29]
+    test = {
+        "policies": [
+            policy("formation", 30, [30] * 4, [4.0] * 4),
+            policy("v", 29, [30] * 4, closer),
+            policy("h", 30, [30] * 4, closer),  # the same numbers, but its approach holds the rule
+            policy("mixed", 30, [30] * 4, [5.0, 3.0, 5.0, 3.0]),  # distance differences +1, -1: interval spans 0
+            policy("lossy", 30, [29, 28, 29, 30], closer),  # survivors -1, -2, -1, 0: low end below -0.5
+            policy("far", 28, [29] * 4, [8.5] * 4),  # 28 on the reference, but beyond 8 units
+        ]
+    }
+    got = pareto.against_formation(
+        test, {"v": "vector1", "h": "hybrid", "mixed": "vector1", "lossy": "vector1", "far": "weights"}
+    )
+    assert got["learning_alone"] == ["v", "mixed", "lossy"]
+    assert got["pareto_vs_formation"] == ["v", "h"]
+    pv = got["rows"]["v"]["paired_vs_formation"]["mean_leader_distance"]
+    assert pv["mean"] == pytest.approx(-0.75)
+    assert pv["ci_high"] == pytest.approx(-0.75 + 3.182446 * np.std([-1, -0.5, -1, -0.5], ddof=1) / 2, rel=1e-4)
