@@ -31,7 +31,9 @@ import time
 import pareto
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-POLICIES = ("formation", "hybrid_small", "vector1_small", "boids:4", "boids:2")
+#: The formation rule, the best model of each learned approach on validation
+#: (docs/results.md, 2026-12-22) and the best boids option on validation.
+POLICIES = ("formation", "weights_combi", "central_small", "hybrid_small", "vector1_combi", "boids:4")
 
 
 def suites(quick: bool, swoop_file: str):

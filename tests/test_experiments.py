@@ -372,7 +372,7 @@ def test_the_other_suites_script_pairs_every_policy_against_formation(tmp_path):
         by = {p["name"]: p for p in s["policies"]}
         assert by["formation"]["paired_vs_formation"] is None
         # the paired difference, recomputed from the per-scene rows (reference scene excluded)
-        for name in ("hybrid_small", "boids:2"):
+        for name in ("hybrid_small", "boids:4"):
             a = [r["alive_end"] for r in by[name]["per_scene"][1:]]
             b = [r["alive_end"] for r in by["formation"]["per_scene"][1:]]
             assert len(a) == s["scenes"]
