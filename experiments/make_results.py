@@ -147,7 +147,7 @@ def run_all(args) -> dict:
     by_approach = {}
     for name in models:
         by_approach.setdefault(out["models"][name]["approach"], []).append(name)
-    best = {a: names[choose([row(n) for n in names])] for a, names in by_approach.items()}
+    best = {a: members[choose([row(n) for n in members])] for a, members in by_approach.items()}
     out["best_per_approach"] = dict(best)
     tops = list(best.values())
     overall = tops[choose([row(n) for n in tops])]

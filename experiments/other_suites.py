@@ -29,6 +29,7 @@ import sys
 import time
 
 import pareto
+from make_results import _ci
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 #: The formation rule, the best model of each learned approach on validation
@@ -37,35 +38,58 @@ POLICIES = ("formation", "weights_combi", "central_small", "hybrid_small", "vect
 
 
 def suites(quick: bool, swoop_file: str):
-    """(name, what it is, Suite, rules, step kernel) of each suite; the fresh
-    path is written to ``swoop_file`` so that the page's command flies it."""
+    """(name, what it is, Suite, rules, step kernel, ``jaxflock evaluate`` flags) of
+    each suite; the fresh path is written to ``swoop_file`` so that the page's
+    command flies it."""
     from jaxflock.results.evaluation import Suite
-    from jaxflock.sim.rules import Rules
+    from jaxflock.sim.rules import DEFAULT, Rules
 
     k = 2 if quick else 16
+    big = 2 if quick else 8
     fresh = pareto.fresh_path()
     fresh.save(swoop_file)
     return [
-        ("fresh_path", "autopilot path `swoop`, 750 obstacles", Suite.named("test", path=fresh, scenes=k), None, False),
-        ("obstacles_1500", "test path, 1500 obstacles", Suite.named("test", obstacles=1500, scenes=k), None, False),
-        ("drones_60", "test path, 60 drones", Suite.named("test", scenes=k, n_drones=60), None, False),
+        (
+            "fresh_path",
+            "autopilot path `swoop`, 750 obstacles",
+            Suite.named("test", path=fresh, scenes=k),
+            DEFAULT,
+            False,
+            f"--path {os.path.relpath(swoop_file, ROOT)} --scenes {k}",
+        ),
+        (
+            "obstacles_1500",
+            "test path, 1500 obstacles",
+            Suite.named("test", obstacles=1500, scenes=k),
+            DEFAULT,
+            False,
+            f"--obstacles 1500 --scenes {k}",
+        ),
+        (
+            "drones_60",
+            "test path, 60 drones",
+            Suite.named("test", scenes=k, n_drones=60),
+            DEFAULT,
+            False,
+            f"--drones 60 --scenes {k}",
+        ),
         (
             "drones_100",
             "test path, 100 drones",
-            Suite.named("test", scenes=2 if quick else 8, n_drones=100),
-            None,
+            Suite.named("test", scenes=big, n_drones=100),
+            DEFAULT,
             False,
+            f"--drones 100 --scenes {big}",
         ),
-        ("paper_rules", "test path, the paper's rules (SPEC 7)", Suite.named("test", scenes=k), Rules.paper(), True),
+        (
+            "paper_rules",
+            "test path, the paper's rules (SPEC 7)",
+            Suite.named("test", scenes=k),
+            Rules.paper(),
+            True,
+            f"--rules paper --step-kernel --scenes {k}",
+        ),
     ]
-
-
-def _ci(c: dict, digits: int) -> str:
-    if c is None or c.get("mean") is None:
-        return "-"
-    if c.get("ci_low") is None:
-        return f"{c['mean']:.{digits}f}"
-    return f"{c['mean']:.{digits}f} [{c['ci_low']:.{digits}f}, {c['ci_high']:.{digits}f}]"
 
 
 def _signed(c: dict, digits: int) -> str:
@@ -120,7 +144,6 @@ def main(argv=None) -> int:
     from jaxflock.outputs import write_json
     from jaxflock.results.evaluation import evaluate, parse_policy
     from jaxflock.runtime import enable_compilation_cache, machine_info, quiet_cache_warnings
-    from jaxflock.sim.rules import DEFAULT
 
     quiet_cache_warnings()
     enable_compilation_cache()
@@ -130,9 +153,8 @@ def main(argv=None) -> int:
     out = []
     swoop = os.path.join(os.path.dirname(os.path.abspath(args.out)), "swoop.json")
     os.makedirs(os.path.dirname(swoop), exist_ok=True)
-    for name, what, suite, rules, kernel in suites(args.quick, swoop):
+    for name, what, suite, rules, kernel, flags in suites(args.quick, swoop):
         t0 = time.perf_counter()
-        rules = rules or DEFAULT
         ev = evaluate(policies, suite, baseline="formation", steps=steps, step_kernel=kernel, rules=rules)
         js = ev.to_json()
         rows = []
@@ -150,14 +172,6 @@ def main(argv=None) -> int:
                     "per_scene": p["per_scene"],
                 }
             )
-        flags = {
-            "fresh_path": f"--path {os.path.relpath(swoop, ROOT)}",
-            "obstacles_1500": "--obstacles 1500",
-            "drones_60": "--drones 60",
-            "drones_100": "--drones 100 --scenes 8",
-            "paper_rules": "--rules paper --step-kernel",
-        }[name]
-        scenes = "" if "--scenes" in flags else f" --scenes {suite.scenes}"
         out.append(
             {
                 "name": name,
@@ -168,7 +182,7 @@ def main(argv=None) -> int:
                 "rules": rules.record,
                 "step_kernel": kernel,
                 "steps": steps,
-                "command": f"jaxflock evaluate {' '.join(POLICIES)} --baseline formation {flags}{scenes}",
+                "command": f"jaxflock evaluate {' '.join(POLICIES)} --baseline formation {flags}",
                 "seconds": time.perf_counter() - t0,
                 "policies": rows,
             }
