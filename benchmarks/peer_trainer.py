@@ -279,6 +279,25 @@ VARIANTS["sb3_all_data"] = lambda cfg: dataclasses.replace(
 VARIANTS = {name: (lambda cfg, _v=v: _v(before_2026_12_22(cfg))) for name, v in VARIANTS.items()}
 
 
+def _initial_std(std: float):
+    def change(cfg):
+        from jaxflock.learning.networks import MLPNetworks
+
+        net = MLPNetworks(cfg.policy_hidden_layer_sizes, cfg.value_hidden_layer_sizes, initial_std=std)
+        return dataclasses.replace(cfg, network_factory=net)
+
+    return change
+
+
+#: Changes from today's default (since 2026-12-22, under the amended rules), paired
+#: with the SB3 runs of peer_trainer.json, the comparison of that default.
+DEFAULT_VARIANTS = {
+    # the Gaussian's exploration noise starting at half SB3's standard deviation
+    "default_initial_std_0.5": _initial_std(0.5),
+    "default_initial_std_0.25": _initial_std(0.25),
+}
+
+
 def _adam_eps(kwargs: dict) -> dict:
     policy = dict(kwargs["policy_kwargs"], optimizer_kwargs={"eps": 1e-8})  # optax's default
     return dict(kwargs, policy_kwargs=policy)
@@ -318,7 +337,7 @@ def run_variant(name: str, seeds, iterations: int, every: int, scenes: int, out:
         if name in SB3_VARIANTS:
             kept, _ = train_sb3(jaxflock_config(seed, iterations, False), every, SB3_VARIANTS[name])
         else:
-            kept = train_jaxflock(VARIANTS[name](jaxflock_config(seed, iterations, False)), every)
+            kept = train_jaxflock(_variant(name)(jaxflock_config(seed, iterations, False)), every)
         print(f"seed {seed}: {name} done in {kept[-1][1]:.0f} s", file=sys.stderr, flush=True)
         vals = validate([p for _, _, p in kept], scenes, None)
         rets = training_returns([p for _, _, p in kept], jaxflock_config(seed, iterations, False))
@@ -335,8 +354,11 @@ def run_variant(name: str, seeds, iterations: int, every: int, scenes: int, out:
                 for k, v in SB3_VARIANTS[name](sb3_arguments(jaxflock_config(0, iterations, False))).items()
             }
             if name in SB3_VARIANTS
-            else VARIANTS[name](jaxflock_config(0, iterations, False)).to_json()
+            else _variant(name)(jaxflock_config(0, iterations, False)).to_json()
         ),
+        # what its SB3 pairs are: today's default's comparison, or the SB3 rerun made beside
+        # the variants of the trainer before 2026-12-22
+        "base": "default" if name in DEFAULT_VARIANTS else "before_2026_12_22",
         "curve": curve,
         "raw": runs,
     }
@@ -355,6 +377,10 @@ def run_variant(name: str, seeds, iterations: int, every: int, scenes: int, out:
     return 0
 
 
+def _variant(name: str):
+    return DEFAULT_VARIANTS[name] if name in DEFAULT_VARIANTS else VARIANTS[name]
+
+
 def pair_with_same_cpu(result: dict, results_dir: str) -> dict:
     """``result`` (a variant's) with its paired difference from SB3 at every kept point,
     over seeds and scenes, against the SB3 runs recorded on its own CPU
@@ -364,12 +390,13 @@ def pair_with_same_cpu(result: dict, results_dir: str) -> dict:
     ref = _same_machine_sb3(result, results_dir)
     if ref is None or result.get("variant") == "sb3_again":
         return dict(result, paired_with=None, paired_variant_minus_sb3_at_each_point=None)
+    sb3 = ref[1][: len(result["raw"])]  # the same seeds, 0 .. n-1, pair by pair
     each = [
         {
             "drone_steps": a[0]["drone_steps"],
             **paired([x for r in a for x in r["scores"]], [x for r in b for x in r["scores"]]),
         }
-        for a, b in zip(zip(*result["raw"]), zip(*ref[1]))
+        for a, b in zip(zip(*result["raw"]), zip(*sb3))
     ]
     return dict(result, paired_with=ref[0], paired_variant_minus_sb3_at_each_point=each)
 
@@ -516,9 +543,16 @@ def _same_machine_sb3(data: dict, results_dir: str) -> tuple[str, list] | None:
     import glob
     import json
 
-    # the SB3 rerun first: the variants of a round are paired with the SB3 runs made beside them
-    paths = [os.path.join(results_dir, "peer_trainer_sb3_again.json"), os.path.join(results_dir, "peer_trainer.json")]
-    paths += sorted(glob.glob(os.path.join(results_dir, "peer_trainer_*.json")))
+    # a variant of the trainer before 2026-12-22: the SB3 rerun made beside those variants
+    # first; a variant of today's default: that default's comparison only
+    if data.get("base") == "default":
+        paths = [os.path.join(results_dir, "peer_trainer.json")]
+    else:
+        paths = [
+            os.path.join(results_dir, "peer_trainer_sb3_again.json"),
+            os.path.join(results_dir, "peer_trainer.json"),
+        ]
+        paths += sorted(glob.glob(os.path.join(results_dir, "peer_trainer_*.json")))
     for path in dict.fromkeys(paths):  # each file once, in that order
         if not os.path.exists(path):
             continue
@@ -579,7 +613,7 @@ def main(argv=None) -> int:
     parser.add_argument("--every", type=int, default=27, help="with --full: keep a policy every this many (27)")
     parser.add_argument(
         "--variant",
-        choices=sorted(VARIANTS) + sorted(SB3_VARIANTS),
+        choices=sorted(VARIANTS) + sorted(SB3_VARIANTS) + sorted(DEFAULT_VARIANTS),
         default=None,
         help="with --full: train only this jaxflock variant, paired with peer_trainer.json's SB3 runs",
     )

@@ -169,3 +169,28 @@ def test_peer_variants_pair_only_with_sb3_runs_of_the_same_cpu(tmp_path, monkeyp
     assert rows["`a`"][2].strip() == "AMD" and rows["`a`"][6].strip().startswith("+2.00")
     assert rows["`b`"][2].strip() == "Intel" and rows["`b`"][6].strip().startswith("+0.50")
     assert rows["`c`"][6].strip() == "-" and rows["`sb3_again`"][6].strip() == "-"
+
+
+def test_a_variant_of_todays_default_pairs_with_that_defaults_sb3_runs_seed_by_seed(tmp_path, monkeypatch):
+    """A variant of today's default (``base: default``, amended rules) pairs with
+    peer_trainer.json's SB3 runs, not with the rerun made under the old rules, and
+    its 3 seeds with SB3's first 3 of 5. Synthetic results, differences by hand."""
+    monkeypatch.syspath_prepend(os.path.join(ROOT, "benchmarks"))
+    import peer_trainer
+
+    def point(score):
+        return [{"drone_steps": 1, "seconds": 1.0, "scores": [score], "alive": [1.0], "distance": [1.0]}]
+
+    cpu = {"machine": {"cpu": "AMD EPYC"}}
+    (tmp_path / "peer_trainer.json").write_text(
+        json.dumps({**cpu, "raw": {"sb3": [point(s) for s in (1, 2, 3, 50, 90)]}})
+    )
+    (tmp_path / "peer_trainer_sb3_again.json").write_text(
+        json.dumps({**cpu, "variant": "sb3_again", "raw": [point(10.0)] * 3})
+    )
+    variant = {**cpu, "variant": "v", "base": "default", "raw": [point(s) for s in (2.0, 4.0, 6.0)]}
+    got = peer_trainer.pair_with_same_cpu(variant, str(tmp_path))
+    assert got["paired_with"] == "peer_trainer.json"
+    assert got["paired_variant_minus_sb3_at_each_point"][0]["mean"] == pytest.approx(2.0)  # (1 + 2 + 3) / 3
+    old = peer_trainer.pair_with_same_cpu(dict(variant, base="before_2026_12_22"), str(tmp_path))
+    assert old["paired_with"] == "peer_trainer_sb3_again.json"

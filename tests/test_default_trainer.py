@@ -184,3 +184,49 @@ def test_one_iteration_under_either_parametrisation_moves_the_policy():
             )
         )
         assert moved > 1e-5, parametrisation
+
+
+def test_the_initial_std_is_the_gaussians_start_and_its_record():
+    """``initial_std``: the learned log std starts at its log (brax's LogParam),
+    samples spread by it, the record names it and reads back; the default's
+    record is unchanged, and a tanh policy or a bad value is refused in one line."""
+    net = MLPNetworks(initial_std=0.25)
+    nets = make_networks("vector1", net)
+    params = nets.policy_network.init(jax.random.PRNGKey(0))
+    np.testing.assert_allclose(np.asarray(params["params"]["std_logparam"]["log_value"]), math.log(0.25) * np.ones(3))
+    cfg = PPOConfig(approach="vector1", network_factory=net)
+    assert cfg.to_json()["network"] == "mlp:silu:gaussian:std=0.25"
+    assert PPOConfig.from_json(cfg.to_json()).networks == net
+    assert PPOConfig().to_json()["network"] == "mlp:silu:gaussian"
+    from brax.training.acme import running_statistics, specs
+
+    stats = running_statistics.init_state(specs.Array((67,), jnp.float32))
+    mean, std = nets.policy_network.apply(stats, params, jnp.zeros((4000, 67)))
+    raw = nets.parametric_action_distribution.sample_no_postprocessing((mean, std), jax.random.PRNGKey(3))
+    assert abs(float(jnp.std(raw)) - 0.25) < 0.01  # 12,000 draws: the std's error is about 0.0016
+    for bad, words in [(0.0, "positive finite"), (float("inf"), "positive finite"), ("1", "positive finite")]:
+        with pytest.raises(ValueError, match=words):
+            MLPNetworks(initial_std=bad)
+    with pytest.raises(ValueError, match="needs parametrisation='gaussian'"):
+        MLPNetworks(parametrisation="tanh", initial_std=0.5)
+
+
+def test_an_experiment_file_and_the_command_line_name_the_initial_std(tmp_path, capsys):
+    from jaxflock.results.experiment import load_experiment
+
+    recipe = tmp_path / "r.toml"
+    recipe.write_text('[train]\napproach = "vector1"\nnetwork = "mlp:silu:gaussian:std=0.5"\n')
+    assert load_experiment(str(recipe)).ppo.networks == MLPNetworks(initial_std=0.5)
+    recipe.write_text('[train]\napproach = "vector1"\nnetwork = "mlp:silu:gaussian:std=big"\n')
+    with pytest.raises(ValueError, match="network 'mlp:silu:gaussian:std=big' is not an MLP record"):
+        load_experiment(str(recipe))
+    base = ["train", "--approach", "vector2", "--set", "small", "--envs", "4", "--batch-size", "4"]
+    base += ["--num-minibatches", "2", "--unroll-length", "5", "--episode-length", "100", "--hidden", "16,16"]
+    out = tmp_path / "run"
+    code, err = _run(capsys, *base, "--initial-std", "0.5", "--steps", 2 * 5 * 4 * 29, "--quiet", "--out", out)
+    assert code == 0, err
+    with open(out / "config.json") as fh:
+        assert json.load(fh)["network"] == "mlp:silu:gaussian:std=0.5"
+    assert jaxflock.load_policy(str(out)).network == MLPNetworks((16, 16), (16, 16), initial_std=0.5)
+    code, err = _run(capsys, *base, "--initial-std", "-1", "--steps", 10, "--quiet", "--out", tmp_path / "bad")
+    assert code == 2 and "initial_std must be a positive finite number, got -1.0" in err, err

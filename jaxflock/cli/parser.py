@@ -237,6 +237,15 @@ def build(cmds) -> argparse.ArgumentParser:
         "Stable-Baselines3's) or tanh (brax's tanh-squashed Gaussian, every run before 2026-12-22)",
     )
     tr.add_argument(
+        "--initial-std",
+        dest="initial_std",
+        type=float,
+        default=None,
+        metavar="S",
+        help="the Gaussian policy's standard deviation at the start, in action units (default 1.0, "
+        "Stable-Baselines3's); recorded in the run's network",
+    )
+    tr.add_argument(
         "--observation-statistics",
         dest="observation_statistics",
         choices=("step", "iteration"),

@@ -41,10 +41,19 @@ def train_config(args) -> PPOConfig:
         changes["random_starts"] = False
     if args.hidden is not None:
         changes["policy_hidden_layer_sizes"] = changes["value_hidden_layer_sizes"] = args.hidden
-    if args.parametrisation is not None:
-        base = exp.ppo if exp is not None else PPOConfig()
-        sizes = args.hidden or base.policy_hidden_layer_sizes, args.hidden or base.value_hidden_layer_sizes
-        changes["network_factory"] = MLPNetworks(*sizes, parametrisation=args.parametrisation)
+    if args.parametrisation is not None or args.initial_std is not None or args.hidden is not None:
+        base = exp.ppo.networks if exp is not None else MLPNetworks()
+        if isinstance(base, MLPNetworks):  # the flags change the recipe's network, keeping the rest
+            net = dict(parametrisation=args.parametrisation, initial_std=args.initial_std)
+            net.update(policy_hidden=args.hidden, value_hidden=args.hidden)
+            try:
+                changes["network_factory"] = dataclasses.replace(
+                    base, **{k: v for k, v in net.items() if v is not None}
+                )
+            except ValueError as err:
+                raise CliError(str(err)) from None
+        elif args.parametrisation is not None or args.initial_std is not None:
+            raise CliError("--parametrisation and --initial-std change an MLPNetworks, not a user's network factory")
     if exp is not None:
         if args.out is None:
             args.out = os.path.join("runs", exp.name)

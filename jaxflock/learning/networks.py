@@ -60,12 +60,16 @@ class MLPNetworks:
       activation: a key of :data:`ACTIVATIONS`.
       parametrisation: the policy's distribution, one of :data:`PARAMETRISATIONS`
         (``gaussian``, the default; ``tanh``, brax's, every run before 2026-12-22).
+      initial_std: the Gaussian's standard deviation at the start, in the action's
+        units before clipping (1.0, Stable-Baselines3's; its log is the learned
+        parameter). The tanh policy's scale comes from its MLP: it takes only 1.0.
     """
 
     policy_hidden: tuple[int, ...] = (64, 64)
     value_hidden: tuple[int, ...] = (64, 64)
     activation: str = "silu"
     parametrisation: str = "gaussian"
+    initial_std: float = 1.0
 
     def __post_init__(self):
         for what in ("policy_hidden", "value_hidden"):
@@ -76,6 +80,14 @@ class MLPNetworks:
             raise ValueError(
                 f"unknown policy parametrisation {self.parametrisation!r}: use one of {', '.join(PARAMETRISATIONS)}"
             )
+        std = self.initial_std
+        if isinstance(std, bool) or not isinstance(std, (int, float)) or not math.isfinite(std) or std <= 0:
+            raise ValueError(f"initial_std must be a positive finite number, got {std!r}")
+        object.__setattr__(self, "initial_std", float(std))
+        if self.parametrisation == "tanh" and self.initial_std != 1.0:
+            raise ValueError(
+                f"initial_std={std!r} needs parametrisation='gaussian' (the tanh policy's scale comes from its MLP)"
+            )
 
     @property
     def name(self) -> str:
@@ -85,8 +97,11 @@ class MLPNetworks:
     def record(self) -> str:
         """How a run records it (the sizes are the run's two hidden-size
         fields): ``mlp:silu`` for brax's tanh policy, as every earlier record
-        means, ``mlp:silu:gaussian`` for the Gaussian one."""
+        means, ``mlp:silu:gaussian`` for the Gaussian one, ``mlp:silu:gaussian:std=0.5``
+        for a Gaussian starting at another standard deviation."""
         suffix = "" if self.parametrisation == "tanh" else f":{self.parametrisation}"
+        if self.initial_std != 1.0:
+            suffix += f":std={self.initial_std!r}"
         return f"{MLP_RECORD}:{self.activation}{suffix}"
 
     def __call__(
@@ -98,7 +113,7 @@ class MLPNetworks:
             extra.update(
                 distribution_type="normal",
                 noise_std_type="log",
-                init_noise_std=1.0,
+                init_noise_std=self.initial_std,
                 policy_network_kernel_init_fn=orthogonal,
                 policy_network_kernel_init_kwargs={"scale": math.sqrt(2.0)},
                 value_network_kernel_init_fn=orthogonal,
@@ -222,17 +237,25 @@ def recorded_mlp(recorded, policy_hidden, value_hidden) -> MLPNetworks | None:
     """The :class:`MLPNetworks` a run's record names, or None for a user's
     factory. None recorded: brax's tanh policy with SiLU (what every run
     recorded without the field ran); ``mlp:ACT`` the tanh policy with ACT,
-    ``mlp:ACT:gaussian`` the Gaussian one (:attr:`MLPNetworks.record`)."""
+    ``mlp:ACT:gaussian`` the Gaussian one, ``mlp:ACT:gaussian:std=S`` one starting
+    at standard deviation S (:attr:`MLPNetworks.record`)."""
     policy_hidden = layer_sizes("policy_hidden_layer_sizes", policy_hidden)
     value_hidden = layer_sizes("value_hidden_layer_sizes", value_hidden)
     if recorded is None:
         return MLPNetworks(tuple(policy_hidden), tuple(value_hidden), "silu", "tanh")
-    kind, _, rest = str(recorded).partition(":")
-    activation, _, parametrisation = rest.partition(":")
+    parts = str(recorded).split(":")
+    kind, activation, parametrisation = (parts + ["", ""])[:3]
+    extra = parts[3:]
     parametrisation = parametrisation or "tanh"
-    if kind == MLP_RECORD and activation in ACTIVATIONS and parametrisation in PARAMETRISATIONS:
-        return MLPNetworks(tuple(policy_hidden), tuple(value_hidden), activation, parametrisation)
-    return None
+    if kind != MLP_RECORD or activation not in ACTIVATIONS or parametrisation not in PARAMETRISATIONS:
+        return None
+    if len(extra) > 1 or (extra and not extra[0].startswith("std=")):
+        return None
+    try:
+        std = float(extra[0][len("std=") :]) if extra else 1.0
+        return MLPNetworks(tuple(policy_hidden), tuple(value_hidden), activation, parametrisation, std)
+    except ValueError:
+        return None
 
 
 def factory_name(factory: Callable) -> str:

@@ -26,6 +26,7 @@ import dataclasses
 import os
 import tomllib
 
+from ..learning.networks import recorded_mlp
 from ..learning.ppo import PPOConfig
 
 #: The mean leader distance (units) the selection score tolerates for free.
@@ -121,13 +122,28 @@ def load_experiment(path: str) -> Experiment:
             f"experiment file {path!r}: unknown [selection] keys {sorted(bad)} "
             f"(use {', '.join(sorted(SELECTION_KEYS))})"
         )
+    train = dict(train)
+    network = train.pop("network", None)  # as a record names it: "mlp:silu:gaussian:std=0.5"
+    if network is not None:
+        sizes = [train.get(f"{k}_hidden_layer_sizes", (64, 64)) for k in ("policy", "value")]
+        try:
+            mlp = recorded_mlp(network, *sizes) if isinstance(network, str) else None
+        except ValueError as err:
+            raise ValueError(f"experiment file {path!r}: {err}") from None
+        if mlp is None:
+            raise ValueError(
+                f"experiment file {path!r}: network {network!r} is not an MLP record "
+                "(mlp:ACTIVATION[:gaussian|tanh][:std=S], e.g. mlp:silu:gaussian:std=0.5)"
+            )
     known = set(PPOConfig.setting_names())
     bad = set(train) - known
     if bad:
         raise ValueError(
             f"experiment file {path!r}: unknown [train] keys {sorted(bad)} "
-            f"(PPOConfig fields: {', '.join(sorted(known))})"
+            f"(PPOConfig fields and network: {', '.join(sorted(known))})"
         )
+    if network is not None:
+        train["network_factory"] = mlp
     try:
         ppo = PPOConfig(**train)
     except (TypeError, ValueError) as err:
