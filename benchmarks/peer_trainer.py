@@ -295,6 +295,13 @@ DEFAULT_VARIANTS = {
     # the Gaussian's exploration noise starting at half SB3's standard deviation
     "default_initial_std_0.5": _initial_std(0.5),
     "default_initial_std_0.25": _initial_std(0.25),
+    "default_initial_std_2": _initial_std(2.0),
+    # SGD minibatches of single drones' trajectories from every swarm, not whole swarms
+    "default_drone_minibatches": lambda cfg: dataclasses.replace(cfg, minibatch_unit="drone"),
+    # GAE once per rollout with the rollout's values (SB3's), not per minibatch with the current ones
+    "default_rollout_advantages": lambda cfg: dataclasses.replace(cfg, advantages="rollout"),
+    # SB3's value loss for the same vf_coef: vf_coef * mse, i.e. brax's 0.5 * mse with twice the coefficient
+    "default_value_loss_scale": lambda cfg: dataclasses.replace(cfg, vf_loss_coefficient=2 * cfg.vf_loss_coefficient),
 }
 
 
@@ -567,8 +574,9 @@ def _same_machine_sb3(data: dict, results_dir: str) -> tuple[str, list] | None:
     return None
 
 
-def variant_table(results_dir: str = RESULTS) -> str:
-    """The markdown table of every ``peer_trainer_<variant>.json``: the CPU it ran
+def variant_table(results_dir: str = RESULTS, base: str = "before_2026_12_22") -> str:
+    """The markdown table of every ``peer_trainer_<variant>.json`` changed from
+    ``base`` (``before_2026_12_22``, or ``default``: today's): the CPU it ran
     on, the final kept point's validation score, survivors and distance, the paired
     difference from the SB3 runs of the same CPU, and, where recorded, the training
     returns (:func:`training_returns`)."""
@@ -580,10 +588,23 @@ def variant_table(results_dir: str = RESULTS) -> str:
         "| reward per member-step (training env) | its leader distance | removals per 1000 member-steps |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
+    found = []
+    whole = os.path.join(results_dir, "peer_trainer.json")
+    if base == "default" and os.path.exists(whole):
+        # the default itself on the variants' seeds (0 .. 2), from the comparison they pair with
+        with open(whole) as fh:
+            ref = json.load(fh)
+        runs = ref["raw"]["jaxflock"][:3]
+        found.append(
+            dict(variant="default", base="default", machine=ref["machine"], raw=runs, curve=summarise_curve(runs))
+        )
     for path in sorted(glob.glob(os.path.join(results_dir, "peer_trainer_*.json"))):
         with open(path) as fh:
-            data = json.load(fh)
+            found.append(json.load(fh))
+    for data in found:
         if "variant" not in data:  # an earlier whole comparison, kept beside this one
+            continue
+        if data.get("base", "before_2026_12_22") != base:
             continue
         last = data["curve"][-1]
         each = pair_with_same_cpu(data, results_dir)["paired_variant_minus_sb3_at_each_point"]
@@ -620,7 +641,8 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default=None, help="default benchmarks/results/peer_trainer[_VARIANT].json")
     args = parser.parse_args(argv)
     if args.table:
-        print(variant_table())
+        print("Changes from the trainer before 2026-12-22:\n\n" + variant_table())
+        print("\nChanges from today's default (since 2026-12-22):\n\n" + variant_table(base="default"))
         return 0
     if args.out is None:
         args.out = os.path.join(RESULTS, "peer_trainer" + (f"_{args.variant}" if args.variant else "") + ".json")
