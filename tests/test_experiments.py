@@ -424,3 +424,26 @@ def test_issue_31s_conditions_by_hand():
     pv = got["rows"]["v"]["paired_vs_formation"]["mean_leader_distance"]
     assert pv["mean"] == pytest.approx(-0.75)
     assert pv["ci_high"] == pytest.approx(-0.75 + 3.182446 * np.std([-1, -0.5, -1, -0.5], ddof=1) / 2, rel=1e-4)
+
+
+def test_each_pareto_trial_is_its_base_recipe_with_only_its_changes():
+    """experiments/pareto_trials.py: a trial's configuration differs from its
+    shipped base recipe in exactly the fields it names (and the network when it
+    sets a starting std), so a row of its table measures that change alone."""
+    import sys
+
+    sys.path.insert(0, EXPERIMENTS)
+    try:
+        import pareto_trials
+    finally:
+        sys.path.remove(EXPERIMENTS)
+    assert len({t.name for t in pareto_trials.TRIALS}) == len(pareto_trials.TRIALS)
+    for trial in pareto_trials.TRIALS:
+        base = load_experiment(os.path.join(EXPERIMENTS, "trials", "bases", f"{trial.base}.toml")).to_json()
+        got = trial.experiment().to_json()
+        changed = {k for k in set(base["train"]) | set(got["train"]) if base["train"].get(k) != got["train"].get(k)}
+        expected = {k for k, _ in trial.changes} | ({"network"} if trial.initial_std is not None else set())
+        assert changed == expected, (trial.name, changed)
+        if trial.initial_std is not None:
+            assert got["train"]["network"] == f"mlp:silu:gaussian:std={trial.initial_std!r}"
+        assert got["selection"] == base["selection"] and got["name"] == trial.name
