@@ -109,7 +109,8 @@ def test_every_shipped_model_comes_from_the_default_trainer():
     for name in names:
         with open(f"{MODELS_DIR}/{name}/model.json") as fh:
             rec = json.load(fh)["config"]
-        assert rec.get("network") == "mlp:silu:gaussian", name
+        # the default's Gaussian; a recipe may set its starting std (hybrid_small: 0.03)
+        assert rec.get("network", "").split(":std=")[0] == "mlp:silu:gaussian", name
         brax = rec["trainer"] == "brax"
         assert rec.get("observation_statistics", "iteration") == ("iteration" if brax else "step"), name
         assert "avoidance=drones" in rec["rules"], name
