@@ -229,5 +229,6 @@ def test_an_experiment_file_and_the_command_line_name_the_initial_std(tmp_path, 
     with open(out / "config.json") as fh:
         assert json.load(fh)["network"] == "mlp:silu:gaussian:std=0.5"
     assert jaxflock.load_policy(str(out)).network == MLPNetworks((16, 16), (16, 16), initial_std=0.5)
-    code, err = _run(capsys, *base, "--initial-std", "-1", "--steps", 10, "--quiet", "--out", tmp_path / "bad")
-    assert code == 2 and "initial_std must be a positive finite number, got -1.0" in err, err
+    for bad in ("-1", "nan", "0"):
+        code, err = _run(capsys, *base, "--initial-std", bad, "--steps", 10, "--quiet", "--out", tmp_path / "bad")
+        assert code == 2 and "--initial-std" in err and repr(bad) in err, err

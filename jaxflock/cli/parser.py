@@ -239,7 +239,7 @@ def build(cmds) -> argparse.ArgumentParser:
     tr.add_argument(
         "--initial-std",
         dest="initial_std",
-        type=float,
+        type=checks.flag("--initial-std", checks.number, above=0.0, maximum=1e3),
         default=None,
         metavar="S",
         help="the Gaussian policy's standard deviation at the start, in action units (default 1.0, "
