@@ -41,19 +41,15 @@ def train_config(args) -> PPOConfig:
         changes["random_starts"] = False
     if args.hidden is not None:
         changes["policy_hidden_layer_sizes"] = changes["value_hidden_layer_sizes"] = args.hidden
-    if args.parametrisation is not None or args.initial_std is not None or args.hidden is not None:
+    net = dict(parametrisation=args.parametrisation, initial_std=args.initial_std)
+    net.update(policy_hidden=args.hidden, value_hidden=args.hidden)
+    net = {k: v for k, v in net.items() if v is not None}
+    if net:  # the flags change the recipe's network (an experiment file's is an MLPNetworks), keeping the rest
         base = exp.ppo.networks if exp is not None else MLPNetworks()
-        if isinstance(base, MLPNetworks):  # the flags change the recipe's network, keeping the rest
-            net = dict(parametrisation=args.parametrisation, initial_std=args.initial_std)
-            net.update(policy_hidden=args.hidden, value_hidden=args.hidden)
-            try:
-                changes["network_factory"] = dataclasses.replace(
-                    base, **{k: v for k, v in net.items() if v is not None}
-                )
-            except ValueError as err:
-                raise CliError(str(err)) from None
-        elif args.parametrisation is not None or args.initial_std is not None:
-            raise CliError("--parametrisation and --initial-std change an MLPNetworks, not a user's network factory")
+        try:
+            changes["network_factory"] = dataclasses.replace(base, **net)
+        except ValueError as err:
+            raise CliError(str(err)) from None
     if exp is not None:
         if args.out is None:
             args.out = os.path.join("runs", exp.name)
